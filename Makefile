@@ -1,0 +1,29 @@
+# Set-up on a fresh machine is part of each target: .venv is created when missing and the
+# project is installed into it with its test extras.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: sim test lint bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+# The main job. Until the closed loop lands it runs the estimator benchmark on the embedded
+# default config (configs/sim.toml).
+sim: $(STAMP)
+	$(BIN)/endoservo bench estimator
+
+test: $(STAMP)
+	$(BIN)/ruff check servo drivers estimator tests
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/endoservo bench estimator
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

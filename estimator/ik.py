@@ -1,0 +1,127 @@
+"""Inverse kinematics of the tip: joint values that put point C at a target in C0.
+
+Damped Newton (Levenberg-Marquardt) on the 3x3 tip Jacobian, projected on the joint limits,
+started from the caller's seed so the answer is the branch nearest to it. When that start
+fails (a limit in the way, a far target), the closed-form start in the exit frame and its
+mirror branch are tried. A target no start reaches is reported as an `IKResult` with
+``converged=False``, the closest point reached and how far it is, never as a silent clamp.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import InstrumentModel
+
+__all__ = ["IKResult", "solve_tip"]
+
+
+@dataclass(frozen=True, eq=False)
+class IKResult:
+    """``q`` (3,) within the joint limits; ``residual_mm`` the distance from the tip at q to
+    the target; ``converged`` when that is below the tolerance."""
+
+    q: np.ndarray
+    converged: bool
+    residual_mm: float
+    iterations: int
+    message: str
+
+
+def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: float,
+            max_iterations: int) -> tuple[np.ndarray, float, int]:
+    q = model.limits.clip(q0)
+    e = target - model.tip(q)
+    err = float(np.linalg.norm(e))
+    lam = 1e-3
+    it = 0
+    for it in range(1, max_iterations + 1):
+        if err < tol_mm:
+            break
+        J = model.tip_jacobian(q)
+        JTJ = J.T @ J
+        step = np.linalg.solve(JTJ + lam * (np.diag(np.diag(JTJ)) + 1e-9 * np.eye(3)), J.T @ e)
+        q_new = model.limits.clip(q + step)
+        e_new = target - model.tip(q_new)
+        err_new = float(np.linalg.norm(e_new))
+        if err_new < err:
+            q, e, err = q_new, e_new, err_new
+            lam = max(lam * 0.3, 1e-12)
+        else:
+            lam *= 10.0
+            if lam > 1e10:
+                break
+    return q, err, it
+
+
+def _closed_form_start(model: InstrumentModel, target: np.ndarray) -> np.ndarray:
+    """Roll toward the target, bend until the radial offset matches, insert the rest.
+
+    In the exit frame the tip lies at radius ``x(w) = L (1 - cos w)/w + c sin w`` from the
+    exit axis in the plane of roll q2, and at ``z = q1 + L sin w / w + c cos w`` along it.
+    """
+    g = model.geometry
+    T = g.T_cam_exit
+    t = T[:3, :3].T @ (target - T[:3, 3])
+    q2 = math.atan2(t[1], t[0])
+    r = math.hypot(t[0], t[1])
+    L, c = g.bending_length_mm, g.tip_offset_mm
+
+    def radius(w: float) -> float:
+        if abs(w) < 1e-9:
+            return 0.0
+        return L * (1 - math.cos(w)) / w + c * math.sin(w)
+
+    lo, hi = 0.0, float(model.limits.upper[2])
+    for _ in range(60):  # bisection: radius() increases with w over the bending range
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if radius(mid) < r else (lo, mid)
+    w = 0.5 * (lo + hi)
+    sinc = math.sin(w) / w if abs(w) > 1e-9 else 1.0
+    q1 = t[2] - L * sinc - c * math.cos(w)
+    return model.limits.clip(np.array([q1, q2, w]))
+
+
+def _joint_distance(model: InstrumentModel, a: np.ndarray, b: np.ndarray) -> float:
+    span = np.asarray(model.limits.upper) - np.asarray(model.limits.lower)
+    return float(np.sum(((a - b) / span) ** 2))
+
+
+def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarray,
+              tol_mm: float = 1e-4, max_iterations: int = 60) -> IKResult:
+    """q with the tip at ``p_cam_target`` (3,) mm in C0, on the branch nearest ``q_seed``.
+
+    Of the solution found and its mirror ``(q1, q2 +/- pi, -q3)`` (same shape), the one
+    nearer the seed in range-normalised joint distance is returned, so a servo that calls
+    this every cycle with the current q never jumps branch.
+    """
+    target = np.asarray(p_cam_target, dtype=float)
+    seed = np.asarray(q_seed, dtype=float)
+    if not (target.shape == (3,) and np.all(np.isfinite(target))):
+        return IKResult(model.limits.clip(np.nan_to_num(seed)), False, math.inf, 0,
+                        f"target {target.tolist()} is not a finite 3-vector")
+    total = 0
+    q, err, it = _newton(model, target, seed, tol_mm, max_iterations)
+    total += it
+    if err >= tol_mm:
+        start = _closed_form_start(model, target)
+        for q0 in (start, model.mirror(start)):
+            if q0 is None:
+                continue
+            q_try, err_try, it = _newton(model, target, q0, tol_mm, max_iterations)
+            total += it
+            if err_try < err:
+                q, err = q_try, err_try
+    if err >= tol_mm:
+        closest = model.tip(q)
+        return IKResult(q, False, err, total,
+                        f"target {np.round(target, 3).tolist()} mm is out of reach: closest "
+                        f"tip {np.round(closest, 3).tolist()} mm, {err:.3f} mm away")
+    mirror = model.mirror(q)
+    if mirror is not None and model.limits.contains(mirror) and \
+            _joint_distance(model, mirror, seed) < _joint_distance(model, q, seed):
+        q = mirror
+    return IKResult(q, True, err, total, "ok")

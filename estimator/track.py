@@ -1,0 +1,413 @@
+"""The model-based tracker: A, B, C in pixels -> joint state q, its covariance, the tip.
+
+Method (after Reilink et al. 2013, sec. "Pose estimation", made statistically explicit):
+maximum a posteriori estimate of q from
+
+- the seen points, undistorted to normalised coordinates ``n_i`` and weighted by their pixel
+  noise propagated through the distortion: ``r_i = (D_i / sigma_i) (n_i - pi(f_i(q)))`` with
+  ``D_i = d uv / d n`` at ``n_i``, so ``r_i`` is the linearised pixel residual in sigmas;
+- a Gaussian prior from the encoder-predicted q with the backlash uncertainty, which bounds
+  the estimate with one or two points, holds roll where it is unobservable (straight
+  instrument) and keeps the branch (q2, q3) of the encoders, never its mirror (q2 + pi, -q3).
+
+Solved by damped Gauss-Newton (Levenberg-Marquardt, projected on the joint limits), warm
+started from the last estimate moved by the encoders since. Points are gated against their
+predicted projections (Mahalanobis distance with the prior's spread) before the fit and
+against their whitened residual after it. The covariance is the inverse of the information at
+the solution; the tip covariance is carried through the tip Jacobian.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import MIN_DEPTH_MM, CameraModel
+from .model import POINT_NAMES, InstrumentModel
+
+__all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "Tracker", "TrackerSettings",
+           "chi2_2dof_threshold"]
+
+
+def chi2_2dof_threshold(probability: float) -> float:
+    """Quantile of the chi-square distribution with 2 degrees of freedom (closed form)."""
+    return -2.0 * math.log1p(-probability)
+
+
+class PointStatus(enum.Enum):
+    """What the tracker did with one of A, B, C in a frame."""
+
+    USED = "used"
+    NOT_FINITE = "not finite"  # NaN / inf pixel or sigma: not seen, or broken input
+    OUT_OF_DOMAIN = "outside camera model"  # pixel with no preimage through the distortion
+    BEHIND_CAMERA = "predicted behind camera"
+    GATED = "gated: far from prediction"
+    RESIDUAL = "rejected: residual after fit"
+
+
+class EstimateReason(enum.Enum):
+    OK = "ok"
+    NO_POINTS = "no usable point"
+    TOO_FEW_POINTS = "too few points without an encoder prior"
+    NOT_CONVERGED = "not converged"
+    UNCERTAIN = "tip uncertainty above limit"
+
+
+@dataclass(frozen=True)
+class TrackerSettings:
+    """Tuning of the tracker; units in the names.
+
+    ``prior_std`` is the 1-sigma backlash uncertainty of the encoder-predicted q,
+    (insertion mm, roll rad, bending rad). The gate tests each point against the prediction
+    with that spread widened by ``gate_prior_scale``: backlash is a dead band with heavy
+    tails, not a Gaussian, and the projection is far from linear over a few sigmas of roll,
+    while the outliers the gate is for (a wrong blob) lie tens of pixels away.
+    """
+
+    prior_std: tuple[float, float, float] = (0.5, 0.1, 0.08)
+    max_iterations: int = 12
+    gate_probability: float = 0.9999
+    gate_prior_scale: float = 3.0
+    max_tip_std_mm: float = 3.0
+    step_tolerance: float = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class PoseEstimate:
+    """One instrument in one frame.
+
+    ``q`` (3,) [mm, rad, rad]; ``cov_q`` (3, 3); ``p_cam_tip`` (3,) mm, point C in C0;
+    ``cov_tip`` (3, 3) mm^2; ``residual_px`` RMS reprojection error of the used points;
+    ``point_status`` for A, B, C; ``time_s`` the capture time passed in.
+    """
+
+    q: np.ndarray
+    cov_q: np.ndarray
+    p_cam_tip: np.ndarray
+    cov_tip: np.ndarray
+    residual_px: float
+    point_status: tuple[PointStatus, PointStatus, PointStatus]
+    valid: bool
+    reason: EstimateReason
+    iterations: int
+    time_s: float = math.nan
+
+    @property
+    def points_used(self) -> str:
+        """Names of the points used, e.g. ``"AC"``."""
+        return "".join(n for n, s in zip(POINT_NAMES, self.point_status, strict=True)
+                       if s is PointStatus.USED)
+
+    @property
+    def tip_std_mm(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.cov_tip))
+
+
+class Tracker:
+    """Per-instrument tracker; keeps only the last estimate and encoder reading."""
+
+    def __init__(self, model: InstrumentModel, camera: CameraModel,
+                 settings: TrackerSettings = TrackerSettings()) -> None:
+        self.model = model
+        self.camera = camera
+        self.settings = settings
+        self._prior_info_t = tuple(1.0 / s**2 for s in settings.prior_std)
+        self._gate_var_t = tuple((s * settings.gate_prior_scale) ** 2
+                                 for s in settings.prior_std)
+        self._gate_threshold = chi2_2dof_threshold(settings.gate_probability)
+        self._lo_t = tuple(float(x) for x in model.limits.lower)
+        self._hi_t = tuple(float(x) for x in model.limits.upper)
+        self._lower = np.asarray(model.limits.lower, dtype=float)
+        self._upper = np.asarray(model.limits.upper, dtype=float)
+        self._range_variance = np.square(0.5 * (self._upper - self._lower))
+        # per-frame buffers
+        self._P = np.empty((3, 3))
+        self._J = np.empty((9, 3))
+        self._eval = None
+        self._obs_in_front: list[tuple] = []
+        self._last_q: tuple[float, float, float] | None = None
+        self._last_q_encoder: tuple[float, float, float] | None = None
+
+    def reset(self) -> None:
+        """Forget the last estimate (after a lost track or a re-homing)."""
+        self._last_q = None
+        self._last_q_encoder = None
+
+    # -- the per-frame entry point -------------------------------------------------------
+    def update(self, pixels: np.ndarray, sigma_px, q_encoder: np.ndarray | None = None,
+               time_s: float = math.nan) -> PoseEstimate:
+        """Estimate from one frame.
+
+        ``pixels`` : array (3, 2) -- A, B, C in pixels, NaN rows for points not seen.
+        ``sigma_px`` : float or array (3,) -- pixel noise of each point (1 sigma).
+        ``q_encoder`` : array (3,) or None -- q predicted from the motor encoders at the
+        frame's capture time; gives the prior, the branch and the gate.
+        """
+        uv = np.asarray(pixels, dtype=float).tolist()
+        if np.ndim(sigma_px) == 0:
+            sigma = (float(sigma_px),) * 3
+        else:
+            sigma = tuple(float(s) for s in np.asarray(sigma_px, dtype=float).reshape(3))
+        prior = None
+        if q_encoder is not None:
+            q_enc = tuple(float(x) for x in q_encoder)
+            # a broken encoder reading must not steer the estimate: no prior then
+            prior = q_enc if all(map(math.isfinite, q_enc)) else None
+        status = [PointStatus.USED] * 3
+        obs = self._observations(uv, sigma, status)
+        q = self._initial_q(prior)
+        if prior is not None and obs:
+            obs = self._gate(self._clip(prior), obs, status)
+        q, iterations, converged = self._solve(q, prior, obs, status)
+        if len(obs) > 1 and (prior is not None or len(obs) > 2):
+            e2 = self._eval[3]
+            k = max(range(len(obs)), key=e2.__getitem__)
+            if e2[k] > self._gate_threshold:
+                status[obs[k][0]] = PointStatus.RESIDUAL
+                obs = obs[:k] + obs[k + 1:]
+                q, more, converged = self._solve(q, prior, obs, status)
+                iterations += more
+        return self._finish(q, prior, obs, sigma, status, iterations, converged, time_s)
+
+    # -- steps -------------------------------------------------------------------------
+    def _observations(self, uv, sigma, status) -> list[tuple]:
+        """Usable points as ``(index, nx, ny, w00, w01, w10, w11)``: normalised coordinates
+        and the whitening ``W = D / sigma`` (D = d uv / d n there)."""
+        obs = []
+        for i, ((u, v), s) in enumerate(zip(uv, sigma, strict=True)):
+            if not (math.isfinite(u) and math.isfinite(v) and math.isfinite(s) and s > 0):
+                status[i] = PointStatus.NOT_FINITE
+                continue
+            point = self.camera.undistort_point(u, v)
+            if point is None:
+                status[i] = PointStatus.OUT_OF_DOMAIN
+                continue
+            x, y, d00, d01, d10, d11 = point
+            obs.append((i, x, y, d00 / s, d01 / s, d10 / s, d11 / s))
+        return obs
+
+    def _initial_q(self, prior) -> tuple[float, float, float]:
+        last, last_enc = self._last_q, self._last_q_encoder
+        if last is not None:
+            if prior is not None and last_enc is not None:  # the motors moved since
+                return self._clip(tuple(a + p - e for a, p, e in zip(last, prior, last_enc,
+                                                                       strict=True)))
+            return last
+        if prior is not None:
+            return self._clip(prior)
+        # cold start without encoders: mid-range, slightly bent so roll is observable
+        lo, hi = self._lo_t, self._hi_t
+        return (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.25 * hi[2])
+
+    def _clip(self, q) -> tuple[float, float, float]:
+        lo, hi = self._lo_t, self._hi_t
+        return (min(max(q[0], lo[0]), hi[0]), min(max(q[1], lo[1]), hi[1]),
+                min(max(q[2], lo[2]), hi[2]))
+
+    def _evaluate(self, q, prior, obs):
+        """Cost, normal equations and per-point terms at q, in plain floats.
+
+        Returns ``(cost, A, g, e2, H, r)`` with ``A`` the 6 upper entries of the information
+        ``H^T H (+ prior)``, ``g = H^T r (+ prior)``, and per used point its squared whitened
+        residual ``e2``, its rows of ``H = W d(pi)/dp J`` and its residual ``r = W (n - pi)``;
+        or None when a used point is predicted behind the camera.
+        """
+        points, columns = self.model.kinematics(q[0], q[1], q[2])
+        a00 = a01 = a02 = a11 = a12 = a22 = g0 = g1 = g2 = cost = 0.0
+        e2, Hs, rs = [], [], []
+        for i, nx, ny, w00, w01, w10, w11 in obs:
+            X, Y, Z = points[i]
+            if Z <= MIN_DEPTH_MM:
+                return None
+            iz = 1.0 / Z
+            ux, uy = X * iz, Y * iz
+            ex, ey = nx - ux, ny - uy
+            r0, r1 = w00 * ex + w01 * ey, w10 * ex + w11 * ey
+            c1, c2, c3 = columns[i]
+            # d(pi)/dq column j: ((cx - ux cz) / Z, (cy - uy cz) / Z), then whitened by W
+            dx1, dy1 = (c1[0] - ux * c1[2]) * iz, (c1[1] - uy * c1[2]) * iz
+            dx2, dy2 = (c2[0] - ux * c2[2]) * iz, (c2[1] - uy * c2[2]) * iz
+            dx3, dy3 = (c3[0] - ux * c3[2]) * iz, (c3[1] - uy * c3[2]) * iz
+            h01, h02, h03 = w00 * dx1 + w01 * dy1, w00 * dx2 + w01 * dy2, w00 * dx3 + w01 * dy3
+            h11, h12, h13 = w10 * dx1 + w11 * dy1, w10 * dx2 + w11 * dy2, w10 * dx3 + w11 * dy3
+            a00 += h01 * h01 + h11 * h11
+            a01 += h01 * h02 + h11 * h12
+            a02 += h01 * h03 + h11 * h13
+            a11 += h02 * h02 + h12 * h12
+            a12 += h02 * h03 + h12 * h13
+            a22 += h03 * h03 + h13 * h13
+            g0 += h01 * r0 + h11 * r1
+            g1 += h02 * r0 + h12 * r1
+            g2 += h03 * r0 + h13 * r1
+            e = r0 * r0 + r1 * r1
+            cost += e
+            e2.append(e)
+            Hs.append(((h01, h02, h03), (h11, h12, h13)))
+            rs.append((r0, r1))
+        if prior is not None:
+            p0, p1, p2 = self._prior_info_t
+            d0, d1, d2 = q[0] - prior[0], q[1] - prior[1], q[2] - prior[2]
+            cost += p0 * d0 * d0 + p1 * d1 * d1 + p2 * d2 * d2
+            a00, a11, a22 = a00 + p0, a11 + p1, a22 + p2
+            g0, g1, g2 = g0 - p0 * d0, g1 - p1 * d1, g2 - p2 * d2
+        return cost, (a00, a01, a02, a11, a12, a22), (g0, g1, g2), e2, Hs, rs, columns
+
+    def _solve(self, q, prior, obs, status):
+        """Projected Levenberg-Marquardt from q; returns (q, iterations, converged)."""
+        if not obs:
+            self._eval = None
+            return (q if prior is None else self._clip(prior)), 0, prior is not None
+        ev = self._evaluate(q, prior, obs)
+        if ev is None:  # the start itself puts a point behind the camera
+            ev = self._retry_without_behind(q, prior, obs, status)
+            if ev is None:
+                return self._solve(q, prior, [], status)
+            obs = self._obs_in_front
+        mu = 1e-3
+        tol = self.settings.step_tolerance
+        for it in range(1, self.settings.max_iterations + 1):
+            cost, A, g = ev[0], ev[1], ev[2]
+            step = _solve_damped(A, g, mu)
+            q_new = self._clip((q[0] + step[0], q[1] + step[1], q[2] + step[2]))
+            # converged when the step that is left (inside the limits) is negligible
+            if max(abs(q_new[0] - q[0]) * 0.1, abs(q_new[1] - q[1]),
+                   abs(q_new[2] - q[2])) < tol:
+                self._eval = ev
+                return q, it, True
+            ev_new = self._evaluate(q_new, prior, obs)
+            if ev_new is not None and ev_new[0] <= cost:
+                q, ev = q_new, ev_new
+                mu = max(mu * 0.3, 1e-9)
+            else:
+                mu *= 10.0
+                if mu > 1e8:  # no descent left: converged if the gradient is negligible
+                    break
+        self._eval = ev
+        return q, self.settings.max_iterations, _newton_decrement(ev[1], ev[2]) < 1e-10
+
+    def _retry_without_behind(self, q, prior, obs, status):
+        points, _ = self.model.kinematics(q[0], q[1], q[2])
+        front = []
+        for o in obs:
+            if points[o[0]][2] > MIN_DEPTH_MM:
+                front.append(o)
+            else:
+                status[o[0]] = PointStatus.BEHIND_CAMERA
+        obs[:] = front
+        self._obs_in_front = front
+        return self._evaluate(q, prior, front) if front else None
+
+    def _gate(self, q_pred, obs, status) -> list[tuple]:
+        """Drop points whose innovation against the encoder prediction is implausible:
+        ``r^T S^-1 r`` above the gate, ``S = I + H Sigma_gate H^T``."""
+        points, _ = self.model.kinematics(*q_pred)
+        front = []
+        for o in obs:
+            if points[o[0]][2] > MIN_DEPTH_MM:
+                front.append(o)
+            else:
+                status[o[0]] = PointStatus.BEHIND_CAMERA
+        if not front:
+            return front
+        ev = self._evaluate(q_pred, None, front)
+        v0, v1, v2 = self._gate_var_t
+        kept = []
+        for o, (h0, h1), (r0, r1) in zip(front, ev[4], ev[5], strict=True):
+            s00 = 1.0 + v0 * h0[0] * h0[0] + v1 * h0[1] * h0[1] + v2 * h0[2] * h0[2]
+            s01 = v0 * h0[0] * h1[0] + v1 * h0[1] * h1[1] + v2 * h0[2] * h1[2]
+            s11 = 1.0 + v0 * h1[0] * h1[0] + v1 * h1[1] * h1[1] + v2 * h1[2] * h1[2]
+            d2 = (s11 * r0 * r0 - 2.0 * s01 * r0 * r1 + s00 * r1 * r1) / (s00 * s11 - s01 * s01)
+            if d2 > self._gate_threshold:
+                status[o[0]] = PointStatus.GATED
+            else:
+                kept.append(o)
+        if not kept:
+            # Every point disagrees with the prediction: the prediction is the suspect (a
+            # slipped cable, a stale encoder), not three detections at once. Fit them all and
+            # let the residual test after the fit judge.
+            for o in front:
+                status[o[0]] = PointStatus.USED
+            return front
+        return kept
+
+    def _finish(self, q, prior, obs, sigma, status, iterations, converged, time_s):
+        for o in obs:
+            status[o[0]] = PointStatus.USED
+        ev = self._eval if obs else None
+        A = np.zeros((3, 3)) if prior is None else np.diag(self._prior_info_t)
+        residual = math.nan
+        if ev is not None:
+            a00, a01, a02, a11, a12, a22 = ev[1]
+            A = np.array([[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]])
+            # whitened residuals are in sigmas: back to (linearised) pixels
+            residual = math.sqrt(sum(e * sigma[o[0]] ** 2 for e, o in zip(ev[3], obs,
+                                                                          strict=True))
+                                 / len(obs))
+        q_arr = np.array(q, dtype=float)
+        cov_q = _inverse_psd(A, self._range_variance)
+        P, J = self.model.points_and_jacobian(q_arr, self._P, self._J)
+        J_tip = J[6:9]
+        cov_tip = J_tip @ cov_q @ J_tip.T
+        used = len(obs)
+        if used == 0:
+            reason = EstimateReason.NO_POINTS
+        elif prior is None and used < 2:
+            reason = EstimateReason.TOO_FEW_POINTS
+        elif not converged:
+            reason = EstimateReason.NOT_CONVERGED
+        elif not cov_tip.trace() <= self.settings.max_tip_std_mm**2:
+            reason = EstimateReason.UNCERTAIN
+        else:
+            reason = EstimateReason.OK
+        valid = reason is EstimateReason.OK
+        if valid:
+            self._last_q = tuple(q)
+            self._last_q_encoder = prior
+        return PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=P[2].copy(), cov_tip=cov_tip,
+                            residual_px=residual, point_status=tuple(status), valid=valid,
+                            reason=reason, iterations=iterations, time_s=time_s)
+
+
+def _solve_damped(A, g, mu):
+    """Solve ``(A + mu diag(A)) x = g`` for the symmetric 3x3 A given by its upper entries."""
+    a00, a01, a02, a11, a12, a22 = A
+    f = 1.0 + mu
+    a00, a11, a22 = a00 * f + 1e-12, a11 * f + 1e-12, a22 * f + 1e-12
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    g0, g1, g2 = g
+    return ((c00 * g0 + c01 * g1 + c02 * g2) / det, (c01 * g0 + c11 * g1 + c12 * g2) / det,
+            (c02 * g0 + c12 * g1 + c22 * g2) / det)
+
+
+def _newton_decrement(A, g) -> float:
+    x = _solve_damped(A, g, 0.0)
+    return x[0] * g[0] + x[1] * g[1] + x[2] * g[2]
+
+
+def _inverse_psd(A: np.ndarray, null_variance: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive semi-definite 3x3 information matrix.
+
+    A singular information is expected: roll is unobservable when the instrument is straight
+    and no prior is given. A direction without information gets the variance of the joint
+    range (``null_variance``, per joint) instead of a spurious zero or infinity, so the
+    covariance stays honest and finite; the tip covariance hardly sees it, since the tip does
+    not move with roll there.
+    """
+    scale = float(A.trace())
+    if scale > 0 and np.linalg.det(A) > 1e-30 * scale**3:
+        return np.linalg.inv(A)
+    w, V = np.linalg.eigh(A)
+    null = w <= 1e-10 * max(float(w[-1]), 1e-300)
+    inv_w = np.where(null, 0.0, 1.0 / np.where(null, 1.0, w))
+    Vn = V[:, null]
+    var = float(np.max(Vn.T**2 @ null_variance)) if Vn.size else 0.0
+    return (V * inv_w) @ V.T + var * (Vn @ Vn.T)

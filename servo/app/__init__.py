@@ -1,0 +1,1 @@
+"""The shell: configuration loading, the ``endoservo`` CLI, benchmarks."""

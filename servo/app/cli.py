@@ -1,0 +1,53 @@
+"""``endoservo``: the command line. Exit codes: 0 ok, 2 bad input (config, arguments)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .config import ConfigError, format_config, load_config
+
+EXIT_OK, EXIT_BAD_INPUT = 0, 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="endoservo",
+        description="Visual servoing of flexible endoscopic instruments.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    check = sub.add_parser("check-config", help="validate a config and print it resolved")
+    check.add_argument("file", help="TOML config file")
+    bench = sub.add_parser("bench", help="benchmarks that print their figures")
+    bench.add_argument("what", choices=["estimator"])
+    bench.add_argument("--config", default=None,
+                       help="TOML config (default: the embedded configs/sim.toml)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--frames", type=int, default=2000,
+                       help="frames per instrument (default 2000)")
+    bench.add_argument("--seed", type=int, default=0)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "check-config":
+            print(format_config(load_config(args.file)), end="")
+            return EXIT_OK
+        config = load_config(args.config)
+        if args.command == "bench":
+            from . import bench_estimator
+
+            if args.frames < 100:
+                print("endoservo: --frames must be >= 100", file=sys.stderr)
+                return EXIT_BAD_INPUT
+            return bench_estimator.main(config, args.json, args.frames, args.seed)
+    except ConfigError as exc:
+        for line in exc.errors:
+            print(line, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

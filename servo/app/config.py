@@ -1,0 +1,352 @@
+"""The one configuration loader: TOML -> frozen dataclasses, every value checked.
+
+Each problem is reported as one line naming the file, the key, the value and what was
+expected, e.g. ``configs/sim.toml: instruments[0].limits.bending_rad = [1.6, -1.6]: expected
+[min, max] with min < max``. All problems of a file are collected before `ConfigError` is
+raised, so a user fixes them in one pass. Unknown keys are errors: a typo must not fall back
+to a default silently. Every key is documented in ``configs/README.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from estimator import CameraIntrinsics, InstrumentGeometry, JointLimits, TrackerSettings
+from estimator.camera import make_camera
+from estimator.errors import EstimatorError
+from estimator.se3 import is_rotation, rotation_from_euler_xyz, transform
+
+__all__ = ["Config", "ConfigError", "default_config_path", "format_config", "load_config",
+           "parse_config"]
+
+_MISSING = object()
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; ``errors`` holds one line per problem."""
+
+    def __init__(self, errors: list[str]) -> None:
+        super().__init__("\n".join(errors))
+        self.errors = errors
+
+
+@dataclass(frozen=True)
+class Config:
+    """The resolved configuration. ``source`` is the file it came from."""
+
+    source: str
+    camera: CameraIntrinsics
+    instruments: tuple[InstrumentGeometry, ...]
+    tracker: TrackerSettings
+    pixel_sigma_px: float
+
+
+def default_config_path() -> Path:
+    """``configs/sim.toml`` of a source checkout, else the copy installed with the package."""
+    here = Path(__file__).resolve().parents[2] / "configs" / "sim.toml"
+    if here.is_file():
+        return here
+    return Path(sys.prefix) / "share" / "endoservo" / "configs" / "sim.toml"
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Read and validate a TOML config; the embedded default when ``path`` is None."""
+    path = Path(path) if path is not None else default_config_path()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError([f"{path}: cannot read: {exc.strerror or exc}"]) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"{path}: not valid TOML: {exc}"]) from None
+    return parse_config(data, str(path))
+
+
+# -- the reader: typed access with one message format ----------------------------------------
+class _Table:
+    """A TOML table being read; records errors and the keys it consumed."""
+
+    def __init__(self, data: Any, path: str, source: str, errors: list[str]) -> None:
+        self.path, self.source, self.errors = path, source, errors
+        if not isinstance(data, dict):
+            self.error("", data, "a table")
+            data = {}
+        self.data = data
+        self.used: set[str] = set()
+
+    def key(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def error(self, key: str, value: Any, expected: str) -> None:
+        where = self.key(key) if key else (self.path or "(top level)")
+        shown = "(missing)" if value is _MISSING else f"= {_show(value)}"
+        self.errors.append(f"{self.source}: {where} {shown}: expected {expected}")
+
+    def raw(self, key: str, default: Any = _MISSING, expected: str = "a value") -> Any:
+        self.used.add(key)
+        if key in self.data:
+            return self.data[key]
+        if default is _MISSING:
+            self.error(key, _MISSING, expected)
+        return default
+
+    def number(self, key: str, unit: str, lo: float = -math.inf, hi: float = math.inf,
+               default: Any = _MISSING, lo_open: bool = False, integer: bool = False) -> Any:
+        kind = "an integer" if integer else "a number"
+        rng = _range_text(lo, hi, lo_open)
+        expected = f"{kind}{f' in {unit}' if unit else ''}{rng}"
+        value = self.raw(key, default, expected)
+        if value is _MISSING or value is None:
+            return None
+        if not _is_number(value, integer):
+            self.error(key, value, expected)
+            return None
+        value = int(value) if integer else float(value)
+        too_low = value <= lo if lo_open else value < lo
+        if not math.isfinite(value) or too_low or value > hi:
+            self.error(key, value, expected)
+            return None
+        return value
+
+    def string(self, key: str, choices: tuple[str, ...] | None = None,
+               default: Any = _MISSING) -> str | None:
+        expected = f"one of {', '.join(map(repr, choices))}" if choices else "a string"
+        value = self.raw(key, default, expected)
+        if value is _MISSING or value is None:
+            return None
+        if not isinstance(value, str) or not value or (choices and value not in choices):
+            self.error(key, value, expected)
+            return None
+        return value
+
+    def vector(self, key: str, n: int, unit: str, default: Any = _MISSING) -> tuple | None:
+        expected = f"a list of {n} finite numbers{f' in {unit}' if unit else ''}"
+        value = self.raw(key, default, expected)
+        if value is _MISSING or value is None:
+            return None
+        if not (isinstance(value, list) and len(value) == n
+                and all(_is_number(v) and math.isfinite(v) for v in value)):
+            self.error(key, value, expected)
+            return None
+        return tuple(float(v) for v in value)
+
+    def interval(self, key: str, unit: str, lo: float = -math.inf,
+                 hi: float = math.inf) -> tuple[float, float] | None:
+        expected = f"[min, max] in {unit} with min < max{_range_text(lo, hi, False)}"
+        value = self.vector(key, 2, unit)
+        if value is None:
+            return None
+        if not (value[0] < value[1] and value[0] >= lo and value[1] <= hi):
+            self.error(key, list(value), expected)
+            return None
+        return value
+
+    def table(self, key: str) -> _Table:
+        return _Table(self.raw(key, expected="a table"), self.key(key), self.source,
+                      self.errors)
+
+    def finish(self) -> None:
+        for key in sorted(set(self.data) - self.used):
+            self.errors.append(f"{self.source}: {self.key(key)}: unknown key")
+
+
+def _is_number(value: Any, integer: bool = False) -> bool:
+    if isinstance(value, bool):
+        return False
+    return isinstance(value, int) if integer else isinstance(value, int | float)
+
+
+def _range_text(lo: float, hi: float, lo_open: bool) -> str:
+    if lo == -math.inf and hi == math.inf:
+        return ""
+    if hi == math.inf:
+        return f" {'>' if lo_open else '>='} {lo:g}"
+    if lo == -math.inf:
+        return f" <= {hi:g}"
+    return f" in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+
+
+def _show(value: Any) -> str:
+    text = repr(value) if isinstance(value, str) else str(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+# -- sections ------------------------------------------------------------------------------
+_DISTORTION_TERMS = {"pinhole": 5, "fisheye": 4}
+
+
+def _camera(t: _Table) -> CameraIntrinsics | None:
+    model = t.string("model", tuple(_DISTORTION_TERMS))
+    width = t.number("width_px", "pixels", 16, 16384, integer=True)
+    height = t.number("height_px", "pixels", 16, 16384, integer=True)
+    fx = t.number("fx_px", "pixels", 0, 1e5, lo_open=True)
+    fy = t.number("fy_px", "pixels", 0, 1e5, lo_open=True)
+    cx = t.number("cx_px", "pixels", 0, width or math.inf)
+    cy = t.number("cy_px", "pixels", 0, height or math.inf)
+    n_terms = _DISTORTION_TERMS.get(model or "", 0)
+    names = "(k1, k2, p1, p2, k3)" if model == "pinhole" else "(k1, k2, k3, k4)"
+    distortion = t.vector("distortion", n_terms, names) if n_terms else t.raw("distortion")
+    t.finish()
+    parts = (model, width, height, fx, fy, cx, cy, distortion)
+    if any(p is None for p in parts) or not n_terms:
+        return None
+    intrinsics = CameraIntrinsics(model, width, height, fx, fy, cx, cy, distortion)
+    try:
+        camera = make_camera(intrinsics)
+    except EstimatorError as exc:
+        t.error("", "camera", f"a usable camera ({exc})")
+        return None
+    if not math.isfinite(camera.diagonal_fov_deg()):
+        t.error("distortion", list(distortion),
+                "a distortion that is one-to-one out to the image corners")
+        return None
+    return intrinsics
+
+
+def _exit_pose(t: _Table) -> np.ndarray | None:
+    position = t.vector("position_mm", 3, "mm")
+    has_matrix, has_euler = "rotation" in t.data, "euler_xyz_deg" in t.data
+    R = None
+    if has_matrix == has_euler:
+        t.error("", "exit", "exactly one of 'rotation' (3x3 matrix) or 'euler_xyz_deg'")
+        t.used.update({"rotation", "euler_xyz_deg"})
+    elif has_matrix:
+        value = t.raw("rotation")
+        ok = (isinstance(value, list) and len(value) == 3
+              and all(isinstance(r, list) and len(r) == 3 and all(
+                  _is_number(v) for v in r) for r in value))
+        if ok and is_rotation(np.array(value, dtype=float)):
+            R = np.array(value, dtype=float)
+        else:
+            t.error("rotation", value, "a 3x3 rotation matrix (orthonormal rows, det +1, "
+                                       "to 1e-6)")
+    else:
+        angles = t.vector("euler_xyz_deg", 3, "degrees (intrinsic x-y'-z'')")
+        if angles is not None:
+            R = rotation_from_euler_xyz(np.radians(angles))
+    t.finish()
+    if position is None or R is None:
+        return None
+    return transform(R, np.array(position))
+
+
+def _instrument(t: _Table, index: int) -> InstrumentGeometry | None:
+    name = t.string("name")
+    bending = t.number("bending_length_mm", "mm", 0, 500, lo_open=True)
+    distal = t.number("distal_length_mm", "mm", 0, 500)
+    tip = t.number("tip_offset_mm", "mm", 0, distal if distal is not None else 500)
+    b_offset = t.number("b_offset_mm", "mm", 0, tip if tip is not None else 500, default=0.0)
+    diameter = t.number("diameter_mm", "mm", 0, 50, lo_open=True)
+    T = _exit_pose(t.table("exit"))
+    lt = t.table("limits")
+    q1 = lt.interval("insertion_mm", "mm", 0, 1000)
+    q2 = lt.interval("roll_rad", "rad", -2 * math.pi, 2 * math.pi)
+    q3 = lt.interval("bending_rad", "rad", -math.pi, math.pi)
+    lt.finish()
+    t.finish()
+    parts = (name, bending, distal, tip, b_offset, diameter, T, q1, q2, q3)
+    if any(p is None for p in parts):
+        return None
+    limits = JointLimits((q1[0], q2[0], q3[0]), (q1[1], q2[1], q3[1]))
+    try:
+        return InstrumentGeometry(name, bending, distal, tip, diameter, T, limits, b_offset)
+    except EstimatorError as exc:
+        t.error("", f"instrument {index}", f"a consistent geometry ({exc})")
+        return None
+
+
+def _tracker(t: _Table) -> tuple[TrackerSettings, float] | None:
+    d = TrackerSettings()
+    sigma = t.number("pixel_sigma_px", "pixels", 0, 100, lo_open=True, default=0.5)
+    s1 = t.number("prior_insertion_std_mm", "mm", 0, 100, lo_open=True, default=d.prior_std[0])
+    s2 = t.number("prior_roll_std_rad", "rad", 0, 10, lo_open=True, default=d.prior_std[1])
+    s3 = t.number("prior_bending_std_rad", "rad", 0, 10, lo_open=True, default=d.prior_std[2])
+    iters = t.number("max_iterations", "", 1, 1000, integer=True, default=d.max_iterations)
+    gate = t.number("gate_probability", "", 0.5, 1.0 - 1e-12, default=d.gate_probability)
+    gate_scale = t.number("gate_prior_scale", "", 1, 100, default=d.gate_prior_scale)
+    max_std = t.number("max_tip_std_mm", "mm", 0, 1000, lo_open=True,
+                       default=d.max_tip_std_mm)
+    t.finish()
+    parts = (sigma, s1, s2, s3, iters, gate, gate_scale, max_std)
+    if any(p is None for p in parts):
+        return None
+    settings = TrackerSettings(prior_std=(s1, s2, s3), max_iterations=iters,
+                               gate_probability=gate, gate_prior_scale=gate_scale,
+                               max_tip_std_mm=max_std)
+    return settings, sigma
+
+
+def parse_config(data: dict, source: str = "<config>") -> Config:
+    """Validate a parsed TOML document; raises `ConfigError` listing every problem."""
+    errors: list[str] = []
+    top = _Table(data, "", source, errors)
+    camera = _camera(top.table("camera"))
+    raw = top.raw("instruments", expected="an array of [[instruments]] tables")
+    instruments = []
+    if raw is not _MISSING:
+        if not isinstance(raw, list) or not raw:
+            top.error("instruments", raw, "an array of [[instruments]] tables, at least one")
+        else:
+            for i, item in enumerate(raw):
+                instruments.append(_instrument(_Table(item, f"instruments[{i}]", source,
+                                                      errors), i))
+    tracker = _tracker(_Table(top.raw("tracker", default={}), "tracker", source, errors))
+    top.finish()
+    names = [g.name for g in instruments if g is not None]
+    if len(set(names)) != len(names):
+        errors.append(f"{source}: instruments: names {names}: expected unique names")
+    if errors:
+        raise ConfigError(errors)
+    return Config(source=source, camera=camera, instruments=tuple(instruments),
+                  tracker=tracker[0], pixel_sigma_px=tracker[1])
+
+
+# -- printing ------------------------------------------------------------------------------
+def format_config(config: Config) -> str:
+    """The resolved config as TOML in the file's own keys, defaults filled in, with derived
+    figures as comments; `parse_config` reads it back to an equal config."""
+    c, t = config.camera, config.tracker
+    fov = make_camera(c).diagonal_fov_deg()
+    lines = [f"# resolved from {config.source}", "", "[camera]",
+             f"model = {c.model!r}".replace("'", '"'),
+             f"width_px = {c.width_px}", f"height_px = {c.height_px}",
+             f"fx_px = {c.fx_px!r}", f"fy_px = {c.fy_px!r}",
+             f"cx_px = {c.cx_px!r}", f"cy_px = {c.cy_px!r}",
+             f"distortion = {list(c.distortion)!r}",
+             f"# diagonal field of view {fov:.1f} deg",
+             "", "[tracker]",
+             f"pixel_sigma_px = {config.pixel_sigma_px!r}",
+             f"prior_insertion_std_mm = {t.prior_std[0]!r}",
+             f"prior_roll_std_rad = {t.prior_std[1]!r}",
+             f"prior_bending_std_rad = {t.prior_std[2]!r}",
+             f"max_iterations = {t.max_iterations}",
+             f"gate_probability = {t.gate_probability!r}",
+             f"gate_prior_scale = {t.gate_prior_scale!r}",
+             f"max_tip_std_mm = {t.max_tip_std_mm!r}"]
+    for g in config.instruments:
+        R, p = g.T_cam_exit[:3, :3], g.T_cam_exit[:3, 3]
+        tilt = math.degrees(math.acos(float(np.clip(R[2, 2], -1, 1))))
+        lo, hi = g.limits.lower, g.limits.upper
+        lines += ["", "[[instruments]]", f'name = "{g.name}"',
+                  f"bending_length_mm = {g.bending_length_mm!r}",
+                  f"distal_length_mm = {g.distal_length_mm!r}",
+                  f"tip_offset_mm = {g.tip_offset_mm!r}",
+                  f"b_offset_mm = {g.b_offset_mm!r}",
+                  f"diameter_mm = {g.diameter_mm!r}",
+                  "", "[instruments.exit]",
+                  f"position_mm = {p.tolist()!r}",
+                  f"rotation = {R.tolist()!r}",
+                  f"# exit axis {tilt:.2f} deg from the optical axis",
+                  "", "[instruments.limits]",
+                  f"insertion_mm = {[lo[0], hi[0]]!r}",
+                  f"roll_rad = {[lo[1], hi[1]]!r}",
+                  f"bending_rad = {[lo[2], hi[2]]!r}"]
+    return "\n".join(lines) + "\n"
