@@ -203,10 +203,22 @@ class PinholeCamera(CameraModel):
         super().__init__(intrinsics)
 
     def _max_radius(self) -> float:
+        # One-to-one along every ray from the centre: the radial profile still rising and the
+        # 2D Jacobian's determinant still positive (tangential terms fold the map earlier in
+        # some directions than the radial profile alone says). Field angles up to ~89.4 deg.
+        r = np.linspace(0.0, 100.0, 20001)[1:]
         k1, k2, k3 = self.k1, self.k2, self.k3
-        # radial profile r (1 + k1 r^2 + k2 r^4 + k3 r^6); field angles up to ~89.4 deg
-        return _first_turning_point(lambda r: r * (1 + r * r * (k1 + r * r * (k2 + r * r * k3))),
-                                    100.0)
+        limit = _first_turning_point(lambda s: s * (1 + s * s * (k1 + s * s * (k2 + s * s * k3))),
+                                     100.0)
+        angles = np.linspace(0.0, 2 * np.pi, 360, endpoint=False)
+        x = r[None, :] * np.cos(angles)[:, None]
+        y = r[None, :] * np.sin(angles)[:, None]
+        D = self._distort_jacobian(x, y)
+        det = D[..., 0, 0] * D[..., 1, 1] - D[..., 0, 1] * D[..., 1, 0]
+        folded = np.nonzero(np.any(det <= 0.0, axis=0))[0]
+        if folded.size:
+            limit = min(limit, float(r[max(folded[0] - 1, 0)]))
+        return limit
 
     def _distort(self, x, y):
         r2 = x * x + y * y

@@ -37,10 +37,9 @@ def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: 
     e = target - model.tip(q)
     err = float(np.linalg.norm(e))
     lam = 1e-3
-    it = 0
-    for it in range(1, max_iterations + 1):
-        if err < tol_mm:
-            break
+    iterations = 0
+    while err >= tol_mm and iterations < max_iterations:
+        iterations += 1
         J = model.tip_jacobian(q)
         JTJ = J.T @ J
         step = np.linalg.solve(JTJ + lam * (np.diag(np.diag(JTJ)) + 1e-9 * np.eye(3)), J.T @ e)
@@ -54,7 +53,7 @@ def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: 
             lam *= 10.0
             if lam > 1e10:
                 break
-    return q, err, it
+    return q, err, iterations
 
 
 def _closed_form_start(model: InstrumentModel, target: np.ndarray) -> np.ndarray:

@@ -112,10 +112,7 @@ class ScipyBaseline:
             H = W @ dpi @ J.reshape(3, 3, 3)[idx]
             return np.vstack([H.reshape(-1, 3), L])
 
-        if self.last_q is None:
-            x0 = q_enc.copy()
-        else:
-            x0 = self.last_q + (q_enc - self.last_enc)
+        x0 = q_enc if self.last_q is None else self.last_q + (q_enc - self.last_enc)
         x0 = np.clip(x0, self.bounds[0], self.bounds[1])
         result = least_squares(fun, x0, jac=jac, bounds=self.bounds, method="trf")
         self.last_q, self.last_enc = result.x, q_enc

@@ -1,0 +1,58 @@
+import numpy as np
+
+from estimator import solve_tip
+from tests.conftest import random_q
+
+
+def test_round_trips_from_nearby_seeds(model):
+    rng = np.random.default_rng(7)
+    for q in random_q(rng, model, 500):
+        seed = model.limits.clip(q + rng.normal(0, [2.0, 0.3, 0.2]))
+        r = solve_tip(model, model.tip(q), seed)
+        assert r.converged, r.message
+        assert model.limits.contains(r.q)
+        assert np.linalg.norm(model.tip(r.q) - model.tip(q)) < 1e-4
+        mirror = model.mirror(q)
+        # the branch of the truth (the seed is near it), not the mirror
+        if abs(q[2]) > 0.05 and mirror is not None:
+            assert abs(r.q[1] - q[1]) < abs(r.q[1] - mirror[1])
+
+
+def test_round_trips_from_far_seeds(model):
+    rng = np.random.default_rng(8)
+    for q in random_q(rng, model, 200):
+        seed = random_q(rng, model, 1)[0]
+        r = solve_tip(model, model.tip(q), seed)
+        assert r.converged, r.message
+        assert np.linalg.norm(model.tip(r.q) - model.tip(q)) < 1e-4
+
+
+def test_picks_the_branch_nearest_the_seed(model):
+    q = np.array([20.0, 0.4, 0.8])
+    mirror = model.mirror(q)
+    r = solve_tip(model, model.tip(q), mirror + np.array([0.5, 0.1, -0.05]))
+    assert r.converged
+    np.testing.assert_allclose(r.q, mirror, atol=1e-4)
+
+
+def test_straight_target_keeps_the_seed_roll(model):
+    q = np.array([20.0, 1.1, 0.0])
+    r = solve_tip(model, model.tip(q), np.array([18.0, 1.1, 0.0]))
+    assert r.converged
+    assert abs(r.q[1] - 1.1) < 1e-6 and abs(r.q[2]) < 1e-3
+
+
+def test_unreachable_target_is_a_clear_failure(model):
+    for target in ([0.0, 0.0, 200.0], [0.0, 0.0, -5.0], [80.0, 0.0, 20.0]):
+        r = solve_tip(model, np.array(target), np.array([20.0, 0.0, 0.3]))
+        assert not r.converged
+        assert "out of reach" in r.message and r.residual_mm > 1.0
+        assert model.limits.contains(r.q)
+        # the closest point: no start does better
+        assert r.residual_mm <= np.linalg.norm(model.tip(np.array([20.0, 0.0, 0.3]))
+                                               - target) + 1e-9
+
+
+def test_non_finite_target_is_refused(model):
+    r = solve_tip(model, np.array([np.nan, 0.0, 30.0]), np.array([20.0, 0.0, 0.3]))
+    assert not r.converged and "finite" in r.message

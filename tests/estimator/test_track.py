@@ -1,0 +1,242 @@
+import math
+
+import numpy as np
+import pytest
+
+from estimator import (
+    EstimateReason,
+    InstrumentGeometry,
+    InstrumentModel,
+    PointStatus,
+    Tracker,
+    TrackerSettings,
+)
+from estimator.bounds import tip_covariance_bound
+from estimator.se3 import transform
+from tests.conftest import random_q
+
+PRIOR = np.array(TrackerSettings().prior_std)
+
+
+def _frame(model, camera, q, rng=None, sigma=0.5):
+    uv, valid = camera.project(model.points(q))
+    assert valid.all()
+    return uv if rng is None else uv + rng.normal(0, sigma, uv.shape)
+
+
+def test_noise_free_frames_are_recovered_exactly(model, fisheye):
+    rng = np.random.default_rng(11)
+    tracker = Tracker(model, fisheye)
+    for q in random_q(rng, model, 100):
+        q_enc = model.limits.clip(q + rng.normal(0, PRIOR))
+        tracker.reset()
+        uv = _frame(model, fisheye, q)
+        est = tracker.update(uv, 0.5, q_enc)
+        assert est.valid and est.reason is EstimateReason.OK
+        assert est.points_used == "ABC"
+        # the prior's pull is the only bias, well inside the posterior spread
+        assert np.linalg.norm(est.p_cam_tip - model.tip(q)) < 3 * math.sqrt(est.cov_tip.trace())
+        # without the prior, warm-started from that estimate: exact to the step tolerance
+        est = tracker.update(uv, 0.5)
+        assert est.valid
+        np.testing.assert_allclose(est.p_cam_tip, model.tip(q), atol=1e-4)
+        assert est.residual_px < 1e-3
+
+
+def test_covariance_is_consistent_with_the_errors(model, fisheye):
+    # normalised estimation error squared of q over independent frames ~ chi2(3): mean 3
+    rng = np.random.default_rng(12)
+    tracker = Tracker(model, fisheye)
+    nees, nees_tip = [], []
+    lo, hi = np.asarray(model.limits.lower), np.asarray(model.limits.upper)
+    for _ in range(1000):
+        q = rng.uniform(lo + [3, 0.5, 0], hi - [3, 0.5, 0])
+        q[2] = rng.choice([-1, 1]) * rng.uniform(0.3, 1.4)
+        q_enc = q + rng.normal(0, PRIOR)
+        tracker.reset()
+        est = tracker.update(_frame(model, fisheye, q, rng), 0.5, q_enc)
+        assert est.valid
+        e = est.q - q
+        nees.append(e @ np.linalg.solve(est.cov_q, e))
+        e = est.p_cam_tip - model.tip(q)
+        nees_tip.append(e @ np.linalg.solve(est.cov_tip, e))
+    # the mean of 1000 chi2(3) samples has a standard deviation of 0.077
+    assert 2.7 < np.mean(nees) < 3.3
+    assert 2.7 < np.mean(nees_tip) < 3.3
+
+
+def test_tracker_covariance_equals_the_cramer_rao_bound_at_the_truth(model, fisheye):
+    q = np.array([20.0, 0.6, 0.7])
+    tracker = Tracker(model, fisheye)
+    est = tracker.update(_frame(model, fisheye, q), 0.5, q)
+    info = np.diag(1.0 / PRIOR**2)
+    bound = tip_covariance_bound(model, fisheye, q, np.full(3, 0.5), np.ones(3, bool), info)
+    np.testing.assert_allclose(est.cov_tip, bound, rtol=1e-4, atol=1e-10)
+
+
+@pytest.mark.parametrize("bad", [(np.nan, 300.0), (np.inf, 10.0), (np.nan, np.nan)])
+def test_non_finite_pixels_are_rejected_and_reported(model, fisheye, bad):
+    q = np.array([18.0, -0.4, 0.9])
+    uv = _frame(model, fisheye, q)
+    tracker = Tracker(model, fisheye)
+    reference = tracker.update(np.where([[0], [1], [1]], uv, np.nan), 0.5, q)
+    uv[0] = bad
+    tracker.reset()
+    est = tracker.update(uv, 0.5, q)
+    assert est.point_status[0] is PointStatus.NOT_FINITE
+    assert est.points_used == "BC" and est.valid
+    assert np.all(np.isfinite(est.q)) and np.all(np.isfinite(est.cov_q))
+    np.testing.assert_allclose(est.q, reference.q, atol=1e-12)
+
+
+def test_bad_sigma_rejects_only_that_point(model, fisheye):
+    q = np.array([18.0, -0.4, 0.9])
+    est = Tracker(model, fisheye).update(_frame(model, fisheye, q), [0.5, -1.0, np.nan], q)
+    assert [s.name for s in est.point_status] == ["USED", "NOT_FINITE", "NOT_FINITE"]
+    assert est.valid
+
+
+def test_pixels_without_a_preimage_are_rejected(model, pinhole):
+    q = np.array([18.0, -0.4, 0.9])
+    uv = _frame(model, pinhole, q)
+    uv[2] = (5e4, 5e4)  # far outside the distortion's one-to-one domain
+    est = Tracker(model, pinhole).update(uv, 0.5, q)
+    assert est.point_status[2] is PointStatus.OUT_OF_DOMAIN and est.valid
+
+
+def test_points_predicted_behind_the_camera_are_rejected(model, fisheye):
+    g = model.geometry
+    # an exit 30 mm behind the camera: A (mid-bend) is behind it at q1 = 10, C in front
+    behind = InstrumentModel(InstrumentGeometry(
+        "behind", g.bending_length_mm, g.distal_length_mm, g.tip_offset_mm, g.diameter_mm,
+        transform(np.eye(3), np.array([0.0, 5.0, -30.0])), g.limits))
+    q = np.array([10.0, 0.3, 0.4])
+    P = behind.points(q)
+    assert P[0, 2] < 0 < P[2, 2]
+    uv = np.array([[360.0, 300.0], *fisheye.project(P[1:])[0]])
+    est = Tracker(behind, fisheye).update(uv, 0.5, q)
+    assert est.point_status[0] is PointStatus.BEHIND_CAMERA
+    assert np.all(np.isfinite(est.q)) and est.points_used == "C"
+
+
+def test_an_outlier_is_gated_and_does_not_move_the_estimate(model, fisheye):
+    rng = np.random.default_rng(13)
+    q = np.array([22.0, 1.0, -0.8])
+    uv = _frame(model, fisheye, q, rng)
+    tracker = Tracker(model, fisheye)
+    clean = tracker.update(np.where([[1], [0], [1]], uv, np.nan), 0.5, q)
+    uv[1] += (45.0, -30.0)  # a wrong blob taken for B
+    tracker.reset()
+    est = tracker.update(uv, 0.5, q)
+    assert est.point_status[1] in (PointStatus.GATED, PointStatus.RESIDUAL)
+    assert est.valid
+    np.testing.assert_allclose(est.q, clean.q, atol=1e-9)
+
+
+def test_moderate_outlier_is_caught_after_the_fit(model, fisheye):
+    rng = np.random.default_rng(14)
+    q = np.array([22.0, 1.0, -0.8])
+    uv = _frame(model, fisheye, q, rng)
+    uv[0] += (9.0, 0.0)  # inside the prior-widened gate, inconsistent with B and C
+    est = Tracker(model, fisheye).update(uv, 0.5, q)
+    assert est.point_status[0] is PointStatus.RESIDUAL and est.valid
+    assert np.linalg.norm(est.p_cam_tip - model.tip(q)) < 0.5
+
+
+# A, mid-bend, carries most of the bend's information; B is nearly redundant with C
+@pytest.mark.parametrize("hidden, growth", [(0, 1.5), (1, 1.01), (2, 1.15)])
+def test_one_marker_hidden_for_30_frames(model, fisheye, hidden, growth):
+    rng = np.random.default_rng(15)
+    t = np.arange(200) / 30.0
+    qs = np.stack([20 + 5 * np.sin(0.5 * t), 0.8 + 0.6 * np.sin(0.3 * t),
+                   0.7 * np.cos(0.4 * t) + 0.1], axis=1)
+    tracker = Tracker(model, fisheye)
+    std, err = [], []
+    for k, q in enumerate(qs):
+        uv = _frame(model, fisheye, q, rng)
+        if 80 <= k < 110:
+            uv[hidden] = np.nan
+        est = tracker.update(uv, 0.5, q + 0.5 * PRIOR * np.sin(0.2 * k + np.arange(3)))
+        assert est.valid, (k, est.reason)
+        assert abs(est.q[1] - q[1]) < 0.5, "jumped branch"
+        std.append(math.sqrt(est.cov_tip.trace()))
+        err.append(np.linalg.norm(est.p_cam_tip - model.tip(q)))
+    std, err = np.array(std), np.array(err)
+    # uncertain while hidden: the tip's spread grows in every hidden frame
+    assert np.all(std[80:110] > growth * std[79])
+    assert np.all(err[80:110] < 5 * std[80:110])  # and the uncertainty covers the error
+    assert np.median(err[115:145]) < 1.5 * np.median(err[50:80])  # recovered
+    assert np.all(std[110:140] < 1.0 / growth * std[109])
+
+
+def test_one_point_with_the_encoder_prior_is_bounded(model, fisheye):
+    q = np.array([20.0, 0.5, 0.9])
+    uv = _frame(model, fisheye, q)
+    uv[:2] = np.nan
+    est = Tracker(model, fisheye).update(uv, 0.5, q + [0.3, 0.05, -0.04])
+    assert est.valid and est.points_used == "C"
+    assert np.all(np.linalg.eigvalsh(est.cov_q) < PRIOR.max() ** 2 + 1e-12)
+
+
+def test_one_point_without_encoders_is_too_few(model, fisheye):
+    q = np.array([20.0, 0.5, 0.9])
+    uv = _frame(model, fisheye, q)
+    uv[1:] = np.nan
+    est = Tracker(model, fisheye).update(uv, 0.5)
+    assert not est.valid and est.reason is EstimateReason.TOO_FEW_POINTS
+
+
+def test_no_points_is_an_invalid_estimate_at_the_encoders(model, fisheye):
+    q = np.array([20.0, 0.5, 0.9])
+    est = Tracker(model, fisheye).update(np.full((3, 2), np.nan), 0.5, q)
+    assert not est.valid and est.reason is EstimateReason.NO_POINTS
+    np.testing.assert_allclose(est.q, q)
+
+
+def test_broken_encoder_reading_is_ignored(model, fisheye):
+    q = np.array([20.0, 0.5, 0.9])
+    tracker = Tracker(model, fisheye)
+    tracker.update(_frame(model, fisheye, q), 0.5, q)
+    est = tracker.update(_frame(model, fisheye, q), 0.5, [np.nan, 0.5, 0.9])
+    assert est.valid and np.all(np.isfinite(est.q))
+    np.testing.assert_allclose(est.p_cam_tip, model.tip(q), atol=1e-4)
+
+
+def test_straight_instrument_keeps_roll_at_the_encoders(model, fisheye):
+    rng = np.random.default_rng(16)
+    q = np.array([20.0, 1.2, 0.0])
+    tracker = Tracker(model, fisheye)
+    for _ in range(20):
+        q_enc = q + [0.2, 0.05, 0.02]
+        est = tracker.update(_frame(model, fisheye, q, rng), 0.5, q_enc)
+        assert est.valid
+        assert abs(est.q[1] - q_enc[1]) < 0.5 * PRIOR[1]  # roll unobservable: prior holds it
+        assert abs(est.q[2]) < 0.02
+        assert np.all(np.isfinite(est.cov_q)) and np.all(np.isfinite(est.cov_tip))
+
+
+def test_straight_instrument_without_encoders_has_honest_covariance(model, fisheye):
+    q = np.array([20.0, 1.2, 0.0])
+    tracker = Tracker(model, fisheye)
+    tracker.update(_frame(model, fisheye, q), 0.5)  # cold start
+    est = tracker.update(_frame(model, fisheye, q), 0.5)
+    assert est.valid
+    # roll is unobservable: its variance is the joint range's, not zero or infinite
+    assert est.cov_q[1, 1] > 1.0 and np.isfinite(est.cov_q).all()
+    assert math.sqrt(est.cov_tip.trace()) < 0.5
+
+
+def test_the_branch_follows_the_encoders(model, fisheye):
+    q = np.array([20.0, 0.4, 0.8])
+    mirror = model.mirror(q)
+    uv = _frame(model, fisheye, q)  # both branches give exactly these pixels
+    for truth in (q, mirror):
+        est = Tracker(model, fisheye).update(uv, 0.5, truth + [0.1, 0.05, 0.03])
+        assert est.valid
+        np.testing.assert_allclose(est.q, truth, atol=0.02)
+
+
+def test_estimate_carries_the_capture_time(model, fisheye):
+    q = np.array([20.0, 0.4, 0.8])
+    est = Tracker(model, fisheye).update(_frame(model, fisheye, q), 0.5, q, time_s=12.25)
+    assert est.time_s == 12.25
