@@ -202,7 +202,7 @@ def _camera(t: _Table) -> CameraIntrinsics | None:
     try:
         camera = make_camera(intrinsics)
     except EstimatorError as exc:
-        t.error("", "camera", f"a usable camera ({exc})")
+        t.error("", t.data, f"a usable camera ({exc})")
         return None
     if not math.isfinite(camera.diagonal_fov_deg()):
         t.error("distortion", list(distortion),
@@ -216,7 +216,7 @@ def _exit_pose(t: _Table) -> np.ndarray | None:
     has_matrix, has_euler = "rotation" in t.data, "euler_xyz_deg" in t.data
     R = None
     if has_matrix == has_euler:
-        t.error("", "exit", "exactly one of 'rotation' (3x3 matrix) or 'euler_xyz_deg'")
+        t.error("", t.data, "exactly one of 'rotation' (3x3 matrix) or 'euler_xyz_deg'")
         t.used.update({"rotation", "euler_xyz_deg"})
     elif has_matrix:
         value = t.raw("rotation")
@@ -259,7 +259,7 @@ def _instrument(t: _Table, index: int) -> InstrumentGeometry | None:
     try:
         return InstrumentGeometry(name, bending, distal, tip, diameter, T, limits, b_offset)
     except EstimatorError as exc:
-        t.error("", f"instrument {index}", f"a consistent geometry ({exc})")
+        t.error("", t.data, f"a consistent geometry ({exc})")
         return None
 
 

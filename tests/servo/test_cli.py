@@ -1,0 +1,56 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from servo.app.cli import main
+from tests.conftest import SIM_TOML
+
+
+def test_check_config_prints_the_resolved_config(capsys):
+    assert main(["check-config", str(SIM_TOML)]) == 0
+    out = capsys.readouterr().out
+    assert "[[instruments]]" in out and 'name = "right"' in out
+    assert "diagonal field of view" in out
+
+
+def test_check_config_reports_errors_with_exit_code_2(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    text = SIM_TOML.read_text().replace("bending_rad = [-1.6, 1.6]", "bending_rad = [1.6, -1.6]", 1)
+    bad.write_text(text.replace("fx_px = 400.0", "fx_px = nan"))
+    assert main(["check-config", str(bad)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""  # nothing printed as if it had worked
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 2
+    assert lines[0].startswith(f"{bad}: camera.fx_px = nan: expected")
+    assert "instruments[0].limits.bending_rad = [1.6, -1.6]" in lines[1]
+
+
+def test_bench_estimator_json_has_the_promised_figures():
+    # a short run: the figures exist and are sane; the targets are the full benchmark's job
+    proc = subprocess.run([sys.executable, "-m", "servo.app.cli", "bench", "estimator",
+                           "--json", "--frames", "150"], capture_output=True, text=True,
+                          timeout=300, check=True)
+    r = json.loads(proc.stdout)
+    for key in ("rms_mm", "crlb_mm", "crlb_ratio"):
+        assert set(r[key]) == {"x", "y", "z"}
+    assert set(r["scipy"]["rms_mm"]) == {"x", "y", "z"}
+    assert r["scipy"]["update_us"]["median"] > 0
+    assert r["update_us"]["median"] > 0 and r["update_us"]["p99"] >= r["update_us"]["median"]
+    assert r["speedup_vs_scipy"] > 0
+    assert r["frames"] == 300 and r["valid_fraction"] > 0.99
+    # the tracker is at the bound and agrees with scipy on the same frames
+    for axis in "xyz":
+        assert 0.7 < r["crlb_ratio"][axis] < 1.4
+        assert r["rms_mm"][axis] == pytest.approx(r["scipy"]["rms_mm"][axis], rel=0.05)
+    h = r["hidden_marker"]
+    assert h["valid_fraction_hidden"] == 1.0 and h["branch_jumps"] == 0
+    assert h["tip_std_mm_hidden"] > h["tip_std_mm_visible"]
+
+
+def test_bench_refuses_a_bad_config(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[camera]\n")
+    assert main(["bench", "estimator", "--config", str(bad)]) == 2

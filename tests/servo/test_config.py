@@ -1,0 +1,141 @@
+import math
+import re
+import tomllib
+
+import numpy as np
+import pytest
+
+from servo.app.config import ConfigError, format_config, load_config, parse_config
+from tests.conftest import SIM_TOML
+
+
+def _data():
+    return tomllib.loads(SIM_TOML.read_text())
+
+
+def _errors(data, source="bad.toml"):
+    with pytest.raises(ConfigError) as exc:
+        parse_config(data, source)
+    return exc.value.errors
+
+
+def test_default_config_matches_the_platform(config):
+    assert [g.name for g in config.instruments] == ["left", "right"]
+    assert config.camera.model == "fisheye"
+    assert (config.camera.width_px, config.camera.height_px) == (720, 576)
+    from estimator import make_camera
+
+    assert 120 <= make_camera(config.camera).diagonal_fov_deg() <= 140
+    for g in config.instruments:
+        assert g.limits.lower == pytest.approx((5.0, -math.pi, -1.6))
+        assert g.limits.upper == pytest.approx((35.0, math.pi, 1.6))
+        R, p = g.T_cam_exit[:3, :3], g.T_cam_exit[:3, 3]
+        tilt = math.degrees(math.acos(R[2, 2]))
+        assert 8 <= tilt <= 12
+        # tilted toward the optical axis: the exit axis points back across the camera centre
+        toward = -p[:2] / np.linalg.norm(p[:2])
+        assert R[:2, 2] @ toward > 0.95 * np.linalg.norm(R[:2, 2])
+    left, right = config.instruments
+    assert left.T_cam_exit[0, 3] < 0 < right.T_cam_exit[0, 3]
+
+
+def test_printed_config_reads_back_equal(config):
+    text = format_config(config)
+    again = parse_config(tomllib.loads(text), "printed")
+    assert again.camera == config.camera and again.tracker == config.tracker
+    for a, b in zip(again.instruments, config.instruments, strict=True):
+        np.testing.assert_array_equal(a.T_cam_exit, b.T_cam_exit)
+        assert (a.name, a.limits, a.bending_length_mm) == (b.name, b.limits, b.bending_length_mm)
+
+
+MESSAGE = re.compile(r"^bad\.toml: \S+ (= .+|\(missing\)): expected .+$"
+                     r"|^bad\.toml: \S+: unknown key$")
+
+
+def _mutate(path, value):
+    data = _data()
+    node = data
+    for key in path[:-1]:
+        node = node[key]
+    if value is KeyError:
+        del node[path[-1]]
+    else:
+        node[path[-1]] = value
+    return data
+
+
+@pytest.mark.parametrize("path, value, expected", [
+    (("camera", "fx_px"), KeyError, "camera.fx_px (missing): expected a number in pixels"),
+    (("camera", "fx_px"), "400", "camera.fx_px = '400': expected a number"),
+    (("camera", "fy_px"), float("nan"), "camera.fy_px = nan: expected a number"),
+    (("camera", "width_px"), 720.5, "camera.width_px = 720.5: expected an integer"),
+    (("camera", "model"), "kb8", "camera.model = 'kb8': expected one of 'pinhole', 'fisheye'"),
+    (("camera", "distortion"), [0.1, 0.0], "camera.distortion = [0.1, 0.0]: expected a list of 4"),
+    (("tracker", "max_tip_std_mm"), -1.0, "tracker.max_tip_std_mm = -1.0: expected a number"),
+    (("tracker", "gate_probability"), True, "tracker.gate_probability = True"),
+    (("tracker", "gate_probabilty"), 0.9, "tracker.gate_probabilty: unknown key"),
+    (("instruments", 0, "limits", "bending_rad"), [1.6, -1.6],
+     "instruments[0].limits.bending_rad = [1.6, -1.6]: expected [min, max] in rad with min < max"),
+    (("instruments", 1, "limits", "insertion_mm"), [5.0, float("inf")],
+     "instruments[1].limits.insertion_mm = [5.0, inf]: expected a list of 2 finite numbers"),
+    (("instruments", 0, "tip_offset_mm"), 9.0,
+     "instruments[0].tip_offset_mm = 9.0: expected a number in mm in [0, 8]"),
+    (("instruments", 0, "exit", "euler_xyz_deg"), KeyError,
+     "instruments[0].exit = {'position_mm': [-7.0, 2.0, 1.0]}: expected exactly one of"),
+    (("instruments", 1, "name"), "left", "instruments: names ['left', 'left']: expected unique"),
+    (("instruments",), [], "instruments = []: expected an array of [[instruments]] tables"),
+])
+def test_bad_values_name_file_key_value_and_expectation(path, value, expected):
+    errors = _errors(_mutate(path, value))
+    assert len(errors) == 1, errors
+    assert errors[0].startswith("bad.toml: ")
+    assert expected in errors[0], errors[0]
+    assert "\n" not in errors[0]
+
+
+def test_a_non_rotation_matrix_is_refused():
+    data = _data()
+    exit_ = data["instruments"][0]["exit"]
+    del exit_["euler_xyz_deg"]
+    exit_["rotation"] = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]  # a reflection
+    errors = _errors(data)
+    assert errors == ["bad.toml: instruments[0].exit.rotation = [[1.0, 0.0, 0.0], [0.0, 1.0, "
+                      "0.0], [0.0, 0.0, -1.0]]: expected a 3x3 rotation matrix (orthonormal "
+                      "rows, det +1, to 1e-6)"]
+    exit_["rotation"] = [[1.0, 0.1, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    assert "expected a 3x3 rotation matrix" in _errors(data)[0]
+
+
+def test_a_rotation_matrix_is_accepted():
+    data = _data()
+    exit_ = data["instruments"][0]["exit"]
+    del exit_["euler_xyz_deg"]
+    c, s = math.cos(0.2), math.sin(0.2)
+    exit_["rotation"] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+    g = parse_config(data).instruments[0]
+    np.testing.assert_allclose(g.T_cam_exit[:3, :3], exit_["rotation"])
+
+
+def test_all_problems_are_reported_at_once():
+    data = _mutate(("camera", "fx_px"), -3.0)
+    data["tracker"]["prior_roll_std_rad"] = 0.0
+    data["instruments"][1]["diameter_mm"] = "thick"
+    errors = _errors(data)
+    assert len(errors) == 3
+    assert all(MESSAGE.match(e) for e in errors), errors
+
+
+def test_unreadable_and_malformed_files(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "missing.toml")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[camera\nmodel = 'fisheye'\n")
+    with pytest.raises(ConfigError, match=r"broken\.toml: not valid TOML"):
+        load_config(broken)
+
+
+def test_defaults_fill_the_optional_tracker_section():
+    data = _data()
+    del data["tracker"]
+    config = parse_config(data)
+    assert config.pixel_sigma_px == 0.5 and config.tracker.max_iterations == 12
