@@ -18,6 +18,11 @@ from typing import Any
 
 import numpy as np
 
+from drivers.can.bus import INTERFACES, BusConfig
+from drivers.can.config import CanSettings, DriveSpec, JointKind
+from drivers.can.errors import CanError
+from drivers.sim.drives import SimSettings
+from drivers.sim.transmission import JointTransmission
 from estimator import CameraIntrinsics, InstrumentGeometry, JointLimits, TrackerSettings
 from estimator.camera import make_camera
 from estimator.errors import EstimatorError
@@ -46,6 +51,10 @@ class Config:
     instruments: tuple[InstrumentGeometry, ...]
     tracker: TrackerSettings
     pixel_sigma_px: float
+    bus: BusConfig
+    can: CanSettings
+    drives: tuple[DriveSpec, ...]
+    sim: SimSettings
 
 
 def default_config_path() -> Path:
@@ -284,6 +293,140 @@ def _tracker(t: _Table) -> tuple[TrackerSettings, float] | None:
     return settings, sigma
 
 
+_JOINT_DEFAULTS = {
+    JointKind.INSERTION: dict(gear_ratio=16.0, lead_mm_per_rev=2.0, max_speed_rpm=8000.0,
+                              following_error_window=0.5),
+    JointKind.ROLL: dict(gear_ratio=32.0, max_speed_rpm=8000.0, following_error_window=0.1),
+    JointKind.BENDING: dict(gear_ratio=24.0, tendon_offset_mm=1.5, pulley_radius_mm=6.0,
+                            max_speed_rpm=8000.0, following_error_window=0.1),
+}
+_JOINT_UNITS = {JointKind.INSERTION: "mm", JointKind.ROLL: "rad", JointKind.BENDING: "rad"}
+
+
+def _bus_and_can(t: _Table, source: Path, instruments, names: list[str]) -> tuple | None:
+    """``names``: every instrument name the file gives, valid instrument or not, so that a
+    broken instrument does not turn its node ids into unknown keys."""
+    interface = t.string("interface", INTERFACES, default="virtual")
+    channel = t.string("channel", default="endoservo")
+    bitrate = t.number("bitrate", "bit/s", 10_000, 1_000_000, integer=True, default=1_000_000)
+    non_loopback = t.raw("allow_non_loopback", default=False)
+    if not isinstance(non_loopback, bool):
+        t.error("allow_non_loopback", non_loopback, "true or false")
+    eds = t.string("eds", default="drives/endoservo_csp_drive.eds")
+    rate = t.number("cycle_rate_hz", "Hz", 1, 2000, default=250.0)
+    hb = t.number("heartbeat_period_ms", "ms", 0, 10_000, integer=True, default=50)
+    hb_timeout = t.number("heartbeat_timeout_ms", "ms", 1, 60_000, default=125.0)
+    fb_timeout = t.number("feedback_timeout_ms", "ms", 0.1, 1000, default=20.0)
+    missed = t.number("max_missed_feedback", "cycles", 1, 10_000, integer=True, default=5)
+    sdo_timeout = t.number("sdo_timeout_s", "s", 0.01, 60, default=0.5)
+    log_path = t.raw("log", default="")
+    if not isinstance(log_path, str):
+        t.error("log", log_path, 'a candump .log path, or "" for none')
+        log_path = None
+    cpr = t.number("encoder_counts_per_rev", "counts", 1, 2**24, integer=True, default=4096)
+    fe_timeout = t.number("following_error_timeout_ms", "ms", 1, 60_000, integer=True,
+                          default=20)
+    joints = {}
+    jt = t.table("joints") if "joints" in t.data else _Table({}, t.key("joints"), t.source,
+                                                           t.errors)
+    for kind, defaults in _JOINT_DEFAULTS.items():
+        sub = jt.table(kind.value) if kind.value in jt.data else _Table(
+            {}, jt.key(kind.value), t.source, t.errors)
+        unit = _JOINT_UNITS[kind]
+        values = {"gear_ratio": sub.number("gear_ratio", "", 0, 1e6, lo_open=True,
+                                           default=defaults["gear_ratio"]),
+                  "max_speed_rpm": sub.number("max_speed_rpm", "rpm", 0, 1e6, lo_open=True,
+                                              default=defaults["max_speed_rpm"]),
+                  "following_error_window": sub.number(
+                      f"following_error_window_{unit}", unit, 0, 1e6, lo_open=True,
+                      default=defaults["following_error_window"])}
+        for key in ("lead_mm_per_rev", "tendon_offset_mm", "pulley_radius_mm"):
+            if key in defaults:
+                values[key] = sub.number(key, "mm", 0, 1e4, lo_open=True, default=defaults[key])
+        sub.finish()
+        joints[kind] = values
+    if "joints" in t.data:
+        jt.finish()
+    nt = t.table("nodes") if "nodes" in t.data else None
+    t.finish()
+    node_ids = {}
+    for k, name in enumerate(names):
+        if nt is None:
+            node_ids[name] = (3 * k + 1, 3 * k + 2, 3 * k + 3)
+            continue
+        ids = nt.raw(name, expected="[insertion, roll, bending] node ids (1-127)")
+        if ids is _MISSING:
+            continue
+        if not (isinstance(ids, list) and len(ids) == 3 and all(
+                _is_number(i, integer=True) and 1 <= i <= 127 for i in ids)):
+            nt.error(name, ids, "[insertion, roll, bending] node ids (1-127)")
+            continue
+        node_ids[name] = tuple(ids)
+    instruments_ok = bool(names) and len(set(names)) == len(names) and all(
+        g is not None for g in instruments)
+    if nt is not None and instruments_ok:
+        nt.finish()  # unknown node keys only count when the instruments themselves are sound
+    flat = [i for ids in node_ids.values() for i in ids]
+    if len(set(flat)) != len(flat):
+        t.error("nodes", flat, "unique node ids")
+    parts = (interface, channel, bitrate, eds, rate, hb, hb_timeout, fb_timeout, missed,
+             sdo_timeout, cpr, fe_timeout, log_path)
+    if any(p is None for p in parts) or any(v is None for j in joints.values()
+                                            for v in j.values()):
+        return None
+    if len(node_ids) != len(names) or not instruments_ok:
+        return None
+    bus = BusConfig(interface, channel, bitrate, bool(non_loopback))
+    if interface == "remote":
+        try:
+            bus.remote_address()
+        except CanError as exc:
+            t.error("channel", channel, f"a loopback ws://HOST:PORT/ address ({exc})")
+            return None
+    base = source.parent if source.suffix else Path.cwd()
+    settings = CanSettings(eds_path=(base / eds).resolve(), cycle_rate_hz=rate,
+                           heartbeat_period_ms=hb, heartbeat_timeout_ms=hb_timeout,
+                           feedback_timeout_ms=fb_timeout, max_missed_feedback=missed,
+                           sdo_timeout_s=sdo_timeout,
+                           log_path=(base / log_path).resolve() if log_path else None)
+    drives = []
+    for g in instruments:
+        for kind in JointKind:
+            drives.append(DriveSpec(
+                node_id=node_ids[g.name][kind.index], instrument=g.name, joint=kind,
+                lower=g.limits.lower[kind.index], upper=g.limits.upper[kind.index],
+                encoder_counts_per_rev=cpr, following_error_timeout_ms=fe_timeout,
+                **joints[kind]))
+    return bus, settings, tuple(drives)
+
+
+def _sim(t: _Table) -> SimSettings | None:
+    seed = t.number("seed", "", 0, 2**32 - 1, integer=True, default=0)
+    q0 = t.vector("initial_q", 3, "[mm, rad, rad]", default=[15.0, 0.0, 0.3])
+    bw = t.number("motor_bandwidth_hz", "Hz", 0, 1000, lo_open=True, default=40.0)
+    damping = t.number("motor_damping", "", 0, 10, lo_open=True, default=1.0)
+    accel = t.number("motor_max_accel_rev_s2", "rev/s^2", 0, 1e6, lo_open=True, default=5000.0)
+    b1 = t.number("backlash_insertion_mm", "mm", 0, 20, default=1.0)
+    b2 = t.number("backlash_roll_deg", "deg", 0, 90, default=6.0)
+    b3 = t.number("backlash_bending_deg", "deg", 0, 90, default=8.0)
+    tau = t.number("bending_time_constant_s", "s", 0, 10, default=0.06)
+    friction = t.number("bending_friction_deg", "deg", 0, 45, default=0.5)
+    drift = t.number("drift_bending_deg_per_min", "deg/min", -60, 60, default=0.0)
+    drop = t.number("drop_tpdo_probability", "", 0, 1, default=0.0)
+    t.finish()
+    parts = (seed, q0, bw, damping, accel, b1, b2, b3, tau, friction, drift, drop)
+    if any(p is None for p in parts):
+        return None
+    transmissions = (JointTransmission(backlash=b1),
+                     JointTransmission(backlash=math.radians(b2)),
+                     JointTransmission(backlash=math.radians(b3), time_constant_s=tau,
+                                       friction=math.radians(friction),
+                                       drift_per_s=math.radians(drift) / 60.0))
+    return SimSettings(seed=seed, motor_bandwidth_hz=bw, motor_damping=damping,
+                       motor_max_accel_rev_s2=accel, transmissions=transmissions,
+                       initial_q=q0, drop_tpdo_probability=drop)
+
+
 def parse_config(data: dict, source: str = "<config>") -> Config:
     """Validate a parsed TOML document; raises `ConfigError` listing every problem."""
     errors: list[str] = []
@@ -299,14 +442,22 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
                 instruments.append(_instrument(_Table(item, f"instruments[{i}]", source,
                                                       errors), i))
     tracker = _tracker(_Table(top.raw("tracker", default={}), "tracker", source, errors))
+    raw_names = [item.get("name") for item in raw if isinstance(item, dict)] \
+        if isinstance(raw, list) else []
+    can_parts = _bus_and_can(_Table(top.raw("can", default={}), "can", source, errors),
+                             Path(source), instruments,
+                             [n for n in raw_names if isinstance(n, str)])
+    sim = _sim(_Table(top.raw("sim", default={}), "sim", source, errors))
     top.finish()
     names = [g.name for g in instruments if g is not None]
     if len(set(names)) != len(names):
         errors.append(f"{source}: instruments: names {names}: expected unique names")
     if errors:
         raise ConfigError(errors)
+    bus, can_settings, drives = can_parts
     return Config(source=source, camera=camera, instruments=tuple(instruments),
-                  tracker=tracker[0], pixel_sigma_px=tracker[1])
+                  tracker=tracker[0], pixel_sigma_px=tracker[1], bus=bus, can=can_settings,
+                  drives=drives, sim=sim)
 
 
 # -- printing ------------------------------------------------------------------------------
@@ -349,4 +500,52 @@ def format_config(config: Config) -> str:
                   f"insertion_mm = {[lo[0], hi[0]]!r}",
                   f"roll_rad = {[lo[1], hi[1]]!r}",
                   f"bending_rad = {[lo[2], hi[2]]!r}"]
+    lines += _format_can(config) + _format_sim(config.sim)
     return "\n".join(lines) + "\n"
+
+
+def _format_can(config: Config) -> list[str]:
+    b, c = config.bus, config.can
+    first = {d.joint: d for d in config.drives}
+    lines = ["", "[can]", f'interface = "{b.interface}"', f'channel = "{b.channel}"',
+             f"bitrate = {b.bitrate}", f"allow_non_loopback = {str(b.allow_non_loopback).lower()}",
+             f'eds = "{c.eds_path.as_posix()}"', f"cycle_rate_hz = {c.cycle_rate_hz!r}",
+             f"heartbeat_period_ms = {c.heartbeat_period_ms}",
+             f"heartbeat_timeout_ms = {c.heartbeat_timeout_ms!r}",
+             f"feedback_timeout_ms = {c.feedback_timeout_ms!r}",
+             f"max_missed_feedback = {c.max_missed_feedback}",
+             f"sdo_timeout_s = {c.sdo_timeout_s!r}",
+             f'log = "{c.log_path.as_posix() if c.log_path else ""}"']
+    if first:
+        any_drive = next(iter(first.values()))
+        lines += [f"encoder_counts_per_rev = {any_drive.encoder_counts_per_rev}",
+                  f"following_error_timeout_ms = {any_drive.following_error_timeout_ms}"]
+    for kind, d in first.items():
+        unit = _JOINT_UNITS[kind]
+        lines += ["", f"[can.joints.{kind.value}]", f"gear_ratio = {d.gear_ratio!r}",
+                  f"max_speed_rpm = {d.max_speed_rpm!r}",
+                  f"following_error_window_{unit} = {d.following_error_window!r}",
+                  f"# {d.counts_per_unit:.6g} counts per {unit}"]
+        for key in ("lead_mm_per_rev", "tendon_offset_mm", "pulley_radius_mm"):
+            if key in _JOINT_DEFAULTS[kind]:
+                lines.insert(len(lines) - 1, f"{key} = {getattr(d, key)!r}")
+    lines += ["", "[can.nodes]"]
+    for g in config.instruments:
+        ids = [d.node_id for d in config.drives if d.instrument == g.name]
+        lines.append(f"{g.name} = {ids}")
+    return lines
+
+
+def _format_sim(s: SimSettings) -> list[str]:
+    t1, t2, t3 = s.transmissions
+    return ["", "[sim]", f"seed = {s.seed}", f"initial_q = {list(s.initial_q)!r}",
+            f"motor_bandwidth_hz = {s.motor_bandwidth_hz!r}",
+            f"motor_damping = {s.motor_damping!r}",
+            f"motor_max_accel_rev_s2 = {s.motor_max_accel_rev_s2!r}",
+            f"backlash_insertion_mm = {t1.backlash!r}",
+            f"backlash_roll_deg = {math.degrees(t2.backlash)!r}",
+            f"backlash_bending_deg = {math.degrees(t3.backlash)!r}",
+            f"bending_time_constant_s = {t3.time_constant_s!r}",
+            f"bending_friction_deg = {math.degrees(t3.friction)!r}",
+            f"drift_bending_deg_per_min = {math.degrees(t3.drift_per_s) * 60.0!r}",
+            f"drop_tpdo_probability = {s.drop_tpdo_probability!r}"]

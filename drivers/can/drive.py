@@ -1,0 +1,453 @@
+"""CiA 402 drives in cyclic synchronous position, over canopen, as one group per bus.
+
+Start-up (`DriveGroup.start`): NMT pre-operational; per node, by SDO: device type and CSP
+support checked, heartbeat producer time, RPDO1 = (controlword, target position) and TPDO1 =
+(statusword, position actual, mode display), both synchronous (transmission type 1), mode 8
+written and its display read back; NMT operational; then the 402 sequence to OPERATION
+ENABLED, one hop per cycle with the target held at the actual position.
+
+Each cycle (`DriveGroup.cycle`): one RPDO per drive, one SYNC, then the SYNC-driven TPDOs.
+
+canopen's traps, and what is done instead:
+
+- `BaseNode402.op_mode` logs a refused mode and returns: the mode display is read back
+  and a refusal raises `DriveSetupError`;
+- its state helpers wait for TPDOs on the wall clock and never send SYNC, which deadlocks a
+  SYNC-clocked drive and breaks with event-driven TPDOs: the 402 sequence here runs cycle by
+  cycle on the SYNC-driven TPDO;
+- `setup_pdos` asserts on the NMT state: the NMT state is commanded and checked here, and
+  PDOs are written with `PdoMap.save` only in PRE-OPERATIONAL;
+- per-cycle encoding goes through a precompiled `struct` per PDO, not per-variable objects.
+
+A fault (EMCY, drive FAULT, lost heartbeat, missing TPDOs, error frame, bus failure) is a
+`DriveFault` in the feedback; from the next cycle on every drive gets a quick stop with its
+target held, and nothing moves until `reset_faults`. `close` quick-stops and disables; the
+context manager calls it on every exit path.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import can
+import canopen
+import numpy as np
+from canopen.profiles.p402 import BaseNode402
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
+from . import cia402
+from .cia402 import MODE_CSP, State
+from .config import CanSettings, DriveSpec
+from .errors import CanError, DriveFault, DriveSetupError, FaultKind, SetpointRefused
+from .supervision import BusWatcher, describe_emcy
+
+log = logging.getLogger(__name__)
+
+RPDO_OBJECTS = (0x6040, 0x607A)  # controlword, target position
+TPDO_OBJECTS = (0x6041, 0x6064, 0x6061)  # statusword, position actual, mode display
+_REQUIRED = (0x1000, 0x1017, 0x1400, 0x1600, 0x1800, 0x1A00, 0x6060, 0x6502) + RPDO_OBJECTS \
+    + TPDO_OBJECTS
+_FORMATS = {8: "bB", 16: "hH", 32: "iI"}
+
+
+@dataclass(frozen=True, eq=False)
+class Feedback:
+    """One cycle's feedback, drives in the group's order.
+
+    ``positions`` joint units (mm / rad), the last received value for a drive whose TPDO is
+    missing (``fresh`` False); ``faults`` new this cycle; ``faulted`` the group's state.
+    """
+
+    cycle: int
+    time_s: float
+    positions: np.ndarray
+    states: tuple[State | None, ...]
+    fresh: np.ndarray
+    faults: tuple[DriveFault, ...]
+    faulted: bool
+
+
+class _Drive:
+    """Runtime state of one node; written by the notifier thread under the group's lock."""
+
+    def __init__(self, spec: DriveSpec, node: BaseNode402) -> None:
+        self.spec = spec
+        self.node = node
+        self.rpdo: tuple[int, struct.Struct] | None = None
+        self.tpdo: tuple[int, struct.Struct] | None = None
+        self.controlword = 0
+        self.target = 0
+        self.position = 0
+        self.statusword = 0
+        self.mode = 0
+        self.received = False
+        self.ever_received = False
+        self.missed_run = 0
+        self.missed_total = 0
+        self.last_heartbeat_s = math.nan
+        self.in_fault = False
+
+    @property
+    def state(self) -> State | None:
+        return cia402.state_of(self.statusword) if self.ever_received else None
+
+
+class DriveGroup:
+    """All CiA 402 drives on one canopen network, cycled together."""
+
+    def __init__(self, network: canopen.Network, specs: Sequence[DriveSpec],
+                 settings: CanSettings, clock: Callable[[], float] | None = None) -> None:
+        if network.notifier is None:
+            raise CanError("the canopen network must be connected before the drives")
+        self.network = network
+        self.settings = settings
+        self._lock = threading.Lock()
+        self._all_in = threading.Event()
+        self._cycle = 0
+        self._clock = clock or (lambda: self._cycle * settings.period_s)
+        self.drives: list[_Drive] = []
+        self.faults: list[DriveFault] = []
+        self.faulted = False
+        self._emcy: list[tuple[_Drive, int, int]] = []
+        self._reported: set[tuple[FaultKind, int]] = set()
+        self._started = False
+        self.watcher = BusWatcher()
+        network.notifier.add_listener(self.watcher)
+        ids = [s.node_id for s in specs]
+        if len(set(ids)) != len(ids):
+            raise CanError(f"node ids {ids} are not unique")
+        for spec in specs:
+            node = BaseNode402(spec.node_id, _load_od(settings, spec))
+            network.add_node(node)
+            node.sdo.RESPONSE_TIMEOUT = settings.sdo_timeout_s
+            drive = _Drive(spec, node)
+            node.emcy.add_callback(lambda err, d=drive: self._on_emcy(d, err))
+            node.nmt.add_heartbeat_callback(lambda state, d=drive: self._on_heartbeat(d))
+            self.drives.append(drive)
+
+    # -- start-up ------------------------------------------------------------------------
+    def start(self) -> Feedback:
+        """Configure every drive, then enable them all; nothing is enabled on failure."""
+        for d in self.drives:
+            d.node.nmt.state = "PRE-OPERATIONAL"
+        for d in self.drives:
+            self._configure(d)
+        for d in self.drives:
+            d.node.nmt.state = "OPERATIONAL"
+        self._started = True
+        try:
+            return self.enable()
+        except BaseException:
+            self.close()
+            raise
+
+    def _configure(self, d: _Drive) -> None:
+        od, label = d.node.object_dictionary, d.spec.label
+        for index in _REQUIRED:
+            if index not in od:
+                raise DriveSetupError(f"{label}: object 0x{index:04X} is missing from the "
+                                      f"object dictionary {self.settings.eds_path}")
+        for index in RPDO_OBJECTS + TPDO_OBJECTS:
+            if not od[index].pdo_mappable:
+                raise DriveSetupError(f"{label}: object 0x{index:04X} ({od[index].name}) is "
+                                      f"not PDO-mappable in {self.settings.eds_path}")
+        device_type = self._sdo(d, 0x1000)
+        if device_type & 0xFFFF != 402:
+            raise DriveSetupError(f"{label}: object 0x1000 (device type) = 0x{device_type:08X}"
+                                  ": not a CiA 402 drive (wrong node id?)")
+        if not self._sdo(d, 0x6502) & cia402.SUPPORTS_CSP_BIT:
+            raise DriveSetupError(f"{label}: object 0x6502 (supported drive modes) lacks "
+                                  "cyclic synchronous position")
+        self._sdo(d, 0x1017, self.settings.heartbeat_period_ms)
+        window = d.spec.following_error_window_counts
+        if window is not None:
+            for index, value in ((0x6065, window), (0x6066, d.spec.following_error_timeout_ms)):
+                if index not in od:
+                    raise DriveSetupError(f"{label}: object 0x{index:04X} is missing from the "
+                                          f"object dictionary {self.settings.eds_path}")
+                self._sdo(d, index, value)
+        if d.node.nmt.state != "PRE-OPERATIONAL":
+            raise DriveSetupError(f"{label}: PDOs are configured in NMT PRE-OPERATIONAL, the "
+                                  f"node is {d.node.nmt.state}")
+        d.rpdo = self._map_pdo(d, d.node.rpdo[1], 0x200, RPDO_OBJECTS)
+        d.tpdo = self._map_pdo(d, d.node.tpdo[1], 0x180, TPDO_OBJECTS)
+        self.network.subscribe(d.tpdo[0], lambda cid, data, ts, d=d: self._on_tpdo(d, data))
+        self._sdo(d, 0x6060, MODE_CSP)
+        shown = self._sdo(d, 0x6061)
+        if shown != MODE_CSP:
+            raise DriveSetupError(f"{label}: refused mode {MODE_CSP} (cyclic synchronous "
+                                  f"position): object 0x6061 (mode display) = {shown}")
+
+    def _map_pdo(self, d: _Drive, pdo, base: int, objects) -> tuple[int, struct.Struct]:
+        pdo.clear()
+        fmt = "<"
+        for index in objects:
+            var = pdo.add_variable(index)
+            signed = var.od.data_type in (canopen.objectdictionary.INTEGER8,
+                                          canopen.objectdictionary.INTEGER16,
+                                          canopen.objectdictionary.INTEGER32)
+            fmt += _FORMATS[var.length][0 if signed else 1]
+        pdo.cob_id = base + d.spec.node_id
+        pdo.trans_type = 1  # synchronous, every SYNC
+        pdo.enabled = True
+        try:
+            pdo.save()
+        except SdoCommunicationError as exc:
+            raise DriveSetupError(f"{d.spec.label}: no answer while writing the PDO mapping "
+                                  f"0x{pdo.map_array.od.index:04X}: {exc}") from None
+        except SdoAbortedError as exc:
+            raise DriveSetupError(f"{d.spec.label}: PDO mapping 0x{pdo.map_array.od.index:04X} "
+                                  f"refused: {exc}") from None
+        # our own decoder replaces canopen's per-variable one on the cyclic path
+        self.network.unsubscribe(pdo.cob_id, pdo.on_message)
+        return pdo.cob_id, struct.Struct(fmt)
+
+    def _sdo(self, d: _Drive, index: int, value: int | None = None) -> int:
+        """SDO read (value None) or write of a variable, with the node and object named."""
+        name = d.node.object_dictionary[index].name
+        op = "read" if value is None else "write"
+        try:
+            if value is None:
+                return d.node.sdo[index].raw
+            d.node.sdo[index].raw = value
+            return value
+        except SdoCommunicationError:
+            raise DriveSetupError(
+                f"{d.spec.label}: no answer to SDO {op} of 0x{index:04X} ({name}) within "
+                f"{self.settings.sdo_timeout_s:g} s") from None
+        except SdoAbortedError as exc:
+            raise DriveSetupError(f"{d.spec.label}: SDO {op} of 0x{index:04X} ({name}) "
+                                  f"refused: {exc}") from None
+
+    def enable(self) -> Feedback:
+        """Bring every drive to OPERATION ENABLED, targets held at the actual positions.
+
+        Also the way out of a fault: a FAULT gets a fresh rising edge of the fault-reset bit.
+        """
+        self.faulted = False
+        self._reported.clear()
+        fb = self._exchange(hold=True)
+        for _ in range(self.settings.enable_timeout_cycles):
+            if self.faulted:
+                self._disable_all()
+                raise DriveSetupError("fault while enabling: " + "; ".join(
+                    str(f) for f in self.faults))
+            pending = [d for d in self.drives if d.state is not State.OPERATION_ENABLED]
+            if not pending and all(d.mode == MODE_CSP for d in self.drives):
+                return fb
+            for d in pending:
+                state = d.state
+                if state is None or state in (State.FAULT_REACTION_ACTIVE,
+                                              State.NOT_READY_TO_SWITCH_ON):
+                    continue  # wait: automatic transitions
+                hop = cia402.path_to(state, State.OPERATION_ENABLED)[0][1]
+                if hop & cia402.CW_FAULT_RESET and d.controlword & cia402.CW_FAULT_RESET:
+                    hop = 0  # the reset acts on a rising edge: release the bit first
+                d.controlword = hop
+            fb = self._exchange(hold=True)
+        stuck = [f"{d.spec.label} in {d.state.label if d.state else 'no feedback'}"
+                 for d in self.drives if d.state is not State.OPERATION_ENABLED]
+        self._disable_all()
+        raise DriveSetupError(f"drives not enabled within {self.settings.enable_timeout_cycles}"
+                              f" cycles: {'; '.join(stuck)}")
+
+    def reset_faults(self) -> Feedback:
+        """Operator reset: clear the group's fault, re-enable (targets at actual)."""
+        self.faults.clear()
+        return self.enable()
+
+    # -- cyclic ------------------------------------------------------------------------
+    def check_setpoints(self, targets: Sequence[float]) -> None:
+        """Raise `SetpointRefused` for a target outside its joint range or not finite."""
+        if len(targets) != len(self.drives):
+            raise SetpointRefused(f"{len(targets)} setpoints for {len(self.drives)} drives")
+        for d, value in zip(self.drives, targets, strict=True):
+            s = d.spec
+            if not (math.isfinite(value) and s.lower <= value <= s.upper):
+                raise SetpointRefused(f"{s.label}: setpoint {value!r} outside the joint range "
+                                      f"[{s.lower:g}, {s.upper:g}]; nothing sent")
+
+    def cycle(self, targets: Sequence[float]) -> Feedback:
+        """Send each drive its target (joint units), one SYNC, and collect the feedback.
+
+        Targets are checked against the joint ranges before anything is sent. In fault the
+        targets are ignored: every drive is quick-stopped with its target held.
+        """
+        self.check_setpoints(targets)
+        if not self.faulted:
+            for d, value in zip(self.drives, targets, strict=True):
+                d.target = d.spec.to_counts(value)
+        return self._exchange(hold=False)
+
+    def _exchange(self, hold: bool) -> Feedback:
+        """One RPDO per drive, SYNC, wait for the TPDOs, supervise."""
+        faults: list[DriveFault] = []
+        with self._lock:
+            for d in self.drives:
+                d.received = False
+            self._all_in.clear()
+        try:
+            for d in self.drives:
+                if d.rpdo is None:
+                    continue
+                if self.faulted:
+                    d.controlword = cia402.Command.QUICK_STOP.value
+                    d.target = d.position
+                elif hold:
+                    d.target = d.position
+                elif d.state is State.OPERATION_ENABLED:
+                    d.controlword = cia402.Command.ENABLE_OPERATION.value
+                self.network.send_message(d.rpdo[0], d.rpdo[1].pack(d.controlword, d.target))
+            self.network.send_message(0x80, b"")  # SYNC
+        except (can.CanError, OSError, RuntimeError) as exc:
+            faults.append(DriveFault(FaultKind.BUS_FAILED, 0, self._clock(),
+                                     f"send failed: {exc}"))
+        self._all_in.wait(self.settings.feedback_timeout_ms / 1000.0)
+        self._cycle += 1
+        now = self._clock()
+        faults += self._supervise(now)
+        return self._feedback(now, faults)
+
+    def _on_tpdo(self, d: _Drive, data: bytes) -> None:
+        if d.tpdo is None or len(data) != d.tpdo[1].size:
+            return
+        statusword, position, mode = d.tpdo[1].unpack(data)
+        with self._lock:
+            d.statusword, d.position, d.mode = statusword, position, mode
+            d.received = d.ever_received = True
+            if all(x.received for x in self.drives):
+                self._all_in.set()
+
+    def _on_heartbeat(self, d: _Drive) -> None:
+        d.last_heartbeat_s = self._clock()
+
+    def _on_emcy(self, d: _Drive, err) -> None:
+        if err.code != 0:  # 0x0000 is "error reset"
+            with self._lock:
+                self._emcy.append((d, err.code, err.register))
+
+    def _supervise(self, now: float) -> list[DriveFault]:
+        new: list[DriveFault] = []
+        s = self.settings
+
+        def fault(kind: FaultKind, node: int, detail: str, once: bool = True) -> None:
+            if once and (kind, node) in self._reported:
+                return
+            self._reported.add((kind, node))
+            new.append(DriveFault(kind, node, now, detail))
+
+        with self._lock:
+            emcy, self._emcy = self._emcy, []
+        for d, code, register in emcy:
+            fault(FaultKind.EMCY, d.spec.node_id, describe_emcy(code, register), once=False)
+        for kind, text in self.watcher.drain():
+            kinds = {"bus_off": FaultKind.BUS_OFF, "error": FaultKind.BUS_ERROR,
+                     "failed": FaultKind.BUS_FAILED}
+            fault(kinds[kind], 0, text, once=False)
+        try:
+            self.network.check()
+        except Exception as exc:  # the notifier thread died: the bus is gone
+            fault(FaultKind.BUS_FAILED, 0, f"receive failed: {exc}")
+        for d in self.drives:
+            n = d.spec.node_id
+            if d.received:
+                d.missed_run = 0
+            elif d.tpdo is not None:
+                d.missed_run += 1
+                d.missed_total += 1
+                if d.missed_run >= s.max_missed_feedback:
+                    fault(FaultKind.FEEDBACK_MISSING, n,
+                          f"{d.missed_run} cycles in a row without TPDO 0x{d.tpdo[0]:03X}")
+            state = d.state
+            if state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                fault(FaultKind.DRIVE_FAULT, n, f"statusword 0x{d.statusword:04X} ({state.label})")
+            if self._started and d.ever_received and d.mode != MODE_CSP:
+                fault(FaultKind.MODE_CHANGED, n, f"mode display {d.mode}")
+            if self._started and s.heartbeat_period_ms > 0:
+                age = now - d.last_heartbeat_s if math.isfinite(d.last_heartbeat_s) else None
+                if age is None:
+                    d.last_heartbeat_s = now  # supervision starts with the first cycle
+                elif age * 1000.0 > s.heartbeat_timeout_ms:
+                    fault(FaultKind.HEARTBEAT_LOST, n, f"no heartbeat for {age * 1000:.0f} ms")
+        if new:
+            for f in new:
+                log.error("%s", f)
+            self.faults.extend(new)
+            self.faulted = True
+        return new
+
+    def _feedback(self, now: float, faults: list[DriveFault]) -> Feedback:
+        with self._lock:
+            positions = np.array([d.spec.to_joint(d.position) for d in self.drives])
+            fresh = np.array([d.received for d in self.drives])
+            states = tuple(d.state for d in self.drives)
+        return Feedback(cycle=self._cycle, time_s=now, positions=positions, states=states,
+                        fresh=fresh, faults=tuple(faults), faulted=self.faulted)
+
+    # -- stopping ----------------------------------------------------------------------
+    def quick_stop(self, max_cycles: int = 250) -> None:
+        """Quick stop every drive and wait (in cycles) until they stand still."""
+        previous = [d.position for d in self.drives]
+        for _ in range(max_cycles):
+            for d in self.drives:
+                d.controlword = cia402.Command.QUICK_STOP.value
+                d.target = d.position
+            was_faulted, self.faulted = self.faulted, False
+            self._exchange(hold=True)
+            self.faulted = was_faulted
+            still = all(abs(d.position - p) <= 1 for d, p in zip(self.drives, previous,
+                                                                 strict=True))
+            if still and all(d.state is not State.OPERATION_ENABLED for d in self.drives):
+                return
+            previous = [d.position for d in self.drives]
+
+    def _disable_all(self) -> None:
+        for _ in range(3):
+            for d in self.drives:
+                d.controlword = cia402.Command.DISABLE_VOLTAGE.value
+            was_faulted, self.faulted = self.faulted, False
+            self._exchange(hold=True)
+            self.faulted = was_faulted
+
+    def close(self) -> None:
+        """Quick stop, disable voltage, NMT pre-operational. Never raises."""
+        if not self._started:
+            return
+        self._started = False
+        try:
+            self.quick_stop()
+            self._disable_all()
+            for d in self.drives:
+                d.node.nmt.state = "PRE-OPERATIONAL"
+        except Exception as exc:  # the bus may be what failed; the drives' own watchdogs
+            log.error("drive shutdown incomplete: %s", exc)  # (heartbeat) take over
+
+    def __enter__(self) -> DriveGroup:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- lookups -------------------------------------------------------------------------
+    def index_of(self, instrument: str, joint) -> int:
+        for i, d in enumerate(self.drives):
+            if d.spec.instrument == instrument and d.spec.joint is joint:
+                return i
+        raise KeyError(f"no drive for {instrument} {joint}")
+
+    @property
+    def missed_feedback(self) -> int:
+        return sum(d.missed_total for d in self.drives)
+
+
+def _load_od(settings: CanSettings, spec: DriveSpec):
+    try:
+        return canopen.import_od(str(settings.eds_path), spec.node_id)
+    except (OSError, ValueError, KeyError) as exc:
+        raise DriveSetupError(f"{spec.label}: cannot read the EDS {settings.eds_path}: "
+                              f"{exc}") from None

@@ -1,0 +1,67 @@
+"""Supervision that canopen does not give: CAN error frames, bus state, interface failure.
+
+canopen's message listener drops error frames and remote frames, so a python-can listener
+of our own sits beside it on the same notifier and records what the bus says about itself.
+EMCY codes are decoded with canopen's `EmcyError` table plus the CiA 402 codes drives send
+most.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import can
+from canopen.emcy import EmcyError
+
+# SocketCAN error classes in the error frame's identifier (linux/can/error.h)
+CAN_ERR_BUSOFF = 0x40
+CAN_ERR_CRTL = 0x04
+_ERROR_CLASSES = {0x01: "TX timeout", 0x02: "arbitration lost", 0x04: "controller problem",
+                  0x08: "protocol violation", 0x10: "transceiver status", 0x20: "no ACK",
+                  0x40: "bus off", 0x80: "bus error", 0x100: "controller restarted"}
+
+_EMCY_CODES = {0x2310: "continuous over-current", 0x3210: "DC link over-voltage",
+               0x3220: "DC link under-voltage", 0x4310: "drive over-temperature",
+               0x5530: "EEPROM fault", 0x7121: "motor blocked", 0x7305: "incremental sensor 1",
+               0x8130: "heartbeat / life guard error", 0x8611: "following error",
+               0x8612: "reference limit", 0xFF00: "device specific"}
+
+
+def describe_emcy(code: int, register: int) -> str:
+    """``0x8611 following error (Monitoring), error register 0x01``."""
+    specific = _EMCY_CODES.get(code)
+    general = EmcyError(code, register, b"", 0.0).get_desc()
+    name = f"{specific} ({general})" if specific and general else specific or general or "?"
+    return f"EMCY 0x{code:04X} {name}, error register 0x{register:02X}"
+
+
+def describe_error_frame(msg: can.Message) -> tuple[bool, str]:
+    """(bus off?, text) for an error frame."""
+    classes = [text for bit, text in _ERROR_CLASSES.items() if msg.arbitration_id & bit]
+    detail = ", ".join(classes) or "unspecified"
+    return bool(msg.arbitration_id & CAN_ERR_BUSOFF), f"error frame: {detail}"
+
+
+class BusWatcher(can.Listener):
+    """Collects error frames and interface failures from the notifier thread."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._events: list[tuple[str, str]] = []
+        self.error_frames = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            bus_off, text = describe_error_frame(msg)
+            with self._lock:
+                self.error_frames += 1
+                self._events.append(("bus_off" if bus_off else "error", text))
+
+    def on_error(self, exc: Exception) -> None:
+        with self._lock:
+            self._events.append(("failed", f"{type(exc).__name__}: {exc}"))
+
+    def drain(self) -> list[tuple[str, str]]:
+        with self._lock:
+            events, self._events = self._events, []
+        return events

@@ -1,0 +1,94 @@
+"""The simulated drive side of a bus: one `SimulatedDrive` per motor and the transmission.
+
+`DriveBank` puts the drives on a canopen network of their own (another python-can bus on
+the same channel, or another process over the remote bus) and, after every SYNC, carries
+each motor's position through its joint's `TransmissionState` to the instrument's true
+joint values, which the camera renderer draws.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import canopen
+import numpy as np
+
+from drivers.can.config import DriveSpec
+
+from .drive import SimulatedDrive
+from .motor import MotorParams
+from .transmission import JointTransmission, TransmissionState, default_transmissions
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """The simulated hardware: seed, motor dynamics, transmission per joint kind, the
+    joint values the instruments start at, fault injection."""
+
+    seed: int = 0
+    motor_bandwidth_hz: float = 40.0
+    motor_damping: float = 1.0
+    motor_max_accel_rev_s2: float = 5000.0
+    transmissions: tuple[JointTransmission, JointTransmission, JointTransmission] = field(
+        default_factory=default_transmissions)
+    initial_q: tuple[float, float, float] = (15.0, 0.0, 0.3)
+    drop_tpdo_probability: float = 0.0
+
+
+class DriveBank:
+    """All simulated drives on one network, and the plant behind them."""
+
+    def __init__(self, network: canopen.Network, specs: Sequence[DriveSpec], eds_path,
+                 settings: SimSettings, period_s: float) -> None:
+        self.network = network
+        self.specs = list(specs)
+        self.settings = settings
+        self.period_s = period_s
+        self.drives: list[SimulatedDrive] = []
+        self.joints: list[TransmissionState] = []
+        for k, spec in enumerate(self.specs):
+            q0 = settings.initial_q[spec.joint.index]
+            cpr = spec.encoder_counts_per_rev
+            motor = MotorParams(bandwidth_hz=settings.motor_bandwidth_hz,
+                                damping=settings.motor_damping,
+                                max_speed_counts_s=spec.max_speed_counts_s,
+                                max_accel_counts_s2=settings.motor_max_accel_rev_s2 * cpr)
+            od = canopen.import_od(str(eds_path), spec.node_id)
+            drive = SimulatedDrive(spec.node_id, od, motor, period_s,
+                                   initial_counts=q0 * spec.counts_per_unit,
+                                   seed=settings.seed * 1000 + k,
+                                   drop_tpdo_probability=settings.drop_tpdo_probability)
+            drive.attach(network)
+            self.drives.append(drive)
+            self.joints.append(TransmissionState(settings.transmissions[spec.joint.index], q0))
+        # after the drives' own SYNC handlers: the motors have moved when this runs
+        network.subscribe(0x80, self._on_sync)
+        self.sync_count = 0
+
+    def _on_sync(self, can_id, data, timestamp) -> None:
+        self.sync_count += 1
+        for spec, drive, joint in zip(self.specs, self.drives, self.joints, strict=True):
+            joint.update(drive.motor.position / spec.counts_per_unit, self.period_s)
+
+    def motor_q(self, instrument: str) -> np.ndarray:
+        """The motor-side joint values (what the encoders say) of one instrument, (3,)."""
+        return self._collect(instrument, lambda k: self.drives[k].motor.position
+                             / self.specs[k].counts_per_unit)
+
+    def true_q(self, instrument: str) -> np.ndarray:
+        """The instrument's true joint values after the transmission, (3,)."""
+        return self._collect(instrument, lambda k: self.joints[k].q)
+
+    def _collect(self, instrument: str, value) -> np.ndarray:
+        q = np.full(3, np.nan)
+        for k, spec in enumerate(self.specs):
+            if spec.instrument == instrument:
+                q[spec.joint.index] = value(k)
+        return q
+
+    def drive(self, node_id: int) -> SimulatedDrive:
+        for d in self.drives:
+            if d.id == node_id:
+                return d
+        raise KeyError(node_id)
