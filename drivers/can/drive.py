@@ -230,7 +230,8 @@ class DriveGroup:
         Also the way out of a fault: a FAULT gets a fresh rising edge of the fault-reset bit.
         """
         self.faulted = False
-        self._reported.clear()
+        # a drive standing in FAULT is what this resets, not a new fault
+        self._reported = {(FaultKind.DRIVE_FAULT, d.spec.node_id) for d in self.drives}
         fb = self._exchange(hold=True)
         for _ in range(self.settings.enable_timeout_cycles):
             if self.faulted:
@@ -239,6 +240,7 @@ class DriveGroup:
                     str(f) for f in self.faults))
             pending = [d for d in self.drives if d.state is not State.OPERATION_ENABLED]
             if not pending and all(d.mode == MODE_CSP for d in self.drives):
+                self._reported.clear()
                 return fb
             for d in pending:
                 state = d.state
@@ -269,7 +271,7 @@ class DriveGroup:
         for d, value in zip(self.drives, targets, strict=True):
             s = d.spec
             if not (math.isfinite(value) and s.lower <= value <= s.upper):
-                raise SetpointRefused(f"{s.label}: setpoint {value!r} outside the joint range "
+                raise SetpointRefused(f"{s.label}: setpoint {float(value)!r} outside the joint range "
                                       f"[{s.lower:g}, {s.upper:g}]; nothing sent")
 
     def cycle(self, targets: Sequence[float]) -> Feedback:
@@ -391,28 +393,41 @@ class DriveGroup:
 
     # -- stopping ----------------------------------------------------------------------
     def quick_stop(self, max_cycles: int = 250) -> None:
-        """Quick stop every drive and wait (in cycles) until they stand still."""
+        """Quick stop every drive and wait (in cycles) until they stand still; gives up
+        after `max_missed_feedback` cycles without any feedback (the drives' heartbeat
+        watchdogs are then what stops them)."""
         previous = [d.position for d in self.drives]
+        silent = 0
         for _ in range(max_cycles):
             for d in self.drives:
                 d.controlword = cia402.Command.QUICK_STOP.value
-                d.target = d.position
-            was_faulted, self.faulted = self.faulted, False
-            self._exchange(hold=True)
-            self.faulted = was_faulted
-            still = all(abs(d.position - p) <= 1 for d, p in zip(self.drives, previous,
-                                                                 strict=True))
-            if still and all(d.state is not State.OPERATION_ENABLED for d in self.drives):
+            fb = self.send_controlwords([d.controlword for d in self.drives])
+            silent = 0 if fb.fresh.any() else silent + 1
+            if silent >= self.settings.max_missed_feedback:
+                log.error("quick stop unconfirmed: no feedback for %d cycles", silent)
+                return
+            # a drive silent for a run of cycles is past confirming anything
+            live = [(d, p) for d, p in zip(self.drives, previous, strict=True)
+                    if d.missed_run < self.settings.max_missed_feedback]
+            if all(abs(d.position - p) <= 1 and d.state is not State.OPERATION_ENABLED
+                   for d, p in live):
                 return
             previous = [d.position for d in self.drives]
 
+    def send_controlwords(self, controlwords: Sequence[int]) -> Feedback:
+        """One cycle with these controlwords and every target held at its actual position
+        (diagnostics, and the stop sequences)."""
+        for d, cw in zip(self.drives, controlwords, strict=True):
+            d.controlword = cw
+        was_faulted, self.faulted = self.faulted, False  # send these words, not the stop
+        try:
+            return self._exchange(hold=True)
+        finally:
+            self.faulted = self.faulted or was_faulted
+
     def _disable_all(self) -> None:
         for _ in range(3):
-            for d in self.drives:
-                d.controlword = cia402.Command.DISABLE_VOLTAGE.value
-            was_faulted, self.faulted = self.faulted, False
-            self._exchange(hold=True)
-            self.faulted = was_faulted
+            self.send_controlwords([cia402.Command.DISABLE_VOLTAGE.value] * len(self.drives))
 
     def close(self) -> None:
         """Quick stop, disable voltage, NMT pre-operational. Never raises."""

@@ -14,7 +14,7 @@ does not:
 - EMCY on following error and on injected faults; encoder quantisation.
 
 Fault injection for tests: `inject_fault`, `drop_tpdo_probability`, `silence`,
-``refused_modes``.
+``heartbeat_enabled``, ``refused_modes``.
 """
 
 from __future__ import annotations
@@ -82,6 +82,8 @@ class SimulatedDrive:
         self._subscribed_rpdo: int | None = None
         self.network = None
         self.silent = False
+        self.heartbeat_enabled = True
+        self.dropped_tpdos = 0
 
     # -- bus ---------------------------------------------------------------------------
     def attach(self, network: canopen.Network) -> None:
@@ -223,7 +225,7 @@ class SimulatedDrive:
 
     def _heartbeat(self) -> None:
         period_ms = self._param(0x1017)
-        if period_ms <= 0:
+        if period_ms <= 0 or not self.heartbeat_enabled:
             return
         every = max(1, round(period_ms / 1000.0 / self.period_s))
         if self.sync_count % every == 0:
@@ -274,6 +276,7 @@ class SimulatedDrive:
 
     def _send_tpdo(self) -> None:
         if self.drop_tpdo_probability and self._rng.random() < self.drop_tpdo_probability:
+            self.dropped_tpdos += 1
             return
         cob_id, layout, fields = self._tpdo_layout
         values = [self._on_read(index, 0, None) for index in fields]

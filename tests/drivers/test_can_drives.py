@@ -1,0 +1,253 @@
+import dataclasses
+import math
+import struct
+import time
+
+import can
+import numpy as np
+import pytest
+
+from drivers.can import DriveSetupError, FaultKind, SetpointRefused
+from drivers.can.cia402 import State
+
+
+def _drain(bus, settle_s=0.05):
+    frames, deadline = [], time.monotonic() + settle_s
+    while True:
+        msg = bus.recv(timeout=max(0.0, deadline - time.monotonic()))
+        if msg is None:
+            return frames
+        frames.append((msg.arbitration_id, bytes(msg.data)))
+
+
+def test_start_up_and_cyclic_frames_byte_for_byte(config, make_rig):
+    rig = make_rig()
+    tap = rig.tap()
+    rig.group.start()
+    frames = _drain(tap)
+    n = 1  # left insertion
+    # NMT pre-operational, then operational, per node
+    assert (0x000, bytes([0x80, n])) in frames and (0x000, bytes([0x01, n])) in frames
+    assert frames.index((0x000, bytes([0x80, n]))) < frames.index((0x000, bytes([0x01, n])))
+    # SDO upload of the device type, and the drive's expedited 4-byte answer 0x00020192
+    assert (0x600 + n, bytes([0x40, 0x00, 0x10, 0x00, 0, 0, 0, 0])) in frames
+    assert (0x580 + n, bytes([0x43, 0x00, 0x10, 0x00, 0x92, 0x01, 0x02, 0x00])) in frames
+    # SDO download of the heartbeat time, 50 ms in 2 bytes, and its confirmation
+    assert (0x600 + n, bytes([0x2B, 0x17, 0x10, 0x00, 50, 0, 0, 0])) in frames
+    assert (0x580 + n, bytes([0x60, 0x17, 0x10, 0x00, 0, 0, 0, 0])) in frames
+    # RPDO1 mapping: controlword 0x6040:00/16, target position 0x607A:00/32
+    assert (0x600 + n, bytes([0x23, 0x00, 0x16, 0x01, 0x10, 0x00, 0x40, 0x60])) in frames
+    assert (0x600 + n, bytes([0x23, 0x00, 0x16, 0x02, 0x20, 0x00, 0x7A, 0x60])) in frames
+    # mode of operation 8 written as one byte
+    assert (0x600 + n, bytes([0x2F, 0x60, 0x60, 0x00, 0x08, 0, 0, 0])) in frames
+
+    spec = rig.group.drives[0].spec
+    target = 17.25
+    fb = rig.group.cycle([target if i == 0 else fb_q for i, fb_q in
+                          enumerate(rig.group._feedback(0, []).positions)])
+    frames = _drain(tap)
+    counts = spec.to_counts(target)
+    rpdo = (0x200 + n, struct.pack("<Hi", 0x000F, counts))
+    assert rpdo in frames
+    assert (0x080, b"") in frames  # SYNC, no data
+    assert frames.index(rpdo) < frames.index((0x080, b""))
+    tpdo = [f for f in frames if f[0] == 0x180 + n]
+    assert len(tpdo) == 1 and len(tpdo[0][1]) == 7
+    statusword, position, mode = struct.unpack("<Hib", tpdo[0][1])
+    assert statusword & 0x6F == 0x27 and mode == 8
+    assert abs(fb.positions[0] - spec.to_joint(position)) < 1e-12
+
+
+def test_heartbeat_boot_up_and_emcy_frames(config, make_rig):
+    rig = make_rig()
+    tap = rig.tap()
+    fb = rig.group.start()
+    for _ in range(30):  # 120 ms: two heartbeats of 50 ms
+        fb = rig.group.cycle(fb.positions)
+    frames = _drain(tap)
+    assert frames.count((0x703, bytes([0x05]))) >= 2  # operational
+    rig.bank.drive(3).inject_fault(0x2310)
+    rig.group.cycle(fb.positions)
+    frames = _drain(tap)
+    assert (0x083, bytes([0x10, 0x23, 0x01, 0, 0, 0, 0, 0])) in frames
+    # boot-up is sent when a drive starts
+    tap2 = rig.tap()
+    from drivers.sim.drive import SimulatedDrive
+    from drivers.sim.motor import MotorParams
+
+    SimulatedDrive(42, str(config.can.eds_path), MotorParams(), 0.004).attach(rig.sim_network)
+    assert (0x72A, bytes([0x00])) in _drain(tap2)
+
+
+def test_positions_follow_targets_through_the_drives(rig):
+    fb = rig.group.start()
+    start = fb.positions.copy()
+    goal = start + np.array([3.0, 0.4, -0.2, -2.0, -0.3, 0.25])
+    for k in range(1, 301):  # 1.2 s, a smooth ramp over the first second
+        s = min(1.0, k / 250)
+        s = s * s * (3 - 2 * s)
+        fb = rig.group.cycle(start + s * (goal - start))
+        assert not fb.faults, fb.faults
+    np.testing.assert_allclose(fb.positions, goal, atol=2e-3)
+    # the transmission behind the motors: backlash leaves the true insertion behind
+    true = rig.bank.true_q("left")
+    assert abs(true[0] - goal[0]) <= 0.5 + 1e-6 and abs(true[0] - goal[0]) > 0.3
+
+
+def test_setpoint_beyond_a_joint_limit_is_refused_before_the_bus(rig):
+    fb = rig.group.start()
+    tap = rig.tap()
+    bad = fb.positions.copy()
+    bad[2] = 1.7  # bending limit is 1.6 rad
+    with pytest.raises(SetpointRefused, match=r"node 3 \(left bending\): setpoint 1.7"):
+        rig.group.cycle(bad)
+    bad[2] = math.nan
+    with pytest.raises(SetpointRefused):
+        rig.group.cycle(bad)
+    assert _drain(tap) == []  # nothing reached the bus
+    assert not rig.group.faulted
+
+
+def test_emcy_mid_motion_quick_stops_on_the_next_cycle(rig):
+    fb = rig.group.start()
+    start = fb.positions.copy()
+    for k in range(50):
+        target = start + np.array([0.01 * k, 0, 0, 0, 0.002 * k, 0])
+        fb = rig.group.cycle(target)
+    rig.bank.drive(5).inject_fault(0x7121)
+    fb = rig.group.cycle(target)
+    assert any(f.kind is FaultKind.EMCY and f.node_id == 5 and "0x7121 motor blocked" in
+               f.detail for f in fb.faults)
+    assert fb.faulted
+    tap = rig.tap()
+    fb = rig.group.cycle(target + 1.0 * np.array([1, 0, 0, 0, 0, 0]))
+    sent = {cid: data for cid, data in _drain(tap) if 0x201 <= cid <= 0x206}
+    assert len(sent) == 6 and all(struct.unpack("<Hi", d)[0] == 0x0002 for d in sent.values())
+    # nothing moves until reset, whatever the targets say
+    push = np.array([1.0, 0, 0, 0, 0, 0])
+    for k in range(100):
+        fb = rig.group.cycle(target + 0.01 * k * push)
+    held = fb.positions.copy()
+    for _ in range(20):
+        fb = rig.group.cycle(target + 2.0 * push)
+    np.testing.assert_array_equal(fb.positions, held)
+    assert fb.states[4] is State.FAULT
+    assert all(s is State.QUICK_STOP_ACTIVE for i, s in enumerate(fb.states) if i != 4)
+    fb = rig.group.reset_faults()
+    assert not fb.faulted and all(s is State.OPERATION_ENABLED for s in fb.states)
+    fb = rig.group.cycle(fb.positions + np.array([0.05, 0, 0, 0, 0, 0]))
+    assert not fb.faults
+
+
+def test_heartbeat_lost_faults_within_three_periods(rig, config):
+    fb = rig.group.start()
+    for _ in range(20):
+        fb = rig.group.cycle(fb.positions)
+    rig.bank.drive(2).heartbeat_enabled = False
+    stopped = fb.time_s
+    for _ in range(100):
+        fb = rig.group.cycle(fb.positions)
+        if fb.faults:
+            break
+    (fault,) = [f for f in fb.faults if f.kind is FaultKind.HEARTBEAT_LOST]
+    assert fault.node_id == 2
+    assert fault.time_s - stopped <= 3 * config.can.heartbeat_period_ms / 1000.0
+
+
+@pytest.mark.parametrize("probability, cycles", [(0.01, 1000), (0.10, 400)])
+def test_dropped_tpdos_are_counted(config, make_rig, probability, cycles):
+    # a missing TPDO costs the feedback timeout: keep it short so the test stays quick
+    can_settings = dataclasses.replace(config.can, feedback_timeout_ms=4.0,
+                                       max_missed_feedback=1000)
+    rig = make_rig(can=can_settings, drop_tpdo_probability=probability, seed=3)
+    fb = rig.group.start()
+    dropped_at_start = sum(d.dropped_tpdos for d in rig.bank.drives)
+    missed_at_start = rig.group.missed_feedback
+    for _ in range(cycles):
+        fb = rig.group.cycle(fb.positions)
+    dropped = sum(d.dropped_tpdos for d in rig.bank.drives) - dropped_at_start
+    missed = rig.group.missed_feedback - missed_at_start
+    assert dropped > 0.5 * probability * 6 * cycles
+    # every lost TPDO counted; a late one (the timeout is short here) may count as well
+    assert dropped <= missed <= dropped + 0.02 * 6 * cycles
+    assert not fb.faulted  # no run of 1000 misses: nothing to fault on
+
+
+def test_consecutive_missing_tpdos_fault_after_the_configured_run(make_rig, config):
+    can_settings = dataclasses.replace(config.can, max_missed_feedback=3)
+    rig = make_rig(can=can_settings)
+    fb = rig.group.start()
+    rig.bank.drive(6).drop_tpdo_probability = 1.0
+    for k in range(1, 10):
+        fb = rig.group.cycle(fb.positions)
+        if fb.faults:
+            break
+    assert k == 3
+    (fault,) = [f for f in fb.faults if f.kind is FaultKind.FEEDBACK_MISSING]
+    assert fault.node_id == 6 and "3 cycles in a row" in fault.detail
+
+
+@pytest.mark.parametrize("error_id, kind", [(0x080, FaultKind.BUS_ERROR),
+                                            (0x040, FaultKind.BUS_OFF)])
+def test_error_frames_and_bus_off_fault(rig, error_id, kind):
+    fb = rig.group.start()
+    tap = rig.tap()
+    tap.send(can.Message(arbitration_id=error_id, is_error_frame=True, is_extended_id=False,
+                         data=bytes(8)))
+    time.sleep(0.02)
+    fb = rig.group.cycle(fb.positions)
+    assert [f.kind for f in fb.faults] == [kind] and fb.faulted
+    assert rig.group.watcher.error_frames == 1
+
+
+def test_refused_csp_is_a_clear_error_and_nothing_is_enabled(rig):
+    rig.bank.drive(4).refused_modes.add(8)
+    with pytest.raises(DriveSetupError, match=r"node 4 \(right insertion\): refused mode 8 "
+                                              r"\(cyclic synchronous position\): object 0x6061"):
+        rig.group.start()
+    assert all(d.state is State.SWITCH_ON_DISABLED for d in rig.bank.drives)
+
+
+def test_a_node_that_does_not_answer(config, make_rig):
+    specs = list(config.drives)
+    specs[5] = dataclasses.replace(specs[5], node_id=9)  # configured id, no such drive
+    rig = make_rig(specs=specs, sim_specs=list(config.drives)[:5])
+    t0 = time.monotonic()
+    with pytest.raises(DriveSetupError, match=r"node 9 \(right bending\): no answer to SDO "
+                                              r"read of 0x1000 \(Device type\) within 0.5 s"):
+        rig.group.start()
+    assert time.monotonic() - t0 < 5
+    assert all(d.state is State.SWITCH_ON_DISABLED for d in rig.bank.drives)
+
+
+def test_an_eds_without_a_mapped_object(config, make_rig, tmp_path):
+    text = config.can.eds_path.read_text()
+    eds = tmp_path / "no_target.eds"
+    eds.write_text(text[:text.index("[607A]")] + text[text.index("[6085]"):])
+    rig = make_rig(client_can=dataclasses.replace(config.can, eds_path=eds))
+    with pytest.raises(DriveSetupError, match=r"node 1 \(left insertion\): object 0x607A is "
+                                              r"missing from the object dictionary .*no_target"):
+        rig.group.start()
+    assert all(d.state is State.SWITCH_ON_DISABLED for d in rig.bank.drives)
+
+
+def test_close_quick_stops_and_disables(rig):
+    fb = rig.group.start()
+    for k in range(40):
+        fb = rig.group.cycle(fb.positions + np.array([0.004, 0, 0, 0, 0, 0]))
+    rig.group.close()
+    assert all(d.state is State.SWITCH_ON_DISABLED for d in rig.bank.drives)
+    assert all(abs(d.motor.velocity) < 1.0 for d in rig.bank.drives)
+    deadline = time.monotonic() + 1.0  # the NMT command is processed on the drives' thread
+    while time.monotonic() < deadline and any(d.node.nmt.state != "PRE-OPERATIONAL"
+                                              for d in rig.bank.drives):
+        time.sleep(0.01)
+    assert all(d.node.nmt.state == "PRE-OPERATIONAL" for d in rig.bank.drives)
+
+
+def test_context_manager_stops_the_drives_on_an_exception(rig):
+    with pytest.raises(RuntimeError, match="boom"), rig.group as group:
+        fb = group.start()
+        group.cycle(fb.positions)
+        raise RuntimeError("boom")
+    assert all(d.state is State.SWITCH_ON_DISABLED for d in rig.bank.drives)
