@@ -271,8 +271,8 @@ class DriveGroup:
         for d, value in zip(self.drives, targets, strict=True):
             s = d.spec
             if not (math.isfinite(value) and s.lower <= value <= s.upper):
-                raise SetpointRefused(f"{s.label}: setpoint {float(value)!r} outside the joint range "
-                                      f"[{s.lower:g}, {s.upper:g}]; nothing sent")
+                raise SetpointRefused(f"{s.label}: setpoint {float(value)!r} outside the joint "
+                                      f"range [{s.lower:g}, {s.upper:g}]; nothing sent")
 
     def cycle(self, targets: Sequence[float]) -> Feedback:
         """Send each drive its target (joint units), one SYNC, and collect the feedback.

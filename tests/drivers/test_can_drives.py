@@ -178,11 +178,11 @@ def test_consecutive_missing_tpdos_fault_after_the_configured_run(make_rig, conf
     rig = make_rig(can=can_settings)
     fb = rig.group.start()
     rig.bank.drive(6).drop_tpdo_probability = 1.0
-    for k in range(1, 10):
+    cycles = 0
+    while not fb.faults and cycles < 10:
         fb = rig.group.cycle(fb.positions)
-        if fb.faults:
-            break
-    assert k == 3
+        cycles += 1
+    assert cycles == 3
     (fault,) = [f for f in fb.faults if f.kind is FaultKind.FEEDBACK_MISSING]
     assert fault.node_id == 6 and "3 cycles in a row" in fault.detail
 
@@ -233,7 +233,7 @@ def test_an_eds_without_a_mapped_object(config, make_rig, tmp_path):
 
 def test_close_quick_stops_and_disables(rig):
     fb = rig.group.start()
-    for k in range(40):
+    for _ in range(40):
         fb = rig.group.cycle(fb.positions + np.array([0.004, 0, 0, 0, 0, 0]))
     rig.group.close()
     assert all(d.state is State.SWITCH_ON_DISABLED for d in rig.bank.drives)
