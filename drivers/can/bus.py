@@ -72,6 +72,37 @@ def open_bus(config: BusConfig, receive_own_messages: bool = False) -> can.BusAB
             from None
 
 
+def connect_network(bus: can.BusABC):
+    """A canopen network on the bus, its receive thread polling every 50 ms so that it
+    stops promptly (canopen's default is 1 s)."""
+    import canopen
+
+    network = canopen.Network(bus)
+    network.NOTIFIER_CYCLE = 0.05
+    return network.connect()
+
+
+class CanLog:
+    """A candump-format log (python-can ``Logger``; ``.log`` = candump -L) of every frame on
+    the bus, from a listening bus of its own so both directions are recorded."""
+
+    def __init__(self, config: BusConfig, path) -> None:
+        self.bus = open_bus(config)
+        self.logger = can.Logger(str(path))
+        self.notifier = can.Notifier(self.bus, [self.logger], timeout=0.05)
+
+    def close(self) -> None:
+        self.notifier.stop()
+        self.logger.stop()
+        self.bus.shutdown()
+
+    def __enter__(self) -> CanLog:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 class RemoteServer:
     """A python-can-remote server on a loopback address, in its own process.
 

@@ -9,21 +9,13 @@ from __future__ import annotations
 import itertools
 import os
 
-import canopen
-
-from drivers.can.bus import BusConfig, open_bus
+from drivers.can.bus import BusConfig, connect_network, open_bus
 from drivers.can.config import CanSettings, DriveSpec
 from drivers.can.drive import DriveGroup
 
 from .drives import DriveBank, SimSettings
 
 _channels = itertools.count()
-
-
-def _network(bus) -> canopen.Network:
-    network = canopen.Network(bus)
-    network.NOTIFIER_CYCLE = 0.05  # the receive thread's poll: a quick shutdown
-    return network.connect()
 
 
 class InProcessRig:
@@ -36,10 +28,10 @@ class InProcessRig:
         gives the controller a different belief (a wrong node id, a broken EDS)."""
         self.channel = channel or f"endoservo-rig-{os.getpid()}-{next(_channels)}"
         bus = BusConfig("virtual", self.channel)
-        self.sim_network = _network(open_bus(bus))
+        self.sim_network = connect_network(open_bus(bus))
         self.bank = DriveBank(self.sim_network, sim_specs or specs, can.eds_path, sim,
                               can.period_s)
-        self.network = _network(open_bus(bus))
+        self.network = connect_network(open_bus(bus))
         self.group = DriveGroup(self.network, specs, client_can or can, clock=clock)
         self._taps: list = []
 

@@ -1,9 +1,11 @@
-"""``endoservo``: the command line. Exit codes: 0 ok, 2 bad input (config, arguments)."""
+"""``endoservo``: the command line. Exit codes: 0 ok, 2 bad input (config, arguments, a\ndrive that cannot be brought up), 3 fault during a run."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+
+from drivers.can.errors import CanError
 
 from .config import ConfigError, format_config, load_config
 
@@ -18,13 +20,19 @@ def _parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check-config", help="validate a config and print it resolved")
     check.add_argument("file", help="TOML config file")
     bench = sub.add_parser("bench", help="benchmarks that print their figures")
-    bench.add_argument("what", choices=["estimator"])
+    bench.add_argument("what", choices=["estimator", "can"])
     bench.add_argument("--config", default=None,
                        help="TOML config (default: the embedded configs/sim.toml)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--frames", type=int, default=2000,
                        help="frames per instrument (default 2000)")
     bench.add_argument("--seed", type=int, default=0)
+    drives = sub.add_parser("drives-sim", help="run the simulated drives and plant on the "
+                                               "configured bus (hardware-in-the-loop)")
+    drives.add_argument("--config", default=None, help="TOML config (e.g. configs/hil.toml)")
+    drives.add_argument("--start-server", action="store_true",
+                        help="also start the python-can-remote server (remote bus only)")
+    drives.add_argument("--log", default=None, help="candump .log of all traffic")
     return parser
 
 
@@ -35,6 +43,14 @@ def main(argv: list[str] | None = None) -> int:
             print(format_config(load_config(args.file)), end="")
             return EXIT_OK
         config = load_config(args.config)
+        if args.command == "drives-sim":
+            from . import drives_sim
+
+            return drives_sim.main(config, args.start_server, args.log)
+        if args.command == "bench" and args.what == "can":
+            from . import bench_can
+
+            return bench_can.main(config, args.json)
         if args.command == "bench":
             from . import bench_estimator
 
@@ -45,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         for line in exc.errors:
             print(line, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except CanError as exc:
+        print(f"endoservo: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     return EXIT_OK
 

@@ -1,0 +1,126 @@
+"""Hardware-in-the-loop across processes: python-can-remote on 127.0.0.1, the simulated
+drives in `endoservo drives-sim`, the drive client here, paced by the wall clock."""
+
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from drivers.can import FaultKind
+from drivers.can.bus import RemoteServer, connect_network, open_bus
+from drivers.can.drive import DriveGroup
+from servo.app.config import load_config
+from tests.conftest import ROOT
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def hil(tmp_path):
+    """The HIL config on a free loopback port, the server, and drives-sim running."""
+    text = (ROOT / "configs" / "hil.toml").read_text()
+    eds = (ROOT / "configs" / "drives" / "endoservo_csp_drive.eds").as_posix()
+    text = text.replace("ws://127.0.0.1:54701/", f"ws://127.0.0.1:{_free_port()}/")
+    text = text.replace('eds = "drives/endoservo_csp_drive.eds"', f'eds = "{eds}"')
+    path = tmp_path / "hil.toml"
+    path.write_text(text)
+    config = load_config(path)
+    with RemoteServer(config.bus):
+        proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
+                                 "--config", str(path)], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+        try:
+            line = proc.stdout.readline()
+            assert line.startswith("drives-sim: 6 drives"), (line, proc.stderr.read())
+            network = connect_network(open_bus(config.bus))
+            group = DriveGroup(network, list(config.drives), config.can, clock=time.monotonic)
+            yield config, group, proc
+            group.close()
+            network.disconnect()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+def _paced(group, targets_at, cycles, period_s, on_cycle=None):
+    """Fixed rate on absolute deadlines; returns (feedbacks, start times, durations)."""
+    feedbacks, starts, durations = [], [], []
+    t0 = time.monotonic()
+    for k in range(cycles):
+        deadline = t0 + k * period_s
+        delay = deadline - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        start = time.monotonic()
+        fb = group.cycle(targets_at(k))
+        durations.append(time.monotonic() - start)
+        starts.append(start)
+        feedbacks.append(fb)
+        if on_cycle is not None and on_cycle(k, fb):
+            break
+    return feedbacks, np.array(starts), np.array(durations)
+
+
+def test_enable_2000_csp_cycles_at_250_hz_disable(hil):
+    config, group, proc = hil
+    fb = group.start()
+    q0 = fb.positions.copy()
+    period = config.can.period_s
+    amplitude = np.array([2.0, 0.3, 0.2, 2.0, 0.3, 0.2])
+
+    def targets(k):
+        return q0 + amplitude * math.sin(2 * math.pi * 0.5 * k * period)
+
+    feedbacks, starts, durations = _paced(group, targets, 2000, period)
+    assert not any(f.faults for f in feedbacks), [f.faults for f in feedbacks if f.faults]
+    assert group.missed_feedback == 0
+    # positions: each TPDO reports the motor after it followed the previous target
+    errors = np.array([np.abs(feedbacks[k].positions - targets(k)) for k in range(1000, 2000)])
+    assert errors[:, [0, 3]].max() < 0.02  # mm
+    assert errors[:, [1, 2, 4, 5]].max() < 0.005  # rad
+    # timing: the rate held, and the round trip over two processes fits in the period
+    periods = np.diff(starts)
+    assert abs(np.median(periods) - period) < 0.05 * period
+    assert np.median(durations) < 0.5 * period
+    print(f"HIL: cycle round trip median {np.median(durations) * 1e6:.0f} us, "
+          f"p99 {np.percentile(durations, 99) * 1e6:.0f} us; period median "
+          f"{np.median(periods) * 1e3:.3f} ms")
+    group.close()
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=10) == 0
+    out = proc.stdout.read()
+    syncs = int(out.split("stopped after ")[1].split()[0])
+    assert syncs >= 2000
+
+
+def test_drives_sim_killed_mid_run_faults_without_hanging(hil):
+    config, group, proc = hil
+    fb = group.start()
+    q0 = fb.positions.copy()
+    killed_at = []
+
+    def on_cycle(k, fb):
+        if k == 50:
+            proc.kill()
+            killed_at.append(k)
+        return bool(fb.faults)
+
+    feedbacks, _, _ = _paced(group, lambda k: q0, 200, config.can.period_s, on_cycle)
+    faults = feedbacks[-1].faults
+    assert killed_at and faults, "no fault after the drives died"
+    assert len(feedbacks) - 1 - killed_at[0] <= config.can.max_missed_feedback + 2
+    assert {f.kind for f in faults} <= {FaultKind.FEEDBACK_MISSING, FaultKind.HEARTBEAT_LOST}
+    assert "feedback TPDOs missing: 5 cycles in a row without TPDO 0x181" in str(faults[0])
+    t0 = time.monotonic()
+    group.close()  # must not hang on drives that are gone
+    assert time.monotonic() - t0 < 2.0
