@@ -1,4 +1,8 @@
-"""``endoservo``: the command line. Exit codes: 0 ok, 2 bad input (config, arguments, a\ndrive that cannot be brought up), 3 fault during a run."""
+"""``endoservo``: the command line.
+
+Exit codes: 0 ok, 2 bad input (config, arguments, a drive that cannot be brought up),
+3 fault during a run.
+"""
 
 from __future__ import annotations
 
