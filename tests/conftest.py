@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from drivers.sim.rig import InProcessRig
 from estimator import CameraIntrinsics, InstrumentModel, make_camera
 from servo.app.config import load_config
 
@@ -43,3 +45,26 @@ def pinhole():
 def random_q(rng: np.random.Generator, model: InstrumentModel, n: int) -> np.ndarray:
     lo, hi = np.asarray(model.limits.lower), np.asarray(model.limits.upper)
     return rng.uniform(lo, hi, size=(n, 3))
+
+
+@pytest.fixture
+def rig(config):
+    with InProcessRig(list(config.drives), config.can, config.sim) as r:
+        yield r
+
+
+@pytest.fixture
+def make_rig(config):
+    """A rig with changed CAN or sim settings: make_rig(can=..., sim=..., specs=...)."""
+    rigs = []
+
+    def make(specs=None, can=None, sim=None, sim_specs=None, client_can=None, **sim_changes):
+        sim = sim or dataclasses.replace(config.sim, **sim_changes)
+        r = InProcessRig(list(specs or config.drives), can or config.can, sim,
+                         sim_specs=sim_specs, client_can=client_can)
+        rigs.append(r)
+        return r
+
+    yield make
+    for r in rigs:
+        r.close()

@@ -95,13 +95,21 @@ TRANSITIONS: dict[tuple[State, Command], tuple[State, int]] = {
 _CLIENT_AVOIDS = {16}
 
 
-def state_of(statusword: int) -> State | None:
-    """The state a statusword shows, or None for a pattern the standard does not define."""
+def _decode(bits: int) -> State | None:
     for state in State:
         mask, value = state.value
-        if statusword & mask == value:
+        if bits & mask == value:
             return state
     return None
+
+
+# every state is decided by statusword bits 0-6: a table instead of a search per TPDO
+_STATE_BY_LOW_BITS = tuple(_decode(bits) for bits in range(0x80))
+
+
+def state_of(statusword: int) -> State | None:
+    """The state a statusword shows, or None for a pattern the standard does not define."""
+    return _STATE_BY_LOW_BITS[statusword & 0x7F]
 
 
 def command_of(controlword: int) -> Command:

@@ -31,6 +31,7 @@ import logging
 import math
 import struct
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -84,6 +85,7 @@ class _Drive:
         self.target = 0
         self.position = 0
         self.statusword = 0
+        self.state: State | None = None  # decoded with each TPDO
         self.mode = 0
         self.received = False
         self.ever_received = False
@@ -91,10 +93,6 @@ class _Drive:
         self.missed_total = 0
         self.last_heartbeat_s = math.nan
         self.in_fault = False
-
-    @property
-    def state(self) -> State | None:
-        return cia402.state_of(self.statusword) if self.ever_received else None
 
 
 class DriveGroup:
@@ -116,6 +114,8 @@ class DriveGroup:
         self._emcy: list[tuple[_Drive, int, int]] = []
         self._reported: set[tuple[FaultKind, int]] = set()
         self._started = False
+        self._decode_s = 0.0
+        self.last_cost_s = math.nan  # controller time of the last cycle, without the wait
         self.watcher = BusWatcher()
         network.notifier.add_listener(self.watcher)
         ids = [s.node_id for s in specs]
@@ -289,10 +289,12 @@ class DriveGroup:
     def _exchange(self, hold: bool) -> Feedback:
         """One RPDO per drive, SYNC, wait for the TPDOs, supervise."""
         faults: list[DriveFault] = []
+        t_start = time.perf_counter()
         with self._lock:
             for d in self.drives:
                 d.received = False
             self._all_in.clear()
+            self._decode_s = 0.0
         try:
             for d in self.drives:
                 if d.rpdo is None:
@@ -309,21 +311,28 @@ class DriveGroup:
         except (can.CanError, OSError, RuntimeError) as exc:
             faults.append(DriveFault(FaultKind.BUS_FAILED, 0, self._clock(),
                                      f"send failed: {exc}"))
+        t_sent = time.perf_counter()
         self._all_in.wait(self.settings.feedback_timeout_ms / 1000.0)
+        t_back = time.perf_counter()
         self._cycle += 1
         now = self._clock()
         faults += self._supervise(now)
-        return self._feedback(now, faults)
+        fb = self._feedback(now, faults)
+        self.last_cost_s = (t_sent - t_start) + (time.perf_counter() - t_back) + self._decode_s
+        return fb
 
     def _on_tpdo(self, d: _Drive, data: bytes) -> None:
+        t0 = time.perf_counter()
         if d.tpdo is None or len(data) != d.tpdo[1].size:
             return
         statusword, position, mode = d.tpdo[1].unpack(data)
         with self._lock:
             d.statusword, d.position, d.mode = statusword, position, mode
+            d.state = cia402.state_of(statusword)
             d.received = d.ever_received = True
             if all(x.received for x in self.drives):
                 self._all_in.set()
+            self._decode_s += time.perf_counter() - t0
 
     def _on_heartbeat(self, d: _Drive) -> None:
         d.last_heartbeat_s = self._clock()

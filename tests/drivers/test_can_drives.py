@@ -251,3 +251,21 @@ def test_context_manager_stops_the_drives_on_an_exception(rig):
         group.cycle(fb.positions)
         raise RuntimeError("boom")
     assert all(d.state is State.SWITCH_ON_DISABLED for d in rig.bank.drives)
+
+
+def test_candump_log_records_both_directions_and_replays(rig, tmp_path):
+    from drivers.can.bus import BusConfig, CanLog
+
+    path = tmp_path / "traffic.log"
+    fb = rig.group.start()
+    with CanLog(BusConfig("virtual", rig.channel), path):
+        for _ in range(25):
+            fb = rig.group.cycle(fb.positions)
+        time.sleep(0.1)
+    lines = path.read_text().splitlines()
+    assert all(line.startswith("(") and f" {rig.channel} " in line for line in lines)
+    frames = list(can.LogReader(str(path)))
+    ids = [m.arbitration_id for m in frames]
+    assert ids.count(0x080) == 25  # SYNC from the controller
+    assert ids.count(0x181) == 25 and ids.count(0x201) == 25  # TPDO from a drive, RPDO to it
+    assert " 080#" in "\n".join(lines)

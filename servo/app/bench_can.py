@@ -1,0 +1,189 @@
+"""``endoservo bench can``: per-cycle cost of the drive group and the bus load it makes.
+
+- Bus load at 250, 500 and 1,000 Hz from the frames a cycle puts on the bus (one RPDO per
+  drive, SYNC, one TPDO per drive, plus heartbeats), each frame's length in bits with
+  worst-case bit stuffing, in % of the configured bitrate.
+- Per-cycle cost for the configured drives: the controller's own time per cycle (encode,
+  transmit, SYNC, TPDO decode, supervision; the wait for the drives excluded) and the round
+  trip (the whole `cycle()` call), in process on the virtual bus and across processes over
+  python-can-remote on 127.0.0.1 (server and ``drives-sim`` started here).
+- Baseline in the same run: encoding and decoding one cycle's PDOs through canopen's own
+  `PdoMap` variables versus the precompiled `struct` the group uses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drivers.can.bus import BusConfig, RemoteServer, connect_network, open_bus
+from drivers.can.drive import DriveGroup
+from drivers.sim.rig import InProcessRig
+
+from .config import Config, format_config
+
+RATES_HZ = (250, 500, 1000)
+TARGET_LOAD_PERCENT = 60.0
+TARGET_CYCLE_US = 150.0
+
+
+def frame_bits(data_bytes: int) -> int:
+    """Worst-case length of a standard (11-bit) data frame with ``data_bytes`` bytes: 47 bits
+    of frame and interframe space plus the data, and one stuff bit per 4 bits of the 34 + 8n
+    stuffed bits after the first (ISO 11898-1)."""
+    stuffed = 34 + 8 * data_bytes
+    return 47 + 8 * data_bytes + (stuffed - 1) // 4
+
+
+def bus_load_percent(group: DriveGroup, rate_hz: float, heartbeat_ms: int,
+                     bitrate: int) -> float:
+    bits = frame_bits(0)  # SYNC
+    for d in group.drives:
+        bits += frame_bits(d.rpdo[1].size) + frame_bits(d.tpdo[1].size)
+    per_s = bits * rate_hz
+    if heartbeat_ms > 0:
+        per_s += len(group.drives) * frame_bits(1) * 1000.0 / heartbeat_ms
+    return 100.0 * per_s / bitrate
+
+
+def _measure(group: DriveGroup, cycles: int) -> tuple[np.ndarray, np.ndarray]:
+    fb = group.start()
+    q0 = fb.positions.copy()
+    amplitude = np.array([0.5 if d.spec.joint.value == "insertion" else 0.05
+                          for d in group.drives])
+    cost, trip = [], []
+    for k in range(cycles):
+        t0 = time.perf_counter()
+        fb = group.cycle(q0 + amplitude * np.sin(0.01 * k))
+        trip.append(time.perf_counter() - t0)
+        cost.append(group.last_cost_s)
+    if fb.faults or group.faulted:
+        raise RuntimeError(f"fault during the benchmark: {group.faults}")
+    return np.array(cost) * 1e6, np.array(trip) * 1e6
+
+
+def _stats(values: np.ndarray) -> dict:
+    return {"median": float(np.median(values)), "p99": float(np.percentile(values, 99))}
+
+
+def _codec_baseline(group: DriveGroup, repeats: int = 2000) -> dict:
+    """One cycle's encode + decode: canopen PdoMap variables vs the group's struct."""
+    drives = group.drives
+    maps = [(d.node.rpdo[1], d.node.tpdo[1]) for d in drives]
+    tpdo_bytes = [d.tpdo[1].pack(0x1237, 123456, 8) for d in drives]
+
+    def with_canopen():
+        for (rpdo, tpdo), data in zip(maps, tpdo_bytes, strict=True):
+            rpdo[0].raw = 0x0F
+            rpdo[1].raw = 123456
+            bytes(rpdo.data)
+            tpdo.data = bytearray(data)
+            (tpdo[0].raw, tpdo[1].raw, tpdo[2].raw)
+
+    def with_struct():
+        for d, data in zip(drives, tpdo_bytes, strict=True):
+            d.rpdo[1].pack(0x0F, 123456)
+            d.tpdo[1].unpack(data)
+
+    out = {}
+    for name, fn in (("canopen_pdo_map", with_canopen), ("struct", with_struct)):
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        out[name] = float(np.median(times) * 1e6)
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _remote(config: Config, cycles: int) -> tuple[np.ndarray, np.ndarray]:
+    bus = BusConfig("remote", f"ws://127.0.0.1:{_free_port()}/", config.bus.bitrate)
+    remote_config = dataclasses.replace(config, bus=bus)
+    with tempfile.TemporaryDirectory() as tmp, RemoteServer(bus):
+        path = Path(tmp) / "hil.toml"
+        path.write_text(format_config(remote_config))
+        proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
+                                 "--config", str(path)], stdout=subprocess.PIPE, text=True)
+        try:
+            if not proc.stdout.readline().startswith("drives-sim:"):
+                raise RuntimeError("drives-sim did not start")
+            network = connect_network(open_bus(bus))
+            group = DriveGroup(network, list(config.drives), config.can, clock=time.monotonic)
+            try:
+                return _measure(group, cycles)
+            finally:
+                group.close()
+                network.disconnect()
+        finally:
+            proc.terminate()
+            proc.wait(timeout=10)
+
+
+def run(config: Config, cycles: int = 2000, log=print) -> dict:
+    log(f"  in process, virtual bus: {cycles} cycles ...")
+    with InProcessRig(list(config.drives), config.can, config.sim) as rig:
+        cost_v, trip_v = _measure(rig.group, cycles)
+        loads = {str(r): bus_load_percent(rig.group, r, config.can.heartbeat_period_ms,
+                                          config.bus.bitrate) for r in RATES_HZ}
+        codec = _codec_baseline(rig.group)
+    log(f"  across processes, python-can-remote on 127.0.0.1: {cycles // 2} cycles ...")
+    cost_r, trip_r = _remote(config, cycles // 2)
+    return {
+        "drives": len(config.drives),
+        "bitrate": config.bus.bitrate,
+        "default_rate_hz": config.can.cycle_rate_hz,
+        "bus_load_percent": loads,
+        "cycle_us": {"virtual": _stats(cost_v), "remote": _stats(cost_r)},
+        "round_trip_us": {"virtual": _stats(trip_v), "remote": _stats(trip_r)},
+        "codec_us": codec,
+        "codec_speedup_vs_canopen": codec["canopen_pdo_map"] / codec["struct"],
+    }
+
+
+def print_table(r: dict) -> None:
+    ok = lambda c: "ok" if c else "MISSED"  # noqa: E731
+    print(f"\nCAN benchmark: {r['drives']} drives, {r['bitrate'] // 1000} kbit/s")
+    print(f"\n{'bus load (worst-case stuffing)':<40}" + "".join(
+        f"{k + ' Hz':>10}" for k in r["bus_load_percent"]))
+    print(f"{'':<40}" + "".join(f"{v:9.1f}%" for v in r["bus_load_percent"].values()))
+    print(f"\n{'per cycle [us]':<40}{'median':>10}{'p99':>10}")
+    for where in ("virtual", "remote"):
+        c, t = r["cycle_us"][where], r["round_trip_us"][where]
+        print(f"{'controller cost, ' + where:<40}{c['median']:10.1f}{c['p99']:10.1f}")
+        print(f"{'round trip incl. drives, ' + where:<40}{t['median']:10.1f}{t['p99']:10.1f}")
+    cd = r["codec_us"]
+    print(f"\nencode + decode of one cycle's PDOs: canopen PdoMap {cd['canopen_pdo_map']:.1f} us, "
+          f"struct {cd['struct']:.1f} us ({r['codec_speedup_vs_canopen']:.1f}x)")
+    rate = r["default_rate_hz"]
+    load = r["bus_load_percent"].get(str(int(rate)), float("nan"))
+    med = r["cycle_us"]["virtual"]["median"]
+    label = f"bus load <= 60 % at {rate:g} Hz"
+    print(f"\n{'target':<48}{'measured':>10}  status")
+    print(f"{label:<48}{load:>9.1f}%  {ok(load <= TARGET_LOAD_PERCENT)}")
+    print(f"{'controller cost <= 150 us median, in process':<48}{med:>8.1f}us  "
+          f"{ok(med <= TARGET_CYCLE_US)}")
+
+
+def main(config: Config, as_json: bool) -> int:
+    log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
+    log(f"endoservo bench can: config {config.source}")
+    result = run(config, log=log)
+    if as_json:
+        print(json.dumps(result, indent=2))
+    else:
+        print_table(result)
+    return 0
