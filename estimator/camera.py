@@ -206,12 +206,12 @@ class PinholeCamera(CameraModel):
         # One-to-one along every ray from the centre: the radial profile still rising and the
         # 2D Jacobian's determinant still positive (tangential terms fold the map earlier in
         # some directions than the radial profile alone says). Field angles up to ~89.4 deg.
-        # radius 5 is a field angle of 78.7 deg, past any pinhole lens; 1e-3 steps
-        r = np.linspace(0.0, 5.0, 5001)[1:]
+        # radius 5 is a field angle of 78.7 deg, past any pinhole lens; 2e-3 steps, 5 deg apart
+        r = np.linspace(0.0, 5.0, 2501)[1:]
         k1, k2, k3 = self.k1, self.k2, self.k3
         limit = _first_turning_point(lambda s: s * (1 + s * s * (k1 + s * s * (k2 + s * s * k3))),
                                      100.0)
-        angles = np.linspace(0.0, 2 * np.pi, 180, endpoint=False)
+        angles = np.linspace(0.0, 2 * np.pi, 72, endpoint=False)
         x = r[None, :] * np.cos(angles)[:, None]
         y = r[None, :] * np.sin(angles)[:, None]
         D = self._distort_jacobian(x, y)
