@@ -364,6 +364,9 @@ class DriveGroup:
             self.network.check()
         except Exception as exc:  # the notifier thread died: the bus is gone
             fault(FaultKind.BUS_FAILED, 0, f"receive failed: {exc}")
+        bus_state = getattr(self.network.bus, "state", can.BusState.ACTIVE)
+        if bus_state is can.BusState.ERROR:
+            fault(FaultKind.BUS_OFF, 0, "interface reports bus state ERROR")
         for d in self.drives:
             n = d.spec.node_id
             if d.received:

@@ -36,7 +36,8 @@ class Motor:
         dt = period_s / n
         v_ref = (end - start) / period_s
         wn, zeta = self._wn, self.params.damping
-        for k in range(1, n + 1):
+        for k in range(n):
+            # the reference where this sub-step begins, like the state the law sees
             x_ref = start + (end - start) * k / n
             a = wn * wn * (x_ref - self.position) + 2 * zeta * wn * (v_ref - self.velocity)
             self._integrate(a, dt)

@@ -269,3 +269,71 @@ def test_candump_log_records_both_directions_and_replays(rig, tmp_path):
     assert ids.count(0x080) == 25  # SYNC from the controller
     assert ids.count(0x181) == 25 and ids.count(0x201) == 25  # TPDO from a drive, RPDO to it
     assert " 080#" in "\n".join(lines)
+
+
+def _bring_to(rig, state):
+    """Every drive into ``state`` through the bus: the client's route, or an injected
+    fault, or a quick stop out of OPERATION ENABLED."""
+    from drivers.can.cia402 import path_to
+
+    group = rig.group
+    fb = group.send_controlwords([0] * 6)
+    if state is State.FAULT:
+        for d in rig.bank.drives:
+            d.inject_fault()
+        for _ in range(50):
+            fb = group.send_controlwords([0] * 6)
+        group.faulted = False
+        return fb
+    via = State.OPERATION_ENABLED if state is State.QUICK_STOP_ACTIVE else state
+    for _ in range(6):
+        if all(s is via for s in fb.states):
+            break
+        hops = [path_to(s, via) for s in fb.states]
+        fb = group.send_controlwords([h[0][1] if h else 0x0F if via is
+                                      State.OPERATION_ENABLED else 0 for h in hops])
+    if state is State.QUICK_STOP_ACTIVE:
+        fb = group.send_controlwords([0x02] * 6)
+    return fb
+
+
+@pytest.mark.parametrize("src, dst", sorted(
+    {(s, d) for (s, _), (d, _) in __import__("drivers.can.cia402", fromlist=["x"])
+     .TRANSITIONS.items()}, key=str))
+def test_every_transition_pair_over_the_bus(rig, src, dst):
+    from drivers.can.cia402 import controlword_for
+
+    rig.group.start()
+    fb = _bring_to(rig, src)
+    assert all(s is src for s in fb.states), fb.states
+    cw = controlword_for(src, dst)
+    fb = rig.group.send_controlwords([cw] * 6)
+    assert all(s is dst for s in fb.states), (src, dst, fb.states)
+
+
+def test_lockstep_runs_are_deterministic_per_seed(config, make_rig):
+    runs = []
+    for _ in range(2):
+        rig = make_rig(seed=11, drop_tpdo_probability=0.05)
+        fb = rig.group.start()
+        q0 = fb.positions.copy()
+        trace = []
+        for k in range(300):
+            fb = rig.group.cycle(q0 + np.array([2.0, 0.3, 0.4, -2.0, -0.3, -0.4])
+                                 * math.sin(0.02 * k))
+            trace.append(np.concatenate([fb.positions, fb.fresh, rig.bank.true_q("left"),
+                                         rig.bank.true_q("right")]))
+        runs.append(np.array(trace))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_a_node_that_is_not_a_402_drive(config, make_rig, tmp_path):
+    eds = tmp_path / "io_module.eds"
+    eds.write_text(config.can.eds_path.read_text().replace(
+        "DefaultValue=0x00020192", "DefaultValue=0x00000191"))
+    rig = make_rig(can=dataclasses.replace(config.can, eds_path=eds),
+                   client_can=config.can)
+    with pytest.raises(DriveSetupError, match=r"node 1 \(left insertion\): object 0x1000 "
+                                              r"\(device type\) = 0x00000191: not a CiA 402 "
+                                              r"drive \(wrong node id\?\)"):
+        rig.group.start()
