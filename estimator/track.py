@@ -131,6 +131,14 @@ class Tracker:
         self._last_q: tuple[float, float, float] | None = None
         self._last_q_encoder: tuple[float, float, float] | None = None
 
+    def predict(self, q_encoder: np.ndarray | None = None) -> np.ndarray:
+        """The joints expected in the next frame: the last estimate moved by the encoders
+        since, else the encoders (what a detector centres its search on), (3,)."""
+        prior = None
+        if q_encoder is not None and np.all(np.isfinite(q_encoder)):
+            prior = tuple(float(x) for x in q_encoder)
+        return np.array(self._initial_q(prior))
+
     def reset(self) -> None:
         """Forget the last estimate (after a lost track or a re-homing)."""
         self._last_q = None

@@ -41,15 +41,15 @@ class Sequence:
 
 
 def joint_trajectory(rng: np.random.Generator, model: InstrumentModel, frames: int,
-                     fps: float = FPS) -> np.ndarray:
-    """Smooth random joint motion (N, 3): three sinusoids per joint, 0.02-0.25 Hz, covering
-    most of the joint range (the bend passes through straight in both directions)."""
+                     fps: float = FPS, max_hz: float = 0.25, span: float = 0.8) -> np.ndarray:
+    """Smooth random joint motion (N, 3): three sinusoids per joint, 0.02 Hz to ``max_hz``,
+    over ``span`` of the joint range (the bend passes through straight both ways)."""
     t = np.arange(frames) / fps
     lo, hi = np.asarray(model.limits.lower), np.asarray(model.limits.upper)
-    centre, half = 0.5 * (lo + hi), 0.4 * (hi - lo)
+    centre, half = 0.5 * (lo + hi), 0.5 * span * (hi - lo)
     q = np.empty((frames, 3))
     for j in range(3):
-        f = rng.uniform(0.02, 0.25, 3)
+        f = rng.uniform(0.02, max_hz, 3)
         phase = rng.uniform(0, 2 * np.pi, 3)
         weights = rng.dirichlet(np.ones(3))
         q[:, j] = centre[j] + half[j] * (weights[None, :] * np.sin(

@@ -24,13 +24,27 @@ def _parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check-config", help="validate a config and print it resolved")
     check.add_argument("file", help="TOML config file")
     bench = sub.add_parser("bench", help="benchmarks that print their figures")
-    bench.add_argument("what", choices=["estimator", "can"])
+    bench.add_argument("what", choices=["estimator", "can", "images"])
     bench.add_argument("--config", default=None,
                        help="TOML config (default: the embedded configs/sim.toml)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--frames", type=int, default=2000,
                        help="frames per instrument (default 2000)")
     bench.add_argument("--seed", type=int, default=0)
+    render = sub.add_parser("render", help="render a simulated endoscope sequence")
+    render.add_argument("--config", default=None)
+    render.add_argument("--out", required=True, help="output folder")
+    render.add_argument("--frames", type=int, default=300)
+    render.add_argument("--seed", type=int, default=0)
+    render.add_argument("--no-markers", action="store_true", help="instruments without bands")
+    est = sub.add_parser("estimate", help="estimate the instruments from images or a video")
+    est.add_argument("--config", default=None)
+    est.add_argument("--input", required=True, help="image folder (sorted PNG/JPEG) or video")
+    est.add_argument("--method", default="marker", help="marker | markerless")
+    est.add_argument("--out", required=True, help="CSV, one row per frame and instrument")
+    est.add_argument("--encoders", default=None,
+                     help="encoder log CSV (default: encoders.csv beside the images)")
+    est.add_argument("--video", default=None, help="annotated mp4 of the estimates")
     drives = sub.add_parser("drives-sim", help="run the simulated drives and plant on the "
                                                "configured bus (hardware-in-the-loop)")
     drives.add_argument("--config", default=None, help="TOML config (e.g. configs/hil.toml)")
@@ -47,6 +61,12 @@ def main(argv: list[str] | None = None) -> int:
             print(format_config(load_config(args.file)), end="")
             return EXIT_OK
         config = load_config(args.config)
+        if args.command in ("render", "estimate"):
+            return _images(args, config)
+        if args.command == "bench" and args.what == "images":
+            from . import bench_images
+
+            return bench_images.main(config, args.json, args.seed)
         if args.command == "drives-sim":
             from . import drives_sim
 
@@ -70,6 +90,34 @@ def main(argv: list[str] | None = None) -> int:
         print(f"endoservo: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     return EXIT_OK
+
+
+def _images(args, config) -> int:
+    from pathlib import Path
+
+    from . import images
+
+    try:
+        if args.command == "render":
+            if args.frames < 1:
+                raise images.InputError("--frames must be >= 1")
+            out = Path(args.out)
+            images.render_dir(config, out, args.frames, args.seed, not args.no_markers,
+                              images.progress_bar("render"))
+            print(f"rendered {args.frames} frames to {out / 'frames'}; truth in "
+                  f"{out / 'truth.csv'}, encoder readings in {out / 'encoders.csv'}")
+            return EXIT_OK
+        failed = images.estimate(config, Path(args.input), args.method, Path(args.out),
+                                 Path(args.encoders) if args.encoders else None,
+                                 Path(args.video) if args.video else None,
+                                 images.progress_bar("estimate"),
+                                 log=lambda *a, **k: print(*a, **k))
+        print(f"estimates in {args.out}" + (f"; {failed} frames could not be read" if failed
+                                             else ""))
+        return EXIT_OK
+    except images.InputError as exc:
+        print(f"endoservo: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

@@ -22,10 +22,12 @@ from drivers.can.bus import INTERFACES, BusConfig
 from drivers.can.config import CanSettings, DriveSpec, JointKind
 from drivers.can.errors import CanError
 from drivers.sim.drives import SimSettings
+from drivers.sim.shape import ShapeMismatch
 from drivers.sim.transmission import JointTransmission
 from estimator import CameraIntrinsics, InstrumentGeometry, JointLimits, TrackerSettings
 from estimator.camera import make_camera
 from estimator.errors import EstimatorError
+from estimator.markers import PALETTE, MarkerSet, MarkerSpec
 from estimator.se3 import is_rotation, rotation_from_euler_xyz, transform
 
 __all__ = ["Config", "ConfigError", "default_config_path", "format_config", "load_config",
@@ -55,6 +57,8 @@ class Config:
     can: CanSettings
     drives: tuple[DriveSpec, ...]
     sim: SimSettings
+    markers: tuple[MarkerSet, ...]  # per instrument
+    shape: ShapeMismatch
 
 
 def default_config_path() -> Path:
@@ -254,6 +258,7 @@ def _instrument(t: _Table, index: int) -> InstrumentGeometry | None:
     tip = t.number("tip_offset_mm", "mm", 0, distal if distal is not None else 500)
     b_offset = t.number("b_offset_mm", "mm", 0, tip if tip is not None else 500, default=0.0)
     diameter = t.number("diameter_mm", "mm", 0, 50, lo_open=True)
+    t.used.add("markers")  # read with [markers]
     T = _exit_pose(t.table("exit"))
     lt = t.table("limits")
     q1 = lt.interval("insertion_mm", "mm", 0, 1000)
@@ -401,6 +406,7 @@ def _bus_and_can(t: _Table, source: Path, instruments, names: list[str]) -> tupl
 
 
 def _sim(t: _Table) -> SimSettings | None:
+    t.used.add("shape")
     seed = t.number("seed", "", 0, 2**32 - 1, integer=True, default=0)
     q0 = t.vector("initial_q", 3, "[mm, rad, rad]", default=[15.0, 0.0, 0.3])
     bw = t.number("motor_bandwidth_hz", "Hz", 0, 1000, lo_open=True, default=40.0)
@@ -427,6 +433,54 @@ def _sim(t: _Table) -> SimSettings | None:
                        initial_q=q0, drop_tpdo_probability=drop)
 
 
+def _markers(t: _Table, raw_instruments) -> tuple[MarkerSet, ...] | None:
+    """``[markers]``: band width, blob size, the palette; each instrument's colours at A, B, C
+    by name (``instruments[i].markers``), by default the palette cyclically shifted by i."""
+    width = t.number("width_mm", "mm", 0, 20, lo_open=True, default=2.0)
+    min_area = t.number("min_area_px", "pixels", 1, 10_000, integer=True, default=6)
+    palette = dict(PALETTE)
+    if "palette" in t.data:
+        pt = t.table("palette")
+        for name in list(pt.data):
+            ct = pt.table(name)
+            bgr = ct.vector("color_bgr", 3, "BGR 0-255")
+            lo = ct.vector("hsv_low", 3, "H 0-179, S 0-255, V 0-255")
+            hi = ct.vector("hsv_high", 3, "H 0-179, S 0-255, V 0-255")
+            ct.finish()
+            values = [v for v in (bgr, lo, hi) if v is not None]
+            if len(values) == 3 and all(0 <= x <= 255 for v in values for x in v) and \
+                    lo[0] <= 179 and hi[0] <= 179:
+                palette[name] = MarkerSpec(name, *(tuple(int(x) for x in v) for v in values))
+            elif len(values) == 3:
+                ct.error("", ct.data, "colour values in range (H <= 179, others <= 255)")
+        pt.finish()
+    t.finish()
+    if width is None or min_area is None:
+        return None
+    names = tuple(palette)
+    sets = []
+    for i, item in enumerate(raw_instruments):
+        chosen = item.get("markers") if isinstance(item, dict) else None
+        if chosen is None:
+            base = ("green", "blue", "yellow")
+            chosen = [base[(k + i) % 3] for k in range(3)]
+        if not (isinstance(chosen, list) and len(chosen) == 3 and all(
+                isinstance(c, str) and c in palette for c in chosen)):
+            t.errors.append(f"{t.source}: instruments[{i}].markers = {_show(chosen)}: expected "
+                            f"3 colour names for A, B, C from {list(names)}")
+            return None
+        sets.append(MarkerSet(width, tuple(palette[c] for c in chosen), min_area))
+    return tuple(sets)
+
+
+def _shape(t: _Table) -> ShapeMismatch | None:
+    e = t.number("curvature_variation", "fraction", 0, 0.9, default=0.0)
+    deg = t.number("exit_play_deg", "deg", 0, 10, default=0.0)
+    mm = t.number("exit_play_mm", "mm", 0, 5, default=0.0)
+    t.finish()
+    return None if None in (e, deg, mm) else ShapeMismatch(e, deg, mm)
+
+
 def parse_config(data: dict, source: str = "<config>") -> Config:
     """Validate a parsed TOML document; raises `ConfigError` listing every problem."""
     errors: list[str] = []
@@ -447,7 +501,12 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     can_parts = _bus_and_can(_Table(top.raw("can", default={}), "can", source, errors),
                              Path(source), instruments,
                              [n for n in raw_names if isinstance(n, str)])
-    sim = _sim(_Table(top.raw("sim", default={}), "sim", source, errors))
+    sim_table = _Table(top.raw("sim", default={}), "sim", source, errors)
+    shape = _shape(sim_table.table("shape") if "shape" in sim_table.data else
+                   _Table({}, "sim.shape", source, errors))
+    sim = _sim(sim_table)
+    markers = _markers(_Table(top.raw("markers", default={}), "markers", source, errors),
+                       raw if isinstance(raw, list) else [])
     top.finish()
     names = [g.name for g in instruments if g is not None]
     if len(set(names)) != len(names):
@@ -457,7 +516,7 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     bus, can_settings, drives = can_parts
     return Config(source=source, camera=camera, instruments=tuple(instruments),
                   tracker=tracker[0], pixel_sigma_px=tracker[1], bus=bus, can=can_settings,
-                  drives=drives, sim=sim)
+                  drives=drives, sim=sim, markers=markers, shape=shape)
 
 
 # -- printing ------------------------------------------------------------------------------

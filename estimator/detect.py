@@ -1,0 +1,194 @@
+"""Marker-based detection: A, B, C of every instrument in an endoscope image, in pixels.
+
+Per instrument, around the projections predicted from the tracker (or, after a loss, over
+the whole frame):
+
+1. colour segmentation in HSV with each marker's range (`MarkerSet`), once per window;
+2. connected components, kept when their area and fill ratio fit a band of the instrument's
+   diameter and the marker's width at the predicted depth;
+3. association: the blob of the marker's colour nearest the predicted projection within the
+   gate. Both instruments carry the same colours, so where they cross two bands can touch and
+   form one blob, or one band hides part of the other: a blob claimed by two instruments is
+   ambiguous and goes to neither (splitting it was tried: the hidden half biases both), and
+   the tracker goes on with the other points and the encoder prior;
+4. sub-pixel centroid, then the visible-side bias removed: the camera sees only the half of a
+   band that faces it, whose projected-area centroid lies ``pi r / 4`` in front of the axis,
+   which shifts the blob along the instrument's image direction wherever the instrument is not
+   square to the view. The shift is computed through the camera model at the predicted pose
+   and subtracted, so the result estimates the projection of the axis point the model uses.
+
+The pixel noise reported with each point grows when the blob is smaller than the band would
+be (partly occluded, at the image edge). Nothing is an exception: a marker not found is NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .camera import CameraModel
+from .markers import MarkerSet
+from .model import InstrumentModel
+
+__all__ = ["DetectorSettings", "MarkerDetection", "MarkerDetector"]
+
+
+@dataclass(frozen=True)
+class DetectorSettings:
+    window_px: int = 48  # half-size of the search window around a prediction
+    gate_px: float = 30.0  # largest distance of a blob from its prediction
+    reacquire_gate_px: float = 120.0  # after a loss, over the whole frame
+    lost_after_frames: int = 3  # frames without any marker before the full-frame search
+    min_fill: float = 0.12  # blob area over its bounding box (a diagonal band fills ~0.2)
+    sigma_px: float = 0.5
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerDetection:
+    """One instrument: ``pixels`` (3, 2) NaN where not found, ``sigma_px`` (3,), blob
+    ``area_px`` (3,), and whether the whole frame was searched."""
+
+    pixels: np.ndarray
+    sigma_px: np.ndarray
+    area_px: np.ndarray
+    full_frame: bool
+
+
+class MarkerDetector:
+    """Detects the ring markers of several instruments in one image."""
+
+    def __init__(self, camera: CameraModel, models: list[InstrumentModel],
+                 markers: list[MarkerSet], settings: DetectorSettings = DetectorSettings()) -> None:
+        """``markers``: each instrument's bands, in the order of ``models``."""
+        self.camera = camera
+        self.models = models
+        self.markers = markers
+        self.settings = settings
+        self._missing = [settings.lost_after_frames] * len(models)  # start by searching all
+        # each colour is segmented once per frame, whichever instruments carry it
+        colours: list = []
+        for ms in markers:
+            for spec in ms.markers:
+                if spec not in colours:
+                    colours.append(spec)
+        self._colour_of = [[colours.index(spec) for spec in ms.markers] for ms in markers]
+        self._min_area = min(ms.min_area_px for ms in markers)
+        self._ranges = []
+        for m in colours:
+            lo, hi = np.array(m.hsv_low, np.uint8), np.array(m.hsv_high, np.uint8)
+            if m.hsv_low[0] <= m.hsv_high[0]:
+                self._ranges.append([(lo, hi)])
+            else:  # hue wraps through red
+                self._ranges.append([(lo, np.array([179, hi[1], hi[2]], np.uint8)),
+                                     (np.array([0, lo[1], lo[2]], np.uint8), hi)])
+
+    def detect(self, image: np.ndarray, q_predicted: list[np.ndarray]) -> list[MarkerDetection]:
+        """Markers of each instrument, given each one's predicted joints (3,)."""
+        h, w = image.shape[:2]
+        predictions = [self._predict(model, q, ms) for model, q, ms in zip(
+            self.models, q_predicted, self.markers, strict=True)]
+        full = [self._missing[i] >= self.settings.lost_after_frames
+                for i in range(len(self.models))]
+        windows = [self._window(p[0], w, h, f) for p, f in zip(predictions, full, strict=True)]
+        blobs = self._blobs(image, windows)
+        claims = self._associate(predictions, blobs, full)
+        out = []
+        for i, (uv_pred, bias, expected) in enumerate(predictions):
+            pixels = np.full((3, 2), np.nan)
+            sigma = np.full(3, np.nan)
+            area = np.zeros(3)
+            for m in range(3):
+                hit = claims.get((i, m))
+                if hit is None:
+                    continue
+                centroid, a = hit
+                pixels[m] = centroid - bias[m]
+                area[m] = a
+                ratio = expected[m] / a if a > 0 else np.inf
+                sigma[m] = self.settings.sigma_px * float(np.clip(math.sqrt(max(ratio, 1.0)),
+                                                                  1.0, 5.0))
+            found = np.isfinite(pixels[:, 0]).any()
+            self._missing[i] = 0 if found else self._missing[i] + 1
+            out.append(MarkerDetection(pixels, sigma, area, full[i]))
+        return out
+
+    # -- steps ---------------------------------------------------------------------------
+    def _predict(self, model: InstrumentModel, q: np.ndarray, markers: MarkerSet):
+        """Predicted pixels (3, 2), the visible-side bias of each band (3, 2) px, and the
+        band's expected area in pixels (3,)."""
+        P = model.points(q)
+        frames = model.frames(q)
+        tangents = np.stack([frames["T_cam_c3"][:3, 2], frames["T_cam_c4"][:3, 2],
+                             frames["T_cam_c4"][:3, 2]])
+        r = 0.5 * model.geometry.diameter_mm
+        view = -P / np.linalg.norm(P, axis=1, keepdims=True)
+        toward = view - np.sum(view * tangents, axis=1, keepdims=True) * tangents
+        norm = np.linalg.norm(toward, axis=1, keepdims=True)
+        toward = np.where(norm > 1e-9, toward / np.maximum(norm, 1e-12), 0.0)
+        uv, ok = self.camera.project(P)
+        uv_shifted, ok2 = self.camera.project(P + (math.pi * r / 4.0) * toward)
+        bias = np.where((ok & ok2)[:, None], uv_shifted - uv, 0.0)
+        # band area: width x diameter at that depth, with the local scale of the lens
+        _, J, _ = self.camera.project_jacobian(P)
+        scale = np.sqrt(np.abs(np.linalg.det(J[:, :, :2]))) if np.all(ok) else np.ones(3)
+        scale = np.where(np.isfinite(scale), scale, 0.0)
+        foreshortening = np.sqrt(np.maximum(1.0 - np.sum(view * tangents, axis=1) ** 2, 0.05))
+        expected = markers.width_mm * 2 * r * scale ** 2 * foreshortening
+        return uv, bias, expected
+
+    def _window(self, uv: np.ndarray, w: int, h: int, full: bool):
+        if full or not np.all(np.isfinite(uv)):
+            return 0, 0, w, h
+        k = self.settings.window_px
+        x0, y0 = np.floor(uv.min(axis=0)).astype(int) - k
+        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + k
+        return max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+
+    def _blobs(self, image: np.ndarray, windows) -> list[list[tuple[np.ndarray, float]]]:
+        """Blobs of each marker colour (centroid in frame pixels, area), over the union of
+        the windows (each pixel segmented once)."""
+        x0 = min(wi[0] for wi in windows)
+        y0 = min(wi[1] for wi in windows)
+        x1 = max(wi[2] for wi in windows)
+        y1 = max(wi[3] for wi in windows)
+        found: list[list[tuple[np.ndarray, float]]] = [[] for _ in self._ranges]
+        if x1 <= x0 or y1 <= y0:
+            return found
+        hsv = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV)
+        for m, ranges in enumerate(self._ranges):
+            mask = cv2.inRange(hsv, *ranges[0])
+            for lo, hi in ranges[1:]:
+                mask |= cv2.inRange(hsv, lo, hi)
+            n, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
+            for k in range(1, n):
+                area = float(stats[k, cv2.CC_STAT_AREA])
+                box = stats[k, cv2.CC_STAT_WIDTH] * stats[k, cv2.CC_STAT_HEIGHT]
+                if area < self._min_area or area < self.settings.min_fill * box:
+                    continue
+                found[m].append((centroids[k] + (x0, y0), area))
+        return found
+
+    def _associate(self, predictions, blobs, full) -> dict:
+        """(instrument, marker) -> (centroid, area): nearest blob within the gate, each blob
+        to one instrument at most."""
+        best: dict[tuple[int, int], tuple[float, int]] = {}
+        for i, (uv_pred, _, expected) in enumerate(predictions):
+            gate = self.settings.reacquire_gate_px if full[i] else self.settings.gate_px
+            for m in range(3):
+                if not np.all(np.isfinite(uv_pred[m])):
+                    continue
+                c = self._colour_of[i][m]
+                for b, (centroid, area) in enumerate(blobs[c]):
+                    if area > 6.0 * max(expected[m], self._min_area):
+                        continue  # far too big for this band: tissue, or another band
+                    d = float(np.hypot(*(centroid - uv_pred[m])))
+                    if d <= gate and d < best.get((i, m), (np.inf, -1))[0]:
+                        best[(i, m)] = (d, b)
+        claimants: dict[tuple[int, int], list[tuple[int, int]]] = {}
+        for (i, m), (_, b) in best.items():
+            claimants.setdefault((self._colour_of[i][m], b), []).append((i, m))
+        return {owners[0]: blobs[c][b] for (c, b), owners in claimants.items()
+                if len(owners) == 1}

@@ -1,0 +1,165 @@
+"""``endoservo bench images``: accuracy on rendered endoscope sequences against ground truth.
+
+Two sequences of 300 frames, both instruments, at teleoperation speeds:
+
+- ``ideal``: a pinhole camera, the true shape equal to the model, the estimator given the
+  exact calibration;
+- ``realistic``: the configured fisheye, curvature varying +/-15 % along the bend, exit play
+  up to 0.8 deg / 0.3 mm, the estimator given a calibration 1 % off in focal length and 2 px
+  off in the principal point, with the renderer's glare, blur, motion blur and noise.
+
+Per sequence and method: tip RMS per axis (x horizontal, y vertical, z depth) over the
+frames the estimator calls valid, beside the reference paper's phantom results and the
+Cramer-Rao bound of the visible markers at 0.5 px; the valid fraction over frames where all
+three markers are visible; frames valid with an error above 5 mm; detection + tracking time
+per frame for both instruments. The estimator gets the config a user would have and the
+encoder readings, never the truth or the renderer's mismatch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+
+import numpy as np
+
+from estimator import InstrumentModel, make_camera
+from estimator.bounds import tip_covariance_bound
+from estimator.camera import CameraIntrinsics
+
+from .config import Config
+from .images import ImagePipeline, make_renderer, make_sequence
+from .images import ShapeMismatch as _ShapeMismatch
+
+FRAMES = 300
+PAPER_MM = {"marker": {"x": 1.1, "y": 1.7, "z": 1.5}, "markerless": {"x": 1.5, "y": 1.6, "z": 1.8}}
+TARGET_MM = {"marker": 0.5, "markerless": 1.0}
+TARGET_VALID, TARGET_LATENCY_MS = 0.98, 4.0
+AXES = ("x", "y", "z")
+
+
+def _sequences(config: Config) -> dict:
+    c = config.camera
+    pinhole = CameraIntrinsics("pinhole", c.width_px, c.height_px, 400.0, 400.0,
+                               (c.width_px - 1) / 2, (c.height_px - 1) / 2, (0.0,) * 5)
+    off = dataclasses.replace(c, fx_px=c.fx_px * 1.01, fy_px=c.fy_px * 1.01,
+                              cx_px=c.cx_px + 2.0, cy_px=c.cy_px - 2.0)
+    return {"ideal": dict(camera=pinhole, estimator_camera=pinhole,
+                          mismatch=_ShapeMismatch()),
+            "realistic": dict(camera=c, estimator_camera=off,
+                              mismatch=_ShapeMismatch(0.15, 0.8, 0.3))}
+
+
+def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
+                 methods=("marker",)) -> dict:
+    seq = make_sequence(config, frames, seed)
+    renderer = make_renderer(config, seed, True, spec["mismatch"], spec["camera"])
+    truth_camera = make_camera(spec["camera"])
+    models = [InstrumentModel(g) for g in config.instruments]
+    rendered, render_ms = [], []
+    for k in range(frames):
+        t0 = time.perf_counter()
+        image, truths = renderer.render([q[k] for q in seq.q_true], k)
+        render_ms.append((time.perf_counter() - t0) * 1e3)
+        rendered.append((image, truths))
+    out = {"render_ms": render_ms, "methods": {}}
+    bound = []
+    for k, (_, truths) in enumerate(rendered):
+        for model, tr in zip(models, truths, strict=True):
+            if tr.visible.any():
+                bound.append(np.diag(tip_covariance_bound(
+                    model, truth_camera, tr.q, np.full(3, 0.5), tr.visible,
+                    np.diag(1.0 / np.square(config.tracker.prior_std)))))
+    out["crlb_mm"] = dict(zip(AXES, np.sqrt(np.mean(bound, axis=0)).tolist(), strict=True))
+    for method in methods:
+        pipeline = ImagePipeline(config, method, spec["estimator_camera"])
+        errors, latency, valid_all, wrong = [], [], [], 0
+        for k, (image, truths) in enumerate(rendered):
+            t0 = time.perf_counter()
+            estimates = pipeline.step(image, [q[k] for q in seq.q_encoder], k / 30.0)
+            latency.append((time.perf_counter() - t0) * 1e3)
+            for e, tr in zip(estimates, truths, strict=True):
+                err = e.p_cam_tip - tr.p_cam_points[2]
+                if tr.visible.all():
+                    valid_all.append(e.valid)
+                if e.valid:
+                    errors.append(err)
+                    wrong += int(np.linalg.norm(err) > 5.0)
+        errors = np.array(errors).reshape(-1, 3)
+        out["methods"][method] = {
+            "rms_mm": dict(zip(AXES, np.sqrt(np.mean(errors ** 2, axis=0)).tolist(),
+                               strict=True)),
+            "errors_mm": np.linalg.norm(errors, axis=1),
+            "valid_fraction": float(np.mean(valid_all)) if valid_all else float("nan"),
+            "all_visible_frames": len(valid_all),
+            "wrong_frames": wrong,
+            "latency_ms": {"median": float(np.median(latency)),
+                           "p99": float(np.percentile(latency, 99))},
+        }
+    return out
+
+
+def run(config: Config, seed: int = 0, log=print) -> dict:
+    result = {"frames": FRAMES, "instruments": [g.name for g in config.instruments],
+              "sequences": {}, "markerless": "not available yet"}
+    render_ms = []
+    for name, spec in _sequences(config).items():
+        log(f"  {name}: rendering and estimating {FRAMES} frames ...")
+        r = run_sequence(config, spec, seed)
+        render_ms += r["render_ms"]
+        seq = {"crlb_mm": r["crlb_mm"]}
+        for method, m in r["methods"].items():
+            seq[method] = {k: v for k, v in m.items() if k != "errors_mm"}
+        result["sequences"][name] = seq
+    result["render_ms"] = {"median": float(np.median(render_ms)),
+                           "p99": float(np.percentile(render_ms, 99))}
+    return result
+
+
+def print_table(r: dict) -> None:
+    ok = lambda c: "ok" if c else "MISSED"  # noqa: E731
+    print(f"\nimage benchmark: {r['frames']} frames per sequence, instruments "
+          f"{', '.join(r['instruments'])}; render {r['render_ms']['median']:.2f} ms median per "
+          f"frame (p99 {r['render_ms']['p99']:.2f})")
+    print(f"\n{'tip RMS [mm]':<36}{'x':>8}{'y':>8}{'z':>8}   valid   wrong   det+track")
+    for name, seq in r["sequences"].items():
+        for method in ("marker",):
+            m = seq[method]
+            v = m["rms_mm"]
+            print(f"{name + ', ' + method:<36}" + "".join(f"{v[a]:8.3f}" for a in AXES)
+                  + f"  {100 * m['valid_fraction']:5.1f}%  {m['wrong_frames']:5d}"
+                  f"   {m['latency_ms']['median']:.2f} ms")
+        c = seq["crlb_mm"]
+        print(f"{'  Cramer-Rao bound (0.5 px)':<36}" + "".join(f"{c[a]:8.3f}" for a in AXES))
+    for method, v in PAPER_MM.items():
+        print(f"{'paper (phantom), ' + method:<36}" + "".join(f"{v[a]:8.1f}" for a in AXES))
+    print(f"\nmarker-less: {r['markerless']}")
+    real = r["sequences"]["realistic"]["marker"]
+    worst = max(real["rms_mm"].values())
+    print(f"\n{'target':<52}{'measured':>10}  status")
+    print(f"{'marker-based, realistic: <= 0.5 mm RMS every axis':<52}{worst:>8.3f}mm  "
+          f"{ok(worst <= TARGET_MM['marker'])}")
+    for name, seq in r["sequences"].items():
+        m = seq["marker"]
+        print(f"{f'{name}: >= 98 % valid where all markers visible':<52}"
+              f"{100 * m['valid_fraction']:>9.1f}%  {ok(m['valid_fraction'] >= TARGET_VALID)}")
+        print(f"{f'{name}: no frame valid with error > 5 mm':<52}{m['wrong_frames']:>10d}  "
+              f"{ok(m['wrong_frames'] == 0)}")
+    lat = max(s["marker"]["latency_ms"]["median"] for s in r["sequences"].values())
+    print(f"{'detection + tracking <= 4 ms median, two instruments':<52}{lat:>8.2f}ms  "
+          f"{ok(lat <= TARGET_LATENCY_MS)}")
+    print(f"{'render <= 8 ms per frame, two instruments':<52}{r['render_ms']['median']:>8.2f}ms  "
+          f"{ok(r['render_ms']['median'] <= 8.0)}")
+
+
+def main(config: Config, as_json: bool, seed: int = 0) -> int:
+    log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
+    log(f"endoservo bench images: config {config.source}, seed {seed}")
+    result = run(config, seed, log)
+    if as_json:
+        print(json.dumps(result, indent=2))
+    else:
+        print_table(result)
+    return 0

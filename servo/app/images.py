@@ -1,0 +1,294 @@
+"""Images in, estimates out: ``endoservo render`` and ``endoservo estimate``.
+
+``render`` writes what a recording of the platform holds: ``frames/frame_000000.png ...``,
+``encoders.csv`` (the joints the motors report, which differ from the truth by backlash),
+``truth.csv`` (what only the simulation knows) and the config used. ``estimate`` reads an
+image folder (sorted PNG/JPEG) or a video and the encoder readings when there are any, and
+writes one row per frame and instrument. It never reads ``truth.csv``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import shutil
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from drivers.sim.camera import EndoscopeRenderer, RenderSettings
+from drivers.sim.shape import ShapeMismatch, TrueShape  # noqa: F401  (re-exported)
+from estimator import InstrumentModel, Tracker, make_camera
+from estimator.camera import CameraIntrinsics
+from estimator.detect import MarkerDetector
+
+from .bench_estimator import FPS, joint_trajectory
+from .config import Config, format_config
+
+ESTIMATE_COLUMNS = ("frame", "time_s", "instrument", "valid", "q1_mm", "q2_rad", "q3_rad",
+                    "tip_x_mm", "tip_y_mm", "tip_z_mm", "tip_std_x_mm", "tip_std_y_mm",
+                    "tip_std_z_mm", "residual_px", "markers_used")
+METHODS = ("marker", "markerless")
+
+
+class InputError(ValueError):
+    """Input the image commands cannot use (one line, exit code 2)."""
+
+
+# -- simulated sequences ---------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class Sequence:
+    q_true: list[np.ndarray]  # per instrument (N, 3)
+    q_encoder: list[np.ndarray]  # per instrument (N, 3)
+
+    @property
+    def frames(self) -> int:
+        return len(self.q_true[0])
+
+
+def make_sequence(config: Config, frames: int, seed: int) -> Sequence:
+    """Seeded smooth joint motion at teleoperation speeds (tip ~5-20 mm/s) and the encoder
+    readings: the truth plus a slowly varying backlash error of the configured spread."""
+    rng = np.random.default_rng(seed)
+    q_true, q_enc = [], []
+    std = np.asarray(config.tracker.prior_std)
+    a = math.exp(-1.0 / FPS)
+    for g in config.instruments:
+        q = joint_trajectory(rng, InstrumentModel(g), frames, max_hz=0.06, span=0.6)
+        err = np.empty_like(q)
+        err[0] = rng.normal(0, std)
+        for k in range(1, frames):
+            err[k] = a * err[k - 1] + math.sqrt(1 - a * a) * rng.normal(0, std)
+        q_true.append(q)
+        q_enc.append(q + err)
+    return Sequence(q_true, q_enc)
+
+
+def make_renderer(config: Config, seed: int, markers: bool = True,
+                  mismatch: ShapeMismatch | None = None,
+                  camera: CameraIntrinsics | None = None,
+                  settings: RenderSettings | None = None) -> EndoscopeRenderer:
+    rng = np.random.default_rng(seed + 7919)
+    shapes = [TrueShape(g, mismatch or config.shape, rng) for g in config.instruments]
+    settings = settings or RenderSettings()
+    if not markers:
+        settings = RenderSettings(**{**settings.__dict__, "markers": False})
+    return EndoscopeRenderer(make_camera(camera or config.camera), shapes, list(config.markers),
+                             settings, seed)
+
+
+def render_dir(config: Config, out: Path, frames: int, seed: int, markers: bool = True,
+               progress=None) -> None:
+    frames_dir = out / "frames"
+    frames_dir.mkdir(parents=True, exist_ok=True)
+    seq = make_sequence(config, frames, seed)
+    renderer = make_renderer(config, seed, markers)
+    names = [g.name for g in config.instruments]
+    with open(out / "truth.csv", "w", newline="") as tf, \
+            open(out / "encoders.csv", "w", newline="") as ef:
+        truth = csv.writer(tf)
+        enc = csv.writer(ef)
+        truth.writerow(["frame", "time_s", "instrument", "q1_mm", "q2_rad", "q3_rad"]
+                       + [f"{p}_{a}_mm" for p in "ABC" for a in "xyz"]
+                       + [f"{p}_{a}_px" for p in "ABC" for a in "uv"]
+                       + [f"{p}_visible" for p in "ABC"])
+        enc.writerow(["frame", "time_s", "instrument", "q1_mm", "q2_rad", "q3_rad"])
+        for k in range(frames):
+            image, truths = renderer.render([q[k] for q in seq.q_true], k)
+            cv2.imwrite(str(frames_dir / f"frame_{k:06d}.png"), image)
+            t = k / FPS
+            for i, tr in enumerate(truths):
+                truth.writerow([k, f"{t:.6f}", tr.name, *_fmt(tr.q),
+                                *_fmt(tr.p_cam_points.ravel()), *_fmt(tr.pixels.ravel()),
+                                *(int(v) for v in tr.visible)])
+                enc.writerow([k, f"{t:.6f}", names[i], *_fmt(seq.q_encoder[i][k])])
+            if progress:
+                progress(k + 1, frames)
+    (out / "config.toml").write_text(format_config(config))
+
+
+def _fmt(values) -> list[str]:
+    return [f"{float(v):.6f}" if math.isfinite(v) else "nan" for v in values]
+
+
+# -- reading -------------------------------------------------------------------------------
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def open_frames(path: Path, size: tuple[int, int]) -> tuple[int, Iterator]:
+    """(frame count, iterator of (index, image or error text)). ``size`` = (width, height)."""
+    if path.is_dir():
+        root = path / "frames" if (path / "frames").is_dir() else path
+        files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise InputError(f"{path}: no PNG or JPEG images")
+
+        def from_files():
+            for k, f in enumerate(files):
+                image = cv2.imread(str(f), cv2.IMREAD_COLOR)
+                yield k, _check(image, size, f.name)
+        return len(files), from_files()
+    if not path.is_file():
+        raise InputError(f"{path}: no such file or folder")
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise InputError(f"{path}: cannot open as a video")
+    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, first = cap.read()
+    if not ok:
+        raise InputError(f"{path}: no readable frame (corrupt or empty video)")
+
+    def from_video():
+        k, image = 0, first
+        while image is not None:
+            yield k, _check(image, size, f"frame {k}")
+            ok, image = cap.read()
+            image = image if ok else None
+            k += 1
+        cap.release()
+    return max(count, 1), from_video()
+
+
+def _check(image, size, name):
+    if image is None:
+        return f"{name}: unreadable or truncated image"
+    if (image.shape[1], image.shape[0]) != size:
+        return f"{name}: {image.shape[1]}x{image.shape[0]}, the camera is {size[0]}x{size[1]}"
+    return image
+
+
+def read_encoders(path: Path, names: list[str]) -> dict[tuple[int, str], np.ndarray]:
+    out = {}
+    try:
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                out[(int(row["frame"]), row["instrument"])] = np.array(
+                    [float(row["q1_mm"]), float(row["q2_rad"]), float(row["q3_rad"])])
+    except (OSError, KeyError, ValueError) as exc:
+        raise InputError(f"{path}: unreadable encoder log: {exc}") from None
+    unknown = {n for _, n in out} - set(names)
+    if unknown:
+        raise InputError(f"{path}: instruments {sorted(unknown)} are not in the config")
+    return out
+
+
+# -- the estimator on images -------------------------------------------------------------
+class ImagePipeline:
+    """Detection and tracking of every instrument in a frame."""
+
+    def __init__(self, config: Config, method: str = "marker",
+                 camera: CameraIntrinsics | None = None) -> None:
+        if method not in METHODS:
+            raise InputError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+        if method == "markerless":
+            raise InputError("method 'markerless' is not available yet; use 'marker'")
+        self.camera = make_camera(camera or config.camera)
+        self.models = [InstrumentModel(g) for g in config.instruments]
+        self.trackers = [Tracker(m, self.camera, config.tracker) for m in self.models]
+        self.detector = MarkerDetector(self.camera, self.models, list(config.markers))
+        self.last_detections = None
+
+    def step(self, image: np.ndarray, q_encoder: list[np.ndarray | None], time_s: float):
+        predicted = []
+        for tracker, model, q in zip(self.trackers, self.models, q_encoder, strict=True):
+            p = tracker.predict(q)
+            predicted.append(p if np.all(np.isfinite(p)) else
+                             0.5 * (np.asarray(model.limits.lower) + np.asarray(model.limits.upper)))
+        detections = self.detector.detect(image, predicted)
+        self.last_detections = detections
+        estimates = []
+        for tracker, det, q in zip(self.trackers, detections, q_encoder, strict=True):
+            sigma = np.where(np.isfinite(det.sigma_px), det.sigma_px, 1.0)
+            estimates.append(tracker.update(det.pixels, sigma, q, time_s))
+        return estimates
+
+
+def estimate(config: Config, source: Path, method: str, out: Path, encoders: Path | None,
+             video: Path | None, progress=None, log=print) -> int:
+    pipeline = ImagePipeline(config, method)
+    size = (config.camera.width_px, config.camera.height_px)
+    count, frames = open_frames(source, size)
+    names = [g.name for g in config.instruments]
+    if encoders is None and source.is_dir() and (source / "encoders.csv").is_file():
+        encoders = source / "encoders.csv"
+    readings = read_encoders(encoders, names) if encoders else {}
+    writer = None
+    failed = 0
+    with open(out, "w", newline="") as f:
+        rows = csv.writer(f)
+        rows.writerow(ESTIMATE_COLUMNS)
+        for k, image in frames:
+            t = k / FPS
+            q_enc = [readings.get((k, n)) for n in names]
+            if isinstance(image, str):
+                failed += 1
+                log(f"frame {k}: {image}; written as invalid", file=sys.stderr)
+                for n in names:
+                    rows.writerow([k, f"{t:.6f}", n, 0] + ["nan"] * 10 + [""])
+                continue
+            estimates = pipeline.step(image, q_enc, t)
+            for n, e in zip(names, estimates, strict=True):
+                std = e.tip_std_mm
+                rows.writerow([k, f"{t:.6f}", n, int(e.valid), *_fmt(e.q), *_fmt(e.p_cam_tip),
+                               *_fmt(std), f"{e.residual_px:.4f}", e.points_used])
+            if video is not None:
+                if writer is None:
+                    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), FPS,
+                                             size)
+                writer.write(annotate(image, pipeline, estimates))
+            if progress:
+                progress(k + 1, count)
+    if writer is not None:
+        writer.release()
+    return failed
+
+
+def annotate(image: np.ndarray, pipeline: ImagePipeline, estimates) -> np.ndarray:
+    """Detections (circles), the fitted model (its projected centreline), and the tip's
+    2-sigma uncertainty ellipse in the image."""
+    out = image.copy()
+    cam = pipeline.camera
+    for model, det, e in zip(pipeline.models, pipeline.last_detections, estimates, strict=True):
+        colour = (80, 255, 80) if e.valid else (60, 60, 255)
+        s = np.linspace(0, model.total_length_mm(e.q), 60)
+        uv, ok = cam.project(model.centreline(e.q, s)[0])
+        pts = np.round(uv[ok]).astype(np.int32)
+        if len(pts) > 1:
+            cv2.polylines(out, [pts], False, colour, 1, cv2.LINE_AA)
+        for p in det.pixels:
+            if np.all(np.isfinite(p)):
+                cv2.circle(out, tuple(int(v) for v in np.round(p)), 4, (255, 255, 255), 1,
+                           cv2.LINE_AA)
+        uv, J, ok = cam.project_jacobian(e.p_cam_tip[None])
+        if ok[0]:
+            cov = J[0] @ e.cov_tip @ J[0].T
+            w, V = np.linalg.eigh(cov)
+            axes = tuple(int(max(1, round(2 * math.sqrt(max(x, 0))))) for x in w[::-1])
+            angle = math.degrees(math.atan2(V[1, 1], V[0, 1]))
+            cv2.ellipse(out, tuple(int(v) for v in np.round(uv[0])), axes, angle, 0, 360,
+                        colour, 1, cv2.LINE_AA)
+    return out
+
+
+def progress_bar(label: str):
+    """A text progress bar on stderr, redrawn every 1 %."""
+    state = {"last": -1}
+
+    def show(done: int, total: int) -> None:
+        pct = int(100 * done / max(total, 1))
+        if pct != state["last"]:
+            state["last"] = pct
+            bar = "#" * (pct // 4) + "." * (25 - pct // 4)
+            sys.stderr.write(f"\r{label} [{bar}] {done}/{total}")
+            if done >= total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+    return show
+
+
+def copy_config(src: Path, out: Path) -> None:
+    shutil.copyfile(src, out)
