@@ -96,7 +96,7 @@ class MarkerDetector:
         blobs = self._blobs(image, windows)
         claims = self._associate(predictions, blobs, full)
         out = []
-        for i, (uv_pred, bias, expected) in enumerate(predictions):
+        for i, (_, bias, expected) in enumerate(predictions):
             pixels = np.full((3, 2), np.nan)
             sigma = np.full(3, np.nan)
             area = np.zeros(3)

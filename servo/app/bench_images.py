@@ -66,7 +66,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
         rendered.append((image, truths))
     out = {"render_ms": render_ms, "methods": {}}
     bound = []
-    for k, (_, truths) in enumerate(rendered):
+    for _, truths in rendered:
         for model, tr in zip(models, truths, strict=True):
             if tr.visible.any():
                 bound.append(np.diag(tip_covariance_bound(

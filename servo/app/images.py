@@ -196,8 +196,8 @@ class ImagePipeline:
         predicted = []
         for tracker, model, q in zip(self.trackers, self.models, q_encoder, strict=True):
             p = tracker.predict(q)
-            predicted.append(p if np.all(np.isfinite(p)) else
-                             0.5 * (np.asarray(model.limits.lower) + np.asarray(model.limits.upper)))
+            mid = 0.5 * (np.asarray(model.limits.lower) + np.asarray(model.limits.upper))
+            predicted.append(p if np.all(np.isfinite(p)) else mid)
         detections = self.detector.detect(image, predicted)
         self.last_detections = detections
         estimates = []
