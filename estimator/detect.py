@@ -175,7 +175,8 @@ class MarkerDetector:
         """(instrument, marker) -> (centroid, area): nearest blob within the gate, each blob
         to one instrument at most."""
         best: dict[tuple[int, int], tuple[float, int]] = {}
-        for i, (uv_pred, _, expected) in enumerate(predictions):
+        for i, (uv_axis, bias, expected) in enumerate(predictions):
+            uv_pred = uv_axis + bias  # where the band's visible half should appear
             gate = self.settings.reacquire_gate_px if full[i] else self.settings.gate_px
             for m in range(3):
                 if not np.all(np.isfinite(uv_pred[m])):

@@ -1,0 +1,85 @@
+import cv2
+import numpy as np
+import pytest
+
+from estimator import InstrumentModel, make_camera
+from estimator.detect import MarkerDetector
+from servo.app.images import make_renderer, make_sequence
+
+
+@pytest.fixture(scope="module")
+def scene(config):
+    seq = make_sequence(config, 90, seed=2)
+    renderer = make_renderer(config, seed=2)
+    frames = [renderer.render([q[k] for q in seq.q_true], k) for k in range(0, 90, 3)]
+    models = [InstrumentModel(g) for g in config.instruments]
+    return seq, frames, models
+
+
+def _detector(config, models):
+    return MarkerDetector(make_camera(config.camera), models, list(config.markers))
+
+
+def test_markers_are_found_near_the_truth(config, scene):
+    _, frames, models = scene
+    det = _detector(config, models)
+    errors = []
+    for image, truth in frames:
+        found = det.detect(image, [tr.q for tr in truth])
+        for d, tr in zip(found, truth, strict=True):
+            for m in range(3):
+                if tr.visible[m]:
+                    errors.append(np.hypot(*(d.pixels[m] - tr.pixels[m])))
+    errors = np.array(errors)
+    assert len(errors) > 60
+    found = np.isfinite(errors)
+    # this seed crosses the instruments constantly: partly hidden and ambiguous bands are
+    # given up rather than guessed (measured: 47 % found, median error 0.7 px)
+    assert found.mean() > 0.4
+    assert np.median(errors[found]) < 1.5  # px, the visible-side bias removed
+
+
+def test_visible_side_bias_correction_helps(config, scene):
+    _, frames, models = scene
+    det = _detector(config, models)
+    with_fix, without = [], []
+    for image, truth in frames:
+        found = det.detect(image, [tr.q for tr in truth])
+        for i, (d, tr) in enumerate(zip(found, truth, strict=True)):
+            _, bias, _ = det._predict(models[i], tr.q, config.markers[i])
+            for m in range(3):
+                if tr.visible[m] and np.isfinite(d.pixels[m, 0]):
+                    with_fix.append(np.hypot(*(d.pixels[m] - tr.pixels[m])))
+                    without.append(np.hypot(*(d.pixels[m] + bias[m] - tr.pixels[m])))
+    assert np.median(with_fix) < 0.5 * np.median(without)
+
+
+def test_spurious_blobs_are_rejected(config, scene):
+    _, frames, models = scene
+    image, truth = frames[5]
+    det = _detector(config, models)
+    reference = det.detect(image, [tr.q for tr in truth])
+    noisy = image.copy()
+    green = tuple(int(v) for v in config.markers[0].markers[0].color_bgr)
+    cv2.circle(noisy, (40, 40), 6, green, -1)  # far from every prediction
+    cv2.circle(noisy, (680, 530), 40, green, -1)  # and a big patch of the same colour
+    det = _detector(config, models)
+    found = det.detect(noisy, [tr.q for tr in truth])
+    for a, b in zip(found, reference, strict=True):
+        np.testing.assert_array_equal(a.pixels, b.pixels)
+
+
+def test_full_frame_reacquisition_after_a_loss(config, scene):
+    _, frames, models = scene
+    image, truth = frames[8]
+    det = _detector(config, models)
+    det.detect(image, [tr.q for tr in truth])
+    blank = np.full_like(image, 90)
+    for _ in range(3):  # markers gone (smoke, a wipe): the windows find nothing
+        lost = det.detect(blank, [tr.q for tr in truth])
+        assert all(np.isnan(d.pixels).all() for d in lost)
+    # a poor prediction (the encoders off by 3 mm of insertion) is not a problem then
+    offset = [tr.q + np.array([3.0, 0.0, 0.0]) for tr in truth]
+    found = det.detect(image, offset)
+    assert all(d.full_frame for d in found)
+    assert sum(np.isfinite(d.pixels[:, 0]).sum() for d in found) >= 3

@@ -1,0 +1,81 @@
+import csv
+
+import cv2
+import numpy as np
+
+from servo.app.bench_images import _sequences, run_sequence
+from servo.app.cli import main
+from servo.app.config import load_config
+from servo.app.images import ESTIMATE_COLUMNS
+
+
+def test_render_then_estimate(tmp_path, capsys):
+    out = tmp_path / "seq"
+    assert main(["render", "--out", str(out), "--frames", "6", "--seed", "3"]) == 0
+    frames = sorted((out / "frames").glob("frame_*.png"))
+    assert [f.name for f in frames][:2] == ["frame_000000.png", "frame_000001.png"]
+    assert len(frames) == 6
+    load_config(out / "config.toml")  # the config used, readable again
+    with open(out / "truth.csv") as f:
+        truth = list(csv.DictReader(f))
+    assert len(truth) == 12 and {"A_u_px", "C_visible", "q3_rad"} <= set(truth[0])
+    est = tmp_path / "est.csv"
+    video = tmp_path / "annotated.mp4"
+    assert main(["estimate", "--input", str(out), "--method", "marker", "--out", str(est),
+                 "--video", str(video)]) == 0
+    with open(est) as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        rows = list(reader)
+    assert tuple(header) == ESTIMATE_COLUMNS
+    assert len(rows) == 12
+    assert sum(int(r[3]) for r in rows) >= 10  # valid
+    errors = [np.linalg.norm(np.array(r[7:10], float) - [float(t[f"C_{a}_mm"]) for a in "xyz"])
+              for r, t in zip(rows, truth, strict=True) if r[3] == "1"]
+    assert np.median(errors) < 1.0
+    cap = cv2.VideoCapture(str(video))
+    assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 6
+
+
+def test_estimate_bad_input(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["estimate", "--input", str(empty), "--out", str(tmp_path / "e.csv")]) == 2
+    assert "no PNG or JPEG images" in capsys.readouterr().err
+    assert main(["estimate", "--input", str(empty), "--method", "sonar",
+                 "--out", str(tmp_path / "e.csv")]) == 2
+    assert "unknown method 'sonar'" in capsys.readouterr().err
+    assert main(["estimate", "--input", str(empty), "--method", "markerless",
+                 "--out", str(tmp_path / "e.csv")]) == 2
+    assert "not available yet" in capsys.readouterr().err
+    corrupt = tmp_path / "video.mp4"
+    corrupt.write_bytes(b"\x00\x01not a video")
+    assert main(["estimate", "--input", str(corrupt), "--out", str(tmp_path / "e.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "video" in err[0]
+
+
+def test_a_frame_that_cannot_be_read_becomes_an_invalid_row(tmp_path, capsys):
+    out = tmp_path / "seq"
+    assert main(["render", "--out", str(out), "--frames", "4"]) == 0
+    (out / "frames" / "frame_000001.png").write_bytes(b"\x89PNG\r\n\x1a\ntruncated")
+    cv2.imwrite(str(out / "frames" / "frame_000002.png"), np.zeros((100, 100, 3), np.uint8))
+    est = tmp_path / "est.csv"
+    assert main(["estimate", "--input", str(out), "--out", str(est)]) == 0
+    err = capsys.readouterr().err
+    assert "frame 1: frame_000001.png: unreadable or truncated image" in err
+    assert "frame 2: frame_000002.png: 100x100, the camera is 720x576" in err
+    with open(est) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["valid"] for r in rows if r["frame"] in ("1", "2")] == ["0"] * 4
+    assert len(rows) == 8
+
+
+def test_image_benchmark_figures(config):
+    spec = _sequences(config)["realistic"]
+    r = run_sequence(config, spec, seed=1, frames=40)
+    m = r["methods"]["marker"]
+    assert set(m["rms_mm"]) == {"x", "y", "z"} and set(r["crlb_mm"]) == {"x", "y", "z"}
+    assert m["latency_ms"]["median"] > 0 and m["all_visible_frames"] > 0
+    assert all(v < 3.0 for v in m["rms_mm"].values())
+    assert len(r["render_ms"]) == 40
