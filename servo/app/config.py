@@ -541,7 +541,7 @@ def format_config(config: Config) -> str:
              f"gate_probability = {t.gate_probability!r}",
              f"gate_prior_scale = {t.gate_prior_scale!r}",
              f"max_tip_std_mm = {t.max_tip_std_mm!r}"]
-    for g in config.instruments:
+    for k, g in enumerate(config.instruments):
         R, p = g.T_cam_exit[:3, :3], g.T_cam_exit[:3, 3]
         tilt = math.degrees(math.acos(float(np.clip(R[2, 2], -1, 1))))
         lo, hi = g.limits.lower, g.limits.upper
@@ -551,6 +551,8 @@ def format_config(config: Config) -> str:
                   f"tip_offset_mm = {g.tip_offset_mm!r}",
                   f"b_offset_mm = {g.b_offset_mm!r}",
                   f"diameter_mm = {g.diameter_mm!r}",
+                  *([f"markers = {[m.name for m in config.markers[k].markers]!r}".replace(
+                      "'", '"')] if config.markers else []),
                   "", "[instruments.exit]",
                   f"position_mm = {p.tolist()!r}",
                   f"rotation = {R.tolist()!r}",
@@ -559,8 +561,25 @@ def format_config(config: Config) -> str:
                   f"insertion_mm = {[lo[0], hi[0]]!r}",
                   f"roll_rad = {[lo[1], hi[1]]!r}",
                   f"bending_rad = {[lo[2], hi[2]]!r}"]
-    lines += _format_can(config) + _format_sim(config.sim)
+    lines += _format_can(config) + _format_sim(config.sim, config.shape)
+    lines += _format_markers(config)
     return "\n".join(lines) + "\n"
+
+
+def _format_markers(config: Config) -> list[str]:
+    if not config.markers:
+        return []
+    first = config.markers[0]
+    lines = ["", "[markers]", f"width_mm = {first.width_mm!r}",
+             f"min_area_px = {first.min_area_px}"]
+    seen = {}
+    for ms in config.markers:
+        for spec in ms.markers:
+            seen[spec.name] = spec
+    for name, spec in seen.items():
+        lines += ["", f"[markers.palette.{name}]", f"color_bgr = {list(spec.color_bgr)}",
+                  f"hsv_low = {list(spec.hsv_low)}", f"hsv_high = {list(spec.hsv_high)}"]
+    return lines
 
 
 def _format_can(config: Config) -> list[str]:
@@ -595,16 +614,18 @@ def _format_can(config: Config) -> list[str]:
     return lines
 
 
-def _format_sim(s: SimSettings) -> list[str]:
+def _format_sim(s: SimSettings, shape: ShapeMismatch) -> list[str]:
     t1, t2, t3 = s.transmissions
-    return ["", "[sim]", f"seed = {s.seed}", f"initial_q = {list(s.initial_q)!r}",
+    return ["", "[sim.shape]", f"curvature_variation = {shape.curvature_variation!r}",
+            f"exit_play_deg = {shape.exit_play_deg!r}", f"exit_play_mm = {shape.exit_play_mm!r}",
+            "", "[sim]", f"seed = {s.seed}", f"initial_q = {list(s.initial_q)!r}",
             f"motor_bandwidth_hz = {s.motor_bandwidth_hz!r}",
             f"motor_damping = {s.motor_damping!r}",
             f"motor_max_accel_rev_s2 = {s.motor_max_accel_rev_s2!r}",
             f"backlash_insertion_mm = {t1.backlash!r}",
-            f"backlash_roll_deg = {math.degrees(t2.backlash)!r}",
-            f"backlash_bending_deg = {math.degrees(t3.backlash)!r}",
+            f"backlash_roll_deg = {math.degrees(t2.backlash):.12g}",
+            f"backlash_bending_deg = {math.degrees(t3.backlash):.12g}",
             f"bending_time_constant_s = {t3.time_constant_s!r}",
-            f"bending_friction_deg = {math.degrees(t3.friction)!r}",
-            f"drift_bending_deg_per_min = {math.degrees(t3.drift_per_s) * 60.0!r}",
+            f"bending_friction_deg = {math.degrees(t3.friction):.12g}",
+            f"drift_bending_deg_per_min = {math.degrees(t3.drift_per_s) * 60.0:.12g}",
             f"drop_tpdo_probability = {s.drop_tpdo_probability!r}"]

@@ -43,6 +43,8 @@ def test_printed_config_reads_back_equal(config):
     text = format_config(config)
     again = parse_config(tomllib.loads(text), "printed")
     assert again.camera == config.camera and again.tracker == config.tracker
+    assert again.markers == config.markers and again.shape == config.shape
+    assert again.drives == config.drives and again.sim == config.sim and again.bus == config.bus
     for a, b in zip(again.instruments, config.instruments, strict=True):
         np.testing.assert_array_equal(a.T_cam_exit, b.T_cam_exit)
         assert (a.name, a.limits, a.bending_length_mm) == (b.name, b.limits, b.bending_length_mm)
