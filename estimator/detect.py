@@ -11,11 +11,14 @@ the whole frame):
    form one blob, or one band hides part of the other: a blob claimed by two instruments is
    ambiguous and goes to neither (splitting it was tried: the hidden half biases both), and
    the tracker goes on with the other points and the encoder prior;
-4. sub-pixel centroid, then the visible-side bias removed: the camera sees only the half of a
-   band that faces it, whose projected-area centroid lies ``pi r / 4`` in front of the axis,
-   which shifts the blob along the instrument's image direction wherever the instrument is not
-   square to the view. The shift is computed through the camera model at the predicted pose
-   and subtracted, so the result estimates the projection of the axis point the model uses.
+4. sub-pixel centroid, then the visible-side bias removed. The camera sees only the part of a
+   band that faces it, and where the tube bends away from the camera its nearer part hides
+   the near side of the band behind it: the blob is a crescent whose centroid lies well off
+   the axis point. So the detector synthesises the view of its own model at the predicted
+   pose (the tube's camera-facing facets, drawn far to near into a coarse label image), takes
+   the expected centroid of each band's visible facets, and subtracts its offset from the
+   axis projection; a band predicted hidden is not searched for. The result estimates the
+   projection of the axis point the model uses.
 
 The pixel noise reported with each point grows when the blob is smaller than the band would
 be (partly occluded, at the image edge). Nothing is an exception: a marker not found is NaN.
@@ -32,6 +35,7 @@ import numpy as np
 from .camera import CameraModel
 from .markers import MarkerSet
 from .model import InstrumentModel
+from .tube import arc_samples, quad_areas, ring_basis, tube_facets, visible_labels
 
 __all__ = ["DetectorSettings", "MarkerDetection", "MarkerDetector"]
 
@@ -43,6 +47,7 @@ class DetectorSettings:
     reacquire_gate_px: float = 120.0  # after a loss, over the whole frame
     lost_after_frames: int = 3  # frames without any marker before the full-frame search
     min_fill: float = 0.12  # blob area over its bounding box (a diagonal band fills ~0.2)
+    synthesis_scale: float = 0.5  # resolution of the predicted view, relative to the image
     sigma_px: float = 0.5
 
 
@@ -76,6 +81,10 @@ class MarkerDetector:
                     colours.append(spec)
         self._colour_of = [[colours.index(spec) for spec in ms.markers] for ms in markers]
         self._min_area = min(ms.min_area_px for ms in markers)
+        self._basis = ring_basis(12)
+        self._label = np.zeros((int(np.ceil(camera.height_px * settings.synthesis_scale)),
+                                int(np.ceil(camera.width_px * settings.synthesis_scale))),
+                               np.uint8)
         self._ranges = []
         for m in colours:
             lo, hi = np.array(m.hsv_low, np.uint8), np.array(m.hsv_high, np.uint8)
@@ -117,26 +126,41 @@ class MarkerDetector:
 
     # -- steps ---------------------------------------------------------------------------
     def _predict(self, model: InstrumentModel, q: np.ndarray, markers: MarkerSet):
-        """Predicted pixels (3, 2), the visible-side bias of each band (3, 2) px, and the
-        band's expected area in pixels (3,)."""
+        """Predicted axis pixels (3, 2) (NaN for a band predicted hidden), the offset of each
+        band's expected visible centroid from them (3, 2) px, and the expected visible area
+        of each band in pixels (3,)."""
+        g = model.geometry
         P = model.points(q)
-        frames = model.frames(q)
-        tangents = np.stack([frames["T_cam_c3"][:3, 2], frames["T_cam_c4"][:3, 2],
-                             frames["T_cam_c4"][:3, 2]])
-        r = 0.5 * model.geometry.diameter_mm
-        view = -P / np.linalg.norm(P, axis=1, keepdims=True)
-        toward = view - np.sum(view * tangents, axis=1, keepdims=True) * tangents
-        norm = np.linalg.norm(toward, axis=1, keepdims=True)
-        toward = np.where(norm > 1e-9, toward / np.maximum(norm, 1e-12), 0.0)
         uv, ok = self.camera.project(P)
-        uv_shifted, ok2 = self.camera.project(P + (math.pi * r / 4.0) * toward)
-        bias = np.where((ok & ok2)[:, None], uv_shifted - uv, 0.0)
-        # band area: width x diameter at that depth, with the local scale of the lens
-        _, J, _ = self.camera.project_jacobian(P)
-        scale = np.sqrt(np.abs(np.linalg.det(J[:, :, :2]))) if np.all(ok) else np.ones(3)
-        scale = np.where(np.isfinite(scale), scale, 0.0)
-        foreshortening = np.sqrt(np.maximum(1.0 - np.sum(view * tangents, axis=1) ** 2, 0.05))
-        expected = markers.width_mm * 2 * r * scale ** 2 * foreshortening
+        L = g.bending_length_mm
+        q1 = float(q[0])
+        centres = q1 + np.array([0.5 * L, L + g.b_offset_mm, L + g.tip_offset_mm])
+        arc, material = arc_samples(q1, L, g.distal_length_mm, centres, markers.width_mm, 0.8)
+        Pc, Rc = model.centreline(q, arc)
+        f = tube_facets(self.camera, Pc, Rc, 0.5 * g.diameter_mm, self._basis)
+        mat = material[f.segment]
+        scale = self.settings.synthesis_scale
+        label = visible_labels(f, mat + 1, (self.camera.height_px, self.camera.width_px),
+                               scale, self._label)
+        centre_uv, cok = self.camera.project(f.centre)
+        areas = quad_areas(f.corners)
+        h, w = label.shape
+        px = np.clip(np.round(np.nan_to_num(centre_uv) * scale).astype(int), 0, [w - 1, h - 1])
+        seen = cok & (label[px[:, 1], px[:, 0]] == mat + 1)
+        bias = np.zeros((3, 2))
+        expected = np.zeros(3)
+        uv = uv.copy()
+        for m in range(3):
+            band = mat == m + 1
+            visible = band & seen
+            total = areas[band].sum()
+            a = areas[visible].sum()
+            if not ok[m] or total <= 0 or a < 0.25 * total:
+                uv[m] = np.nan  # predicted hidden: not searched for
+                continue
+            centroid = (centre_uv[visible] * areas[visible, None]).sum(axis=0) / a
+            bias[m] = centroid - uv[m]
+            expected[m] = a
         return uv, bias, expected
 
     def _window(self, uv: np.ndarray, w: int, h: int, full: bool):

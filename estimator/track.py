@@ -71,7 +71,7 @@ class TrackerSettings:
     max_iterations: int = 12
     gate_probability: float = 0.9999
     gate_prior_scale: float = 3.0
-    max_tip_std_mm: float = 3.0
+    max_tip_std_mm: float = 1.0
     step_tolerance: float = 1e-6
 
 
@@ -117,6 +117,7 @@ class Tracker:
         self._prior_info_t = tuple(1.0 / s**2 for s in settings.prior_std)
         self._gate_var_t = tuple((s * settings.gate_prior_scale) ** 2
                                  for s in settings.prior_std)
+        self._prior_var_t = tuple(s * s for s in settings.prior_std)
         self._gate_threshold = chi2_2dof_threshold(settings.gate_probability)
         self._lo_t = tuple(float(x) for x in model.limits.lower)
         self._hi_t = tuple(float(x) for x in model.limits.upper)
@@ -168,7 +169,11 @@ class Tracker:
         obs = self._observations(uv, sigma, status)
         q = self._initial_q(prior)
         if prior is not None and obs:
-            obs = self._gate(self._clip(prior), obs, status)
+            obs = self._gate(self._clip(prior), obs, status, self._gate_var_t)
+            if len(obs) == 1:
+                # a lone point has no other to be checked against: it must agree with the
+                # encoders within their stated spread, not the widened one
+                obs = self._gate(self._clip(prior), obs, status, self._prior_var_t, lone=True)
         q, iterations, converged = self._solve(q, prior, obs, status)
         if len(obs) > 1 and (prior is not None or len(obs) > 2):
             e2 = self._eval[3]
@@ -308,9 +313,10 @@ class Tracker:
         self._obs_in_front = front
         return self._evaluate(q, prior, front) if front else None
 
-    def _gate(self, q_pred, obs, status) -> list[tuple]:
+    def _gate(self, q_pred, obs, status, variance, lone: bool = False) -> list[tuple]:
         """Drop points whose innovation against the encoder prediction is implausible:
-        ``r^T S^-1 r`` above the gate, ``S = I + H Sigma_gate H^T``."""
+        ``r^T S^-1 r`` above the gate, ``S = I + H diag(variance) H^T``. ``lone``: the last
+        point; when it fails, nothing is kept."""
         points, _ = self.model.kinematics(*q_pred)
         front = []
         for o in obs:
@@ -321,7 +327,7 @@ class Tracker:
         if not front:
             return front
         ev = self._evaluate(q_pred, None, front)
-        v0, v1, v2 = self._gate_var_t
+        v0, v1, v2 = variance
         kept = []
         for o, (h0, h1), (r0, r1) in zip(front, ev[4], ev[5], strict=True):
             s00 = 1.0 + v0 * h0[0] * h0[0] + v1 * h0[1] * h0[1] + v2 * h0[2] * h0[2]
@@ -332,7 +338,7 @@ class Tracker:
                 status[o[0]] = PointStatus.GATED
             else:
                 kept.append(o)
-        if not kept:
+        if not kept and not lone:
             # Every point disagrees with the prediction: the prediction is the suspect (a
             # slipped cable, a stale encoder), not three detections at once. Fit them all and
             # let the residual test after the fit judge.

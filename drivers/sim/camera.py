@@ -13,7 +13,8 @@ What it draws, per frame:
 - motion blur along the image motion of a fast instrument, lens blur, sensor noise.
 
 Every frame comes with its truth: true q, A, B, C in C0 and in pixels, and each marker's
-visibility (at least half of its band's camera-facing surface unoccluded and in the image).
+visibility (at least half of its band's camera-facing surface in the image and hidden
+neither by the other instrument nor by its own tube where it bends away).
 Deterministic per seed and frame index.
 """
 
@@ -27,6 +28,7 @@ import numpy as np
 
 from estimator.camera import CameraModel
 from estimator.markers import MarkerSet
+from estimator.tube import arc_samples, ring_basis, tube_facets
 
 from .shape import TrueShape
 
@@ -88,8 +90,7 @@ class EndoscopeRenderer:
         noise = rng.normal(0.0, settings.noise_sigma, (self.size[0] + pad, self.size[1] + pad, 3))
         self._noise_pos = np.clip(noise, 0, 255).astype(np.uint8)
         self._noise_neg = np.clip(-noise, 0, 255).astype(np.uint8)
-        phi = np.linspace(0.0, 2 * np.pi, settings.facets, endpoint=False)
-        self._cos, self._sin = np.cos(phi), np.sin(phi)
+        self._basis = ring_basis(settings.facets)
         self._previous_tips: list[np.ndarray | None] = [None] * len(shapes)
         self._label = np.zeros(self.size, np.uint8)
 
@@ -154,55 +155,25 @@ class EndoscopeRenderer:
     # -- per frame ---------------------------------------------------------------------------
     def _arc_samples(self, shape: TrueShape, q: np.ndarray,
                      markers: MarkerSet) -> tuple[np.ndarray, np.ndarray]:
-        """Ring positions along the arc (with the band edges) and each segment's material:
-        0 metal, 1-3 markers A-C."""
         g = shape.geometry
-        s = self.settings
-        end = float(q[0]) + g.bending_length_mm + g.distal_length_mm
-        shaft = np.linspace(0.0, float(q[0]), max(2, int(q[0] / 2.0) + 1))
-        rest = np.arange(float(q[0]), end, s.ring_spacing_mm)
-        arcs = [shaft, rest, [end]]
-        centres = shape.marker_arc_lengths(q)
-        half = 0.5 * markers.width_mm
-        if s.markers:
-            arcs.append(np.concatenate([centres - half, centres + half]))
-        arc = np.unique(np.clip(np.concatenate(arcs), 0.0, end))
-        mid = 0.5 * (arc[1:] + arc[:-1])
-        material = np.zeros(mid.size, np.int32)
-        if s.markers:
-            for k, c in enumerate(centres):
-                material[np.abs(mid - c) < half] = k + 1
-        return arc, material
+        centres = shape.marker_arc_lengths(q) if self.settings.markers else []
+        return arc_samples(float(q[0]), g.bending_length_mm, g.distal_length_mm, centres,
+                           markers.width_mm, self.settings.ring_spacing_mm)
 
     def _facets(self, shape: TrueShape, q: np.ndarray, inst: int):
-        """Camera-facing quads of one instrument: (depth, pixel corners x16, BGR, label,
-        material, segment centre uv) arrays."""
-        st = self.settings
+        """Camera-facing quads of one instrument: (depth, pixel corners x16, BGR, label code,
+        material, facet centre, distal flag) arrays. Label code = 4 x instrument + material
+        + 1, so a band hidden by its own tube counts as hidden too."""
         markers = self.markers[inst]
         arc, material = self._arc_samples(shape, q, markers)
         P, R = shape.centreline(q, arc)
-        radius = 0.5 * shape.geometry.diameter_mm
-        normals = (self._cos[None, :, None] * R[:, None, :, 0]
-                   + self._sin[None, :, None] * R[:, None, :, 1])  # (N, M, 3)
-        ring = P[:, None, :] + radius * normals
-        uv, valid = self.camera.project(ring.reshape(-1, 3))
-        uv = uv.reshape(ring.shape[:2] + (2,))
-        valid = valid.reshape(ring.shape[:2])
-        nxt = np.roll(np.arange(st.facets), -1)
-        corners = np.stack([uv[:-1], uv[:-1, nxt], uv[1:, nxt], uv[1:]], axis=2)  # (N-1,M,4,2)
-        ok = valid[:-1] & valid[:-1][:, nxt] & valid[1:] & valid[1:][:, nxt]
-        centre = 0.25 * (ring[:-1] + ring[:-1, nxt] + ring[1:, nxt] + ring[1:])
-        normal = normals[:-1] + normals[:-1, nxt] + normals[1:, nxt] + normals[1:]
-        normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-        dist = np.linalg.norm(centre, axis=-1)
-        ndv = -np.einsum("nmk,nmk->nm", normal, centre) / dist
-        front = ok & (ndv > 0.0)
-        mat = np.broadcast_to(material[:, None], ndv.shape)
-        colour = self._shade(ndv, dist, centre[..., 2] / dist, mat, markers)
-        sel = np.nonzero(front)
-        distal = (0.5 * (arc[1:] + arc[:-1]) > float(q[0]))[:, None].repeat(st.facets, 1)
-        return (dist[sel], np.round(corners[sel] * 16).astype(np.int32), colour[sel],
-                np.full(sel[0].size, inst + 1, np.uint8), mat[sel], centre[sel], distal[sel])
+        f = tube_facets(self.camera, P, R, 0.5 * shape.geometry.diameter_mm, self._basis)
+        mat = material[f.segment]
+        colour = self._shade(f.ndv, f.dist, f.centre[:, 2] / f.dist, mat, markers)
+        distal = 0.5 * (arc[f.segment + 1] + arc[f.segment]) > float(q[0])
+        codes = (4 * inst + mat + 1).astype(np.uint8)
+        return (f.dist, np.round(f.corners * 16).astype(np.int32), colour, codes, mat,
+                f.centre, distal)
 
     def _shade(self, ndv, dist, cos_axis, material, markers: MarkerSet) -> np.ndarray:
         s = self.settings
@@ -257,7 +228,7 @@ class EndoscopeRenderer:
                 uv = np.round(uv[ok]).astype(int)
                 inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
                 seen = np.zeros(len(uv), bool)
-                seen[inside] = label[uv[inside, 1], uv[inside, 0]] == k + 1
+                seen[inside] = label[uv[inside, 1], uv[inside, 0]] == 4 * k + m + 2
                 visible[m] = seen.mean() >= 0.5 if len(uv) else False
         return InstrumentTruth(shape.geometry.name, np.asarray(q, float).copy(), points,
                                pixels, visible)
