@@ -68,7 +68,7 @@ class TrackerSettings:
     """
 
     prior_std: tuple[float, float, float] = (0.5, 0.1, 0.08)
-    max_iterations: int = 12
+    max_iterations: int = 20
     gate_probability: float = 0.9999
     gate_prior_scale: float = 3.0
     max_tip_std_mm: float = 1.0
@@ -147,16 +147,23 @@ class Tracker:
 
     # -- the per-frame entry point -------------------------------------------------------
     def update(self, pixels: np.ndarray, sigma_px, q_encoder: np.ndarray | None = None,
-               time_s: float = math.nan) -> PoseEstimate:
+               time_s: float = math.nan, pixel_cov: np.ndarray | None = None) -> PoseEstimate:
         """Estimate from one frame.
 
         ``pixels`` : array (3, 2) -- A, B, C in pixels, NaN rows for points not seen.
         ``sigma_px`` : float or array (3,) -- pixel noise of each point (1 sigma).
         ``q_encoder`` : array (3,) or None -- q predicted from the motor encoders at the
         frame's capture time; gives the prior, the branch and the gate.
+        ``pixel_cov`` : array (3, 2, 2) or None -- full pixel covariances instead of
+        ``sigma_px``, for measurements that pin a point in one image direction only (an
+        edge, a silhouette's centre line).
         """
         uv = np.asarray(pixels, dtype=float).tolist()
-        if np.ndim(sigma_px) == 0:
+        if pixel_cov is not None:
+            cov = np.asarray(pixel_cov, dtype=float).reshape(3, 2, 2)
+            sigma = tuple(math.sqrt(max(c[0, 0], c[1, 1])) if np.all(np.isfinite(c)) else
+                          math.nan for c in cov)
+        elif np.ndim(sigma_px) == 0:
             sigma = (float(sigma_px),) * 3
         else:
             sigma = tuple(float(s) for s in np.asarray(sigma_px, dtype=float).reshape(3))
@@ -166,7 +173,7 @@ class Tracker:
             # a broken encoder reading must not steer the estimate: no prior then
             prior = q_enc if all(map(math.isfinite, q_enc)) else None
         status = [PointStatus.USED] * 3
-        obs = self._observations(uv, sigma, status)
+        obs = self._observations(uv, sigma, status, None if pixel_cov is None else cov)
         q = self._initial_q(prior)
         if prior is not None and obs:
             obs = self._gate(self._clip(prior), obs, status, self._gate_var_t)
@@ -186,9 +193,10 @@ class Tracker:
         return self._finish(q, prior, obs, sigma, status, iterations, converged, time_s)
 
     # -- steps -------------------------------------------------------------------------
-    def _observations(self, uv, sigma, status) -> list[tuple]:
+    def _observations(self, uv, sigma, status, cov=None) -> list[tuple]:
         """Usable points as ``(index, nx, ny, w00, w01, w10, w11)``: normalised coordinates
-        and the whitening ``W = D / sigma`` (D = d uv / d n there)."""
+        and the whitening ``W = D / sigma`` (D = d uv / d n there), or ``W = L^-1 D`` with
+        ``L L^T`` the pixel covariance."""
         obs = []
         for i, ((u, v), s) in enumerate(zip(uv, sigma, strict=True)):
             if not (math.isfinite(u) and math.isfinite(v) and math.isfinite(s) and s > 0):
@@ -199,7 +207,17 @@ class Tracker:
                 status[i] = PointStatus.OUT_OF_DOMAIN
                 continue
             x, y, d00, d01, d10, d11 = point
-            obs.append((i, x, y, d00 / s, d01 / s, d10 / s, d11 / s))
+            if cov is None:
+                obs.append((i, x, y, d00 / s, d01 / s, d10 / s, d11 / s))
+                continue
+            a, b, c = cov[i, 0, 0], cov[i, 0, 1], cov[i, 1, 1]
+            l11 = math.sqrt(a)
+            l21 = b / l11
+            l22 = math.sqrt(max(c - l21 * l21, 1e-12))
+            # inverse of the Cholesky factor [[l11, 0], [l21, l22]], applied to D
+            i00, i10, i11 = 1.0 / l11, -l21 / (l11 * l22), 1.0 / l22
+            obs.append((i, x, y, i00 * d00, i00 * d01, i10 * d00 + i11 * d10,
+                        i10 * d01 + i11 * d11))
         return obs
 
     def _initial_q(self, prior) -> tuple[float, float, float]:
@@ -282,7 +300,8 @@ class Tracker:
         mu = 1e-3
         tol = self.settings.step_tolerance
         for it in range(1, self.settings.max_iterations + 1):
-            cost, A, g = ev[0], ev[1], ev[2]
+            cost = ev[0]
+            A, g = self._free(q, ev[1], ev[2])
             step = _solve_damped(A, g, mu)
             q_new = self._clip((q[0] + step[0], q[1] + step[1], q[2] + step[2]))
             # converged when the step that is left (inside the limits) is negligible
@@ -299,7 +318,28 @@ class Tracker:
                 if mu > 1e8:  # no descent left: converged if the gradient is negligible
                     break
         self._eval = ev
-        return q, self.settings.max_iterations, _newton_decrement(ev[1], ev[2]) < 1e-10
+        A, g = self._free(q, ev[1], ev[2])
+        return q, self.settings.max_iterations, _newton_decrement(A, g) < 1e-6
+
+    def _free(self, q, A, g):
+        """The normal equations with every joint that sits on a limit and is pushed beyond
+        it held fixed (active set): at such a joint the optimum is the limit itself, and a
+        projected step there only stalls."""
+        step = _solve_damped(A, g, 0.0)
+        active = [j for j in range(3)
+                  if (q[j] <= self._lo_t[j] and step[j] < 0.0)
+                  or (q[j] >= self._hi_t[j] and step[j] > 0.0)]
+        if not active:
+            return A, g
+        a = [[A[0], A[1], A[2]], [A[1], A[3], A[4]], [A[2], A[4], A[5]]]
+        g = list(g)
+        for j in active:
+            scale = a[j][j] if a[j][j] > 0 else 1.0
+            for k in range(3):
+                a[j][k] = a[k][j] = 0.0
+            a[j][j] = scale
+            g[j] = 0.0
+        return (a[0][0], a[0][1], a[0][2], a[1][1], a[1][2], a[2][2]), tuple(g)
 
     def _retry_without_behind(self, q, prior, obs, status):
         points, _ = self.model.kinematics(q[0], q[1], q[2])
@@ -377,7 +417,9 @@ class Tracker:
         else:
             reason = EstimateReason.OK
         valid = reason is EstimateReason.OK
-        if valid:
+        if reason in (EstimateReason.OK, EstimateReason.UNCERTAIN):
+            # an uncertain fit still predicts the next frame better than the encoders alone
+            # (which stay the prior either way)
             self._last_q = tuple(q)
             self._last_q_encoder = prior
         return PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=P[2].copy(), cov_tip=cov_tip,

@@ -24,6 +24,7 @@ import sys
 import time
 
 import numpy as np
+from scipy.stats import mannwhitneyu
 
 from estimator import InstrumentModel, make_camera
 from estimator.bounds import tip_covariance_bound
@@ -52,18 +53,27 @@ def _sequences(config: Config) -> dict:
                               mismatch=_ShapeMismatch(0.15, 0.8, 0.3))}
 
 
-def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
-                 methods=("marker",)) -> dict:
-    seq = make_sequence(config, frames, seed)
-    renderer = make_renderer(config, seed, True, spec["mismatch"], spec["camera"])
-    truth_camera = make_camera(spec["camera"])
-    models = [InstrumentModel(g) for g in config.instruments]
+def _render(config, spec, seed, frames, seq, markers: bool):
+    renderer = make_renderer(config, seed, markers, spec["mismatch"], spec["camera"])
     rendered, render_ms = [], []
     for k in range(frames):
         t0 = time.perf_counter()
         image, truths = renderer.render([q[k] for q in seq.q_true], k)
         render_ms.append((time.perf_counter() - t0) * 1e3)
         rendered.append((image, truths))
+    return rendered, render_ms
+
+
+def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
+                 methods=("marker", "markerless")) -> dict:
+    """Both methods on the same trajectories: the marker-less one on frames rendered without
+    bands (visibility taken from the marked rendering, where the bands say it)."""
+    seq = make_sequence(config, frames, seed)
+    truth_camera = make_camera(spec["camera"])
+    models = [InstrumentModel(g) for g in config.instruments]
+    rendered, render_ms = _render(config, spec, seed, frames, seq, True)
+    plain = _render(config, spec, seed, frames, seq, False)[0] if "markerless" in methods \
+        else None
     out = {"render_ms": render_ms, "methods": {}}
     bound = []
     for _, truths in rendered:
@@ -76,7 +86,9 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     for method in methods:
         pipeline = ImagePipeline(config, method, spec["estimator_camera"])
         errors, latency, valid_all, wrong = [], [], [], 0
-        for k, (image, truths) in enumerate(rendered):
+        frames_in = rendered if method == "marker" else [
+            (p[0], r[1]) for p, r in zip(plain, rendered, strict=True)]
+        for k, (image, truths) in enumerate(frames_in):
             t0 = time.perf_counter()
             estimates = pipeline.step(image, [q[k] for q in seq.q_encoder], k / 30.0)
             latency.append((time.perf_counter() - t0) * 1e3)
@@ -103,7 +115,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
 
 def run(config: Config, seed: int = 0, log=print) -> dict:
     result = {"frames": FRAMES, "instruments": [g.name for g in config.instruments],
-              "sequences": {}, "markerless": "not available yet"}
+              "sequences": {}}
     render_ms = []
     for name, spec in _sequences(config).items():
         log(f"  {name}: rendering and estimating {FRAMES} frames ...")
@@ -112,6 +124,10 @@ def run(config: Config, seed: int = 0, log=print) -> dict:
         seq = {"crlb_mm": r["crlb_mm"]}
         for method, m in r["methods"].items():
             seq[method] = {k: v for k, v in m.items() if k != "errors_mm"}
+        a, b = r["methods"]["marker"]["errors_mm"], r["methods"]["markerless"]["errors_mm"]
+        test = mannwhitneyu(a, b, alternative="two-sided")
+        seq["mann_whitney"] = {"u": float(test.statistic), "p_value": float(test.pvalue),
+                               "significant_at_0.05": bool(test.pvalue < 0.05)}
         result["sequences"][name] = seq
     result["render_ms"] = {"median": float(np.median(render_ms)),
                            "p99": float(np.percentile(render_ms, 99))}
@@ -125,7 +141,7 @@ def print_table(r: dict) -> None:
           f"frame (p99 {r['render_ms']['p99']:.2f})")
     print(f"\n{'tip RMS [mm]':<36}{'x':>8}{'y':>8}{'z':>8}   valid   wrong   det+track")
     for name, seq in r["sequences"].items():
-        for method in ("marker",):
+        for method in ("marker", "markerless"):
             m = seq[method]
             v = m["rms_mm"]
             print(f"{name + ', ' + method:<36}" + "".join(f"{v[a]:8.3f}" for a in AXES)
@@ -135,19 +151,27 @@ def print_table(r: dict) -> None:
         print(f"{'  Cramer-Rao bound (0.5 px)':<36}" + "".join(f"{c[a]:8.3f}" for a in AXES))
     for method, v in PAPER_MM.items():
         print(f"{'paper (phantom), ' + method:<36}" + "".join(f"{v[a]:8.1f}" for a in AXES))
-    print(f"\nmarker-less: {r['markerless']}")
-    real = r["sequences"]["realistic"]["marker"]
-    worst = max(real["rms_mm"].values())
-    print(f"\n{'target':<52}{'measured':>10}  status")
-    print(f"{'marker-based, realistic: <= 0.5 mm RMS every axis':<52}{worst:>8.3f}mm  "
-          f"{ok(worst <= TARGET_MM['marker'])}")
     for name, seq in r["sequences"].items():
-        m = seq["marker"]
-        print(f"{f'{name}: >= 98 % valid where all markers visible':<52}"
-              f"{100 * m['valid_fraction']:>9.1f}%  {ok(m['valid_fraction'] >= TARGET_VALID)}")
-        print(f"{f'{name}: no frame valid with error > 5 mm':<52}{m['wrong_frames']:>10d}  "
-              f"{ok(m['wrong_frames'] == 0)}")
-    lat = max(s["marker"]["latency_ms"]["median"] for s in r["sequences"].values())
+        mw = seq["mann_whitney"]
+        verdict = "differ" if mw["significant_at_0.05"] else "do not differ"
+        print(f"{name}: marker vs marker-less 3D errors {verdict} significantly "
+              f"(Mann-Whitney U = {mw['u']:.0f}, p = {mw['p_value']:.3g})")
+    print(f"\n{'target':<52}{'measured':>10}  status")
+    for method, label in (("marker", "marker-based"), ("markerless", "marker-less")):
+        worst = max(r["sequences"]["realistic"][method]["rms_mm"].values())
+        limit = TARGET_MM[method]
+        print(f"{f'{label}, realistic: <= {limit} mm RMS every axis':<52}{worst:>8.3f}mm  "
+              f"{ok(worst <= limit)}")
+    for name, seq in r["sequences"].items():
+        for method in ("marker", "markerless"):
+            m = seq[method]
+            print(f"{f'{name}, {method}: >= 98 % valid, all markers visible':<52}"
+                  f"{100 * m['valid_fraction']:>9.1f}%  "
+                  f"{ok(m['valid_fraction'] >= TARGET_VALID)}")
+            print(f"{f'{name}, {method}: no frame valid with error > 5 mm':<52}"
+                  f"{m['wrong_frames']:>10d}  {ok(m['wrong_frames'] == 0)}")
+    lat = max(s[m]["latency_ms"]["median"] for s in r["sequences"].values()
+              for m in ("marker", "markerless"))
     print(f"{'detection + tracking <= 4 ms median, two instruments':<52}{lat:>8.2f}ms  "
           f"{ok(lat <= TARGET_LATENCY_MS)}")
     print(f"{'render <= 8 ms per frame, two instruments':<52}{r['render_ms']['median']:>8.2f}ms  "

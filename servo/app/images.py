@@ -22,11 +22,12 @@ import numpy as np
 
 from drivers.sim.camera import EndoscopeRenderer, RenderSettings
 from drivers.sim.shape import ShapeMismatch, TrueShape  # noqa: F401  (re-exported)
-from estimator import InstrumentModel, Tracker, make_camera
+from estimator import InstrumentModel, Tracker, make_camera, solve_tip
 from estimator.camera import CameraIntrinsics
 from estimator.detect import MarkerDetector
+from estimator.markerless import MarkerlessDetector
 
-from .bench_estimator import FPS, joint_trajectory
+from .bench_estimator import FPS
 from .config import Config, format_config
 
 ESTIMATE_COLUMNS = ("frame", "time_s", "instrument", "valid", "q1_mm", "q2_rad", "q3_rad",
@@ -50,15 +51,41 @@ class Sequence:
         return len(self.q_true[0])
 
 
+def workspace_trajectory(rng: np.random.Generator, model: InstrumentModel, frames: int,
+                         fps: float = FPS) -> np.ndarray:
+    """Joints (N, 3) of a tip that moves as a surgeon moves it: smoothly (three sinusoids per
+    axis, 0.03-0.15 Hz, 5 / 4 / 4 mm) around a point in front of the camera, the bend turned
+    toward the optical axis; the joints from the tip IK, frame by frame on the nearest
+    branch."""
+    g = model.geometry
+    toward_axis = -math.copysign(1.0, float(g.T_cam_exit[0, 3]) or 1.0)
+    q = np.array([6.0, 0.7 * toward_axis, 0.9 * toward_axis])
+    centre = model.tip(q)
+    t = np.arange(frames) / fps
+    path = np.tile(centre, (frames, 1))
+    for axis, amplitude in enumerate((5.0, 4.0, 4.0)):
+        f = rng.uniform(0.03, 0.15, 3)
+        phase = rng.uniform(0, 2 * np.pi, 3)
+        w = rng.dirichlet(np.ones(3))
+        path[:, axis] += amplitude * (w * np.sin(2 * np.pi * f * t[:, None] + phase)).sum(1)
+    out = np.empty((frames, 3))
+    for k in range(frames):
+        result = solve_tip(model, path[k], q)
+        q = result.q  # the nearest reachable pose when the path leaves the workspace
+        out[k] = q
+    return out
+
+
 def make_sequence(config: Config, frames: int, seed: int) -> Sequence:
-    """Seeded smooth joint motion at teleoperation speeds (tip ~5-20 mm/s) and the encoder
-    readings: the truth plus a slowly varying backlash error of the configured spread."""
+    """Seeded teleoperation-like motion of every instrument (`workspace_trajectory`) and the
+    encoder readings: the truth plus a slowly varying backlash error of the configured
+    spread."""
     rng = np.random.default_rng(seed)
     q_true, q_enc = [], []
     std = np.asarray(config.tracker.prior_std)
     a = math.exp(-1.0 / FPS)
     for g in config.instruments:
-        q = joint_trajectory(rng, InstrumentModel(g), frames, max_hz=0.06, span=0.6)
+        q = workspace_trajectory(rng, InstrumentModel(g), frames)
         err = np.empty_like(q)
         err[0] = rng.normal(0, std)
         for k in range(1, frames):
@@ -184,12 +211,14 @@ class ImagePipeline:
                  camera: CameraIntrinsics | None = None) -> None:
         if method not in METHODS:
             raise InputError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
-        if method == "markerless":
-            raise InputError("method 'markerless' is not available yet; use 'marker'")
+        self.method = method
         self.camera = make_camera(camera or config.camera)
         self.models = [InstrumentModel(g) for g in config.instruments]
         self.trackers = [Tracker(m, self.camera, config.tracker) for m in self.models]
-        self.detector = MarkerDetector(self.camera, self.models, list(config.markers))
+        if method == "marker":
+            self.detector = MarkerDetector(self.camera, self.models, list(config.markers))
+        else:
+            self.detector = MarkerlessDetector(self.camera, self.models)
         self.last_detections = None
 
     def step(self, image: np.ndarray, q_encoder: list[np.ndarray | None], time_s: float):
@@ -202,8 +231,12 @@ class ImagePipeline:
         self.last_detections = detections
         estimates = []
         for tracker, det, q in zip(self.trackers, detections, q_encoder, strict=True):
-            sigma = np.where(np.isfinite(det.sigma_px), det.sigma_px, 1.0)
-            estimates.append(tracker.update(det.pixels, sigma, q, time_s))
+            if self.method == "marker":
+                sigma = np.where(np.isfinite(det.sigma_px), det.sigma_px, 1.0)
+                estimates.append(tracker.update(det.pixels, sigma, q, time_s))
+            else:
+                estimates.append(tracker.update(det.pixels, 1.0, q, time_s,
+                                                pixel_cov=det.pixel_cov))
         return estimates
 
 

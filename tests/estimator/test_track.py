@@ -240,3 +240,38 @@ def test_estimate_carries_the_capture_time(model, fisheye):
     q = np.array([20.0, 0.4, 0.8])
     est = Tracker(model, fisheye).update(_frame(model, fisheye, q), 0.5, q, time_s=12.25)
     assert est.time_s == 12.25
+
+
+def test_full_pixel_covariance_matches_isotropic_sigma(model, fisheye):
+    rng = np.random.default_rng(21)
+    q = np.array([21.0, 0.7, 0.8])
+    uv = _frame(model, fisheye, q, rng)
+    a = Tracker(model, fisheye).update(uv, 0.7, q)
+    b = Tracker(model, fisheye).update(uv, 0.7, q, pixel_cov=np.tile(0.49 * np.eye(2), (3, 1, 1)))
+    np.testing.assert_allclose(b.q, a.q, atol=1e-10)
+    np.testing.assert_allclose(b.cov_q, a.cov_q, rtol=1e-9)
+
+
+def test_a_measurement_along_one_direction_only_constrains_that_direction(model, fisheye):
+    q = np.array([21.0, 0.7, 0.8])
+    uv = _frame(model, fisheye, q)
+    t = np.array([1.0, 0.0])  # point A pinned in y only: free along x
+    cov = np.tile(0.25 * np.eye(2), (3, 1, 1))
+    cov[0] = 0.25 * np.outer([0, 1], [0, 1]) + 1e4 * np.outer(t, t)
+    moved = uv.copy()
+    moved[0] += 40.0 * t  # a large error along the unconstrained direction
+    a = Tracker(model, fisheye).update(uv, 0.5, q, pixel_cov=cov)
+    b = Tracker(model, fisheye).update(moved, 0.5, q, pixel_cov=cov)
+    assert np.linalg.norm(b.p_cam_tip - a.p_cam_tip) < 0.05
+
+
+def test_an_estimate_on_a_joint_limit_converges(model, fisheye):
+    # the instrument pulled back to its insertion limit: the optimum sits on the bound
+    lo = model.limits.lower[0]
+    q = np.array([lo, 0.6, 0.9])
+    rng = np.random.default_rng(31)
+    tracker = Tracker(model, fisheye)
+    for _ in range(20):
+        est = tracker.update(_frame(model, fisheye, q, rng), 0.5, q + [-0.6, 0.02, -0.03])
+        assert est.valid, est.reason
+        assert est.q[0] >= lo and abs(est.q[0] - lo) < 0.3

@@ -140,4 +140,4 @@ def test_defaults_fill_the_optional_tracker_section():
     data = _data()
     del data["tracker"]
     config = parse_config(data)
-    assert config.pixel_sigma_px == 0.5 and config.tracker.max_iterations == 12
+    assert config.pixel_sigma_px == 0.5 and config.tracker.max_iterations == 20

@@ -48,9 +48,6 @@ def test_estimate_bad_input(tmp_path, capsys):
     assert main(["estimate", "--input", str(empty), "--method", "sonar",
                  "--out", str(tmp_path / "e.csv")]) == 2
     assert "unknown method 'sonar'" in capsys.readouterr().err
-    assert main(["estimate", "--input", str(empty), "--method", "markerless",
-                 "--out", str(tmp_path / "e.csv")]) == 2
-    assert "not available yet" in capsys.readouterr().err
     corrupt = tmp_path / "video.mp4"
     corrupt.write_bytes(b"\x00\x01not a video")
     assert main(["estimate", "--input", str(corrupt), "--out", str(tmp_path / "e.csv")]) == 2
@@ -82,3 +79,21 @@ def test_image_benchmark_figures(config):
     assert m["latency_ms"]["median"] > 0 and m["all_visible_frames"] > 0
     assert all(v < 3.0 for v in m["rms_mm"].values())
     assert len(r["render_ms"]) == 40
+
+
+def test_markerless_estimate_on_frames_without_bands(tmp_path):
+    out = tmp_path / "plain"
+    assert main(["render", "--out", str(out), "--frames", "8", "--seed", "1",
+                 "--no-markers"]) == 0
+    est = tmp_path / "est.csv"
+    assert main(["estimate", "--input", str(out), "--method", "markerless",
+                 "--out", str(est)]) == 0
+    with open(out / "truth.csv") as f:
+        truth = list(csv.DictReader(f))
+    with open(est) as f:
+        rows = list(csv.DictReader(f))
+    valid = [r for r in rows if r["valid"] == "1"]
+    assert len(valid) >= 8
+    errors = [np.linalg.norm([float(r[f"tip_{a}_mm"]) - float(t[f"C_{a}_mm"]) for a in "xyz"])
+              for r, t in zip(rows, truth, strict=True) if r["valid"] == "1"]
+    assert np.median(errors) < 1.0

@@ -1,0 +1,226 @@
+"""Marker-less detection: three feature points per instrument from its silhouette alone.
+
+The instrument is segmented from tissue by colour: metal is grey (low saturation) where
+mucosa is saturated red. Around the projections predicted from the tracker, three feature
+points are then measured on the silhouette, each with the pixel covariance of what it
+really pins down:
+
+- at A and at B (middle and end of the bend): the silhouette's two edges along the image
+  normal of the predicted centre line; their midpoint locates the centre line *across* the
+  instrument only, so the covariance is tight across and loose along it. Where one edge
+  merges into the other instrument, the other edge and the predicted radius still give the
+  centre line, with a wider sigma;
+- at C: the same across the instrument, and *along* it the distal end of the silhouette,
+  found by walking the predicted centre line past the tip; its shift from the end the model
+  predicts (the end ring's projected extreme, so the cap's perspective cancels) moves C.
+
+A profile whose width disagrees with the predicted diameter (the other instrument crossing,
+a glint, the image edge) is dropped, and so is every sample under the other instrument's
+predicted silhouette. The points feed the same tracker through its ``pixel_cov`` input. This
+follows the reference's marker-less idea (three feature points, the same model-based update)
+with points defined by the model itself; the reference does not spell out its extraction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .camera import CameraModel
+from .model import InstrumentModel
+
+__all__ = ["MarkerlessDetection", "MarkerlessDetector", "MarkerlessSettings"]
+
+
+@dataclass(frozen=True)
+class MarkerlessSettings:
+    saturation_max: int = 70  # metal: below this saturation (OpenCV 0-255)
+    value_min: int = 30  # and brighter than this
+    search_px: float = 12.0  # beyond the predicted edges, each way
+    width_tolerance: float = 0.35  # relative to the predicted diameter in pixels
+    sigma_across_px: float = 0.7
+    sigma_along_px: float = 80.0  # "not measured" along the instrument at A and B
+    sigma_tip_px: float = 1.5
+    step_px: float = 0.5
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerlessDetection:
+    """``pixels`` (3, 2) NaN where not measured; ``pixel_cov`` (3, 2, 2) px^2."""
+
+    pixels: np.ndarray
+    pixel_cov: np.ndarray
+
+
+class MarkerlessDetector:
+    """Silhouette feature points of several instruments in one image."""
+
+    def __init__(self, camera: CameraModel, models: list[InstrumentModel],
+                 settings: MarkerlessSettings = MarkerlessSettings()) -> None:
+        self.camera = camera
+        self.models = models
+        self.settings = settings
+        self.block_overlaps = False
+
+    def segment(self, image: np.ndarray) -> np.ndarray:
+        """Instrument likelihood in [0, 1] (H, W) float32: low saturation, not dark."""
+        s = self.settings
+        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+        mask = cv2.inRange(hsv, (0, 0, s.value_min), (179, s.saturation_max, 255))
+        return cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (3, 3), 0.8)
+
+    def detect(self, image: np.ndarray, q_predicted: list[np.ndarray]) -> list[MarkerlessDetection]:
+        mask = self.segment(image)
+        others = [self._footprint(m, q) for m, q in zip(self.models, q_predicted, strict=True)]
+        out = []
+        for i, (model, q) in enumerate(zip(self.models, q_predicted, strict=True)):
+            blocked = [f for j, f in enumerate(others) if j != i]
+            out.append(self._instrument(mask, model, q, blocked))
+        return out
+
+    # -- geometry of the prediction -------------------------------------------------------
+    def _footprint(self, model: InstrumentModel, q: np.ndarray):
+        """The predicted centre line in pixels and its half-width, to keep one instrument's
+        profiles off the other."""
+        s = np.linspace(0.0, model.total_length_mm(q), 40)
+        P = model.centreline(q, s)[0]
+        uv, ok = self.camera.project(P)
+        half = self._radius_px(P, 0.5 * model.geometry.diameter_mm)
+        return uv[ok], half[ok]
+
+    def _radius_px(self, P: np.ndarray, radius_mm: float) -> np.ndarray:
+        _, J, ok = self.camera.project_jacobian(P)
+        scale = np.sqrt(np.abs(np.linalg.det(J[:, :, :2])))
+        return np.where(ok, scale * radius_mm, np.nan)
+
+    def _directions(self, model: InstrumentModel, q: np.ndarray, P: np.ndarray,
+                    tangents: np.ndarray):
+        uv, ok = self.camera.project(P)
+        ahead, ok2 = self.camera.project(P + 0.5 * tangents)
+        t = ahead - uv
+        norm = np.linalg.norm(t, axis=1, keepdims=True)
+        t = np.where(norm > 1e-6, t / np.maximum(norm, 1e-9), np.nan)
+        n = np.stack([-t[:, 1], t[:, 0]], axis=1)
+        return uv, t, n, ok & ok2
+
+    # -- measurements ---------------------------------------------------------------------
+    def _instrument(self, mask, model: InstrumentModel, q, blocked) -> MarkerlessDetection:
+        st = self.settings
+        g = model.geometry
+        P = model.points(q)
+        frames = model.frames(q)
+        tangents = np.stack([frames["T_cam_c3"][:3, 2], frames["T_cam_c4"][:3, 2],
+                             frames["T_cam_c4"][:3, 2]])
+        uv, t, n, ok = self._directions(model, q, P, tangents)
+        half = self._radius_px(P, 0.5 * g.diameter_mm)
+        pixels = np.full((3, 2), np.nan)
+        cov = np.full((3, 2, 2), np.nan)
+        for m in range(3):
+            if not ok[m] or not np.isfinite(half[m]) or (self.block_overlaps and
+                                                          self._under(uv[m], blocked)):
+                continue
+            found = self._centre_offset(mask, uv[m], n[m], half[m])
+            if found is None:
+                continue
+            across, across_sigma = found
+            point = uv[m] + across * n[m]
+            along_sigma = st.sigma_along_px
+            if m == 2:
+                shift = self._tip_shift(mask, model, q, t[m], half[m])
+                if shift is not None:
+                    point = point + shift * t[m]
+                    along_sigma = st.sigma_tip_px
+            pixels[m] = point
+            cov[m] = across_sigma ** 2 * np.outer(n[m], n[m]) + along_sigma ** 2 * \
+                np.outer(t[m], t[m])
+        return MarkerlessDetection(pixels, cov)
+
+    def _under(self, point: np.ndarray, blocked) -> bool:
+        for line, half in blocked:
+            if len(line) and np.min(np.hypot(*(line - point).T) - half) < 4.0:
+                return True
+        return False
+
+    def _profile(self, mask, origin, direction, t_values) -> np.ndarray:
+        pts = origin[None, :] + t_values[:, None] * direction[None, :]
+        map_x = pts[:, 0].astype(np.float32).reshape(1, -1)
+        map_y = pts[:, 1].astype(np.float32).reshape(1, -1)
+        return cv2.remap(mask, map_x, map_y, cv2.INTER_LINEAR, borderValue=-1.0)[0]
+
+    def _centre_offset(self, mask, origin, normal, half_px) -> tuple[float, float] | None:
+        """(offset of the centre line along the normal from ``origin``, its sigma in px).
+
+        Each silhouette edge is sought near where the prediction puts it (+/- the search);
+        with both, the centre is their midpoint, if the width fits the predicted diameter;
+        with one (the other merged into the other instrument or a glint), the centre is that
+        edge moved inward by the predicted radius, with a wider sigma.
+        """
+        st = self.settings
+        reach = half_px + st.search_px
+        ts = np.arange(-reach, reach + st.step_px, st.step_px)
+        v = self._profile(mask, origin, normal, ts)
+        if np.any(v < 0):  # the profile leaves the image
+            return None
+        edges = []
+        for side in (-1.0, 1.0):
+            target = side * half_px
+            best = None
+            for k in range(len(ts) - 1):
+                inner, outer = (k + 1, k) if side < 0 else (k, k + 1)
+                if v[inner] > 0.5 >= v[outer]:
+                    t = _crossing(ts[k], v[k], ts[k + 1], v[k + 1])
+                    if abs(t - target) <= st.search_px and (best is None or
+                                                            abs(t - target) < abs(best - target)):
+                        best = t
+            edges.append(best)
+        lo, hi = edges
+        if lo is not None and hi is not None:
+            width = hi - lo
+            if abs(width - 2 * half_px) <= st.width_tolerance * 2 * half_px:
+                return 0.5 * (lo + hi), st.sigma_across_px
+            return None
+        one_sided = 2.5 * st.sigma_across_px + 0.1 * half_px  # the radius is a prediction
+        if lo is not None:
+            return lo + half_px, one_sided
+        if hi is not None:
+            return hi - half_px, one_sided
+        return None
+
+    def _tip_shift(self, mask, model: InstrumentModel, q, t_img, half_px) -> float | None:
+        """How far along ``t_img`` the silhouette's distal end lies from the predicted one."""
+        st = self.settings
+        g = model.geometry
+        end = model.total_length_mm(q)
+        P_end, R_end = model.centreline(q, np.array([end]))
+        uv_end, ok = self.camera.project(P_end)
+        if not ok[0]:
+            return None
+        phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+        ring = P_end[0] + 0.5 * g.diameter_mm * (np.cos(phi)[:, None] * R_end[0][:, 0]
+                                                 + np.sin(phi)[:, None] * R_end[0][:, 1])
+        ring_uv, rok = self.camera.project(ring)
+        if not rok.all():
+            return None
+        predicted = float(np.max((ring_uv - uv_end[0]) @ t_img))  # the end ring's extreme
+        reach = st.search_px + half_px
+        ts = np.arange(predicted - reach, predicted + reach + st.step_px, st.step_px)
+        v = self._profile(mask, uv_end[0], t_img, ts)
+        if np.any(v < 0):
+            return None
+        inside = v > 0.5
+        # the last inside-to-outside transition walking outward from inside the tube
+        for k in range(len(ts) - 1, 0, -1):
+            if inside[k - 1] and not inside[k]:
+                if not inside[:k].all():
+                    return None  # a gap before the end: not a clean distal end
+                return _crossing(ts[k - 1], v[k - 1], ts[k], v[k]) - predicted
+        return None
+
+
+def _crossing(t0: float, v0: float, t1: float, v1: float) -> float:
+    """Where the profile crosses 0.5 between two samples (linear)."""
+    if v1 == v0:
+        return 0.5 * (t0 + t1)
+    return t0 + (0.5 - v0) * (t1 - t0) / (v1 - v0)
