@@ -25,6 +25,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import cv2
 import numpy as np
 
@@ -210,13 +212,15 @@ class MarkerlessDetector:
         if np.any(v < 0):
             return None
         inside = v > 0.5
-        # the last inside-to-outside transition walking outward from inside the tube
-        for k in range(len(ts) - 1, 0, -1):
-            if inside[k - 1] and not inside[k]:
-                if not inside[:k].all():
-                    return None  # a gap before the end: not a clean distal end
-                return _crossing(ts[k - 1], v[k - 1], ts[k], v[k]) - predicted
-        return None
+        # the inside-to-outside transition nearest the predicted end, with tube behind it
+        run = int(math.ceil(3.0 / st.step_px))
+        best = None
+        for k in range(run, len(ts)):
+            if inside[k - 1] and not inside[k] and inside[k - run:k].all():
+                t = _crossing(ts[k - 1], v[k - 1], ts[k], v[k])
+                if best is None or abs(t - predicted) < abs(best - predicted):
+                    best = t
+        return None if best is None else best - predicted
 
 
 def _crossing(t0: float, v0: float, t1: float, v1: float) -> float:
