@@ -23,9 +23,8 @@ with points defined by the model itself; the reference does not spell out its ex
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
