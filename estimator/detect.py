@@ -97,8 +97,12 @@ class MarkerDetector:
     def detect(self, image: np.ndarray, q_predicted: list[np.ndarray]) -> list[MarkerDetection]:
         """Markers of each instrument, given each one's predicted joints (3,)."""
         h, w = image.shape[:2]
-        predictions = [self._predict(model, q, ms) for model, q, ms in zip(
-            self.models, q_predicted, self.markers, strict=True)]
+        predictions, partial = [], []
+        for model, q, ms in zip(self.models, q_predicted, self.markers, strict=True):
+            predictions.append(self._predict(model, q, ms))
+            # the less of a band is in view, the less its centroid can be trusted: the
+            # occlusion is predicted from a coarse model, never exactly
+            partial.append(0.5 * (1.0 - self._visible_fraction) * self._band_size)
         full = [self._missing[i] >= self.settings.lost_after_frames
                 for i in range(len(self.models))]
         windows = [self._window(p[0], w, h, f) for p, f in zip(predictions, full, strict=True)]
@@ -117,8 +121,9 @@ class MarkerDetector:
                 pixels[m] = centroid - bias[m]
                 area[m] = a
                 ratio = expected[m] / a if a > 0 else np.inf
-                sigma[m] = self.settings.sigma_px * float(np.clip(math.sqrt(max(ratio, 1.0)),
-                                                                  1.0, 5.0))
+                base = self.settings.sigma_px * float(np.clip(math.sqrt(max(ratio, 1.0)),
+                                                              1.0, 5.0))
+                sigma[m] = math.hypot(base, float(partial[i][m]))
             found = np.isfinite(pixels[:, 0]).any()
             self._missing[i] = 0 if found else self._missing[i] + 1
             out.append(MarkerDetection(pixels, sigma, area, full[i]))
@@ -149,6 +154,8 @@ class MarkerDetector:
         seen = cok & (label[px[:, 1], px[:, 0]] == mat + 1)
         bias = np.zeros((3, 2))
         expected = np.zeros(3)
+        self._visible_fraction = np.zeros(3)
+        self._band_size = np.zeros(3)
         uv = uv.copy()
         for m in range(3):
             band = mat == m + 1
@@ -161,6 +168,8 @@ class MarkerDetector:
             centroid = (centre_uv[visible] * areas[visible, None]).sum(axis=0) / a
             bias[m] = centroid - uv[m]
             expected[m] = a
+            self._visible_fraction[m] = a / total
+            self._band_size[m] = float(np.sqrt(total))
         return uv, bias, expected
 
     def _window(self, uv: np.ndarray, w: int, h: int, full: bool):

@@ -90,12 +90,14 @@ def _joint_distance(model: InstrumentModel, a: np.ndarray, b: np.ndarray) -> flo
 
 
 def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarray,
-              tol_mm: float = 1e-4, max_iterations: int = 60) -> IKResult:
+              tol_mm: float = 1e-4, max_iterations: int = 60,
+              same_branch: bool = False) -> IKResult:
     """q with the tip at ``p_cam_target`` (3,) mm in C0, on the branch nearest ``q_seed``.
 
     Of the solution found and its mirror ``(q1, q2 +/- pi, -q3)`` (same shape), the one
-    nearer the seed in range-normalised joint distance is returned, so a servo that calls
-    this every cycle with the current q never jumps branch.
+    nearer the seed in range-normalised joint distance is returned. ``same_branch``: only the
+    Newton iteration from the seed, never the other starts: a servo calling this every cycle
+    gets the closest reachable pose on its own branch, never a jump to the other one.
     """
     target = np.asarray(p_cam_target, dtype=float)
     seed = np.asarray(q_seed, dtype=float)
@@ -105,7 +107,7 @@ def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarr
     total = 0
     q, err, it = _newton(model, target, seed, tol_mm, max_iterations)
     total += it
-    if err >= tol_mm:
+    if err >= tol_mm and not same_branch:
         start = _closed_form_start(model, target)
         for q0 in (start, model.mirror(start)):
             if q0 is None:
@@ -120,7 +122,7 @@ def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarr
                         f"target {np.round(target, 3).tolist()} mm is out of reach: closest "
                         f"tip {np.round(closest, 3).tolist()} mm, {err:.3f} mm away")
     mirror = model.mirror(q)
-    if mirror is not None and model.limits.contains(mirror) and \
+    if not same_branch and mirror is not None and model.limits.contains(mirror) and \
             _joint_distance(model, mirror, seed) < _joint_distance(model, q, seed):
         q = mirror
     return IKResult(q, True, err, total, "ok")

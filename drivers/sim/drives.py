@@ -40,7 +40,10 @@ class DriveBank:
     """All simulated drives on one network, and the plant behind them."""
 
     def __init__(self, network: canopen.Network, specs: Sequence[DriveSpec], eds_path,
-                 settings: SimSettings, period_s: float) -> None:
+                 settings: SimSettings, period_s: float,
+                 initial_q: dict[str, np.ndarray] | None = None) -> None:
+        """``initial_q``: each instrument's starting joints; ``settings.initial_q`` for any
+        not given."""
         self.network = network
         self.specs = list(specs)
         self.settings = settings
@@ -48,7 +51,8 @@ class DriveBank:
         self.drives: list[SimulatedDrive] = []
         self.joints: list[TransmissionState] = []
         for k, spec in enumerate(self.specs):
-            q0 = settings.initial_q[spec.joint.index]
+            start = (initial_q or {}).get(spec.instrument, settings.initial_q)
+            q0 = float(start[spec.joint.index])
             cpr = spec.encoder_counts_per_rev
             motor = MotorParams(bandwidth_hz=settings.motor_bandwidth_hz,
                                 damping=settings.motor_damping,

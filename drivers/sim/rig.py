@@ -23,14 +23,14 @@ class InProcessRig:
 
     def __init__(self, specs: list[DriveSpec], can: CanSettings, sim: SimSettings,
                  channel: str | None = None, clock=None, sim_specs: list[DriveSpec] | None = None,
-                 client_can: CanSettings | None = None) -> None:
+                 client_can: CanSettings | None = None, initial_q=None) -> None:
         """``sim_specs`` / ``client_can``: what the simulated side really has, when a test
         gives the controller a different belief (a wrong node id, a broken EDS)."""
         self.channel = channel or f"endoservo-rig-{os.getpid()}-{next(_channels)}"
         bus = BusConfig("virtual", self.channel)
         self.sim_network = connect_network(open_bus(bus))
         self.bank = DriveBank(self.sim_network, sim_specs or specs, can.eds_path, sim,
-                              can.period_s)
+                              can.period_s, initial_q)
         self.network = connect_network(open_bus(bus))
         self.group = DriveGroup(self.network, specs, client_can or can, clock=clock)
         self._taps: list = []

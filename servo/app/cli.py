@@ -31,6 +31,17 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--frames", type=int, default=2000,
                        help="frames per instrument (default 2000)")
     bench.add_argument("--seed", type=int, default=0)
+    sim = sub.add_parser("sim", help="the closed loop in simulation (the main job)")
+    sim.add_argument("--config", default=None)
+    sim.add_argument("--duration-s", type=float, default=None,
+                     help="simulated seconds (default: the teleop script, about 21 s)")
+    sim.add_argument("--out", default="out/sim", help="folder for report.json and telemetry")
+    sim.add_argument("--realtime", action="store_true", help="pace the loop by the wall clock")
+    sim.add_argument("--law", choices=["ibvs", "tip"], default="ibvs")
+    sim.add_argument("--camera", choices=["render", "points"], default="render")
+    sim.add_argument("--no-baseline", action="store_true",
+                     help="skip the open-loop run (camera feedback off)")
+    sim.add_argument("--seed", type=int, default=0)
     render = sub.add_parser("render", help="render a simulated endoscope sequence")
     render.add_argument("--config", default=None)
     render.add_argument("--out", required=True, help="output folder")
@@ -63,6 +74,21 @@ def main(argv: list[str] | None = None) -> int:
         config = load_config(args.config)
         if args.command in ("render", "estimate"):
             return _images(args, config)
+        if args.command == "sim":
+            from pathlib import Path
+
+            from servo.law import LawKind
+
+            from . import sim
+            from .images import progress_bar
+
+            if args.duration_s is not None and not args.duration_s > 0:
+                print("endoservo: --duration-s must be > 0", file=sys.stderr)
+                return EXIT_BAD_INPUT
+            opts = sim.SimOptions(duration_s=args.duration_s, realtime=args.realtime,
+                                  law=LawKind(args.law), camera=args.camera,
+                                  baseline=not args.no_baseline, seed=args.seed)
+            return sim.main(config, opts, Path(args.out), progress_bar("sim"))
         if args.command == "bench" and args.what == "images":
             from . import bench_images
 

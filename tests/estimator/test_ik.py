@@ -56,3 +56,14 @@ def test_unreachable_target_is_a_clear_failure(model):
 def test_non_finite_target_is_refused(model):
     r = solve_tip(model, np.array([np.nan, 0.0, 30.0]), np.array([20.0, 0.0, 0.3]))
     assert not r.converged and "finite" in r.message
+
+
+def test_same_branch_never_jumps(model):
+    # a target the seed's branch cannot reach (insertion limit), its mirror branch can
+    q = np.array([6.0, 0.7, 0.9])
+    target = model.tip(q) + np.array([0.0, 0.0, -4.0])
+    free = solve_tip(model, target, q)
+    kept = solve_tip(model, target, q, same_branch=True)
+    assert abs(kept.q[1] - q[1]) < 0.5 and np.sign(kept.q[2]) == np.sign(q[2])
+    assert np.linalg.norm(model.tip(kept.q) - target) >= np.linalg.norm(
+        model.tip(free.q) - target) - 1e-9

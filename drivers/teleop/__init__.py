@@ -1,0 +1,6 @@
+"""Master-device input: where the surgeon wants each tip. Sources behind `TeleopSource`."""
+
+from .base import TeleopSample, TeleopSource
+from .scripted import ScriptedTeleop, default_script
+
+__all__ = ["ScriptedTeleop", "TeleopSample", "TeleopSource", "default_script"]

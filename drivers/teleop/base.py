@@ -1,0 +1,25 @@
+"""The seam every teleop source sits behind."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class TeleopSample:
+    """The surgeon's command for one instrument: the tip target in the camera frame (mm),
+    the deadman, and when it was issued (s, the controller's clock)."""
+
+    time_s: float
+    tip_mm: np.ndarray
+    enable: bool
+
+
+class TeleopSource(ABC):
+    @abstractmethod
+    def poll(self, t: float) -> dict[str, TeleopSample]:
+        """The latest sample of each instrument at time ``t`` (instruments not heard from
+        are absent)."""

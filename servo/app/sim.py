@@ -1,0 +1,348 @@
+"""``endoservo sim``: the whole loop in simulation, and its report.
+
+Simulated CiA 402 drives and the transmission with backlash on the virtual CAN bus (SYNC is
+the clock: lockstep, or paced by the wall clock with ``--realtime``); the endoscope camera at
+30 fps, rendered and run through the marker detector (or, with ``--camera points``, the true
+projections plus pixel noise), each frame's estimate arriving 1-2 frames late; the tracker;
+one controller per instrument at the CAN cycle rate; the scripted teleop (figure-eight at
+5 mm/s, then 5 mm steps). With the baseline (default) the same scenario runs a second time
+with the camera feedback off, motors driven by the IK alone: the open-loop figure.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+
+from drivers.sim.rig import InProcessRig
+from drivers.sim.shape import TrueShape
+from drivers.teleop.scripted import ScriptedTeleop, default_script
+from estimator import InstrumentModel, Tracker, make_camera
+from servo.clock import RealClock, SimulatedClock
+from servo.controller import InstrumentController
+from servo.law import LawKind, LawSettings
+from servo.loop import FixedRateLoop
+from servo.smoothing import MotionLimits
+from servo.supervisor import ServoState, SupervisorSettings
+
+from .bench_can import bus_load_percent
+from .config import Config
+from .images import ImagePipeline, make_renderer
+
+FPS = 30.0
+SETTLE_MM = 0.5
+EXCLUDE_AFTER_STEP_S = 1.0
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    duration_s: float | None = None  # None: the script's length
+    realtime: bool = False
+    law: LawKind = LawKind.IBVS
+    camera: str = "render"
+    baseline: bool = True
+    seed: int = 0
+
+
+def start_pose(model: InstrumentModel) -> np.ndarray:
+    """Where each instrument starts: a little inserted, rolled and bent toward the optical
+    axis, the bands in view (the working pose of the image sequences)."""
+    side = -math.copysign(1.0, float(model.geometry.T_cam_exit[0, 3]) or 1.0)
+    return np.array([15.0, 0.7 * side, 0.9 * side])
+
+
+class _Counter(can.Listener):
+    def __init__(self) -> None:
+        self.frames = 0
+
+    def on_message_received(self, msg) -> None:
+        self.frames += 1
+
+
+def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None) -> dict:
+    period = config.can.period_s
+    names = [g.name for g in config.instruments]
+    models = [InstrumentModel(g) for g in config.instruments]
+    camera = make_camera(config.camera)
+    q0 = {g.name: start_pose(m) for g, m in zip(config.instruments, models, strict=True)}
+    rng = np.random.default_rng(opts.seed)
+    renderer = make_renderer(config, opts.seed) if (feedback and opts.camera == "render") \
+        else None
+    shapes = renderer.shapes if renderer else [
+        TrueShape(g, config.shape, np.random.default_rng(opts.seed + 7919))
+        for g in config.instruments]
+    pipeline = ImagePipeline(config, "marker") if renderer else None
+    trackers = [Tracker(m, camera, config.tracker) for m in models]
+    teleop = ScriptedTeleop(default_script({n: m.tip(q0[n]) for n, m in zip(
+        names, models, strict=True)}), period)
+    duration = opts.duration_s or teleop.duration_s
+    cycles = int(round(duration / period))
+    law = LawSettings(kind=opts.law, feedback=feedback)
+    controllers = []
+    for g, m in zip(config.instruments, models, strict=True):
+        lim = MotionLimits(lower=g.limits.lower, upper=g.limits.upper)
+        controllers.append(InstrumentController(m, camera, law, lim, SupervisorSettings(),
+                                                period, q0[g.name]))
+    index = {(d.instrument, d.joint.index): k for k, d in enumerate(config.drives)}
+    order = [[index[(n, j)] for j in range(3)] for n in names]
+    frames_rx = _Counter()
+    log = {"t": np.zeros(cycles), "target": np.zeros((cycles, len(names), 3)),
+           "true": np.zeros((cycles, len(names), 3)), "setpoint": np.zeros((cycles, len(names), 3)),
+           "motor": np.zeros((cycles, len(names), 3)), "state": np.zeros((cycles, len(names)), int),
+           "true_q": np.zeros((cycles, len(names), 3)), "offset": np.zeros((cycles, len(names), 3))}
+    estimates, est_latency = [], []
+    queue: list[tuple[float, float, list]] = []  # (release, capture time, frame data)
+    faults: list = []
+    state_codes = {s: i for i, s in enumerate(ServoState)}
+    with InProcessRig(list(config.drives), config.can, config.sim, initial_q=q0) as rig:
+        rig.network.notifier.add_listener(frames_rx)
+        fb = rig.group.start()
+        for c, n in zip(controllers, names, strict=True):
+            q_m = fb.positions[order[names.index(n)]]
+            c.hold_here(q_m)
+            c.supervisor.enable(0.0)
+            c.supervisor.drives_enabled(0.0)
+        next_frame = [0.0]
+        frame_no = [0]
+        wall0 = time.perf_counter()
+
+        def camera_frame(t: float, motor_q: list[np.ndarray]) -> None:
+            true_q = [rig.bank.true_q(n) for n in names]
+            latency = rng.uniform(1.0, 2.0) / FPS
+            if renderer is not None:
+                image, truths = renderer.render(true_q, frame_no[0])
+                queue.append((t + latency, t, ["render", image, truths, motor_q]))
+            else:
+                pts = []
+                for shape, q in zip(shapes, true_q, strict=True):
+                    P = shape.points(q)
+                    uv, ok = camera.project(P)
+                    uv = uv + rng.normal(0.0, config.pixel_sigma_px, uv.shape)
+                    ok &= camera.in_image(uv)
+                    uv[~ok] = np.nan
+                    pts.append((uv, P))
+                queue.append((t + latency, t, ["points", pts, motor_q]))
+            frame_no[0] += 1
+
+        def process(capture: float, data: list) -> None:
+            t0 = time.perf_counter()
+            if data[0] == "render":
+                _, image, truths, motor_q = data
+                ests = pipeline.step(image, motor_q, capture)
+                pixels = [d.pixels for d in pipeline.last_detections]
+                true_tips = [tr.p_cam_points[2] for tr in truths]
+            else:
+                _, pts, motor_q = data
+                ests = [tr.update(uv, config.pixel_sigma_px, q, capture)
+                        for tr, (uv, _), q in zip(trackers, pts, motor_q, strict=True)]
+                pixels = [uv for uv, _ in pts]
+                true_tips = [P[2] for _, P in pts]
+            est_latency.append(time.perf_counter() - t0)
+            for i, (c, e, px) in enumerate(zip(controllers, ests, pixels, strict=True)):
+                c.on_estimate(e, px)
+                estimates.append((capture, i, e.valid, e.p_cam_tip.copy(), true_tips[i]))
+
+        def step(k: int, t: float) -> bool:
+            nonlocal fb
+            motor = [fb.positions[o] for o in order]
+            if feedback and t + 1e-9 >= next_frame[0]:
+                # the encoders' prediction of the true joints: motors plus the known offset
+                camera_frame(t, [m + c.law.offset for m, c in zip(motor, controllers,
+                                                                   strict=True)])
+                next_frame[0] += 1.0 / FPS
+            while queue and queue[0][0] <= t + 1e-9:
+                _, capture, data = queue.pop(0)
+                process(capture, data)
+            samples = teleop.poll(t)
+            setpoints = np.array(fb.positions)
+            for i, (c, n) in enumerate(zip(controllers, names, strict=True)):
+                s = samples[n]
+                setpoints[order[i]] = c.step(t, s.tip_mm, s.time_s, s.enable, motor[i])
+                log["target"][k, i] = s.tip_mm
+                log["setpoint"][k, i] = setpoints[order[i]]
+                log["motor"][k, i] = motor[i]
+                log["state"][k, i] = state_codes[c.supervisor.state]
+                true_q = rig.bank.true_q(n)
+                log["true_q"][k, i] = true_q
+                log["offset"][k, i] = c.law.offset
+                log["true"][k, i] = shapes[i].points(true_q)[2]
+            fb = rig.group.cycle(setpoints)
+            for f in fb.faults:
+                faults.append(f)
+                for c in controllers:
+                    c.supervisor.trip(t, str(f))
+            log["t"][k] = t
+            if progress and k % 50 == 0:
+                progress(k, cycles)
+            return True
+
+        clock = RealClock() if opts.realtime else SimulatedClock()
+        loop = FixedRateLoop(period, clock, capacity=cycles + 1)
+        stats = loop.run(step, cycles)
+        wall = time.perf_counter() - wall0
+        if progress:
+            progress(cycles, cycles)
+        frames_tx = stats.cycles * (len(config.drives) + 1)
+        load = bus_load_percent(rig.group, config.can.cycle_rate_hz,
+                                config.can.heartbeat_period_ms, config.bus.bitrate)
+        errors = rig.group.watcher.error_frames
+    return {"log": log, "estimates": estimates, "estimator_latency_s": est_latency,
+            "stats": stats, "wall_s": wall, "sim_s": stats.cycles * period, "faults": faults,
+            "scripts": teleop.scripts, "names": names, "controllers": controllers,
+            "can": {"frames_tx": frames_tx, "frames_rx": frames_rx.frames,
+                    "bus_load_percent": load, "errors": errors}}
+
+
+def _rms(e: np.ndarray) -> dict:
+    if e.size == 0:
+        return {"x": math.nan, "y": math.nan, "z": math.nan, "3d": math.nan}
+    r = np.sqrt(np.mean(e ** 2, axis=0))
+    return {"x": float(r[0]), "y": float(r[1]), "z": float(r[2]),
+            "3d": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))}
+
+
+def _continuous(t: np.ndarray, script) -> np.ndarray:
+    mask = t >= script.hold_s + 1.0
+    for ts in script.steps:
+        mask &= ~((t >= ts) & (t < ts + EXCLUDE_AFTER_STEP_S))
+    return mask
+
+
+def _steps(t, true, target, script) -> tuple[list, list]:
+    settling, overshoot = [], []
+    ends = list(script.steps[1:]) + [t[-1] + 1e-9]
+    for ts, te, axis, sign in zip(script.steps, ends, script.step_axes, script.step_signs,
+                                  strict=True):
+        w = (t >= ts) & (t < te)
+        if w.sum() < 2:
+            continue
+        err = np.linalg.norm(true[w] - target[w], axis=1)
+        outside = np.nonzero(err >= SETTLE_MM)[0]
+        settled_at = 0 if outside.size == 0 else outside[-1] + 1
+        settling.append(float(t[w][settled_at] - ts) if settled_at < w.sum() else math.inf)
+        before = target[np.searchsorted(t, ts) - 1, axis]
+        direction = sign * (script.x_toward_axis if axis == 0 else 1.0) * np.sign(script.step_mm)
+        progress = (true[w, axis] - before) * direction
+        overshoot.append(float(max(0.0, progress.max() - abs(script.step_mm))
+                               / abs(script.step_mm) * 100.0))
+    return settling, overshoot
+
+
+def report(config: Config, closed: dict, open_loop: dict | None) -> dict:
+    t = closed["log"]["t"]
+    out = {"sim_time_s": closed["sim_s"], "wall_time_s": closed["wall_s"],
+           "realtime_factor": closed["sim_s"] / max(closed["wall_s"], 1e-9), "instruments": []}
+    for i, name in enumerate(closed["names"]):
+        script = closed["scripts"][name]
+        mask = _continuous(t, script)
+        true, target = closed["log"]["true"][:, i], closed["log"]["target"][:, i]
+        err = true[mask] - target[mask]
+        est = [(e[3] - e[4]) for e in closed["estimates"] if e[1] == i and e[2]]
+        all_est = [e for e in closed["estimates"] if e[1] == i]
+        settling, overshoot = _steps(t, true, target, script)
+        entry = {"name": name, "tracking_rms_mm": _rms(err),
+                 "max_tracking_error_mm": float(np.max(np.linalg.norm(err, axis=1)))
+                 if err.size else math.nan,
+                 "estimation_rms_mm": _rms(np.array(est).reshape(-1, 3)),
+                 "estimate_valid_fraction": float(np.mean([e[2] for e in all_est]))
+                 if all_est else math.nan,
+                 "settling_time_s": max(settling) if settling else math.nan,
+                 "settling_times_s": settling,
+                 "overshoot_percent": max(overshoot) if overshoot else math.nan,
+                 "roll_scaled_cycles": closed["controllers"][i].roll_scaled,
+                 "unreachable_targets": closed["controllers"][i].law.unreachable}
+        if open_loop is not None:
+            ot = open_loop["log"]["true"][:, i]
+            otg = open_loop["log"]["target"][:, i]
+            entry["open_loop_rms_mm"] = _rms(ot[mask] - otg[mask])
+        out["instruments"].append(entry)
+    s = closed["stats"]
+    out["loop"] = {"rate_hz": s.rate_hz, "cycles": s.cycles, "overruns": s.overruns,
+                   "cycle_compute_us": s.compute_us, "jitter_us": s.jitter_us}
+    lat = np.array(closed["estimator_latency_s"]) * 1e3
+    out["estimator"] = {"frames": int(len(lat)),
+                        "latency_ms": {"median": float(np.median(lat)) if lat.size else 0.0,
+                                       "p99": float(np.percentile(lat, 99)) if lat.size else 0.0}}
+    out["can"] = closed["can"]
+    out["faults"] = [str(f) for f in closed["faults"]]
+    return out
+
+
+def write_outputs(out_dir: Path, rep: dict, closed: dict) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "report.json").write_text(json.dumps(rep, indent=2))
+    log = closed["log"]
+    states = list(ServoState)
+    with open(out_dir / "telemetry.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t_s", "instrument", "state", "target_x_mm", "target_y_mm", "target_z_mm",
+                    "tip_x_mm", "tip_y_mm", "tip_z_mm", "motor_q1_mm", "motor_q2_rad",
+                    "motor_q3_rad", "setpoint_q1_mm", "setpoint_q2_rad", "setpoint_q3_rad"])
+        for k in range(len(log["t"])):
+            for i, name in enumerate(closed["names"]):
+                w.writerow([f"{log['t'][k]:.4f}", name, states[log["state"][k, i]].value,
+                            *(f"{v:.4f}" for v in log["target"][k, i]),
+                            *(f"{v:.4f}" for v in log["true"][k, i]),
+                            *(f"{v:.5f}" for v in log["motor"][k, i]),
+                            *(f"{v:.5f}" for v in log["setpoint"][k, i])])
+    with open(out_dir / "estimates.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["capture_time_s", "instrument", "valid", "est_x_mm", "est_y_mm", "est_z_mm",
+                    "true_x_mm", "true_y_mm", "true_z_mm"])
+        for capture, i, valid, est, true in closed["estimates"]:
+            w.writerow([f"{capture:.4f}", closed["names"][i], int(valid),
+                        *(f"{v:.4f}" for v in est), *(f"{v:.4f}" for v in true)])
+
+
+def print_summary(rep: dict) -> None:
+    print(f"\nclosed-loop simulation: {rep['sim_time_s']:.1f} s simulated in "
+          f"{rep['wall_time_s']:.1f} s ({rep['realtime_factor']:.1f}x real time)")
+    print(f"\n{'tip [mm]':<14}{'tracking RMS 3d':>16}{'open loop 3d':>14}{'estimation 3d':>15}"
+          f"{'max err':>9}{'valid':>8}{'settle s':>10}{'overshoot':>11}")
+    for e in rep["instruments"]:
+        ol = e.get("open_loop_rms_mm", {}).get("3d", math.nan)
+        print(f"{e['name']:<14}{e['tracking_rms_mm']['3d']:>16.3f}{ol:>14.3f}"
+              f"{e['estimation_rms_mm']['3d']:>15.3f}{e['max_tracking_error_mm']:>9.2f}"
+              f"{100 * e['estimate_valid_fraction']:>7.1f}%{e['settling_time_s']:>10.2f}"
+              f"{e['overshoot_percent']:>10.1f}%")
+    lp = rep["loop"]
+    print(f"\nloop {lp['rate_hz']:.0f} Hz, {lp['cycles']} cycles, {lp['overruns']} overruns, "
+          f"compute median {lp['cycle_compute_us']['median']:.0f} us (p99 "
+          f"{lp['cycle_compute_us']['p99']:.0f}); estimator {rep['estimator']['frames']} frames, "
+          f"{rep['estimator']['latency_ms']['median']:.2f} ms median; CAN "
+          f"{rep['can']['bus_load_percent']:.1f} % load, {rep['can']['errors']} errors; faults: "
+          f"{len(rep['faults'])}")
+    ok = lambda c: "ok" if c else "MISSED"  # noqa: E731
+    print(f"\n{'target':<50}{'measured':>10}  status")
+    for e in rep["instruments"]:
+        r = e["tracking_rms_mm"]["3d"]
+        ol = e.get("open_loop_rms_mm", {}).get("3d", math.nan)
+        print(f"{e['name'] + ': tracking RMS <= 0.5 mm (3d)':<50}{r:>8.3f}mm  {ok(r <= 0.5)}")
+        if math.isfinite(ol):
+            print(f"{e['name'] + ': <= 10 % of open loop':<50}{100 * r / ol:>9.1f}%  "
+                  f"{ok(r <= 0.1 * ol)}")
+        print(f"{e['name'] + ': 5 mm step settles within 0.5 mm in <= 0.6 s':<50}"
+              f"{e['settling_time_s']:>9.2f}s  {ok(e['settling_time_s'] <= 0.6)}")
+        print(f"{e['name'] + ': overshoot <= 10 %':<50}{e['overshoot_percent']:>9.1f}%  "
+              f"{ok(e['overshoot_percent'] <= 10)}")
+    print(f"{'simulation >= 2x real time (rendering)':<50}{rep['realtime_factor']:>9.1f}x  "
+          f"{ok(rep['realtime_factor'] >= 2)}")
+
+
+def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:
+    closed = run_once(config, opts, feedback=True, progress=progress)
+    open_loop = run_once(config, opts, feedback=False) if opts.baseline else None
+    rep = report(config, closed, open_loop)
+    if out_dir is not None:
+        write_outputs(out_dir, rep, closed)
+    print_summary(rep)
+    if out_dir is not None:
+        print(f"\nreport: {out_dir / 'report.json'}; telemetry: {out_dir / 'telemetry.csv'}")
+    return 3 if rep["faults"] else 0

@@ -1,0 +1,90 @@
+"""Joint references to jerk-limited setpoints with ruckig, one generator per instrument.
+
+Each cycle the reference (3,) becomes ruckig's target position and the previous setpoint
+its current state; the new setpoint respects each joint's velocity, acceleration and jerk
+limit. Two things ruckig (community) does not do are done here: the reference is clamped
+into the joint range with its margin before ruckig sees it (ruckig ignores position
+limits), and the output is clamped again, its velocity zeroed at a limit, so no setpoint
+ever leaves the range.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import InputParameter, OutputParameter, Result, Ruckig, Synchronization
+
+__all__ = ["JointSmoother", "MotionLimits"]
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """Per joint (insertion mm, roll rad, bending rad): velocity, acceleration, jerk, and the
+    range with the margin kept from each end."""
+
+    max_velocity: tuple[float, float, float] = (15.0, 1.5, 1.5)
+    max_acceleration: tuple[float, float, float] = (100.0, 10.0, 10.0)
+    max_jerk: tuple[float, float, float] = (2000.0, 200.0, 200.0)
+    lower: tuple[float, float, float] = (5.0, -3.14159265, -1.6)
+    upper: tuple[float, float, float] = (35.0, 3.14159265, 1.6)
+    margin: tuple[float, float, float] = (0.5, 0.05, 0.05)
+
+
+class JointSmoother:
+    def __init__(self, limits: MotionLimits, period_s: float, q0: np.ndarray) -> None:
+        self.limits = limits
+        self._lo = np.asarray(limits.lower) + np.asarray(limits.margin)
+        self._hi = np.asarray(limits.upper) - np.asarray(limits.margin)
+        self._otg = Ruckig(3, period_s)
+        self._in = InputParameter(3)
+        self._out = OutputParameter(3)
+        self._in.max_velocity = list(limits.max_velocity)
+        self._in.max_acceleration = list(limits.max_acceleration)
+        self._in.max_jerk = list(limits.max_jerk)
+        # each joint as fast as its own limits allow: the reference moves every cycle, a
+        # common arrival time would only slow the quick joints
+        self._in.synchronization = Synchronization.No
+        self.reset(q0)
+        self.clamped = 0
+
+    def reset(self, q: np.ndarray) -> None:
+        """Start from rest at ``q`` (after enabling, after a fault)."""
+        q = np.clip(np.asarray(q, float), self._lo, self._hi)
+        self._in.current_position = q.tolist()
+        self._in.current_velocity = [0.0, 0.0, 0.0]
+        self._in.current_acceleration = [0.0, 0.0, 0.0]
+        self.position = q.copy()
+        self.velocity = np.zeros(3)
+
+    def step(self, reference: np.ndarray,
+             reference_velocity: np.ndarray | None = None) -> np.ndarray:
+        """The next setpoint (3,) toward ``reference``, arriving with ``reference_velocity``
+        (the reference's own motion, so a moving target is followed without lag; clamped to
+        the velocity limits, and zero at a range limit)."""
+        target = np.clip(reference, self._lo, self._hi)
+        if not np.all(np.isfinite(target)):
+            target = self.position  # a broken reference holds position
+        v_max = np.asarray(self.limits.max_velocity)
+        v = np.zeros(3) if reference_velocity is None else np.clip(
+            np.nan_to_num(reference_velocity), -v_max, v_max)
+        v[(target <= self._lo) | (target >= self._hi)] = 0.0
+        self._in.target_position = target.tolist()
+        self._in.target_velocity = v.tolist()
+        result = self._otg.update(self._in, self._out)
+        if result not in (Result.Working, Result.Finished):
+            raise RuntimeError(f"ruckig: {result} for target {target.tolist()}")
+        p = np.array(self._out.new_position)
+        v = np.array(self._out.new_velocity)
+        a = np.array(self._out.new_acceleration)
+        outside = (p < self._lo) | (p > self._hi)
+        if outside.any():  # ours: ruckig does not know the range
+            self.clamped += 1
+            p = np.clip(p, self._lo, self._hi)
+            v[outside] = 0.0
+            a[outside] = 0.0
+        self._in.current_position = p.tolist()
+        self._in.current_velocity = v.tolist()
+        self._in.current_acceleration = a.tolist()
+        self.position, self.velocity = p, v
+        return p

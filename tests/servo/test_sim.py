@@ -1,0 +1,69 @@
+import json
+
+import numpy as np
+
+from drivers.teleop.scripted import ScriptedTeleop, default_script
+from servo.app import sim
+from servo.app.cli import main
+
+
+def test_default_script_speed_steps_and_workspace():
+    teleop = ScriptedTeleop(default_script({"left": np.array([-5.0, 5.0, 35.0]),
+                                            "right": np.array([5.0, 5.0, 35.0])}))
+    s = teleop.scripts["left"]
+    path = np.array([teleop.poll(t)["left"].tip_mm for t in np.arange(s.hold_s + 0.01,
+                                                                      s.hold_s + s.eight_s, 0.004)])
+    speed = np.linalg.norm(np.diff(path, axis=0), axis=1) / 0.004
+    assert abs(np.median(speed) - 5.0) < 0.05
+    before = teleop.poll(s.steps[0] - 0.01)["left"].tip_mm
+    after = teleop.poll(s.steps[0] + 0.01)["left"].tip_mm
+    np.testing.assert_allclose(after - before, [5.0, 0.0, 0.0], atol=1e-9)  # toward the axis
+    r_before = teleop.poll(s.steps[0] - 0.01)["right"].tip_mm
+    r_after = teleop.poll(s.steps[0] + 0.01)["right"].tip_mm
+    np.testing.assert_allclose(r_after - r_before, [-5.0, 0.0, 0.0], atol=1e-9)
+    end = teleop.poll(teleop.duration_s)["left"].tip_mm
+    eight_end = teleop.poll(s.steps[0] - 0.01)["left"].tip_mm
+    np.testing.assert_allclose(end, eight_end, atol=1e-9)  # the steps go out and back
+
+
+def test_closed_loop_beats_open_loop_in_simulation(config, tmp_path):
+    opts = sim.SimOptions(duration_s=8.0, camera="points", seed=1)
+    closed = sim.run_once(config, opts, feedback=True)
+    open_loop = sim.run_once(config, opts, feedback=False)
+    rep = sim.report(config, closed, open_loop)
+    for e in rep["instruments"]:
+        assert e["estimate_valid_fraction"] > 0.95
+        assert e["tracking_rms_mm"]["3d"] < 0.8 * e["open_loop_rms_mm"]["3d"]
+        assert e["estimation_rms_mm"]["3d"] < 0.3
+    assert rep["loop"]["cycles"] == 2000 and rep["faults"] == []
+    # nothing past a joint limit, whatever the targets
+    for i, g in enumerate(config.instruments):
+        sp = closed["log"]["setpoint"][:, i]
+        assert np.all(sp >= np.asarray(g.limits.lower) - 1e-9)
+        assert np.all(sp <= np.asarray(g.limits.upper) + 1e-9)
+
+
+def test_two_runs_with_one_seed_are_identical(config):
+    opts = sim.SimOptions(duration_s=3.0, camera="points", seed=4)
+    a = sim.run_once(config, opts, feedback=True)
+    b = sim.run_once(config, opts, feedback=True)
+    np.testing.assert_array_equal(a["log"]["true"], b["log"]["true"])
+    np.testing.assert_array_equal(a["log"]["setpoint"], b["log"]["setpoint"])
+
+
+def test_sim_command_writes_the_report(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["sim", "--camera", "points", "--duration-s", "4", "--out", str(out)])
+    assert code == 0
+    rep = json.loads((out / "report.json").read_text())
+    for key in ("sim_time_s", "wall_time_s", "realtime_factor", "instruments", "loop",
+                "estimator", "can", "faults"):
+        assert key in rep
+    e = rep["instruments"][0]
+    for key in ("tracking_rms_mm", "open_loop_rms_mm", "estimation_rms_mm",
+                "max_tracking_error_mm", "estimate_valid_fraction", "settling_time_s",
+                "overshoot_percent"):
+        assert key in e
+    assert set(rep["loop"]["cycle_compute_us"]) == {"median", "p99", "max"}
+    assert (out / "telemetry.csv").read_text().startswith("t_s,instrument,state")
+    assert "closed-loop simulation" in capsys.readouterr().out

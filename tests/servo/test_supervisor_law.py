@@ -1,0 +1,98 @@
+import math
+
+import numpy as np
+
+from estimator import Tracker, make_camera
+from servo.law import LawKind, LawSettings, ServoLaw
+from servo.supervisor import HoldReason, ServoState, Supervisor, roll_scale
+
+
+def _servoing(t=0.0):
+    s = Supervisor()
+    s.enable(t)
+    s.drives_enabled(t)
+    s.update(t, t, t, True)
+    return s
+
+
+def test_state_sequence_and_hold_reasons():
+    s = Supervisor()
+    assert s.state is ServoState.DISABLED
+    s.update(0.0, 0.0, 0.0, True)
+    assert s.state is ServoState.DISABLED  # nothing moves before enabling
+    s.enable(0.0)
+    assert s.state is ServoState.ENABLING
+    s.drives_enabled(0.1)
+    assert s.state is ServoState.HOLD
+    assert s.update(0.2, math.nan, 0.2, True) is ServoState.HOLD
+    assert s.reason is HoldReason.NO_ESTIMATE
+    assert s.update(0.3, 0.25, 0.3, True) is ServoState.SERVOING
+    assert s.update(0.5, 0.34, 0.5, True) is ServoState.HOLD  # estimate 160 ms old
+    assert s.reason is HoldReason.ESTIMATE_STALE
+    assert s.update(0.6, 0.55, 0.49, True) is ServoState.HOLD  # teleop 110 ms old
+    assert s.reason is HoldReason.TELEOP_STALE
+    assert s.update(0.7, 0.65, 0.7, False) is ServoState.HOLD
+    assert s.reason is HoldReason.DEADMAN
+    assert s.update(0.8, 0.75, 0.8, True) is ServoState.SERVOING
+
+
+def test_fault_from_anywhere_and_reset_only_on_request():
+    for setup in (Supervisor, _servoing):
+        s = setup()
+        s.trip(1.0, "node 3: EMCY 0x2310")
+        assert s.state is ServoState.FAULT and "0x2310" in s.fault
+        s.update(1.1, 1.1, 1.1, True)
+        s.enable(1.1)
+        s.drives_enabled(1.1)
+        assert s.state is ServoState.FAULT  # nothing but a reset leaves FAULT
+        s.reset(2.0)
+        assert s.state is ServoState.DISABLED
+
+
+def test_roll_is_scaled_then_halted_near_straight(model):
+    L = model.geometry.bending_length_mm
+    scales = [roll_scale(model.tip_jacobian(np.array([20.0, 0.3, q3])), 25.0, 80.0, L)
+              for q3 in (0.5, 0.05, 0.03, 0.02, 0.0)]
+    assert scales[0] == 1.0 and scales[-1] == 0.0
+    assert all(a >= b for a, b in zip(scales, scales[1:], strict=False))
+    assert 0.0 < min(s for s in scales if s > 0) < 1.0
+
+
+def test_the_correction_converges_to_the_true_offset(model, fisheye):
+    # the plant: true joints = motors + a fixed offset (backlash taken up one way)
+    offset = np.array([0.5, 0.06, -0.08])
+    q_motor = np.array([18.0, 0.5, 0.8])
+    for kind in LawKind:
+        law = ServoLaw(model, fisheye, LawSettings(kind=kind, gain=0.5), q_motor)
+        tracker = Tracker(model, fisheye)
+        for _ in range(25):
+            q_true = q_motor + offset
+            uv, _ = fisheye.project(model.points(q_true))
+            # the encoder prediction of the true joints: motors plus the offset known so far
+            est = tracker.update(uv, 0.5, q_motor + law.offset, time_s=0.0)
+            assert est.valid
+            law.correct(est, uv, q_motor)
+        np.testing.assert_allclose(law.offset, offset, atol=2e-3, err_msg=kind.value)
+
+
+def test_open_loop_law_ignores_the_camera(model, fisheye):
+    q = np.array([18.0, 0.5, 0.8])
+    law = ServoLaw(model, fisheye, LawSettings(feedback=False), q)
+    tracker = Tracker(model, fisheye)
+    uv, _ = fisheye.project(model.points(q + 0.2))
+    law.correct(tracker.update(uv, 0.5, q), uv, q)
+    np.testing.assert_array_equal(law.offset, 0.0)
+
+
+def test_target_joints_feed_forward_the_ik(model, fisheye):
+    q = np.array([18.0, 0.5, 0.8])
+    law = ServoLaw(model, fisheye, LawSettings(), q)
+    goal = model.tip(q + np.array([1.0, 0.05, -0.05]))
+    np.testing.assert_allclose(model.tip(law.target_joints(goal)), goal, atol=1e-3)
+    unreachable = model.tip(q) + np.array([0.0, 0.0, 500.0])
+    law.target_joints(unreachable)
+    assert law.unreachable == 1
+
+
+def test_fisheye_fixture_is_the_config_camera(config, fisheye):
+    assert make_camera(config.camera).intrinsics == fisheye.intrinsics
