@@ -13,10 +13,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-# The main job. Until the closed loop lands it runs the estimator benchmark on the embedded
-# default config (configs/sim.toml).
+# The main job: the closed-loop simulation on the embedded default config (configs/sim.toml).
 sim: $(STAMP)
-	$(BIN)/endoservo bench estimator
+	$(BIN)/endoservo sim
 
 test: $(STAMP)
 	$(BIN)/ruff check servo drivers estimator tests
@@ -24,6 +23,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/endoservo bench estimator
+	$(BIN)/endoservo bench images
+	$(BIN)/endoservo bench can
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

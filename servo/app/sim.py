@@ -55,7 +55,7 @@ def start_pose(model: InstrumentModel) -> np.ndarray:
     """Where each instrument starts: a little inserted, rolled and bent toward the optical
     axis, the bands in view (the working pose of the image sequences)."""
     side = -math.copysign(1.0, float(model.geometry.T_cam_exit[0, 3]) or 1.0)
-    return np.array([15.0, 0.7 * side, 0.9 * side])
+    return np.array([14.0, 1.2 * side, 0.9 * side])
 
 
 class _Counter(can.Listener):
