@@ -121,15 +121,11 @@ class InstrumentController:
             self.reference = reference
             self._servoing = True
             return self.smoother.step(self.reference, velocity)
-        elif state is ServoState.HOLD and self._servoing:
-            # come to rest where each joint can stop at its acceleration limit: no reversal
-            v = self.smoother.velocity
-            a = np.asarray(self.smoother.limits.max_acceleration)
-            self.reference = self.smoother.position + v * np.abs(v) / (2.0 * a)
-        elif state in (ServoState.FAULT, ServoState.DISABLED, ServoState.ENABLING):
-            self.reference = self.smoother.position.copy()
-        self._servoing = state is ServoState.SERVOING
-        return self.smoother.step(self.reference)
+        # HOLD and the rest: brake to rest within the limits, no reversal, and stay there
+        self._servoing = False
+        setpoint = self.smoother.brake()
+        self.reference = setpoint.copy()
+        return setpoint
 
     def hold_here(self, q: np.ndarray) -> None:
         """After enabling or a reset: everything starts from rest at the motors."""

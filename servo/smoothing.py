@@ -13,7 +13,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from ruckig import InputParameter, OutputParameter, Result, Ruckig, Synchronization
+from ruckig import (
+    ControlInterface,
+    InputParameter,
+    OutputParameter,
+    Result,
+    Ruckig,
+    Synchronization,
+)
 
 __all__ = ["JointSmoother", "MotionLimits"]
 
@@ -69,8 +76,20 @@ class JointSmoother:
         v = np.zeros(3) if reference_velocity is None else np.clip(
             np.nan_to_num(reference_velocity), -v_max, v_max)
         v[(target <= self._lo) | (target >= self._hi)] = 0.0
+        self._in.control_interface = ControlInterface.Position
         self._in.target_position = target.tolist()
         self._in.target_velocity = v.tolist()
+        return self._advance(target)
+
+    def brake(self) -> np.ndarray:
+        """The next setpoint of a stop: velocity to zero within the acceleration and jerk
+        limits, no reversal (ruckig's velocity interface), then rest where it stopped."""
+        self._in.control_interface = ControlInterface.Velocity
+        self._in.target_velocity = [0.0, 0.0, 0.0]
+        self._in.target_acceleration = [0.0, 0.0, 0.0]
+        return self._advance(self.position)
+
+    def _advance(self, target: np.ndarray) -> np.ndarray:
         result = self._otg.update(self._in, self._out)
         if result not in (Result.Working, Result.Finished):
             raise RuntimeError(f"ruckig: {result} for target {target.tolist()}")

@@ -66,7 +66,10 @@ class _Counter(can.Listener):
         self.frames += 1
 
 
-def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None) -> dict:
+def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
+             events=None) -> dict:
+    """One run. ``events(k, t, rig, controllers)``, when given, is called at the start of
+    every cycle: scripted incidents (a drive fault, an occlusion) for tests and studies."""
     period = config.can.period_s
     names = [g.name for g in config.instruments]
     models = [InstrumentModel(g) for g in config.instruments]
@@ -151,6 +154,8 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None) ->
 
         def step(k: int, t: float) -> bool:
             nonlocal fb
+            if events is not None:
+                events(k, t, rig, controllers)
             motor = [fb.positions[o] for o in order]
             if feedback and t + 1e-9 >= next_frame[0]:
                 # the encoders' prediction of the true joints: motors plus the known offset

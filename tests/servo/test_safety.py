@@ -1,0 +1,120 @@
+"""The supervisor's reactions, in the controller and in the closed loop."""
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from servo.app import sim
+from servo.controller import InstrumentController
+from servo.law import LawSettings
+from servo.smoothing import MotionLimits
+from servo.supervisor import ServoState, SupervisorSettings
+
+PERIOD = 0.004
+
+
+def _controller(model, fisheye, q0=(20.0, 0.6, 0.8)):
+    g = model.geometry
+    c = InstrumentController(model, fisheye, LawSettings(),
+                             MotionLimits(lower=g.limits.lower, upper=g.limits.upper),
+                             SupervisorSettings(), PERIOD, np.array(q0))
+    c.supervisor.enable(0.0)
+    c.supervisor.drives_enabled(0.0)
+    return c
+
+
+def _run(c, model, t0, cycles, target_at, estimate_fresh=lambda t: True, teleop_fresh=None):
+    """Drive the controller against a perfect plant (motors = setpoints); fresh estimates
+    are faked by stamping the estimate time. Returns signed joint velocities and states."""
+    velocities, states = [], []
+    q = c.smoother.position.copy()
+    for k in range(cycles):
+        t = t0 + k * PERIOD
+        if estimate_fresh(t):
+            c.estimate_time_s = t
+        teleop_t = t if teleop_fresh is None or teleop_fresh(t) else -1.0
+        new = c.step(t, target_at(t), teleop_t, True, q)
+        velocities.append((new - q) / PERIOD)
+        states.append(c.supervisor.state)
+        q = new
+    return np.array(velocities), states
+
+
+def test_teleop_silent_holds_and_stops(model, fisheye):
+    c = _controller(model, fisheye)
+    home = model.tip(c.smoother.position)
+    moving = lambda t: home + np.array([3.0 * math.sin(t), 0.0, 0.0])  # noqa: E731
+    _run(c, model, 0.0, 250, moving)
+    assert c.supervisor.state is ServoState.SERVOING
+    velocities, states = _run(c, model, 1.0, 250, moving, teleop_fresh=lambda t: t < 1.1)
+    speeds = np.abs(velocities)
+    hold_at = next(k for k, s in enumerate(states) if s is ServoState.HOLD)
+    assert hold_at * PERIOD <= 0.100 + PERIOD + 1e-9  # teleop older than 100 ms
+    assert np.all(speeds[hold_at + 40:] < 1e-6)  # at rest within 160 ms of holding
+
+
+def test_markers_occluded_for_1_s_stop_motion_within_150_ms_then_resume(model, fisheye):
+    c = _controller(model, fisheye)
+    home = model.tip(c.smoother.position)
+    moving = lambda t: home + np.array([3.0 * math.sin(2 * t), 2.0 * math.sin(t), 0.0])  # noqa: E731
+    _run(c, model, 0.0, 250, moving)
+    seen = lambda t: not (1.5 <= t < 2.5)  # noqa: E731
+    velocities, states = _run(c, model, 1.0, 500, moving, estimate_fresh=seen)
+    speeds = np.abs(velocities)
+    t = 1.0 + np.arange(500) * PERIOD
+    hold = [k for k, s in enumerate(states) if s is ServoState.HOLD]
+    assert hold and abs(t[hold[0]] - 1.5 - 0.150) <= PERIOD + 1e-9  # estimate 150 ms old
+    stop = hold[0] + 50  # ruckig brakes within 200 ms
+    assert np.all(speeds[stop:np.searchsorted(t, 2.5)] < 1e-6)
+    # braking, not reversing: no joint's velocity changes sign during the stop
+    braking = velocities[hold[0]:stop]
+    assert np.abs(braking).max() > 0.5  # it was moving when the hold began
+    for j in range(3):
+        moving_j = braking[np.abs(braking[:, j]) > 1e-9, j]
+        if moving_j.size:
+            assert np.all(np.sign(moving_j) == np.sign(moving_j[0])), j
+    assert states[-1] is ServoState.SERVOING  # resumed once estimates return
+    assert np.any(speeds[np.searchsorted(t, 2.6):].max(axis=1) > 1e-3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(-60, 60), st.floats(-60, 60), st.floats(-20, 120)),
+                min_size=3, max_size=12))
+def test_random_targets_never_take_a_joint_past_its_limit(model, fisheye, targets):
+    c = _controller(model, fisheye)
+    lo, hi = np.asarray(model.limits.lower), np.asarray(model.limits.upper)
+    q = c.smoother.position.copy()
+    k = 0
+    for target in targets:
+        for _ in range(60):
+            q = c.step(k * PERIOD, np.array(target), k * PERIOD, True, q)
+            c.estimate_time_s = k * PERIOD
+            k += 1
+            assert np.all(q >= lo) and np.all(q <= hi), (target, q)
+
+
+def test_straight_instrument_roll_is_halted(model, fisheye):
+    c = _controller(model, fisheye, q0=(20.0, 0.0, 0.0005))  # nearly straight
+    home = model.tip(c.smoother.position)
+    # a target that would need roll to reach sideways and a little further
+    target = lambda t: home + np.array([0.0, 0.0, 0.5 * min(t, 1.0)])  # noqa: E731
+    _run(c, model, 0.0, 300, target)
+    assert c.roll_scaled > 0
+    assert abs(c.smoother.position[1]) < 0.05  # roll stays put where it moves nothing
+
+
+def test_emcy_mid_motion_faults_quick_stops_and_nothing_moves_until_reset(config):
+    def events(k, t, rig, controllers):
+        if k == 750:  # 3 s in, in the middle of the figure-eight
+            rig.bank.drive(2).inject_fault(0x2310)
+
+    r = sim.run_once(config, sim.SimOptions(duration_s=5.0, camera="points"), True,
+                     events=events)
+    t = r["log"]["t"]
+    assert r["faults"] and "0x2310" in str(r["faults"][0])
+    assert all(c.supervisor.state is ServoState.FAULT for c in r["controllers"])
+    after = t > 3.3  # the quick stop has brought every motor to rest
+    motor = r["log"]["motor"][after]
+    assert np.abs(np.diff(motor, axis=0)).max() < 1e-6
