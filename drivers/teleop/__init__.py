@@ -2,5 +2,6 @@
 
 from .base import TeleopSample, TeleopSource
 from .scripted import ScriptedTeleop, default_script
+from .udp import UdpTeleop
 
-__all__ = ["ScriptedTeleop", "TeleopSample", "TeleopSource", "default_script"]
+__all__ = ["ScriptedTeleop", "TeleopSample", "TeleopSource", "UdpTeleop", "default_script"]

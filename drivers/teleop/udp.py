@@ -1,0 +1,134 @@
+"""Master-device input over UDP: JSON datagrams on a loopback socket.
+
+One datagram per command::
+
+    {"seq": 812, "time": 12.504, "instrument": "left", "tip_mm": [1.0, 5.5, 34.0],
+     "enable": true}
+
+or ``"tip_velocity_mm_s": [vx, vy, vz]`` instead of ``tip_mm`` (integrated from the last
+target). Nothing a sender does can crash the loop: a datagram that is not JSON, lacks a field,
+carries NaN or infinity, names an unknown instrument or arrives out of order (``seq`` not
+above the last one) is dropped; a target outside the workspace box is clamped into it; more
+datagrams than ``max_per_poll`` in one poll are dropped as a flood. Each case is counted in
+``counters``. Samples are stamped with the controller's clock at reception, so their age is
+the controller's to judge. The socket binds a loopback address unless ``allow_non_loopback``.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import math
+import socket
+from collections import Counter
+
+import numpy as np
+
+from .base import TeleopSample, TeleopSource
+
+__all__ = ["UdpTeleop"]
+
+
+class UdpTeleop(TeleopSource):
+    def __init__(self, instruments: dict[str, tuple[np.ndarray, np.ndarray]],
+                 host: str = "127.0.0.1", port: int = 0, allow_non_loopback: bool = False,
+                 max_per_poll: int = 64) -> None:
+        """``instruments``: name -> (workspace lower corner, upper corner) in C0, mm."""
+        if not allow_non_loopback and not _loopback(host):
+            raise ValueError(f"teleop host {host!r} is not a loopback address; binding it "
+                             "needs allow_non_loopback")
+        self.workspace = {n: (np.asarray(lo, float), np.asarray(hi, float))
+                          for n, (lo, hi) in instruments.items()}
+        self.max_per_poll = max_per_poll
+        self.counters: Counter = Counter()
+        self._last: dict[str, TeleopSample] = {}
+        self._seq: dict[str, int] = {}
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setblocking(False)
+        self._sock.bind((host, port))
+        self.address = self._sock.getsockname()
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def poll(self, t: float) -> dict[str, TeleopSample]:
+        for k in range(self.max_per_poll + 1):
+            try:
+                data = self._sock.recv(2048)
+            except BlockingIOError:
+                break
+            if k == self.max_per_poll:  # more than one poll's worth: a flood
+                self.counters["flood"] += 1 + self._drain()
+                break
+            self._accept(data, t)
+        return dict(self._last)
+
+    def _drain(self) -> int:
+        n = 0
+        while True:
+            try:
+                self._sock.recv(2048)
+                n += 1
+            except BlockingIOError:
+                return n
+
+    def _accept(self, data: bytes, t: float) -> None:
+        try:
+            msg = json.loads(data.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            self.counters["malformed"] += 1
+            return
+        if not isinstance(msg, dict):
+            self.counters["malformed"] += 1
+            return
+        name = msg.get("instrument")
+        seq = msg.get("seq")
+        enable = msg.get("enable", False)
+        tip = msg.get("tip_mm")
+        velocity = msg.get("tip_velocity_mm_s")
+        if not (isinstance(name, str) and isinstance(seq, int) and not isinstance(seq, bool)
+                and isinstance(enable, bool) and (tip is None) != (velocity is None)):
+            self.counters["malformed"] += 1
+            return
+        if name not in self.workspace:
+            self.counters["unknown_instrument"] += 1
+            return
+        vector = _vector(tip if tip is not None else velocity)
+        if vector is None:
+            self.counters["malformed"] += 1
+            return
+        if not np.all(np.isfinite(vector)):
+            self.counters["non_finite"] += 1
+            return
+        if seq <= self._seq.get(name, -1):
+            self.counters["out_of_order"] += 1
+            return
+        self._seq[name] = seq
+        if tip is None:  # a velocity command moves the last target
+            last = self._last.get(name)
+            if last is None:
+                self.counters["velocity_without_target"] += 1
+                return
+            vector = last.tip_mm + vector * max(0.0, t - last.time_s)
+        lo, hi = self.workspace[name]
+        clamped = np.clip(vector, lo, hi)
+        if not np.array_equal(clamped, vector):
+            self.counters["clamped"] += 1
+        self.counters["accepted"] += 1
+        self._last[name] = TeleopSample(t, clamped, enable)
+
+
+def _vector(value) -> np.ndarray | None:
+    if not (isinstance(value, list) and len(value) == 3 and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
+        return None
+    return np.array([float(v) if math.isfinite(float(v)) else math.nan for v in value])
+
+
+def _loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
