@@ -25,6 +25,7 @@ bench: $(STAMP)
 	$(BIN)/endoservo bench estimator
 	$(BIN)/endoservo bench images
 	$(BIN)/endoservo bench can
+	$(BIN)/endoservo bench servo
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -33,27 +33,62 @@ class IKResult:
 
 def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: float,
             max_iterations: int) -> tuple[np.ndarray, float, int]:
-    q = model.limits.clip(q0)
-    e = target - model.tip(q)
-    err = float(np.linalg.norm(e))
+    """Damped Newton (Levenberg-Marquardt) on the tip, projected on the joint limits, in
+    plain floats on the model's scalar kinematics: the servo calls this every cycle."""
+    lo, hi = model.limits.lower, model.limits.upper
+    tx, ty, tz = (float(v) for v in target)
+
+    def clip(q):
+        return tuple(min(max(q[j], lo[j]), hi[j]) for j in range(3))
+
+    def tip_and_columns(q):
+        points, columns = model.kinematics(q[0], q[1], q[2], (2,))
+        return points[0], columns[0]
+
+    q = clip(tuple(float(v) for v in q0))
+    p, cols = tip_and_columns(q)
+    e = (tx - p[0], ty - p[1], tz - p[2])
+    err = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     lam = 1e-3
     iterations = 0
     while err >= tol_mm and iterations < max_iterations:
         iterations += 1
-        J = model.tip_jacobian(q)
-        JTJ = J.T @ J
-        step = np.linalg.solve(JTJ + lam * (np.diag(np.diag(JTJ)) + 1e-9 * np.eye(3)), J.T @ e)
-        q_new = model.limits.clip(q + step)
-        e_new = target - model.tip(q_new)
-        err_new = float(np.linalg.norm(e_new))
+        # normal equations J^T J x = J^T e, J's columns the tip's dq derivatives
+        a = [[sum(cols[i][k] * cols[j][k] for k in range(3)) for j in range(3)]
+             for i in range(3)]
+        g = [sum(cols[i][k] * e[k] for k in range(3)) for i in range(3)]
+        for i in range(3):
+            a[i][i] += lam * a[i][i] + 1e-9
+        step = _solve3(a, g)
+        q_new = clip((q[0] + step[0], q[1] + step[1], q[2] + step[2]))
+        p_new, cols_new = tip_and_columns(q_new)
+        e_new = (tx - p_new[0], ty - p_new[1], tz - p_new[2])
+        err_new = math.sqrt(e_new[0] ** 2 + e_new[1] ** 2 + e_new[2] ** 2)
         if err_new < err:
-            q, e, err = q_new, e_new, err_new
+            q, e, err, cols = q_new, e_new, err_new, cols_new
             lam = max(lam * 0.3, 1e-12)
         else:
             lam *= 10.0
             if lam > 1e10:
                 break
-    return q, err, iterations
+    return np.array(q), err, iterations
+
+
+def _solve3(a, g):
+    """Solve the symmetric 3x3 system a x = g by cofactors."""
+    c00 = a[1][1] * a[2][2] - a[1][2] * a[2][1]
+    c01 = a[0][2] * a[2][1] - a[0][1] * a[2][2]
+    c02 = a[0][1] * a[1][2] - a[0][2] * a[1][1]
+    det = a[0][0] * c00 + a[1][0] * c01 + a[2][0] * c02
+    c11 = a[0][0] * a[2][2] - a[0][2] * a[2][0]
+    c12 = a[0][2] * a[1][0] - a[0][0] * a[1][2]
+    c22 = a[0][0] * a[1][1] - a[0][1] * a[1][0]
+    c10 = a[1][2] * a[2][0] - a[1][0] * a[2][2]
+    c20 = a[1][0] * a[2][1] - a[1][1] * a[2][0]
+    c21 = a[0][1] * a[2][0] - a[0][0] * a[2][1]
+    g0, g1, g2 = g
+    return ((c00 * g0 + c01 * g1 + c02 * g2) / det, (c10 * g0 + c11 * g1 + c12 * g2) / det,
+            (c20 * g0 + c21 * g1 + c22 * g2) / det)
 
 
 def _closed_form_start(model: InstrumentModel, target: np.ndarray) -> np.ndarray:
@@ -121,8 +156,8 @@ def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarr
         return IKResult(q, False, err, total,
                         f"target {np.round(target, 3).tolist()} mm is out of reach: closest "
                         f"tip {np.round(closest, 3).tolist()} mm, {err:.3f} mm away")
-    mirror = model.mirror(q)
-    if not same_branch and mirror is not None and model.limits.contains(mirror) and \
+    mirror = None if same_branch else model.mirror(q)
+    if mirror is not None and model.limits.contains(mirror) and \
             _joint_distance(model, mirror, seed) < _joint_distance(model, q, seed):
         q = mirror
     return IKResult(q, True, err, total, "ok")

@@ -184,12 +184,12 @@ class InstrumentModel:
             J[3 * i:3 * i + 3] = tuple(zip(j1, j2, j3, strict=True))
         return P, J
 
-    def kinematics(self, q1: float, q2: float, q3: float):
+    def kinematics(self, q1: float, q2: float, q3: float, which: tuple[int, ...] = (0, 1, 2)):
         """A, B, C and their Jacobian columns as plain floats, for per-frame loops.
 
-        Returns ``(points, columns)``: ``points[i]`` is point i (A, B, C) in C0 as an
-        (x, y, z) tuple; ``columns[i] = (dp/dq1, dp/dq2, dp/dq3)`` for that point, each a
-        3-tuple in C0.
+        Returns ``(points, columns)``: ``points[k]`` is point ``which[k]`` (0 A, 1 B, 2 C)
+        in C0 as an (x, y, z) tuple; ``columns[k] = (dp/dq1, dp/dq2, dp/dq3)`` for that
+        point, each a 3-tuple in C0.
 
         Built from unit twists as in the reference appendix: q1 and q2 move all three points
         with the constant twists of c2 (``_twist_q1``, ``_twist_q2``: Ad(T_cam_exit) applied
@@ -210,10 +210,11 @@ class InstrumentModel:
         wq2, vq2 = self._twist_q2_t
         L = self._L
         s3, c3 = math.sin(q3), math.cos(q3)
-        half = _arc(0.5 * q3, 0.5 * L)
+        half = _arc(0.5 * q3, 0.5 * L) if 0 in which else None
         full = _arc(q3, L)
         points, columns = [], []
-        for i, offset in enumerate(self._offsets):
+        for i in which:
+            offset = self._offsets[i]
             if i == 0:  # A: origin of c3 (half the bend: L/2, q3/2, d/dq3 = 1/2 d/d(q3/2))
                 x, z, h1, h2 = half
                 w, vx, vz = 0.5, -0.25 * L * h1, 0.25 * L * h2

@@ -102,16 +102,20 @@ class InstrumentController:
         if self.target is None:
             self.target = np.asarray(tip_target, float).copy()
         if state is ServoState.SERVOING:
-            step = np.asarray(tip_target, float) - self.target
+            # the tip target moves no faster than the tip speed limit (floats: per cycle)
+            t0, t1, t2 = self.target
+            d0, d1, d2 = tip_target[0] - t0, tip_target[1] - t1, tip_target[2] - t2
+            norm = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             limit = sup.settings.tip_speed_mm_s * self.period_s
-            norm = float(np.linalg.norm(step))
-            self.target = self.target + (step if norm <= limit else step * (limit / norm))
+            f = 1.0 if norm <= limit else limit / norm
+            self.target = np.array((t0 + f * d0, t1 + f * d1, t2 + f * d2))
             q_before = self.law.q_star.copy()
             q_star = self.law.target_joints(self.target)
             reference = self.law.reference()
-            scale = roll_scale(self.model.tip_jacobian(q_star), sup.settings.singular_low,
-                               sup.settings.singular_high,
-                               self.model.geometry.bending_length_mm)
+            # the condition number only climbs near straight; far from it roll moves the tip
+            scale = 1.0 if abs(q_star[2]) > 0.3 else roll_scale(
+                self.model.tip_jacobian(q_star), sup.settings.singular_low,
+                sup.settings.singular_high, self.model.geometry.bending_length_mm)
             if scale < 1.0:
                 self.roll_scaled += 1
                 reference[1] = self.reference[1] + scale * (reference[1] - self.reference[1])

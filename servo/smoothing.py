@@ -73,8 +73,8 @@ class JointSmoother:
         if not np.all(np.isfinite(target)):
             target = self.position  # a broken reference holds position
         v_max = np.asarray(self.limits.max_velocity)
-        v = np.zeros(3) if reference_velocity is None else np.clip(
-            np.nan_to_num(reference_velocity), -v_max, v_max)
+        v = np.zeros(3) if reference_velocity is None or not np.all(
+            np.isfinite(reference_velocity)) else np.clip(reference_velocity, -v_max, v_max)
         v[(target <= self._lo) | (target >= self._hi)] = 0.0
         self._in.control_interface = ControlInterface.Position
         self._in.target_position = target.tolist()

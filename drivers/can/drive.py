@@ -80,6 +80,7 @@ class _Drive:
         self.spec = spec
         self.node = node
         self.rpdo: tuple[int, struct.Struct] | None = None
+        self.rpdo_message: can.Message | None = None
         self.tpdo: tuple[int, struct.Struct] | None = None
         self.controlword = 0
         self.target = 0
@@ -116,6 +117,7 @@ class DriveGroup:
         self._started = False
         self._decode_s = 0.0
         self.last_cost_s = math.nan  # controller time of the last cycle, without the wait
+        self._sync = can.Message(arbitration_id=0x80, is_extended_id=False, data=b"")
         self.watcher = BusWatcher()
         network.notifier.add_listener(self.watcher)
         ids = [s.node_id for s in specs]
@@ -175,6 +177,8 @@ class DriveGroup:
             raise DriveSetupError(f"{label}: PDOs are configured in NMT PRE-OPERATIONAL, the "
                                   f"node is {d.node.nmt.state}")
         d.rpdo = self._map_pdo(d, d.node.rpdo[1], 0x200, RPDO_OBJECTS)
+        d.rpdo_message = can.Message(arbitration_id=d.rpdo[0], is_extended_id=False,
+                                     data=bytes(d.rpdo[1].size))
         d.tpdo = self._map_pdo(d, d.node.tpdo[1], 0x180, TPDO_OBJECTS)
         self.network.subscribe(d.tpdo[0], lambda cid, data, ts, d=d: self._on_tpdo(d, data))
         self._sdo(d, 0x6060, MODE_CSP)
@@ -296,18 +300,25 @@ class DriveGroup:
             self._all_in.clear()
             self._decode_s = 0.0
         try:
-            for d in self.drives:
-                if d.rpdo is None:
-                    continue
-                if self.faulted:
-                    d.controlword = cia402.Command.QUICK_STOP.value
-                    d.target = d.position
-                elif hold:
-                    d.target = d.position
-                elif d.state is State.OPERATION_ENABLED:
-                    d.controlword = cia402.Command.ENABLE_OPERATION.value
-                self.network.send_message(d.rpdo[0], d.rpdo[1].pack(d.controlword, d.target))
-            self.network.send_message(0x80, b"")  # SYNC
+            bus = self.network.bus
+            if bus is None:
+                raise RuntimeError("not connected to a CAN bus")
+            # one message object per PDO, refilled each cycle: the bus copies what it sends
+            with self.network.send_lock:
+                for d in self.drives:
+                    if d.rpdo is None:
+                        continue
+                    if self.faulted:
+                        d.controlword = cia402.Command.QUICK_STOP.value
+                        d.target = d.position
+                    elif hold:
+                        d.target = d.position
+                    elif d.state is State.OPERATION_ENABLED:
+                        d.controlword = cia402.Command.ENABLE_OPERATION.value
+                    msg = d.rpdo_message
+                    msg.data = d.rpdo[1].pack(d.controlword, d.target)
+                    bus.send(msg)
+                bus.send(self._sync)
         except (can.CanError, OSError, RuntimeError) as exc:
             faults.append(DriveFault(FaultKind.BUS_FAILED, 0, self._clock(),
                                      f"send failed: {exc}"))

@@ -67,3 +67,15 @@ def test_same_branch_never_jumps(model):
     assert abs(kept.q[1] - q[1]) < 0.5 and np.sign(kept.q[2]) == np.sign(q[2])
     assert np.linalg.norm(model.tip(kept.q) - target) >= np.linalg.norm(
         model.tip(free.q) - target) - 1e-9
+
+
+def test_scalar_3x3_solve_matches_numpy():
+    from estimator.ik import _solve3
+
+    rng = np.random.default_rng(9)
+    for _ in range(200):
+        M = rng.normal(size=(3, 3))
+        a = M @ M.T + 0.1 * np.eye(3)
+        g = rng.normal(size=3)
+        np.testing.assert_allclose(_solve3(a.tolist(), g.tolist()), np.linalg.solve(a, g),
+                                   rtol=1e-9, atol=1e-9)
