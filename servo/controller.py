@@ -24,46 +24,38 @@ __all__ = ["InstrumentController", "MotorHistory"]
 
 
 class MotorHistory:
-    """Motor joint positions over the last seconds, to look up the motors at a frame's
-    capture time (latency-aware correction). Preallocated ring buffer."""
+    """Motor positions and the backlash model's state over the last seconds, to look up the
+    state at a frame's capture time (latency-aware correction). Preallocated ring buffer."""
 
-    WINDOW = 10  # cycles: motion judged over 40 ms, above the encoders' quantisation
-
-    def __init__(self, capacity: int = 1024,
-                 threshold: tuple[float, float, float] = (0.002, 0.001, 0.002)) -> None:
+    def __init__(self, capacity: int = 1024) -> None:
         self.t = np.full(capacity, -np.inf)
         self.q = np.zeros((capacity, 3))
-        self.d = np.ones((capacity, 3), int)  # direction each motor last moved in: 0 -, 1 +
+        self.band = np.zeros((capacity, 3))
+        self.engaged = np.zeros((capacity, 3))
         self.n = 0
-        self._threshold = np.asarray(threshold)
 
-    def push(self, t: float, q: np.ndarray) -> None:
+    def push(self, t: float, q: np.ndarray, band: np.ndarray, engaged: np.ndarray) -> None:
         i = self.n % self.t.size
-        if self.n:
-            prev = (self.n - 1) % self.t.size
-            back = (self.n - min(self.n, self.WINDOW)) % self.t.size
-            moved = q - self.q[back]
-            self.d[i] = np.where(np.abs(moved) > self._threshold, moved > 0, self.d[prev])
         self.t[i] = t
         self.q[i] = q
+        self.band[i] = band
+        self.engaged[i] = engaged
         self.n += 1
 
-    def direction_at(self, t: float) -> np.ndarray:
-        """The direction (0/1 per joint) the motors last moved in at time ``t``."""
+    def _nearest(self, t: float) -> int:
         m = min(self.n, self.t.size)
-        if m == 0:
-            return np.ones(3, int)
-        k = int(np.argmin(np.abs(self.t[:m] - t)))
-        return self.d[k].copy()
+        return int(np.argmin(np.abs(self.t[:m] - t)))
 
     def at(self, t: float) -> np.ndarray:
-        """Linear interpolation at ``t`` (clamped to the stored span)."""
-        m = min(self.n, self.t.size)
-        if m == 0:
+        """Motor positions at the cycle nearest ``t`` (3,)."""
+        if self.n == 0:
             return np.full(3, np.nan)
-        order = np.argsort(self.t[:m]) if self.n > self.t.size else np.arange(m)
-        ts, qs = self.t[:m][order], self.q[:m][order]
-        return np.array([np.interp(t, ts, qs[:, j]) for j in range(3)])
+        return self.q[self._nearest(t)].copy()
+
+    def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(band centre, engagement) of the backlash model at the cycle nearest ``t``."""
+        k = self._nearest(t)
+        return self.band[k].copy(), self.engaged[k].copy()
 
 
 class InstrumentController:
@@ -83,18 +75,19 @@ class InstrumentController:
         self._servoing = False
 
     def on_estimate(self, estimate: PoseEstimate, pixels: np.ndarray) -> None:
-        """A processed frame: correct the law with it, compared with the motors at its
+        """A processed frame: correct the law with it, compared with the model's state at its
         capture time."""
         if not estimate.valid:
             return
-        self.law.correct(estimate, pixels, self.history.at(estimate.time_s),
-                         self.history.direction_at(estimate.time_s))
+        band, engaged = self.history.state_at(estimate.time_s)
+        self.law.correct(estimate, pixels, band, engaged)
         self.estimate_time_s = estimate.time_s
 
     def step(self, t: float, tip_target: np.ndarray, teleop_time_s: float, deadman: bool,
              q_motor: np.ndarray) -> np.ndarray:
         """The setpoint (3,) for this cycle."""
-        self.history.push(t, q_motor)
+        engaged = self.law.advance(q_motor)
+        self.history.push(t, q_motor, self.law.band, engaged)
         sup = self.supervisor
         estimate_time = self.estimate_time_s if self.law.settings.feedback else t
         state = sup.update(t, estimate_time, teleop_time_s, deadman) \
@@ -135,4 +128,5 @@ class InstrumentController:
         """After enabling or a reset: everything starts from rest at the motors."""
         self.smoother.reset(q)
         self.reference = self.smoother.position.copy()
-        self.law.q_star = np.asarray(q, float) + self.law.offset
+        self.law.band = np.asarray(q, float).copy()
+        self.law.q_star = self.law.band + self.law.d0

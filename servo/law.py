@@ -19,18 +19,15 @@ frame's *capture* time, ``q_m(t_c) + d``, not with the motors now.
 Damped least squares (Nakamura 1991) keeps both finite at the straight-roll singularity, where
 roll is neither seen nor corrected.
 
-Backlash (beyond the reference method): the offset of a joint with a dead band depends on
-the direction it was last driven, by the band's width. So each joint keeps two offsets, one
-per direction: an estimate corrects the one of the direction the motor moved in at the
-frame's capture time, and the reference uses the one of the direction the target is heading.
-Their difference is the online estimate of the backlash (`backlash`), and on a reversal the
-reference jumps across the band at once (inverse compensation) instead of waiting for the
-camera to see the tip lag. Measured in ``endoservo sim --camera points``: tracking 0.91 /
-0.80 mm RMS with it against 0.74 / 0.63 mm without, because crossing the band takes the
-motor up to a second at teleoperation speeds, and meanwhile the camera sees the old side's
-offset while the motor already moves the new way; a two-state model does not describe a
-play operator. So it is off by default (one offset per joint); the model that fits is the
-play operator itself, with its width and position estimated online.
+Backlash (beyond the reference method): each joint is modelled as a play operator, the
+output a band of width ``b`` whose position follows the motor once the motor pushes one of
+its edges, plus a slowly varying offset ``d0``. The band's state is advanced every cycle
+with the motor positions; each estimate corrects ``d0``, and ``b`` when the band was engaged
+at the frame's capture time (the error's gradient with respect to ``b`` is -1/2 pushed from
+below, +1/2 from above, 0 inside). The reference inverts the operator: the motor is aimed
+half a band beyond the target in the direction the output must go, so a reversal crosses the
+band at once instead of waiting for the camera to see the tip lag. ``backlash_compensation=
+False`` keeps the plain offset law (``b`` stays 0); `backlash` is the online estimate.
 """
 
 from __future__ import annotations
@@ -58,8 +55,10 @@ class LawSettings:
     damping: float = 0.02  # DLS: lambda^2 relative to the largest squared singular value
     max_offset: tuple[float, float, float] = (3.0, 0.4, 0.5)  # mm, rad, rad
     feedback: bool = True  # False: the open-loop baseline, motors driven by the IK alone
-    backlash_compensation: bool = False  # see the module text: measured worse, off
-    direction_threshold: tuple[float, float, float] = (1e-4, 2e-5, 2e-5)  # per cycle
+    backlash_compensation: bool = True
+    backlash_gain: float = 0.25  # of the error attributed to the band's width, per frame
+    max_backlash: tuple[float, float, float] = (3.0, 0.3, 0.4)  # mm, rad, rad
+    hysteresis: tuple[float, float, float] = (0.01, 0.001, 0.001)  # a reversal's threshold
 
 
 def _dls(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarray:
@@ -82,23 +81,35 @@ class ServoLaw:
         self.model = model
         self.camera = camera
         self.settings = settings
-        self.offsets = np.zeros((2, 3))  # row 0: moving down (-), row 1: moving up (+)
-        self.direction = np.ones(3, int)  # the target's direction per joint (0 -, 1 +)
+        self.d0 = np.zeros(3)  # slow offset: true joints minus the band's centre
+        self.width = np.zeros(3)  # the band's estimated width (the backlash)
+        self.band = np.asarray(q0, float).copy()  # where the band's centre is, joint units
         self.q_star = np.asarray(q0, float).copy()
         self.unreachable = 0
         self._max = np.asarray(settings.max_offset)
-        self._threshold = np.asarray(settings.direction_threshold)
+        self._max_b = np.asarray(settings.max_backlash)
+        self._hyst = np.asarray(settings.hysteresis)
+        self._aim = np.zeros(3)  # -1 / +1: the side the motor was last aimed past
+        self._motor = self.band.copy()
 
     @property
     def offset(self) -> np.ndarray:
-        """The offset in use: per joint, the one of the target's direction."""
-        return self.offsets[self.direction, np.arange(3)]
+        """True joints minus motor joints as the model predicts them now (3,)."""
+        return self.band + self.d0 - self._motor
 
     @property
     def backlash(self) -> np.ndarray:
-        """Estimated dead band per joint (mm, rad, rad): up-offset minus down-offset is
-        minus the band, as the output trails the motor by half of it either way."""
-        return self.offsets[0] - self.offsets[1]
+        return self.width.copy()
+
+    def advance(self, q_motor: np.ndarray) -> np.ndarray:
+        """The play operator driven by the motors this cycle; returns the band's state
+        (whether each joint is pushed from below, -1, from above, +1, or free, 0)."""
+        half = 0.5 * self.width
+        low, high = q_motor - half, q_motor + half
+        engaged = np.where(self.band < low, -1, np.where(self.band > high, 1, 0))
+        self.band = np.clip(self.band, low, high)
+        self._motor = np.asarray(q_motor, float).copy()
+        return engaged
 
     def target_joints(self, p_target: np.ndarray) -> np.ndarray:
         """q* for a tip target, on the branch of the last one; the closest reachable pose
@@ -107,28 +118,26 @@ class ServoLaw:
                            same_branch=True)
         if not result.converged:
             self.unreachable += 1
-        moved = result.q - self.q_star
-        if self.settings.backlash_compensation:
-            big = np.abs(moved) > self._threshold
-            self.direction[big] = (moved[big] > 0).astype(int)
         self.q_star = result.q
         return result.q
 
     def reference(self) -> np.ndarray:
-        return self.q_star - self.offset
+        """Motor reference: the band's centre must reach ``q* - d0``; aim the motor half a
+        band past it in the direction it must move (held inside the hysteresis)."""
+        goal = self.q_star - self.d0
+        gap = goal - self.band
+        aim = np.where(gap > self._hyst, 1.0, np.where(gap < -self._hyst, -1.0, self._aim))
+        self._aim = aim
+        return goal + aim * 0.5 * self.width
 
     def correct(self, estimate: PoseEstimate, pixels: np.ndarray,
-                q_motor_at_capture: np.ndarray,
-                direction_at_capture: np.ndarray | None = None) -> None:
-        """Update the offsets from one valid estimate (and its detected pixels, for IBVS).
-        ``direction_at_capture`` (3,) 0/1: which way each motor was moving then."""
+                band_at_capture: np.ndarray, engaged_at_capture: np.ndarray) -> None:
+        """Update ``d0`` (and the backlash) from one valid estimate and its pixels (IBVS):
+        compared with what the model predicted at the frame's capture time."""
         s = self.settings
         if not (s.feedback and estimate.valid):
             return
-        rows = self.direction if direction_at_capture is None else \
-            np.asarray(direction_at_capture, int)
-        cols = np.arange(3)
-        q_pred = q_motor_at_capture + self.offsets[rows, cols]
+        q_pred = band_at_capture + self.d0
         if s.kind is LawKind.TIP:
             e = estimate.p_cam_tip - self.model.tip(q_pred)
             J = self.model.tip_jacobian(estimate.q)
@@ -145,9 +154,12 @@ class ServoLaw:
                 return
             e = (pixels[use] - uv_pred[use]).ravel()
             J = np.concatenate([Jpx[i] @ Jq[3 * i:3 * i + 3] for i in np.nonzero(use)[0]])
-        step = _dls(J, e, s.damping)
+        step = _dls(J, e, s.damping)  # true minus predicted, joint space
+        self.d0 = np.clip(self.d0 + s.gain * step, -self._max, self._max)
         if s.backlash_compensation:
-            self.offsets[rows, cols] = np.clip(self.offsets[rows, cols] + s.gain * step,
-                                               -self._max, self._max)
-        else:
-            self.offsets[:] = np.clip(self.offsets[0] + s.gain * step, -self._max, self._max)
+            # d(prediction)/db: pushed up (-1) the output sits at u - b/2 (-1/2), pushed
+            # down (+1) at u + b/2 (+1/2), free (0) it does not depend on b; gradient
+            # descent on the squared error moves b along error x that derivative
+            dy_db = 0.5 * np.asarray(engaged_at_capture, float)
+            self.width = np.clip(self.width + s.backlash_gain * 2.0 * dy_db * step, 0.0,
+                                 self._max_b)

@@ -66,12 +66,13 @@ def test_the_correction_converges_to_the_true_offset(model, fisheye):
         law = ServoLaw(model, fisheye, LawSettings(kind=kind, gain=0.5), q_motor)
         tracker = Tracker(model, fisheye)
         for _ in range(25):
+            engaged = law.advance(q_motor)
             q_true = q_motor + offset
             uv, _ = fisheye.project(model.points(q_true))
             # the encoder prediction of the true joints: motors plus the offset known so far
             est = tracker.update(uv, 0.5, q_motor + law.offset, time_s=0.0)
             assert est.valid
-            law.correct(est, uv, q_motor)
+            law.correct(est, uv, law.band.copy(), engaged)
         np.testing.assert_allclose(law.offset, offset, atol=2e-3, err_msg=kind.value)
 
 
@@ -80,8 +81,44 @@ def test_open_loop_law_ignores_the_camera(model, fisheye):
     law = ServoLaw(model, fisheye, LawSettings(feedback=False), q)
     tracker = Tracker(model, fisheye)
     uv, _ = fisheye.project(model.points(q + 0.2))
-    law.correct(tracker.update(uv, 0.5, q), uv, q)
+    law.correct(tracker.update(uv, 0.5, q), uv, q, np.zeros(3))
     np.testing.assert_array_equal(law.offset, 0.0)
+
+
+def test_backlash_is_learnt_online_and_inverted(model, fisheye):
+    """A plant with a dead band on every joint, driven back and forth by the law: the band
+    width is estimated from the estimates, and inverting it shrinks the tracking error."""
+    from drivers.sim.transmission import JointTransmission, TransmissionState
+
+    b_true = np.array([1.0, 0.1, 0.14])
+    q0 = np.array([18.0, 0.6, 0.8])
+    results = {}
+    for compensate in (False, True):
+        law = ServoLaw(model, fisheye, LawSettings(backlash_compensation=compensate), q0)
+        plant = [TransmissionState(JointTransmission(backlash=b), q0[j])
+                 for j, b in enumerate(b_true)]
+        tracker = Tracker(model, fisheye)
+        motor = q0.copy()
+        errors = []
+        for k in range(3000):  # 12 s at 250 Hz, a camera frame every 8 cycles
+            t = k * 0.004
+            q_star = q0 + np.array([2.0, 0.25, 0.25]) * np.sin(2 * np.pi * 0.25 * t)
+            law.q_star = q_star
+            motor = law.reference()  # an ideal drive: the motor is where it is told
+            engaged = law.advance(motor)
+            q_true = np.array([p.update(m, 0.004) for p, m in zip(plant, motor, strict=True)])
+            if k % 8 == 0:
+                uv, _ = fisheye.project(model.points(q_true))
+                est = tracker.update(uv, 0.3, motor + law.offset, time_s=t)
+                law.correct(est, uv, law.band.copy(), engaged)
+            if k > 1500:
+                errors.append(np.linalg.norm(model.tip(q_true) - model.tip(q_star)))
+        results[compensate] = (np.sqrt(np.mean(np.square(errors))), law.backlash)
+    rms_plain, b_plain = results[False]
+    rms_play, b_play = results[True]
+    np.testing.assert_array_equal(b_plain, 0.0)
+    np.testing.assert_allclose(b_play, b_true, rtol=0.2)
+    assert rms_play < 0.5 * rms_plain
 
 
 def test_target_joints_feed_forward_the_ik(model, fisheye):
