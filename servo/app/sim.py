@@ -35,6 +35,7 @@ from servo.supervisor import ServoState, SupervisorSettings
 from .bench_can import bus_load_percent
 from .config import Config
 from .images import ImagePipeline, make_renderer
+from .plots import run_plots
 
 FPS = 30.0
 SETTLE_MM = 0.5
@@ -283,6 +284,7 @@ def report(config: Config, closed: dict, open_loop: dict | None) -> dict:
 def write_outputs(out_dir: Path, rep: dict, closed: dict) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "report.json").write_text(json.dumps(rep, indent=2))
+    run_plots(out_dir, closed)
     log = closed["log"]
     states = list(ServoState)
     with open(out_dir / "telemetry.csv", "w", newline="") as f:
@@ -349,5 +351,6 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         write_outputs(out_dir, rep, closed)
     print_summary(rep)
     if out_dir is not None:
-        print(f"\nreport: {out_dir / 'report.json'}; telemetry: {out_dir / 'telemetry.csv'}")
+        print(f"\nreport: {out_dir / 'report.json'}; telemetry: {out_dir / 'telemetry.csv'}; "
+              f"plots: {out_dir}/tip_*.png")
     return 3 if rep["faults"] else 0

@@ -66,4 +66,9 @@ def test_sim_command_writes_the_report(tmp_path, capsys):
         assert key in e
     assert set(rep["loop"]["cycle_compute_us"]) == {"median", "p99", "max"}
     assert (out / "telemetry.csv").read_text().startswith("t_s,instrument,state")
+    import cv2
+
+    for name in ("left", "right"):
+        sheet = cv2.imread(str(out / f"tip_{name}.png"))
+        assert sheet is not None and sheet.shape[0] == 4 * 320  # x, y, z and the error
     assert "closed-loop simulation" in capsys.readouterr().out
