@@ -8,6 +8,7 @@ estimates arriving at 30 fps. The round trip, drives included, is printed beside
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 
@@ -17,9 +18,6 @@ from drivers.sim.rig import InProcessRig
 from drivers.teleop.scripted import ScriptedTeleop, default_script
 from estimator import InstrumentModel, Tracker, make_camera
 from servo.controller import InstrumentController
-from servo.law import LawSettings
-from servo.smoothing import MotionLimits
-from servo.supervisor import SupervisorSettings
 
 from .config import Config
 from .sim import start_pose
@@ -36,8 +34,9 @@ def run(config: Config, cycles: int = 2500) -> dict:
     teleop = ScriptedTeleop(default_script({n: m.tip(q0[n]) for n, m in zip(
         names, models, strict=True)}), period)
     trackers = [Tracker(m, camera, config.tracker) for m in models]
-    controllers = [InstrumentController(m, camera, LawSettings(), MotionLimits(
-        lower=g.limits.lower, upper=g.limits.upper), SupervisorSettings(), period, q0[g.name])
+    controllers = [InstrumentController(m, camera, config.servo.law, dataclasses.replace(
+        config.servo.motion, lower=g.limits.lower, upper=g.limits.upper),
+        config.servo.supervisor, period, q0[g.name])
         for g, m in zip(config.instruments, models, strict=True)]
     index = {(d.instrument, d.joint.index): k for k, d in enumerate(config.drives)}
     order = [[index[(n, j)] for j in range(3)] for n in names]

@@ -29,6 +29,9 @@ from estimator.camera import make_camera
 from estimator.errors import EstimatorError
 from estimator.markers import PALETTE, MarkerSet, MarkerSpec
 from estimator.se3 import is_rotation, rotation_from_euler_xyz, transform
+from servo.law import LawKind, LawSettings
+from servo.smoothing import MotionLimits
+from servo.supervisor import SupervisorSettings
 
 __all__ = ["Config", "ConfigError", "default_config_path", "format_config", "load_config",
            "parse_config"]
@@ -42,6 +45,15 @@ class ConfigError(ValueError):
     def __init__(self, errors: list[str]) -> None:
         super().__init__("\n".join(errors))
         self.errors = errors
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """``[servo]``: the law, ruckig's limits per joint, the supervisor's thresholds."""
+
+    law: LawSettings
+    motion: MotionLimits  # velocity, acceleration, jerk, margins (the range: the instrument's)
+    supervisor: SupervisorSettings
 
 
 @dataclass(frozen=True)
@@ -59,6 +71,7 @@ class Config:
     sim: SimSettings
     markers: tuple[MarkerSet, ...]  # per instrument
     shape: ShapeMismatch
+    servo: ServoConfig
 
 
 def default_config_path() -> Path:
@@ -481,6 +494,53 @@ def _shape(t: _Table) -> ShapeMismatch | None:
     return None if None in (e, deg, mm) else ShapeMismatch(e, deg, mm)
 
 
+def _servo(t: _Table) -> ServoConfig | None:
+    dl, dm, ds = LawSettings(), MotionLimits(), SupervisorSettings()
+    law = t.string("law", tuple(k.value for k in LawKind), default=dl.kind.value)
+    gain = t.number("gain", "per frame", 0, 1, lo_open=True, default=dl.gain)
+    damping = t.number("damping", "", 0, 10, default=dl.damping)
+    backlash = t.raw("backlash_compensation", default=dl.backlash_compensation)
+    if not isinstance(backlash, bool):
+        t.error("backlash_compensation", backlash, "true or false")
+        backlash = None
+    b_gain = t.number("backlash_gain", "per frame", 0, 1, default=dl.backlash_gain)
+    vel = t.vector("max_velocity", 3, "[mm/s, rad/s, rad/s]", default=list(dm.max_velocity))
+    acc = t.vector("max_acceleration", 3, "[mm/s^2, rad/s^2, rad/s^2]",
+                   default=list(dm.max_acceleration))
+    jerk = t.vector("max_jerk", 3, "[mm/s^3, rad/s^3, rad/s^3]", default=list(dm.max_jerk))
+    margin = t.vector("limit_margin", 3, "[mm, rad, rad]", default=list(dm.margin))
+    est_to = t.number("estimate_timeout_s", "s", 0, 10, lo_open=True,
+                      default=ds.estimate_timeout_s)
+    tel_to = t.number("teleop_timeout_s", "s", 0, 10, lo_open=True, default=ds.teleop_timeout_s)
+    tip_speed = t.number("tip_speed_mm_s", "mm/s", 0, 1000, lo_open=True,
+                         default=ds.tip_speed_mm_s)
+    low = t.number("singular_low", "", 1, 1e6, default=ds.singular_low)
+    high = t.number("singular_high", "", 1, 1e6, default=ds.singular_high)
+    t.finish()
+    for key, v in (("max_velocity", vel), ("max_acceleration", acc), ("max_jerk", jerk)):
+        if v is not None and not all(x > 0 for x in v):
+            t.error(key, list(v), "three numbers > 0")
+            return None
+    if margin is not None and not all(x >= 0 for x in margin):
+        t.error("limit_margin", list(margin), "three numbers >= 0")
+        return None
+    if low is not None and high is not None and not low < high:
+        t.error("singular_high", high, f"a condition number above singular_low = {low:g}")
+        return None
+    parts = (law, gain, damping, backlash, b_gain, vel, acc, jerk, margin, est_to, tel_to,
+             tip_speed, low, high)
+    if any(p is None for p in parts):
+        return None
+    return ServoConfig(
+        law=LawSettings(kind=LawKind(law), gain=gain, damping=damping,
+                        backlash_compensation=backlash, backlash_gain=b_gain),
+        motion=MotionLimits(max_velocity=vel, max_acceleration=acc, max_jerk=jerk,
+                            margin=margin),
+        supervisor=SupervisorSettings(estimate_timeout_s=est_to, teleop_timeout_s=tel_to,
+                                      tip_speed_mm_s=tip_speed, singular_low=low,
+                                      singular_high=high))
+
+
 def parse_config(data: dict, source: str = "<config>") -> Config:
     """Validate a parsed TOML document; raises `ConfigError` listing every problem."""
     errors: list[str] = []
@@ -507,6 +567,7 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     sim = _sim(sim_table)
     markers = _markers(_Table(top.raw("markers", default={}), "markers", source, errors),
                        raw if isinstance(raw, list) else [])
+    servo = _servo(_Table(top.raw("servo", default={}), "servo", source, errors))
     top.finish()
     names = [g.name for g in instruments if g is not None]
     if len(set(names)) != len(names):
@@ -516,7 +577,7 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     bus, can_settings, drives = can_parts
     return Config(source=source, camera=camera, instruments=tuple(instruments),
                   tracker=tracker[0], pixel_sigma_px=tracker[1], bus=bus, can=can_settings,
-                  drives=drives, sim=sim, markers=markers, shape=shape)
+                  drives=drives, sim=sim, markers=markers, shape=shape, servo=servo)
 
 
 # -- printing ------------------------------------------------------------------------------
@@ -562,8 +623,23 @@ def format_config(config: Config) -> str:
                   f"roll_rad = {[lo[1], hi[1]]!r}",
                   f"bending_rad = {[lo[2], hi[2]]!r}"]
     lines += _format_can(config) + _format_sim(config.sim, config.shape)
-    lines += _format_markers(config)
+    lines += _format_markers(config) + _format_servo(config.servo)
     return "\n".join(lines) + "\n"
+
+
+def _format_servo(s: ServoConfig) -> list[str]:
+    law, m, sup = s.law, s.motion, s.supervisor
+    return ["", "[servo]", f'law = "{law.kind.value}"', f"gain = {law.gain!r}",
+            f"damping = {law.damping!r}",
+            f"backlash_compensation = {str(law.backlash_compensation).lower()}",
+            f"backlash_gain = {law.backlash_gain!r}",
+            f"max_velocity = {list(m.max_velocity)!r}",
+            f"max_acceleration = {list(m.max_acceleration)!r}",
+            f"max_jerk = {list(m.max_jerk)!r}", f"limit_margin = {list(m.margin)!r}",
+            f"estimate_timeout_s = {sup.estimate_timeout_s!r}",
+            f"teleop_timeout_s = {sup.teleop_timeout_s!r}",
+            f"tip_speed_mm_s = {sup.tip_speed_mm_s!r}",
+            f"singular_low = {sup.singular_low!r}", f"singular_high = {sup.singular_high!r}"]
 
 
 def _format_markers(config: Config) -> list[str]:

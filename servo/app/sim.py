@@ -12,6 +12,7 @@ with the camera feedback off, motors driven by the IK alone: the open-loop figur
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import time
@@ -27,10 +28,9 @@ from drivers.teleop.scripted import ScriptedTeleop, default_script
 from estimator import InstrumentModel, Tracker, make_camera
 from servo.clock import RealClock, SimulatedClock
 from servo.controller import InstrumentController
-from servo.law import LawKind, LawSettings
+from servo.law import LawKind
 from servo.loop import FixedRateLoop
-from servo.smoothing import MotionLimits
-from servo.supervisor import ServoState, SupervisorSettings
+from servo.supervisor import ServoState
 
 from .bench_can import bus_load_percent
 from .config import Config
@@ -88,11 +88,12 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
         names, models, strict=True)}), period)
     duration = opts.duration_s or teleop.duration_s
     cycles = int(round(duration / period))
-    law = LawSettings(kind=opts.law, feedback=feedback)
+    law = dataclasses.replace(config.servo.law, kind=opts.law, feedback=feedback)
     controllers = []
     for g, m in zip(config.instruments, models, strict=True):
-        lim = MotionLimits(lower=g.limits.lower, upper=g.limits.upper)
-        controllers.append(InstrumentController(m, camera, law, lim, SupervisorSettings(),
+        lim = dataclasses.replace(config.servo.motion, lower=g.limits.lower,
+                                  upper=g.limits.upper)
+        controllers.append(InstrumentController(m, camera, law, lim, config.servo.supervisor,
                                                 period, q0[g.name]))
     index = {(d.instrument, d.joint.index): k for k, d in enumerate(config.drives)}
     order = [[index[(n, j)] for j in range(3)] for n in names]

@@ -45,6 +45,7 @@ def test_printed_config_reads_back_equal(config):
     assert again.camera == config.camera and again.tracker == config.tracker
     assert again.markers == config.markers and again.shape == config.shape
     assert again.drives == config.drives and again.sim == config.sim and again.bus == config.bus
+    assert again.servo == config.servo
     for a, b in zip(again.instruments, config.instruments, strict=True):
         np.testing.assert_array_equal(a.T_cam_exit, b.T_cam_exit)
         assert (a.name, a.limits, a.bending_length_mm) == (b.name, b.limits, b.bending_length_mm)
@@ -86,6 +87,8 @@ def _mutate(path, value):
      "instruments[0].exit = {'position_mm': [-7.0, 2.0, 1.0]}: expected exactly one of"),
     (("instruments", 1, "name"), "left", "instruments: names ['left', 'left']: expected unique"),
     (("instruments",), [], "instruments = []: expected an array of [[instruments]] tables"),
+    (("servo", "law"), "pid", "servo.law = 'pid': expected one of 'ibvs', 'tip'"),
+    (("servo", "max_jerk"), [1.0, 0.0, 1.0], "servo.max_jerk = [1.0, 0.0, 1.0]: expected three"),
 ])
 def test_bad_values_name_file_key_value_and_expectation(path, value, expected):
     errors = _errors(_mutate(path, value))
