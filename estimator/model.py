@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import GeometryError
-from .se3 import _sinc_terms, is_rotation, rot_y
+from .se3 import _sinc_terms, is_rotation, rot_y, rot_y_batch
 
 __all__ = ["InstrumentGeometry", "InstrumentModel", "JointLimits", "POINT_NAMES"]
 
@@ -267,11 +267,7 @@ class InstrumentModel:
         local = np.stack([u * fx + beyond * st, np.zeros_like(s), before + u * fz + beyond * ct],
                          axis=-1)
         positions = p02 + local @ R02.T
-        R_local = np.zeros((s.size, 3, 3))
-        R_local[:, 0, 0], R_local[:, 0, 2] = ct, st
-        R_local[:, 1, 1] = 1.0
-        R_local[:, 2, 0], R_local[:, 2, 2] = -st, ct
-        return positions, R02 @ R_local
+        return positions, R02 @ rot_y_batch(theta)
 
     # -- branch --------------------------------------------------------------------------
     def mirror(self, q: np.ndarray) -> np.ndarray | None:

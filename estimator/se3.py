@@ -30,6 +30,7 @@ __all__ = [
     "is_rotation",
     "rot_x",
     "rot_y",
+    "rot_y_batch",
     "rot_z",
     "rotation_from_euler_xyz",
     "transform",
@@ -60,6 +61,16 @@ def rot_z(angle_rad: float) -> np.ndarray:
     """Rotation about z by ``angle_rad``; shape (3, 3)."""
     c, s = math.cos(angle_rad), math.sin(angle_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rot_y_batch(angles_rad: np.ndarray) -> np.ndarray:
+    """Rotations about y by each angle (N,); shape (N, 3, 3)."""
+    c, s = np.cos(angles_rad), np.sin(angles_rad)
+    R = np.zeros((np.size(angles_rad), 3, 3))
+    R[:, 0, 0], R[:, 0, 2] = c, s
+    R[:, 1, 1] = 1.0
+    R[:, 2, 0], R[:, 2, 2] = -s, c
+    return R
 
 
 def rotation_from_euler_xyz(angles_rad) -> np.ndarray:

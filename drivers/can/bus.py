@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import ipaddress
 import subprocess
 import sys
 import time
@@ -16,6 +15,7 @@ from dataclasses import dataclass
 
 import can
 
+from ..net import is_loopback
 from .errors import CanError
 
 INTERFACES = ("virtual", "socketcan", "remote")
@@ -37,19 +37,10 @@ class BusConfig:
         if url.scheme not in ("ws", "wss") or not url.hostname or not url.port:
             raise CanError(f"remote channel {self.channel!r}: expected ws://HOST:PORT/")
         host = url.hostname
-        if not self.allow_non_loopback and not _is_loopback(host):
+        if not self.allow_non_loopback and not is_loopback(host):
             raise CanError(f"remote channel {self.channel!r}: host {host} is not a loopback "
                            "address; set can.allow_non_loopback = true to use it")
         return host, url.port
-
-
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def open_bus(config: BusConfig, receive_own_messages: bool = False) -> can.BusABC:

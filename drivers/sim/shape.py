@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimator.model import InstrumentGeometry
-from estimator.se3 import exp_twist, transform
+from estimator.se3 import exp_twist, rot_y_batch, transform
 
 __all__ = ["ShapeMismatch", "TrueShape"]
 
@@ -91,11 +91,7 @@ class TrueShape:
         R02 = R @ np.array([[c2, -s2, 0.0], [s2, c2, 0.0], [0.0, 0.0, 1.0]])
         p02 = self.T_cam_exit[:3, 3] + q1 * R[:, 2]
         positions = p02 + local @ R02.T
-        R_local = np.zeros((s.size, 3, 3))
-        R_local[:, 0, 0], R_local[:, 0, 2] = ct, st
-        R_local[:, 1, 1] = 1.0
-        R_local[:, 2, 0], R_local[:, 2, 2] = -st, ct
-        return positions, R02 @ R_local
+        return positions, R02 @ rot_y_batch(theta)
 
     def marker_arc_lengths(self, q: np.ndarray) -> np.ndarray:
         """Arc lengths of A, B, C from the exit, (3,)."""

@@ -16,7 +16,6 @@ the controller's to judge. The socket binds a loopback address unless ``allow_no
 
 from __future__ import annotations
 
-import ipaddress
 import json
 import math
 import socket
@@ -24,6 +23,7 @@ from collections import Counter
 
 import numpy as np
 
+from ..net import is_loopback
 from .base import TeleopSample, TeleopSource
 
 __all__ = ["UdpTeleop"]
@@ -34,7 +34,7 @@ class UdpTeleop(TeleopSource):
                  host: str = "127.0.0.1", port: int = 0, allow_non_loopback: bool = False,
                  max_per_poll: int = 64) -> None:
         """``instruments``: name -> (workspace lower corner, upper corner) in C0, mm."""
-        if not allow_non_loopback and not _loopback(host):
+        if not allow_non_loopback and not is_loopback(host):
             raise ValueError(f"teleop host {host!r} is not a loopback address; binding it "
                              "needs allow_non_loopback")
         self.workspace = {n: (np.asarray(lo, float), np.asarray(hi, float))
@@ -123,12 +123,3 @@ def _vector(value) -> np.ndarray | None:
             isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
         return None
     return np.array([float(v) if math.isfinite(float(v)) else math.nan for v in value])
-
-
-def _loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
