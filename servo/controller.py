@@ -52,8 +52,11 @@ class MotorHistory:
             return np.full(3, np.nan)
         return self.q[self._nearest(t)].copy()
 
-    def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(band centre, engagement) of the backlash model at the cycle nearest ``t``."""
+    def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(band centre, engagement) of the backlash model at the cycle nearest ``t``; None
+        before the first cycle."""
+        if self.n == 0:
+            return None
         k = self._nearest(t)
         return self.band[k].copy(), self.engaged[k].copy()
 
@@ -77,10 +80,10 @@ class InstrumentController:
     def on_estimate(self, estimate: PoseEstimate, pixels: np.ndarray) -> None:
         """A processed frame: correct the law with it, compared with the model's state at its
         capture time."""
-        if not estimate.valid:
+        state = self.history.state_at(estimate.time_s)
+        if not estimate.valid or state is None:  # nothing to compare with before a cycle
             return
-        band, engaged = self.history.state_at(estimate.time_s)
-        self.law.correct(estimate, pixels, band, engaged)
+        self.law.correct(estimate, pixels, *state)
         self.estimate_time_s = estimate.time_s
 
     def step(self, t: float, tip_target: np.ndarray, teleop_time_s: float, deadman: bool,

@@ -33,3 +33,12 @@ def test_bench_can_json_has_the_promised_figures():
         assert 0 < c["median"] <= c["p99"]
         assert r["round_trip_us"][where]["median"] >= c["median"]
     assert r["codec_us"]["canopen_pdo_map"] > 0 and r["codec_us"]["struct"] > 0
+
+
+def test_bench_servo_reports_the_cycle_cost(config):
+    from servo.app import bench_servo
+
+    r = bench_servo.run(config, cycles=300)
+    for key in ("cycle_compute_us", "control_us", "can_client_us", "can_round_trip_us"):
+        assert 0 < r[key]["median"] <= r[key]["p99"]
+    assert r["instruments"] == 2 and r["rate_hz"] == 250.0

@@ -118,3 +118,14 @@ def test_emcy_mid_motion_faults_quick_stops_and_nothing_moves_until_reset(config
     after = t > 3.3  # the quick stop has brought every motor to rest
     motor = r["log"]["motor"][after]
     assert np.abs(np.diff(motor, axis=0)).max() < 1e-6
+
+
+def test_an_estimate_before_the_first_cycle_is_ignored(model, fisheye):
+    from estimator import Tracker
+
+    c = _controller(model, fisheye)
+    q = c.smoother.position.copy()
+    uv, _ = fisheye.project(model.points(q + 0.3))
+    c.on_estimate(Tracker(model, fisheye).update(uv, 0.5, q, 0.0), uv)
+    np.testing.assert_array_equal(c.law.d0, 0.0)
+    assert math.isnan(c.estimate_time_s)
