@@ -42,6 +42,12 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-baseline", action="store_true",
                      help="skip the open-loop run (camera feedback off)")
     sim.add_argument("--seed", type=int, default=0)
+    run = sub.add_parser("run", help="the controller in real time on the configured bus")
+    run.add_argument("--config", default=None, help="e.g. configs/hil.toml")
+    run.add_argument("--duration-s", type=float, default=30.0)
+    run.add_argument("--out", default="out/run")
+    run.add_argument("--teleop", choices=["script", "udp"], default="script")
+    run.add_argument("--udp-port", type=int, default=0, help="0: any free port")
     render = sub.add_parser("render", help="render a simulated endoscope sequence")
     render.add_argument("--config", default=None)
     render.add_argument("--out", required=True, help="output folder")
@@ -97,6 +103,16 @@ def main(argv: list[str] | None = None) -> int:
             from . import bench_images
 
             return bench_images.main(config, args.json, args.seed)
+        if args.command == "run":
+            from pathlib import Path
+
+            from . import run
+
+            if not args.duration_s > 0:
+                print("endoservo: --duration-s must be > 0", file=sys.stderr)
+                return EXIT_BAD_INPUT
+            return run.main(config, args.duration_s, Path(args.out), args.teleop,
+                            args.udp_port)
         if args.command == "drives-sim":
             from . import drives_sim
 
@@ -116,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         for line in exc.errors:
             print(line, file=sys.stderr)
         return EXIT_BAD_INPUT
-    except CanError as exc:
+    except CanError as exc:  # DriveSetupError included: nothing was enabled
         print(f"endoservo: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     return EXIT_OK
