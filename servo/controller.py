@@ -77,13 +77,14 @@ class InstrumentController:
         self.roll_scaled = 0
         self._servoing = False
 
-    def on_estimate(self, estimate: PoseEstimate, pixels: np.ndarray) -> None:
+    def on_estimate(self, estimate: PoseEstimate, pixels: np.ndarray,
+                    sigma_px: np.ndarray | None = None) -> None:
         """A processed frame: correct the law with it, compared with the model's state at its
         capture time."""
         state = self.history.state_at(estimate.time_s)
         if not estimate.valid or state is None:  # nothing to compare with before a cycle
             return
-        self.law.correct(estimate, pixels, *state)
+        self.law.correct(estimate, pixels, *state, sigma_px=sigma_px)
         self.estimate_time_s = estimate.time_s
 
     def step(self, t: float, tip_target: np.ndarray, teleop_time_s: float, deadman: bool,

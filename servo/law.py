@@ -17,7 +17,11 @@ frame's *capture* time, ``q_m(t_c) + d``, not with the motors now.
   ``q_dot = -lambda J^+ (s* - s)`` with the target's features moved into ``q*``).
 
 Damped least squares (Nakamura 1991) keeps both finite at the straight-roll singularity, where
-roll is neither seen nor corrected.
+roll is neither seen nor corrected. With ``offset_drift`` set (the default) the fixed gain
+gives way to a Kalman gain: the offset is a random walk of that drift per frame, and each
+feature is weighed by its detector's pixel sigma (the tip law: by the estimate's covariance),
+so a joint the camera sees poorly (insertion, mostly along the view) takes little of the
+noise.
 
 Backlash (beyond the reference method): each joint is modelled as a play operator, the
 output a band of width ``b`` whose position follows the motor once the motor pushes one of
@@ -57,6 +61,10 @@ class LawSettings:
     feedback: bool = True  # False: the open-loop baseline, motors driven by the IK alone
     backlash_compensation: bool = True
     backlash_gain: float = 0.25  # of the error attributed to the band's width, per frame
+    # the offset as a random walk, corrected by a Kalman gain (0 keeps the fixed ``gain``):
+    # its drift per camera frame, 1 sigma (mm, rad, rad), and the pixel noise of a feature
+    offset_drift: tuple[float, float, float] = (0.05, 0.005, 0.005)
+    pixel_sigma_px: float = 0.7
     max_backlash: tuple[float, float, float] = (3.0, 0.3, 0.4)  # mm, rad, rad
     hysteresis: tuple[float, float, float] = (0.01, 0.001, 0.001)  # a reversal's threshold
 
@@ -91,6 +99,8 @@ class ServoLaw:
         self._hyst = np.asarray(settings.hysteresis)
         self._aim = np.zeros(3)  # -1 / +1: the side the motor was last aimed past
         self._motor = self.band.copy()
+        self._P = np.diag(np.square(self._max))  # the offset's covariance: unknown at first
+        self._Q = np.diag(np.square(np.asarray(settings.offset_drift, float)))
 
     @property
     def offset(self) -> np.ndarray:
@@ -131,7 +141,8 @@ class ServoLaw:
         return goal + aim * 0.5 * self.width
 
     def correct(self, estimate: PoseEstimate, pixels: np.ndarray,
-                band_at_capture: np.ndarray, engaged_at_capture: np.ndarray) -> None:
+                band_at_capture: np.ndarray, engaged_at_capture: np.ndarray,
+                sigma_px: np.ndarray | None = None) -> None:
         """Update ``d0`` (and the backlash) from one valid estimate and its pixels (IBVS):
         compared with what the model predicted at the frame's capture time."""
         s = self.settings
@@ -154,8 +165,25 @@ class ServoLaw:
                 return
             e = (pixels[use] - uv_pred[use]).ravel()
             J = np.concatenate([Jpx[i] @ Jq[3 * i:3 * i + 3] for i in np.nonzero(use)[0]])
-        step = _dls(J, e, s.damping)  # true minus predicted, joint space
-        self.d0 = np.clip(self.d0 + s.gain * step, -self._max, self._max)
+            sig = np.full(3, s.pixel_sigma_px) if sigma_px is None else np.where(
+                np.isfinite(sigma_px), sigma_px, s.pixel_sigma_px)
+            feature_var = np.repeat(np.square(sig[use]), 2)
+        if np.any(self._Q):
+            # Kalman: each joint corrected by what this frame tells about it, so a weakly
+            # seen joint (insertion, mostly along the view) takes little of the pixel noise
+            self._P = self._P + self._Q
+            if s.kind is LawKind.TIP:
+                R = estimate.cov_tip + 1e-6 * np.eye(3)
+            else:
+                R = np.diag(feature_var)
+            S = J @ self._P @ J.T + R
+            K = self._P @ J.T @ np.linalg.inv(S)
+            step = K @ e
+            self._P = (np.eye(3) - K @ J) @ self._P
+            self.d0 = np.clip(self.d0 + step, -self._max, self._max)
+        else:
+            step = _dls(J, e, s.damping)  # true minus predicted, joint space
+            self.d0 = np.clip(self.d0 + s.gain * step, -self._max, self._max)
         if s.backlash_compensation:
             # d(prediction)/db: pushed up (-1) the output sits at u - b/2 (-1/2), pushed
             # down (+1) at u + b/2 (+1/2), free (0) it does not depend on b; gradient

@@ -504,6 +504,8 @@ def _servo(t: _Table) -> ServoConfig | None:
         t.error("backlash_compensation", backlash, "true or false")
         backlash = None
     b_gain = t.number("backlash_gain", "per frame", 0, 1, default=dl.backlash_gain)
+    drift = t.vector("offset_drift", 3, "[mm, rad, rad] per frame",
+                     default=list(dl.offset_drift))
     vel = t.vector("max_velocity", 3, "[mm/s, rad/s, rad/s]", default=list(dm.max_velocity))
     acc = t.vector("max_acceleration", 3, "[mm/s^2, rad/s^2, rad/s^2]",
                    default=list(dm.max_acceleration))
@@ -527,13 +529,17 @@ def _servo(t: _Table) -> ServoConfig | None:
     if low is not None and high is not None and not low < high:
         t.error("singular_high", high, f"a condition number above singular_low = {low:g}")
         return None
-    parts = (law, gain, damping, backlash, b_gain, vel, acc, jerk, margin, est_to, tel_to,
-             tip_speed, low, high)
+    if drift is not None and not all(x >= 0 for x in drift):
+        t.error("offset_drift", list(drift), "three numbers >= 0")
+        return None
+    parts = (law, gain, damping, backlash, b_gain, drift, vel, acc, jerk, margin, est_to,
+             tel_to, tip_speed, low, high)
     if any(p is None for p in parts):
         return None
     return ServoConfig(
         law=LawSettings(kind=LawKind(law), gain=gain, damping=damping,
-                        backlash_compensation=backlash, backlash_gain=b_gain),
+                        backlash_compensation=backlash, backlash_gain=b_gain,
+                        offset_drift=drift),
         motion=MotionLimits(max_velocity=vel, max_acceleration=acc, max_jerk=jerk,
                             margin=margin),
         supervisor=SupervisorSettings(estimate_timeout_s=est_to, teleop_timeout_s=tel_to,
@@ -633,6 +639,7 @@ def _format_servo(s: ServoConfig) -> list[str]:
             f"damping = {law.damping!r}",
             f"backlash_compensation = {str(law.backlash_compensation).lower()}",
             f"backlash_gain = {law.backlash_gain!r}",
+            f"offset_drift = {list(law.offset_drift)!r}",
             f"max_velocity = {list(m.max_velocity)!r}",
             f"max_acceleration = {list(m.max_acceleration)!r}",
             f"max_jerk = {list(m.max_jerk)!r}", f"limit_margin = {list(m.margin)!r}",

@@ -142,16 +142,19 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 _, image, truths, motor_q = data
                 ests = pipeline.step(image, motor_q, capture)
                 pixels = [d.pixels for d in pipeline.last_detections]
+                sigmas = [d.sigma_px for d in pipeline.last_detections]
                 true_tips = [tr.p_cam_points[2] for tr in truths]
             else:
                 _, pts, motor_q = data
                 ests = [tr.update(uv, config.pixel_sigma_px, q, capture)
                         for tr, (uv, _), q in zip(trackers, pts, motor_q, strict=True)]
                 pixels = [uv for uv, _ in pts]
+                sigmas = [np.full(3, config.pixel_sigma_px)] * len(pts)
                 true_tips = [P[2] for _, P in pts]
             est_latency.append(time.perf_counter() - t0)
-            for i, (c, e, px) in enumerate(zip(controllers, ests, pixels, strict=True)):
-                c.on_estimate(e, px)
+            for i, (c, e, px, sg) in enumerate(zip(controllers, ests, pixels, sigmas,
+                                                   strict=True)):
+                c.on_estimate(e, px, sg)
                 estimates.append((capture, i, e.valid, e.p_cam_tip.copy(), true_tips[i]))
 
         def step(k: int, t: float) -> bool:

@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from estimator import Tracker, make_camera
 from servo.law import LawKind, LawSettings, ServoLaw
@@ -58,12 +59,14 @@ def test_roll_is_scaled_then_halted_near_straight(model):
     assert 0.0 < min(s for s in scales if s > 0) < 1.0
 
 
-def test_the_correction_converges_to_the_true_offset(model, fisheye):
+@pytest.mark.parametrize("drift", [(0.05, 0.005, 0.005), (0.0, 0.0, 0.0)])
+def test_the_correction_converges_to_the_true_offset(model, fisheye, drift):
     # the plant: true joints = motors + a fixed offset (backlash taken up one way)
     offset = np.array([0.5, 0.06, -0.08])
     q_motor = np.array([18.0, 0.5, 0.8])
     for kind in LawKind:
-        law = ServoLaw(model, fisheye, LawSettings(kind=kind, gain=0.5), q_motor)
+        law = ServoLaw(model, fisheye, LawSettings(kind=kind, gain=0.5, offset_drift=drift),
+                       q_motor)
         tracker = Tracker(model, fisheye)
         for _ in range(25):
             engaged = law.advance(q_motor)
