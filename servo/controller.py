@@ -46,12 +46,6 @@ class MotorHistory:
         m = min(self.n, self.t.size)
         return int(np.argmin(np.abs(self.t[:m] - t)))
 
-    def at(self, t: float) -> np.ndarray:
-        """Motor positions at the cycle nearest ``t`` (3,)."""
-        if self.n == 0:
-            return np.full(3, np.nan)
-        return self.q[self._nearest(t)].copy()
-
     def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """(band centre, engagement) of the backlash model at the cycle nearest ``t``; None
         before the first cycle."""

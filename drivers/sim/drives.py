@@ -75,11 +75,6 @@ class DriveBank:
         for spec, drive, joint in zip(self.specs, self.drives, self.joints, strict=True):
             joint.update(drive.motor.position / spec.counts_per_unit, self.period_s)
 
-    def motor_q(self, instrument: str) -> np.ndarray:
-        """The motor-side joint values (what the encoders say) of one instrument, (3,)."""
-        return self._collect(instrument, lambda k: self.drives[k].motor.position
-                             / self.specs[k].counts_per_unit)
-
     def true_q(self, instrument: str) -> np.ndarray:
         """The instrument's true joint values after the transmission, (3,)."""
         return self._collect(instrument, lambda k: self.joints[k].q)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import math
-import shutil
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -321,7 +320,3 @@ def progress_bar(label: str):
                 sys.stderr.write("\n")
             sys.stderr.flush()
     return show
-
-
-def copy_config(src: Path, out: Path) -> None:
-    shutil.copyfile(src, out)

@@ -337,3 +337,17 @@ def test_a_node_that_is_not_a_402_drive(config, make_rig, tmp_path):
                                               r"\(device type\) = 0x00000191: not a CiA 402 "
                                               r"drive \(wrong node id\?\)"):
         rig.group.start()
+
+
+def test_a_drive_that_dies_mid_run_faults_the_group(rig):
+    fb = rig.group.start()
+    for _ in range(10):
+        fb = rig.group.cycle(fb.positions)
+    rig.bank.drive(4).silence()
+    kinds = set()
+    for _ in range(60):
+        fb = rig.group.cycle(fb.positions)
+        kinds |= {(f.kind, f.node_id) for f in fb.faults}
+    assert (FaultKind.FEEDBACK_MISSING, 4) in kinds and (FaultKind.HEARTBEAT_LOST, 4) in kinds
+    assert fb.faulted and all(s is State.QUICK_STOP_ACTIVE for i, s in enumerate(fb.states)
+                              if i != 3)
