@@ -53,12 +53,17 @@ def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: 
     iterations = 0
     while err >= tol_mm and iterations < max_iterations:
         iterations += 1
-        # normal equations J^T J x = J^T e, J's columns the tip's dq derivatives
-        a = [[sum(cols[i][k] * cols[j][k] for k in range(3)) for j in range(3)]
-             for i in range(3)]
-        g = [sum(cols[i][k] * e[k] for k in range(3)) for i in range(3)]
-        for i in range(3):
-            a[i][i] += lam * a[i][i] + 1e-9
+        # normal equations J^T J x = J^T e, J's columns the tip's dq derivatives (unrolled)
+        (c0x, c0y, c0z), (c1x, c1y, c1z), (c2x, c2y, c2z) = cols
+        a01 = c0x * c1x + c0y * c1y + c0z * c1z
+        a02 = c0x * c2x + c0y * c2y + c0z * c2z
+        a12 = c1x * c2x + c1y * c2y + c1z * c2z
+        d = 1.0 + lam
+        a = [[(c0x * c0x + c0y * c0y + c0z * c0z) * d + 1e-9, a01, a02],
+             [a01, (c1x * c1x + c1y * c1y + c1z * c1z) * d + 1e-9, a12],
+             [a02, a12, (c2x * c2x + c2y * c2y + c2z * c2z) * d + 1e-9]]
+        g = [c0x * e[0] + c0y * e[1] + c0z * e[2], c1x * e[0] + c1y * e[1] + c1z * e[2],
+             c2x * e[0] + c2y * e[1] + c2z * e[2]]
         step = _solve3(a, g)
         q_new = clip((q[0] + step[0], q[1] + step[1], q[2] + step[2]))
         p_new, cols_new = tip_and_columns(q_new)

@@ -10,6 +10,7 @@ ever leaves the range.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +44,7 @@ class JointSmoother:
         self.limits = limits
         self._lo = np.asarray(limits.lower) + np.asarray(limits.margin)
         self._hi = np.asarray(limits.upper) - np.asarray(limits.margin)
+        self._lo_t, self._hi_t = tuple(self._lo.tolist()), tuple(self._hi.tolist())
         self._otg = Ruckig(3, period_s)
         self._in = InputParameter(3)
         self._out = OutputParameter(3)
@@ -68,18 +70,24 @@ class JointSmoother:
              reference_velocity: np.ndarray | None = None) -> np.ndarray:
         """The next setpoint (3,) toward ``reference``, arriving with ``reference_velocity``
         (the reference's own motion, so a moving target is followed without lag; clamped to
-        the velocity limits, and zero at a range limit)."""
-        target = np.clip(reference, self._lo, self._hi)
-        if not np.all(np.isfinite(target)):
-            target = self.position  # a broken reference holds position
-        v_max = np.asarray(self.limits.max_velocity)
-        v = np.zeros(3) if reference_velocity is None or not np.all(
-            np.isfinite(reference_velocity)) else np.clip(reference_velocity, -v_max, v_max)
-        v[(target <= self._lo) | (target >= self._hi)] = 0.0
+        the velocity limits, and zero at a range limit). Plain floats: once per cycle."""
+        lo, hi, vmax = self._lo_t, self._hi_t, self.limits.max_velocity
+        ref = [float(x) for x in reference]
+        if not all(math.isfinite(x) for x in ref):
+            ref = self.position.tolist()  # a broken reference holds position
+        target = [min(max(ref[j], lo[j]), hi[j]) for j in range(3)]
+        if reference_velocity is None:
+            vel = [0.0, 0.0, 0.0]
+        else:
+            vel = [float(x) for x in reference_velocity]
+            if not all(math.isfinite(x) for x in vel):
+                vel = [0.0, 0.0, 0.0]
+            vel = [0.0 if target[j] <= lo[j] or target[j] >= hi[j]
+                   else min(max(vel[j], -vmax[j]), vmax[j]) for j in range(3)]
         self._in.control_interface = ControlInterface.Position
-        self._in.target_position = target.tolist()
-        self._in.target_velocity = v.tolist()
-        return self._advance(target)
+        self._in.target_position = target
+        self._in.target_velocity = vel
+        return self._advance(np.array(target))
 
     def brake(self) -> np.ndarray:
         """The next setpoint of a stop: velocity to zero within the acceleration and jerk
