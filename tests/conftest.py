@@ -58,10 +58,11 @@ def make_rig(config):
     """A rig with changed CAN or sim settings: make_rig(can=..., sim=..., specs=...)."""
     rigs = []
 
-    def make(specs=None, can=None, sim=None, sim_specs=None, client_can=None, **sim_changes):
+    def make(specs=None, can=None, sim=None, sim_specs=None, client_can=None, direct=False,
+             **sim_changes):
         sim = sim or dataclasses.replace(config.sim, **sim_changes)
         r = InProcessRig(list(specs or config.drives), can or config.can, sim,
-                         sim_specs=sim_specs, client_can=client_can)
+                         sim_specs=sim_specs, client_can=client_can, direct=direct)
         rigs.append(r)
         return r
 

@@ -101,7 +101,7 @@ class DriveGroup:
 
     def __init__(self, network: canopen.Network, specs: Sequence[DriveSpec],
                  settings: CanSettings, clock: Callable[[], float] | None = None) -> None:
-        if network.notifier is None:
+        if network.bus is None:
             raise CanError("the canopen network must be connected before the drives")
         self.network = network
         self.settings = settings
@@ -119,7 +119,10 @@ class DriveGroup:
         self.last_cost_s = math.nan  # controller time of the last cycle, without the wait
         self._sync = can.Message(arbitration_id=0x80, is_extended_id=False, data=b"")
         self.watcher = BusWatcher()
-        network.notifier.add_listener(self.watcher)
+        if network.notifier is not None:
+            network.notifier.add_listener(self.watcher)
+        else:  # a bus that delivers to the network's listeners itself (lockstep sim)
+            network.listeners.append(self.watcher)
         ids = [s.node_id for s in specs]
         if len(set(ids)) != len(ids):
             raise CanError(f"node ids {ids} are not unique")

@@ -9,13 +9,23 @@ from __future__ import annotations
 import itertools
 import os
 
+import canopen
+
 from drivers.can.bus import BusConfig, connect_network, open_bus
 from drivers.can.config import CanSettings, DriveSpec
 from drivers.can.drive import DriveGroup
 
+from .direct import DirectBus
 from .drives import DriveBank, SimSettings
 
 _channels = itertools.count()
+
+
+def _direct_network(channel: str) -> canopen.Network:
+    bus = DirectBus(channel)
+    network = canopen.Network(bus)
+    bus.listen(network.listeners)
+    return network
 
 
 class InProcessRig:
@@ -23,20 +33,39 @@ class InProcessRig:
 
     def __init__(self, specs: list[DriveSpec], can: CanSettings, sim: SimSettings,
                  channel: str | None = None, clock=None, sim_specs: list[DriveSpec] | None = None,
-                 client_can: CanSettings | None = None, initial_q=None) -> None:
+                 client_can: CanSettings | None = None, initial_q=None,
+                 direct: bool = False) -> None:
         """``sim_specs`` / ``client_can``: what the simulated side really has, when a test
-        gives the controller a different belief (a wrong node id, a broken EDS)."""
+        gives the controller a different belief (a wrong node id, a broken EDS).
+        ``direct``: the synchronous `DirectBus` instead of python-can's threaded virtual
+        bus (no taps then: `tap` needs the virtual bus)."""
         self.channel = channel or f"endoservo-rig-{os.getpid()}-{next(_channels)}"
-        bus = BusConfig("virtual", self.channel)
-        self.sim_network = connect_network(open_bus(bus))
-        self.bank = DriveBank(self.sim_network, sim_specs or specs, can.eds_path, sim,
-                              can.period_s, initial_q)
-        self.network = connect_network(open_bus(bus))
+        self.direct = direct
+        if direct:
+            self.sim_network = _direct_network(self.channel)
+            self.bank = DriveBank(self.sim_network, sim_specs or specs, can.eds_path, sim,
+                                  can.period_s, initial_q)
+            self.network = _direct_network(self.channel)
+        else:
+            bus = BusConfig("virtual", self.channel)
+            self.sim_network = connect_network(open_bus(bus))
+            self.bank = DriveBank(self.sim_network, sim_specs or specs, can.eds_path, sim,
+                                  can.period_s, initial_q)
+            self.network = connect_network(open_bus(bus))
         self.group = DriveGroup(self.network, specs, client_can or can, clock=clock)
         self._taps: list = []
 
+    def listen(self, listener) -> None:
+        """Give ``listener`` every frame the controller's side receives."""
+        if self.network.notifier is not None:
+            self.network.notifier.add_listener(listener)
+        else:
+            self.network.listeners.append(listener)
+
     def tap(self):
         """A further bus on the channel that sees every frame either side sends."""
+        if self.direct:
+            raise RuntimeError("a tap needs the threaded virtual bus (direct=False)")
         bus = open_bus(BusConfig("virtual", self.channel))
         self._taps.append(bus)
         return bus
@@ -45,8 +74,12 @@ class InProcessRig:
         self.group.close()
         for bus in self._taps:
             bus.shutdown()
-        self.network.disconnect()
-        self.sim_network.disconnect()
+        for network in (self.network, self.sim_network):
+            if network.notifier is None and network.bus is not None:  # the direct bus
+                network.bus.shutdown()
+                network.bus = None
+            else:
+                network.disconnect()
 
     def __enter__(self) -> InProcessRig:
         return self

@@ -106,8 +106,10 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     queue: list[tuple[float, float, list]] = []  # (release, capture time, frame data)
     faults: list = []
     state_codes = {s: i for i, s in enumerate(ServoState)}
-    with InProcessRig(list(config.drives), config.can, config.sim, initial_q=q0) as rig:
-        rig.network.notifier.add_listener(frames_rx)
+    # lockstep: the simulated drives answer each SYNC inside the send, no bus threads
+    with InProcessRig(list(config.drives), config.can, config.sim, initial_q=q0,
+                      direct=True) as rig:
+        rig.listen(frames_rx)
         fb = rig.group.start()
         for c, n in zip(controllers, names, strict=True):
             q_m = fb.positions[order[names.index(n)]]

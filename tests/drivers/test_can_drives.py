@@ -327,6 +327,47 @@ def test_lockstep_runs_are_deterministic_per_seed(config, make_rig):
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
+class _Recorder(can.Listener):
+    def __init__(self, ids: list[int]) -> None:
+        self.ids = ids
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.ids.append(msg.arbitration_id)
+
+
+def test_the_direct_bus_runs_the_same_frames_as_the_virtual_bus(config, make_rig):
+    """The sim's synchronous bus: same start-up, same cycles, same drops, same results."""
+    runs, frames = [], []
+    for direct in (False, True):
+        rig = make_rig(seed=5, drop_tpdo_probability=0.05, direct=direct)
+        seen: list[int] = []
+        rig.listen(_Recorder(seen))
+        fb = rig.group.start()
+        q0 = fb.positions.copy()
+        trace = []
+        for k in range(200):
+            fb = rig.group.cycle(q0 + np.array([1.0, 0.2, -0.3, 1.5, 0.1, 0.2])
+                                 * math.sin(0.03 * k))
+            assert not fb.faults, fb.faults
+            trace.append(np.concatenate([fb.positions, fb.fresh, rig.bank.true_q("left")]))
+        runs.append(np.array(trace))
+        frames.append(seen)
+    np.testing.assert_array_equal(runs[0], runs[1])
+    tpdos = [sorted(i for i in f if 0x180 <= i < 0x200) for f in frames]
+    assert len(tpdos[0]) > 6 * 150 and tpdos[0] == tpdos[1]
+    with pytest.raises(RuntimeError, match="virtual bus"):
+        rig.tap()
+
+
+def test_emcy_over_the_direct_bus_quick_stops(config, make_rig):
+    rig = make_rig(direct=True)
+    fb = rig.group.start()
+    rig.bank.drive(2).inject_fault(0x7121)
+    fb = rig.group.cycle(fb.positions)  # answered within the send: faulted on this cycle
+    assert any(f.kind is FaultKind.EMCY and f.node_id == 2 for f in fb.faults)
+    assert fb.faulted and fb.states[1] is State.FAULT
+
+
 def test_a_node_that_is_not_a_402_drive(config, make_rig, tmp_path):
     eds = tmp_path / "io_module.eds"
     eds.write_text(config.can.eds_path.read_text().replace(

@@ -1,0 +1,72 @@
+"""A synchronous in-process CAN bus for lockstep simulation.
+
+python-can's ``virtual`` bus hands every frame to a receiving thread per peer: a SYNC and the
+TPDOs it triggers cross threads four times per cycle. Here ``send`` delivers the frame to
+every other bus on the channel by calling its listeners directly, in the sender's thread:
+a simulated drive answers a SYNC before ``send`` returns, an SDO answer is queued before the
+client waits for it. Same frames, same order, no threads: deterministic and several times
+faster. A frame sent while its receiver is still handling one is queued and delivered right
+after, so callbacks never nest on one bus.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+
+import can
+
+__all__ = ["DirectBus"]
+
+_channels: dict[str, list[DirectBus]] = collections.defaultdict(list)
+_lock = threading.RLock()
+
+
+class DirectBus(can.BusABC):
+    """``DirectBus(channel)``; attach the canopen network's listeners with `listen`."""
+
+    def __init__(self, channel: str = "direct", **kwargs) -> None:
+        super().__init__(channel=channel, **kwargs)
+        self.channel_info = f"direct bus {channel}"
+        self._channel = channel
+        self.listeners: list = []
+        self._pending: collections.deque = collections.deque()
+        self._delivering = False
+        with _lock:
+            _channels[channel].append(self)
+
+    def listen(self, listeners: list) -> None:
+        """Deliver received frames to these (a canopen ``Network.listeners`` list)."""
+        self.listeners = listeners
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        with _lock:
+            peers = [b for b in _channels[self._channel] if b is not self]
+            for bus in peers:
+                bus._receive(can.Message(
+                    timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
+                    is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                    is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytes(msg.data),
+                    channel=self._channel))
+
+    def _receive(self, msg: can.Message) -> None:
+        self._pending.append(msg)
+        if self._delivering:
+            return  # the outer delivery drains it
+        self._delivering = True
+        try:
+            while self._pending:
+                frame = self._pending.popleft()
+                for listener in list(self.listeners):
+                    listener.on_message_received(frame)
+        finally:
+            self._delivering = False
+
+    def _recv_internal(self, timeout):
+        return None, False  # frames arrive by `send` of a peer, never by polling
+
+    def shutdown(self) -> None:
+        with _lock:
+            if self in _channels[self._channel]:
+                _channels[self._channel].remove(self)
+        super().shutdown()
