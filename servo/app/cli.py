@@ -10,10 +10,13 @@ import argparse
 import sys
 
 from drivers.can.errors import CanError
+from drivers.teleop.scripted import ScriptError
 
 from .config import ConfigError, format_config, load_config
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
+SCRIPT_HELP = ("teleop script: eight (default: figure-eight and steps), circle, steps, or a CSV "
+               "file (time_s, instrument, x_mm/y_mm/z_mm or dx_mm/dy_mm/dz_mm)")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -42,12 +45,14 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-baseline", action="store_true",
                      help="skip the open-loop run (camera feedback off)")
     sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--script", default="eight", help=SCRIPT_HELP)
     run = sub.add_parser("run", help="the controller in real time on the configured bus")
     run.add_argument("--config", default=None, help="e.g. configs/hil.toml")
     run.add_argument("--duration-s", type=float, default=30.0)
     run.add_argument("--out", default="out/run")
     run.add_argument("--teleop", choices=["script", "udp"], default="script")
     run.add_argument("--udp-port", type=int, default=0, help="0: any free port")
+    run.add_argument("--script", default="eight", help=SCRIPT_HELP + " (with --teleop script)")
     render = sub.add_parser("render", help="render a simulated endoscope sequence")
     render.add_argument("--config", default=None)
     render.add_argument("--out", required=True, help="output folder")
@@ -93,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
                 return EXIT_BAD_INPUT
             opts = sim.SimOptions(duration_s=args.duration_s, realtime=args.realtime,
                                   law=LawKind(args.law), camera=args.camera,
-                                  baseline=not args.no_baseline, seed=args.seed)
+                                  baseline=not args.no_baseline, seed=args.seed,
+                                  script=args.script)
             return sim.main(config, opts, Path(args.out), progress_bar("sim"))
         if args.command == "bench" and args.what == "servo":
             from . import bench_servo
@@ -112,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
                 print("endoservo: --duration-s must be > 0", file=sys.stderr)
                 return EXIT_BAD_INPUT
             return run.main(config, args.duration_s, Path(args.out), args.teleop,
-                            args.udp_port)
+                            args.udp_port, args.script)
         if args.command == "drives-sim":
             from . import drives_sim
 
@@ -133,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
             print(line, file=sys.stderr)
         return EXIT_BAD_INPUT
     except CanError as exc:  # DriveSetupError included: nothing was enabled
+        print(f"endoservo: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ScriptError as exc:
         print(f"endoservo: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     return EXIT_OK

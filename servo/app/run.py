@@ -5,7 +5,7 @@ The path real hardware takes: the CAN bus of the config (python-can-remote to
 started and enabled, the loop paced by the wall clock on absolute deadlines, the
 controllers of ``endoservo sim``. No camera is attached on this path yet, so the law runs
 with the camera feedback off (feed-forward through the tip IK; the supervisor then does not
-wait for estimates). Teleop: the default script, or UDP datagrams on 127.0.0.1
+wait for estimates). Teleop: a script (``--script``, as in ``sim``), or UDP datagrams on 127.0.0.1
 (``--teleop udp``). SIGINT stops it cleanly: quick stop, disable, report. Exit code 3 when
 a fault occurred, 2 when the drives cannot be brought up.
 """
@@ -23,7 +23,7 @@ import numpy as np
 
 from drivers.can.bus import connect_network, open_bus
 from drivers.can.drive import DriveGroup
-from drivers.teleop.scripted import ScriptedTeleop, default_script
+from drivers.teleop.scripted import ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
 from estimator import InstrumentModel, make_camera
 from servo.clock import RealClock
@@ -36,7 +36,9 @@ EXIT_OK, EXIT_FAULT = 0, 3
 
 
 def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: str = "script",
-         udp_port: int = 0) -> int:
+         udp_port: int = 0, script: str = "eight") -> int:
+    if teleop_kind == "script":  # a broken script is refused before any drive is enabled
+        make_scripts(script, {g.name: np.zeros(3) for g in config.instruments})
     stop = threading.Event()
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
     clock = RealClock()
@@ -71,7 +73,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                 print(f"run: teleop on udp://{teleop.address[0]}:{teleop.address[1]}",
                       flush=True)
             else:
-                teleop = ScriptedTeleop(default_script(homes), period)
+                teleop = ScriptedTeleop(make_scripts(script, homes), period)
             t_start = clock.now()
             faults, tip_error = [], []
             print(f"run: {len(group.drives)} drives enabled on {config.bus.interface} "

@@ -24,7 +24,7 @@ import numpy as np
 
 from drivers.sim.rig import InProcessRig
 from drivers.sim.shape import TrueShape
-from drivers.teleop.scripted import ScriptedTeleop, default_script
+from drivers.teleop.scripted import ScriptedTeleop, make_scripts
 from estimator import InstrumentModel, Tracker, make_camera
 from servo.clock import RealClock, SimulatedClock
 from servo.controller import InstrumentController
@@ -50,6 +50,7 @@ class SimOptions:
     camera: str = "render"
     baseline: bool = True
     seed: int = 0
+    script: str = "eight"  # a built-in (eight, circle, steps) or a CSV file
 
 
 def start_pose(model: InstrumentModel) -> np.ndarray:
@@ -84,7 +85,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
         for g in config.instruments]
     pipeline = ImagePipeline(config, "marker") if renderer else None
     trackers = [Tracker(m, camera, config.tracker) for m in models]
-    teleop = ScriptedTeleop(default_script({n: m.tip(q0[n]) for n, m in zip(
+    teleop = ScriptedTeleop(make_scripts(opts.script, {n: m.tip(q0[n]) for n, m in zip(
         names, models, strict=True)}), period)
     duration = opts.duration_s or teleop.duration_s
     cycles = int(round(duration / period))
@@ -208,6 +209,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     return {"log": log, "estimates": estimates, "estimator_latency_s": est_latency,
             "stats": stats, "wall_s": wall, "sim_s": stats.cycles * period, "faults": faults,
             "scripts": teleop.scripts, "names": names, "controllers": controllers,
+            "camera": opts.camera if feedback else "off", "script": opts.script,
             "can": {"frames_tx": frames_tx, "frames_rx": frames_rx.frames,
                     "bus_load_percent": load, "errors": errors}}
 
@@ -222,35 +224,37 @@ def _rms(e: np.ndarray) -> dict:
 
 def _continuous(t: np.ndarray, script) -> np.ndarray:
     mask = t >= script.hold_s + 1.0
-    for ts in script.steps:
+    for ts, _ in script.step_events:
         mask &= ~((t >= ts) & (t < ts + EXCLUDE_AFTER_STEP_S))
     return mask
 
 
 def _steps(t, true, target, script) -> tuple[list, list]:
     settling, overshoot = [], []
-    ends = list(script.steps[1:]) + [t[-1] + 1e-9]
-    for ts, te, axis, sign in zip(script.steps, ends, script.step_axes, script.step_signs,
-                                  strict=True):
+    events = script.step_events
+    ends = [ts for ts, _ in events[1:]] + [t[-1] + 1e-9] if events else []
+    for (ts, jump), te in zip(events, ends, strict=True):
         w = (t >= ts) & (t < te)
+        size = float(np.linalg.norm(jump))
         if w.sum() < 2:
             continue
         err = np.linalg.norm(true[w] - target[w], axis=1)
         outside = np.nonzero(err >= SETTLE_MM)[0]
         settled_at = 0 if outside.size == 0 else outside[-1] + 1
         settling.append(float(t[w][settled_at] - ts) if settled_at < w.sum() else math.inf)
-        before = target[np.searchsorted(t, ts) - 1, axis]
-        direction = sign * (script.x_toward_axis if axis == 0 else 1.0) * np.sign(script.step_mm)
-        progress = (true[w, axis] - before) * direction
-        overshoot.append(float(max(0.0, progress.max() - abs(script.step_mm))
-                               / abs(script.step_mm) * 100.0))
+        if size == 0.0:
+            continue
+        before = target[max(np.searchsorted(t, ts) - 1, 0)]
+        progress = (true[w] - before) @ (jump / size)
+        overshoot.append(float(max(0.0, progress.max() - size) / size * 100.0))
     return settling, overshoot
 
 
 def report(config: Config, closed: dict, open_loop: dict | None) -> dict:
     t = closed["log"]["t"]
     out = {"sim_time_s": closed["sim_s"], "wall_time_s": closed["wall_s"],
-           "realtime_factor": closed["sim_s"] / max(closed["wall_s"], 1e-9), "instruments": []}
+           "realtime_factor": closed["sim_s"] / max(closed["wall_s"], 1e-9),
+           "camera": closed["camera"], "script": closed["script"], "instruments": []}
     for i, name in enumerate(closed["names"]):
         script = closed["scripts"][name]
         mask = _continuous(t, script)
@@ -341,12 +345,16 @@ def print_summary(rep: dict) -> None:
         if math.isfinite(ol):
             print(f"{e['name'] + ': <= 10 % of open loop':<50}{100 * r / ol:>9.1f}%  "
                   f"{ok(r <= 0.1 * ol)}")
-        print(f"{e['name'] + ': 5 mm step settles within 0.5 mm in <= 0.6 s':<50}"
+        if not e["settling_times_s"]:
+            print(f"{e['name'] + ': steps':<50}{'none':>10}  -")
+            continue
+        print(f"{e['name'] + ': step settles within 0.5 mm in <= 0.6 s':<50}"
               f"{e['settling_time_s']:>9.2f}s  {ok(e['settling_time_s'] <= 0.6)}")
         print(f"{e['name'] + ': overshoot <= 10 %':<50}{e['overshoot_percent']:>9.1f}%  "
               f"{ok(e['overshoot_percent'] <= 10)}")
-    print(f"{'simulation >= 2x real time (rendering)':<50}{rep['realtime_factor']:>9.1f}x  "
-          f"{ok(rep['realtime_factor'] >= 2)}")
+    need = 2.0 if rep["camera"] == "render" else 10.0
+    label = f"simulation >= {need:g}x real time ({rep['camera']} camera)"
+    print(f"{label:<50}{rep['realtime_factor']:>9.1f}x  {ok(rep['realtime_factor'] >= need)}")
 
 
 def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:

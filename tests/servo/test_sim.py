@@ -1,6 +1,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from drivers.teleop.scripted import ScriptedTeleop, default_script
 from servo.app import sim
@@ -72,3 +73,41 @@ def test_sim_command_writes_the_report(tmp_path, capsys):
         sheet = cv2.imread(str(out / f"tip_{name}.png"))
         assert sheet is not None and sheet.shape[0] == 4 * 320  # x, y, z and the error
     assert "closed-loop simulation" in capsys.readouterr().out
+
+
+def test_sim_follows_a_csv_script_and_measures_its_step(config, tmp_path):
+    script = tmp_path / "step.csv"
+    script.write_text("time_s,instrument,dx_mm,dy_mm,dz_mm\n"
+                      "0,left,0,0,0\n2,left,0,0,0\n2,left,0,3,0\n5,left,0,3,0\n"
+                      "0,right,0,0,0\n5,right,-2,0,0\n")
+    opts = sim.SimOptions(camera="points", seed=2, script=str(script))
+    closed = sim.run_once(config, opts, feedback=True)
+    rep = sim.report(config, closed, None)
+    assert rep["sim_time_s"] == 5.0 and rep["faults"] == []
+    left, right = rep["instruments"]
+    assert len(left["settling_times_s"]) == 1 and 0.0 < left["settling_time_s"] < 2.0
+    assert 0.0 <= left["overshoot_percent"] < 50.0
+    assert right["settling_times_s"] == [] and right["tracking_rms_mm"]["3d"] < 1.0
+    t = closed["log"]["t"]
+    target = closed["log"]["target"][:, 0]
+    k = np.searchsorted(t, 3.0)
+    np.testing.assert_allclose(target[k] - target[0], [0, 3, 0], atol=1e-9)
+
+
+def test_sim_refuses_a_broken_script(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,instrument,dx_mm,dy_mm,dz_mm\n0,left,0,0,0\n0,right,0,x,0\n")
+    assert main(["sim", "--camera", "points", "--script", str(bad),
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "bad.csv:3: not a number" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "report.json").exists()
+
+
+def test_run_refuses_a_broken_script_before_touching_the_bus(config, tmp_path):
+    from drivers.teleop.scripted import ScriptError
+    from servo.app import run
+
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,instrument,dx_mm,dy_mm,dz_mm\n1,left,0,0,0\n0,left,0,0,0\n")
+    with pytest.raises(ScriptError, match="bad.csv:3: time 0.0 s goes back"):
+        run.main(config, 1.0, None, "script", 0, str(bad))
