@@ -46,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="skip the open-loop run (camera feedback off)")
     sim.add_argument("--seed", type=int, default=0)
     sim.add_argument("--script", default="eight", help=SCRIPT_HELP)
+    sim.add_argument("--teleop", choices=["script", "udp"], default="script",
+                     help="udp: JSON datagrams on 127.0.0.1 (needs --realtime)")
+    sim.add_argument("--udp-port", type=int, default=0, help="0: any free port")
     run = sub.add_parser("run", help="the controller in real time on the configured bus")
     run.add_argument("--config", default=None, help="e.g. configs/hil.toml")
     run.add_argument("--duration-s", type=float, default=30.0)
@@ -99,8 +102,13 @@ def main(argv: list[str] | None = None) -> int:
             opts = sim.SimOptions(duration_s=args.duration_s, realtime=args.realtime,
                                   law=LawKind(args.law), camera=args.camera,
                                   baseline=not args.no_baseline, seed=args.seed,
-                                  script=args.script)
-            return sim.main(config, opts, Path(args.out), progress_bar("sim"))
+                                  script=args.script, teleop=args.teleop,
+                                  udp_port=args.udp_port)
+            try:
+                return sim.main(config, opts, Path(args.out), progress_bar("sim"))
+            except sim.SimInputError as exc:
+                print(f"endoservo: {exc}", file=sys.stderr)
+                return EXIT_BAD_INPUT
         if args.command == "bench" and args.what == "servo":
             from . import bench_servo
 

@@ -5,8 +5,10 @@ the clock: lockstep, or paced by the wall clock with ``--realtime``); the endosc
 30 fps, rendered and run through the marker detector (or, with ``--camera points``, the true
 projections plus pixel noise), each frame's estimate arriving 1-2 frames late; the tracker;
 one controller per instrument at the CAN cycle rate; the scripted teleop (figure-eight at
-5 mm/s, then 5 mm steps). With the baseline (default) the same scenario runs a second time
-with the camera feedback off, motors driven by the IK alone: the open-loop figure.
+5 mm/s, then 5 mm steps; or ``--script``), or with ``--teleop udp --realtime`` a master
+device streaming to 127.0.0.1. With the baseline (default) the same scenario runs a second
+time with the camera feedback off, motors driven by the IK alone: the open-loop figure (for
+a UDP run, the targets it received are replayed).
 """
 
 from __future__ import annotations
@@ -24,7 +26,9 @@ import numpy as np
 
 from drivers.sim.rig import InProcessRig
 from drivers.sim.shape import TrueShape
-from drivers.teleop.scripted import ScriptedTeleop, make_scripts
+from drivers.teleop.base import TeleopSource
+from drivers.teleop.scripted import CsvScript, ScriptedTeleop, make_scripts
+from drivers.teleop.udp import UdpTeleop
 from estimator import InstrumentModel, Tracker, make_camera
 from servo.clock import RealClock, SimulatedClock
 from servo.controller import InstrumentController
@@ -51,6 +55,8 @@ class SimOptions:
     baseline: bool = True
     seed: int = 0
     script: str = "eight"  # a built-in (eight, circle, steps) or a CSV file
+    teleop: str = "script"  # or "udp": a master device on 127.0.0.1 (needs realtime)
+    udp_port: int = 0  # 0: any free port
 
 
 def start_pose(model: InstrumentModel) -> np.ndarray:
@@ -68,10 +74,46 @@ class _Counter(can.Listener):
         self.frames += 1
 
 
+class SimInputError(ValueError):
+    """A simulation that cannot be run as asked (a UDP run without real time, a UDP run
+    that heard nothing)."""
+
+
+UDP_DEFAULT_S = 20.0
+UDP_WORKSPACE_MM = 25.0  # the box around each start tip a UDP target is clamped to
+
+
+def start_homes(config: Config) -> dict[str, np.ndarray]:
+    """Each instrument's start tip (camera frame, mm): what a script's offsets are from."""
+    return {g.name: InstrumentModel(g).tip(start_pose(InstrumentModel(g)))
+            for g in config.instruments}
+
+
+def udp_teleop(config: Config, port: int = 0) -> UdpTeleop:
+    box = {n: (h - UDP_WORKSPACE_MM, h + UDP_WORKSPACE_MM)
+           for n, h in start_homes(config).items()}
+    return UdpTeleop(box, "127.0.0.1", port)
+
+
+def recorded_scripts(closed: dict) -> dict[str, CsvScript]:
+    """The targets a run received, as scripts: a UDP run's report and its open-loop replay."""
+    t = closed["log"]["t"]
+    out = {}
+    for i, n in enumerate(closed["names"]):
+        target = closed["log"]["target"][:, i]
+        heard = np.all(np.isfinite(target), axis=1)
+        if not heard.any():
+            raise SimInputError(f"no teleop target was received for {n}")
+        out[n] = CsvScript(t[heard], target[heard])
+    return out
+
+
 def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
-             events=None) -> dict:
+             events=None, teleop: TeleopSource | None = None) -> dict:
     """One run. ``events(k, t, rig, controllers)``, when given, is called at the start of
-    every cycle: scripted incidents (a drive fault, an occlusion) for tests and studies."""
+    every cycle: scripted incidents (a drive fault, an occlusion) for tests and studies.
+    ``teleop``: a source other than ``opts.script`` (a UDP stream, a recorded run). An
+    instrument not heard from yet holds; its target is logged as NaN."""
     period = config.can.period_s
     names = [g.name for g in config.instruments]
     models = [InstrumentModel(g) for g in config.instruments]
@@ -85,9 +127,10 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
         for g in config.instruments]
     pipeline = ImagePipeline(config, "marker") if renderer else None
     trackers = [Tracker(m, camera, config.tracker) for m in models]
-    teleop = ScriptedTeleop(make_scripts(opts.script, {n: m.tip(q0[n]) for n, m in zip(
-        names, models, strict=True)}), period)
-    duration = opts.duration_s or teleop.duration_s
+    if teleop is None:
+        teleop = ScriptedTeleop(make_scripts(opts.script, {n: m.tip(q0[n]) for n, m in zip(
+            names, models, strict=True)}), period)
+    duration = opts.duration_s or getattr(teleop, "duration_s", UDP_DEFAULT_S)
     cycles = int(round(duration / period))
     law = dataclasses.replace(config.servo.law, kind=opts.law, feedback=feedback)
     controllers = []
@@ -160,8 +203,11 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 c.on_estimate(e, px, sg)
                 estimates.append((capture, i, e.valid, e.p_cam_tip.copy(), true_tips[i]))
 
-        def step(k: int, t: float) -> bool:
+        def step(k: int, due: float) -> bool:
             nonlocal fb
+            if not origin:
+                origin.append(due)  # the first deadline is the run's 0 s
+            t = due - origin[0]  # the clock's own origin is arbitrary (monotonic)
             if events is not None:
                 events(k, t, rig, controllers)
             motor = [fb.positions[o] for o in order]
@@ -176,9 +222,14 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             samples = teleop.poll(t)
             setpoints = np.array(fb.positions)
             for i, (c, n) in enumerate(zip(controllers, names, strict=True)):
-                s = samples[n]
-                setpoints[order[i]] = c.step(t, s.tip_mm, s.time_s, s.enable, motor[i])
-                log["target"][k, i] = s.tip_mm
+                s = samples.get(n)
+                if s is None:  # nothing heard yet: the supervisor holds
+                    setpoints[order[i]] = c.step(t, models[i].tip(motor[i]), -1.0, False,
+                                                 motor[i])
+                    log["target"][k, i] = math.nan
+                else:
+                    setpoints[order[i]] = c.step(t, s.tip_mm, s.time_s, s.enable, motor[i])
+                    log["target"][k, i] = s.tip_mm
                 log["setpoint"][k, i] = setpoints[order[i]]
                 log["motor"][k, i] = motor[i]
                 log["state"][k, i] = state_codes[c.supervisor.state]
@@ -197,6 +248,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             return True
 
         clock = RealClock() if opts.realtime else SimulatedClock()
+        origin: list[float] = []
         loop = FixedRateLoop(period, clock, capacity=cycles + 1)
         stats = loop.run(step, cycles)
         wall = time.perf_counter() - wall0
@@ -206,12 +258,15 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
         load = bus_load_percent(rig.group, config.can.cycle_rate_hz,
                                 config.can.heartbeat_period_ms, config.bus.bitrate)
         errors = rig.group.watcher.error_frames
-    return {"log": log, "estimates": estimates, "estimator_latency_s": est_latency,
+    out = {"log": log, "estimates": estimates, "estimator_latency_s": est_latency,
             "stats": stats, "wall_s": wall, "sim_s": stats.cycles * period, "faults": faults,
-            "scripts": teleop.scripts, "names": names, "controllers": controllers,
+            "names": names, "controllers": controllers, "realtime": opts.realtime,
+            "teleop": dict(getattr(teleop, "counters", {})),
             "camera": opts.camera if feedback else "off", "script": opts.script,
             "can": {"frames_tx": frames_tx, "frames_rx": frames_rx.frames,
                     "bus_load_percent": load, "errors": errors}}
+    out["scripts"] = getattr(teleop, "scripts", None) or recorded_scripts(out)
+    return out
 
 
 def _rms(e: np.ndarray) -> dict:
@@ -254,11 +309,12 @@ def report(config: Config, closed: dict, open_loop: dict | None) -> dict:
     t = closed["log"]["t"]
     out = {"sim_time_s": closed["sim_s"], "wall_time_s": closed["wall_s"],
            "realtime_factor": closed["sim_s"] / max(closed["wall_s"], 1e-9),
-           "camera": closed["camera"], "script": closed["script"], "instruments": []}
+           "camera": closed["camera"], "script": closed["script"],
+           "realtime": closed["realtime"], "teleop": closed["teleop"], "instruments": []}
     for i, name in enumerate(closed["names"]):
         script = closed["scripts"][name]
-        mask = _continuous(t, script)
         true, target = closed["log"]["true"][:, i], closed["log"]["target"][:, i]
+        mask = _continuous(t, script) & np.all(np.isfinite(target), axis=1)
         err = true[mask] - target[mask]
         est = [(e[3] - e[4]) for e in closed["estimates"] if e[1] == i and e[2]]
         all_est = [e for e in closed["estimates"] if e[1] == i]
@@ -352,14 +408,31 @@ def print_summary(rep: dict) -> None:
               f"{e['settling_time_s']:>9.2f}s  {ok(e['settling_time_s'] <= 0.6)}")
         print(f"{e['name'] + ': overshoot <= 10 %':<50}{e['overshoot_percent']:>9.1f}%  "
               f"{ok(e['overshoot_percent'] <= 10)}")
-    need = 2.0 if rep["camera"] == "render" else 10.0
-    label = f"simulation >= {need:g}x real time ({rep['camera']} camera)"
-    print(f"{label:<50}{rep['realtime_factor']:>9.1f}x  {ok(rep['realtime_factor'] >= need)}")
+    if not rep["realtime"]:
+        need = 2.0 if rep["camera"] == "render" else 10.0
+        label = f"simulation >= {need:g}x real time ({rep['camera']} camera)"
+        print(f"{label:<50}{rep['realtime_factor']:>9.1f}x  "
+              f"{ok(rep['realtime_factor'] >= need)}")
 
 
 def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:
-    closed = run_once(config, opts, feedback=True, progress=progress)
-    open_loop = run_once(config, opts, feedback=False) if opts.baseline else None
+    if opts.teleop == "udp":
+        if not opts.realtime:
+            raise SimInputError("--teleop udp needs --realtime: a master device streams in "
+                             "wall-clock time")
+        source = udp_teleop(config, opts.udp_port)
+        print(f"sim: teleop on udp://{source.address[0]}:{source.address[1]}", flush=True)
+        try:
+            closed = run_once(config, opts, feedback=True, progress=progress, teleop=source)
+        finally:
+            source.close()
+        replay = ScriptedTeleop(closed["scripts"], config.can.period_s)
+        baseline = dataclasses.replace(opts, realtime=False, duration_s=closed["sim_s"])
+        open_loop = run_once(config, baseline, feedback=False, teleop=replay) \
+            if opts.baseline else None
+    else:
+        closed = run_once(config, opts, feedback=True, progress=progress)
+        open_loop = run_once(config, opts, feedback=False) if opts.baseline else None
     rep = report(config, closed, open_loop)
     if out_dir is not None:
         write_outputs(out_dir, rep, closed)

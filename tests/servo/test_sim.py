@@ -111,3 +111,70 @@ def test_run_refuses_a_broken_script_before_touching_the_bus(config, tmp_path):
     bad.write_text("time_s,instrument,dx_mm,dy_mm,dz_mm\n1,left,0,0,0\n0,left,0,0,0\n")
     with pytest.raises(ScriptError, match="bad.csv:3: time 0.0 s goes back"):
         run.main(config, 1.0, None, "script", 0, str(bad))
+
+
+def _stream(address, homes, stop, offset=(2.0, -1.0, 0.0)):
+    """A master device: each instrument's start tip plus ``offset``, at 200 Hz."""
+    import socket
+    import time
+
+    seq = 0
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        while not stop.is_set():
+            seq += 1
+            for name, home in homes.items():
+                tip = [float(v) for v in np.asarray(home) + offset]
+                s.sendto(json.dumps({"seq": seq, "time": 0.005 * seq, "instrument": name,
+                                     "tip_mm": tip, "enable": True}).encode(), address)
+            time.sleep(0.005)
+
+
+def test_sim_servos_to_a_udp_master_and_replays_it_for_the_baseline(config):
+    import threading
+
+    from drivers.teleop.scripted import ScriptedTeleop
+
+    homes = sim.start_homes(config)
+    source = sim.udp_teleop(config)
+    stop = threading.Event()
+    sender = threading.Thread(target=_stream, args=(source.address, homes, stop), daemon=True)
+    opts = sim.SimOptions(duration_s=3.0, camera="points", realtime=True, teleop="udp", seed=3)
+    try:
+        sender.start()
+        closed = sim.run_once(config, opts, feedback=True, teleop=source)
+    finally:
+        stop.set()
+        sender.join()
+        source.close()
+    assert closed["teleop"]["accepted"] > 200 and closed["faults"] == []
+    target = closed["log"]["target"]
+    heard = np.all(np.isfinite(target), axis=(1, 2))
+    assert heard[-1] and heard.mean() > 0.9
+    for i, n in enumerate(closed["names"]):
+        np.testing.assert_allclose(target[-1, i], homes[n] + [2.0, -1.0, 0.0])
+        assert np.linalg.norm(closed["log"]["true"][-1, i] - target[-1, i]) < 0.5
+    replay = ScriptedTeleop(closed["scripts"], config.can.period_s)
+    base = sim.run_once(config, sim.SimOptions(duration_s=3.0, camera="points", seed=3),
+                        feedback=False, teleop=replay)
+    np.testing.assert_allclose(base["log"]["target"][heard], target[heard], atol=1e-9)
+    rep = sim.report(config, closed, base)
+    assert all(np.isfinite(e["open_loop_rms_mm"]["3d"]) for e in rep["instruments"])
+
+
+def test_udp_sim_needs_real_time(tmp_path, capsys):
+    assert main(["sim", "--teleop", "udp", "--camera", "points",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "--teleop udp needs --realtime" in capsys.readouterr().err
+
+
+def test_realtime_sim_runs_on_its_own_time_axis(config):
+    """Paced by the wall clock, the run's time still starts at 0: the script, the camera
+    (30 fps) and the log follow the run, not the monotonic clock's origin."""
+    opts = sim.SimOptions(duration_s=1.0, camera="points", realtime=True, seed=1)
+    closed = sim.run_once(config, opts, feedback=True)
+    t = closed["log"]["t"][:closed["stats"].cycles]
+    assert t[0] == 0.0 and 0.9 < t[-1] < 1.0
+    assert 28 <= len(closed["estimator_latency_s"]) <= 31
+    script = closed["scripts"]["left"]
+    times, targets = script.table(config.can.period_s)
+    np.testing.assert_allclose(closed["log"]["target"][0, 0], targets[0])
