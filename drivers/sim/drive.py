@@ -79,6 +79,7 @@ class SimulatedDrive:
         self._rpdo_data: bytes | None = None
         self._rpdo_layout = self._tpdo_layout = None
         self._layouts_dirty = True
+        self._params: dict[tuple[int, int], int] = {}  # _param's cache, cleared on a write
         self._subscribed_rpdo: int | None = None
         self.network = None
         self.silent = False
@@ -110,6 +111,14 @@ class SimulatedDrive:
     def _param(self, index: int, subindex: int = 0) -> int:
         """A stored parameter (as written by SDO, else the EDS default), without going
         through the read callbacks."""
+        cached = self._params.get((index, subindex))
+        if cached is not None:
+            return cached
+        value = self._stored(index, subindex)
+        self._params[(index, subindex)] = value
+        return value
+
+    def _stored(self, index: int, subindex: int) -> int:
         od = self.node.object_dictionary[index]
         if not isinstance(od, canopen.objectdictionary.ODVariable):
             od = od[subindex]
@@ -119,6 +128,7 @@ class SimulatedDrive:
         return od.value if od.value is not None else od.default
 
     def _on_write(self, index, subindex, od, data):
+        self._params.clear()  # the store takes the value after the callbacks
         if 0x1400 <= index <= 0x1BFF:
             self._layouts_dirty = True
         elif index == 0x6040:

@@ -64,8 +64,10 @@ class TrueShape:
         z = np.concatenate([[0.0], np.cumsum(0.5 * (c[1:] + c[:-1]) * du)])
         return theta, x, z
 
-    def centreline(self, q: np.ndarray, s_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (N, 3) and frames (N, 3, 3) in C0 at arc lengths from the exit."""
+    def centreline(self, q: np.ndarray, s_mm: np.ndarray,
+                   frames: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Positions (N, 3) and frames (N, 3, 3) in C0 at arc lengths from the exit (frames
+        None when not asked for)."""
         g = self.geometry
         q1, q2, q3 = (float(v) for v in q)
         L = g.bending_length_mm
@@ -91,7 +93,7 @@ class TrueShape:
         R02 = R @ np.array([[c2, -s2, 0.0], [s2, c2, 0.0], [0.0, 0.0, 1.0]])
         p02 = self.T_cam_exit[:3, 3] + q1 * R[:, 2]
         positions = p02 + local @ R02.T
-        return positions, R02 @ rot_y_batch(theta)
+        return positions, (R02 @ rot_y_batch(theta) if frames else None)
 
     def marker_arc_lengths(self, q: np.ndarray) -> np.ndarray:
         """Arc lengths of A, B, C from the exit, (3,)."""
@@ -101,4 +103,8 @@ class TrueShape:
 
     def points(self, q: np.ndarray) -> np.ndarray:
         """A, B, C in C0, (3, 3)."""
-        return self.centreline(q, self.marker_arc_lengths(q))[0]
+        return self.centreline(q, self.marker_arc_lengths(q), frames=False)[0]
+
+    def tip(self, q: np.ndarray) -> np.ndarray:
+        """C, the tip, in C0 (3,)."""
+        return self.centreline(q, self.marker_arc_lengths(q)[2:], frames=False)[0][0]

@@ -236,7 +236,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 true_q = rig.bank.true_q(n)
                 log["true_q"][k, i] = true_q
                 log["offset"][k, i] = c.law.offset
-                log["true"][k, i] = shapes[i].points(true_q)[2]
+                log["true"][k, i] = shapes[i].tip(true_q)
             fb = rig.group.cycle(setpoints)
             for f in fb.faults:
                 faults.append(f)
