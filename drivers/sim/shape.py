@@ -106,5 +106,20 @@ class TrueShape:
         return self.centreline(q, self.marker_arc_lengths(q), frames=False)[0]
 
     def tip(self, q: np.ndarray) -> np.ndarray:
-        """C, the tip, in C0 (3,)."""
-        return self.centreline(q, self.marker_arc_lengths(q)[2:], frames=False)[0][0]
+        """C, the tip, in C0 (3,): `centreline` at the tip's arc length, in scalars when
+        the bend is the model's arc (the simulation logs it every cycle)."""
+        g = self.geometry
+        if self.mismatch.curvature_variation != 0.0 or g.tip_offset_mm < 0.0:
+            return self.centreline(q, self.marker_arc_lengths(q)[2:], frames=False)[0][0]
+        q1, q2, q3 = (float(v) for v in q)
+        L, beyond = g.bending_length_mm, g.tip_offset_mm
+        if abs(q3) < 1e-9:
+            x, z = 0.5 * q3 * L, L
+        else:
+            x, z = L * (1 - math.cos(q3)) / q3, L * math.sin(q3) / q3
+        lx, lz = x + beyond * math.sin(q3), z + beyond * math.cos(q3)
+        c2, s2 = math.cos(q2), math.sin(q2)
+        R = self.T_cam_exit[:3, :3]
+        # R02 = R Rz(q2); R02 @ (lx, 0, lz)
+        v = np.array([c2 * lx, s2 * lx, lz])
+        return self.T_cam_exit[:3, 3] + q1 * R[:, 2] + R @ v

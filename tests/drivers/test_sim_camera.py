@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from drivers.sim.shape import ShapeMismatch, TrueShape
 from estimator import InstrumentModel
@@ -72,3 +73,16 @@ def test_a_marker_hidden_behind_the_other_instrument_is_not_visible(config):
                 if label[v, u] not in (0, i + 1):
                     hidden += 1  # the other instrument is drawn over this marker
     assert hidden > 0
+
+
+@pytest.mark.parametrize("mismatch", [ShapeMismatch(), ShapeMismatch(exit_play_deg=0.8,
+                                                                    exit_play_mm=0.3),
+                                      ShapeMismatch(curvature_variation=0.15)])
+def test_the_tip_shortcut_is_the_centreline_tip(config, mismatch):
+    g = config.instruments[0]
+    shape = TrueShape(g, mismatch, np.random.default_rng(3))
+    rng = np.random.default_rng(4)
+    qs = rng.uniform(g.limits.lower, g.limits.upper, size=(200, 3))
+    qs[:5, 2] = [0.0, 1e-12, -1e-10, 1e-7, -1e-7]  # straight and nearly straight
+    for q in qs:
+        np.testing.assert_allclose(shape.tip(q), shape.points(q)[2], atol=1e-9)
