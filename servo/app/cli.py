@@ -49,6 +49,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--teleop", choices=["script", "udp"], default="script",
                      help="udp: JSON datagrams on 127.0.0.1 (needs --realtime)")
     sim.add_argument("--udp-port", type=int, default=0, help="0: any free port")
+    sim.add_argument("--bus", choices=["direct", "virtual"], default="direct",
+                     help="the simulated drives' CAN bus: direct (synchronous, default) or "
+                          "python-can's threaded virtual bus; same frames, same results")
     run = sub.add_parser("run", help="the controller in real time on the configured bus")
     run.add_argument("--config", default=None, help="e.g. configs/hil.toml")
     run.add_argument("--duration-s", type=float, default=30.0)
@@ -103,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
                                   law=LawKind(args.law), camera=args.camera,
                                   baseline=not args.no_baseline, seed=args.seed,
                                   script=args.script, teleop=args.teleop,
-                                  udp_port=args.udp_port)
+                                  udp_port=args.udp_port, bus=args.bus)
             try:
                 return sim.main(config, opts, Path(args.out), progress_bar("sim"))
             except sim.SimInputError as exc:

@@ -57,6 +57,7 @@ class SimOptions:
     script: str = "eight"  # a built-in (eight, circle, steps) or a CSV file
     teleop: str = "script"  # or "udp": a master device on 127.0.0.1 (needs realtime)
     udp_port: int = 0  # 0: any free port
+    bus: str = "direct"  # the drives' bus: "direct" (synchronous) or python-can's "virtual"
 
 
 def start_pose(model: InstrumentModel) -> np.ndarray:
@@ -150,9 +151,9 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     queue: list[tuple[float, float, list]] = []  # (release, capture time, frame data)
     faults: list = []
     state_codes = {s: i for i, s in enumerate(ServoState)}
-    # lockstep: the simulated drives answer each SYNC inside the send, no bus threads
+    # direct: the simulated drives answer each SYNC inside the send, no bus threads
     with InProcessRig(list(config.drives), config.can, config.sim, initial_q=q0,
-                      direct=True) as rig:
+                      direct=opts.bus == "direct") as rig:
         rig.listen(frames_rx)
         fb = rig.group.start()
         for c, n in zip(controllers, names, strict=True):

@@ -178,3 +178,12 @@ def test_realtime_sim_runs_on_its_own_time_axis(config):
     script = closed["scripts"]["left"]
     times, targets = script.table(config.can.period_s)
     np.testing.assert_allclose(closed["log"]["target"][0, 0], targets[0])
+
+
+def test_the_sim_gives_the_same_run_over_either_bus(config):
+    runs = [sim.run_once(config, sim.SimOptions(duration_s=2.0, camera="points", seed=6,
+                                                bus=bus), feedback=True)
+            for bus in ("direct", "virtual")]
+    for key in ("true", "setpoint", "motor", "target"):
+        np.testing.assert_array_equal(runs[0]["log"][key], runs[1]["log"][key])
+    assert runs[0]["can"]["frames_rx"] == runs[1]["can"]["frames_rx"] > 0
