@@ -1,4 +1,5 @@
 import json
+import math
 
 import numpy as np
 import pytest
@@ -172,9 +173,14 @@ def test_realtime_sim_runs_on_its_own_time_axis(config):
     (30 fps) and the log follow the run, not the monotonic clock's origin."""
     opts = sim.SimOptions(duration_s=1.0, camera="points", realtime=True, seed=1)
     closed = sim.run_once(config, opts, feedback=True)
-    t = closed["log"]["t"][:closed["stats"].cycles]
-    assert t[0] == 0.0 and 0.9 < t[-1] < 1.0
-    assert 28 <= len(closed["estimator_latency_s"]) <= 31
+    stats, period = closed["stats"], config.can.period_s
+    t = closed["log"]["t"][:stats.cycles]
+    # on deadlines from 0 s; a late cycle skips deadlines, never runs them late
+    assert t[0] == 0.0 and np.all(np.diff(t) > 0)
+    assert t[-1] == pytest.approx((stats.cycles - 1 + stats.skipped_deadlines) * period)
+    np.testing.assert_allclose(t / period, np.round(t / period), atol=1e-6)
+    captured = math.floor(t[-1] * sim.FPS + 1e-9) + 1  # frames at 0, 1/30, ... of run time
+    assert captured - 3 <= len(closed["estimator_latency_s"]) <= captured  # 1-2 frames late
     script = closed["scripts"]["left"]
     times, targets = script.table(config.can.period_s)
     np.testing.assert_allclose(closed["log"]["target"][0, 0], targets[0])
