@@ -405,8 +405,10 @@ def print_summary(rep: dict) -> None:
         if not e["settling_times_s"]:
             print(f"{e['name'] + ': steps':<50}{'none':>10}  -")
             continue
+        st = e["settling_time_s"]
+        shown = f"{st:>9.2f}s" if math.isfinite(st) else f"{'never':>10}"
         print(f"{e['name'] + ': step settles within 0.5 mm in <= 0.6 s':<50}"
-              f"{e['settling_time_s']:>9.2f}s  {ok(e['settling_time_s'] <= 0.6)}")
+              f"{shown}  {ok(st <= 0.6)}")
         print(f"{e['name'] + ': overshoot <= 10 %':<50}{e['overshoot_percent']:>9.1f}%  "
               f"{ok(e['overshoot_percent'] <= 10)}")
     if not rep["realtime"]:
