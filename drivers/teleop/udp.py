@@ -48,6 +48,13 @@ class UdpTeleop(TeleopSource):
         self._sock.bind((host, port))
         self.address = self._sock.getsockname()
 
+    @classmethod
+    def around(cls, homes: dict[str, np.ndarray], half_width_mm: float, host: str = "127.0.0.1",
+               port: int = 0) -> UdpTeleop:
+        """Targets clamped to a cube of ``half_width_mm`` around each instrument's home tip."""
+        return cls({n: (np.asarray(h, float) - half_width_mm, np.asarray(h, float) + half_width_mm)
+                    for n, h in homes.items()}, host, port)
+
     def close(self) -> None:
         self._sock.close()
 

@@ -68,8 +68,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             homes = {n: m.tip(fb.positions[o]) for n, m, o in zip(names, models, order,
                                                                     strict=True)}
             if teleop_kind == "udp":
-                box = {n: (h - 25.0, h + 25.0) for n, h in homes.items()}
-                teleop = UdpTeleop(box, "127.0.0.1", udp_port)
+                teleop = UdpTeleop.around(homes, 25.0, "127.0.0.1", udp_port)
                 print(f"run: teleop on udp://{teleop.address[0]}:{teleop.address[1]}",
                       flush=True)
             else:

@@ -86,14 +86,13 @@ UDP_WORKSPACE_MM = 25.0  # the box around each start tip a UDP target is clamped
 
 def start_homes(config: Config) -> dict[str, np.ndarray]:
     """Each instrument's start tip (camera frame, mm): what a script's offsets are from."""
-    return {g.name: InstrumentModel(g).tip(start_pose(InstrumentModel(g)))
-            for g in config.instruments}
+    models = {g.name: InstrumentModel(g) for g in config.instruments}
+    return {n: m.tip(start_pose(m)) for n, m in models.items()}
 
 
-def udp_teleop(config: Config, port: int = 0) -> UdpTeleop:
-    box = {n: (h - UDP_WORKSPACE_MM, h + UDP_WORKSPACE_MM)
-           for n, h in start_homes(config).items()}
-    return UdpTeleop(box, "127.0.0.1", port)
+def udp_teleop(homes: dict[str, np.ndarray], port: int = 0) -> UdpTeleop:
+    """A master device on 127.0.0.1, its targets clamped around each home tip."""
+    return UdpTeleop.around(homes, UDP_WORKSPACE_MM, "127.0.0.1", port)
 
 
 def recorded_scripts(closed: dict) -> dict[str, CsvScript]:
@@ -423,7 +422,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         if not opts.realtime:
             raise SimInputError("--teleop udp needs --realtime: a master device streams in "
                              "wall-clock time")
-        source = udp_teleop(config, opts.udp_port)
+        source = udp_teleop(start_homes(config), opts.udp_port)
         print(f"sim: teleop on udp://{source.address[0]}:{source.address[1]}", flush=True)
         try:
             closed = run_once(config, opts, feedback=True, progress=progress, teleop=source)

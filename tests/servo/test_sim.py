@@ -136,7 +136,7 @@ def test_sim_servos_to_a_udp_master_and_replays_it_for_the_baseline(config):
     from drivers.teleop.scripted import ScriptedTeleop
 
     homes = sim.start_homes(config)
-    source = sim.udp_teleop(config)
+    source = sim.udp_teleop(homes)
     stop = threading.Event()
     sender = threading.Thread(target=_stream, args=(source.address, homes, stop), daemon=True)
     opts = sim.SimOptions(duration_s=3.0, camera="points", realtime=True, teleop="udp", seed=3)
