@@ -4,8 +4,9 @@ Cycle k is due at ``start + k * period`` (the due time advances by the period, i
 sleep of one period after the work, so error never accumulates; python-can's cyclic sender
 does the same). A cycle that overruns is counted, and the deadlines it missed are skipped:
 the next cycle is the first one still in the future, so there is no burst of catch-up
-cycles, which would hand the drives several setpoints at once. Statistics are kept in
-preallocated arrays.
+cycles, which would hand the drives several setpoints at once. ``step`` is given the run's
+time, ``k * period`` from the loop's start (the clock's own origin is arbitrary: monotonic
+time on a real clock). Statistics are kept in preallocated arrays.
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ class LoopStats:
 
 
 class FixedRateLoop:
-    """``FixedRateLoop(period_s, clock).run(step, cycles)``; ``step(k, t)`` returns False to
-    stop early."""
+    """``FixedRateLoop(period_s, clock).run(step, cycles)``; ``step(k, t)``, ``t`` the
+    deadline in seconds from the loop's start, returns False to stop early."""
 
     def __init__(self, period_s: float, clock: Clock, capacity: int = 1 << 20) -> None:
         if not period_s > 0:
@@ -55,7 +56,7 @@ class FixedRateLoop:
             clock.sleep_until(due)
             began = clock.now()
             t0 = time.perf_counter()
-            keep_going = step(self.cycles, due)
+            keep_going = step(self.cycles, due - start)
             compute = time.perf_counter() - t0
             i = self.cycles % self._compute.size
             self._compute[i] = compute

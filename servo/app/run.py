@@ -73,15 +73,13 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                       flush=True)
             else:
                 teleop = ScriptedTeleop(make_scripts(script, homes), period)
-            t_start = clock.now()
             faults, tip_error = [], []
             print(f"run: {len(group.drives)} drives enabled on {config.bus.interface} "
                   f"{config.bus.channel}; {config.can.cycle_rate_hz:g} Hz; SIGINT stops",
                   flush=True)
 
-            def step(k: int, due: float) -> bool:
+            def step(k: int, t: float) -> bool:
                 nonlocal fb
-                t = due - t_start
                 samples = teleop.poll(t)
                 setpoints = np.array(fb.positions)
                 for i, (c, n, m) in enumerate(zip(controllers, names, models, strict=True)):

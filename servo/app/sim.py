@@ -128,8 +128,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     pipeline = ImagePipeline(config, "marker") if renderer else None
     trackers = [Tracker(m, camera, config.tracker) for m in models]
     if teleop is None:
-        teleop = ScriptedTeleop(make_scripts(opts.script, {n: m.tip(q0[n]) for n, m in zip(
-            names, models, strict=True)}), period)
+        teleop = ScriptedTeleop(make_scripts(opts.script, start_homes(config)), period)
     duration = opts.duration_s or getattr(teleop, "duration_s", UDP_DEFAULT_S)
     cycles = int(round(duration / period))
     law = dataclasses.replace(config.servo.law, kind=opts.law, feedback=feedback)
@@ -203,11 +202,8 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 c.on_estimate(e, px, sg)
                 estimates.append((capture, i, e.valid, e.p_cam_tip.copy(), true_tips[i]))
 
-        def step(k: int, due: float) -> bool:
+        def step(k: int, t: float) -> bool:
             nonlocal fb
-            if not origin:
-                origin.append(due)  # the first deadline is the run's 0 s
-            t = due - origin[0]  # the clock's own origin is arbitrary (monotonic)
             if events is not None:
                 events(k, t, rig, controllers)
             motor = [fb.positions[o] for o in order]
@@ -248,7 +244,6 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             return True
 
         clock = RealClock() if opts.realtime else SimulatedClock()
-        origin: list[float] = []
         loop = FixedRateLoop(period, clock, capacity=cycles + 1)
         stats = loop.run(step, cycles)
         wall = time.perf_counter() - wall0

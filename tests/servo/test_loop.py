@@ -55,3 +55,11 @@ def test_step_can_stop_the_loop():
 def test_a_bad_period_is_refused():
     with pytest.raises(ValueError):
         FixedRateLoop(0.0, SimulatedClock())
+
+
+def test_step_gets_the_run_time_whatever_the_clock_origin():
+    clock = SimulatedClock()
+    clock.advance(12345.678)  # a monotonic clock reads hours at start-up
+    starts = []
+    FixedRateLoop(0.004, clock).run(lambda k, t: starts.append(t) or True, 10)
+    np.testing.assert_allclose(starts, 0.004 * np.arange(10), atol=1e-9)
