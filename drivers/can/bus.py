@@ -73,6 +73,16 @@ def connect_network(bus: can.BusABC):
     return network.connect()
 
 
+def add_listener(network, listener: can.Listener) -> None:
+    """Hand ``listener`` every frame the network receives: from its receive thread, or, on a
+    bus that delivers frames itself (no notifier: the simulation's direct bus), with the
+    network's own listeners."""
+    if network.notifier is not None:
+        network.notifier.add_listener(listener)
+    else:
+        network.listeners.append(listener)
+
+
 class CanLog:
     """A candump-format log (python-can ``Logger``; ``.log`` = candump -L) of every frame on
     the bus, from a listening bus of its own so both directions are recorded."""

@@ -42,6 +42,7 @@ from canopen.profiles.p402 import BaseNode402
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from . import cia402
+from .bus import add_listener
 from .cia402 import MODE_CSP, State
 from .config import CanSettings, DriveSpec
 from .errors import CanError, DriveFault, DriveSetupError, FaultKind, SetpointRefused
@@ -119,10 +120,7 @@ class DriveGroup:
         self.last_cost_s = math.nan  # controller time of the last cycle, without the wait
         self._sync = can.Message(arbitration_id=0x80, is_extended_id=False, data=b"")
         self.watcher = BusWatcher()
-        if network.notifier is not None:
-            network.notifier.add_listener(self.watcher)
-        else:  # a bus that delivers to the network's listeners itself (lockstep sim)
-            network.listeners.append(self.watcher)
+        add_listener(network, self.watcher)
         ids = [s.node_id for s in specs]
         if len(set(ids)) != len(ids):
             raise CanError(f"node ids {ids} are not unique")

@@ -11,7 +11,7 @@ import os
 
 import canopen
 
-from drivers.can.bus import BusConfig, connect_network, open_bus
+from drivers.can.bus import BusConfig, add_listener, connect_network, open_bus
 from drivers.can.config import CanSettings, DriveSpec
 from drivers.can.drive import DriveGroup
 
@@ -28,6 +28,10 @@ def _direct_network(channel: str) -> canopen.Network:
     return network
 
 
+def _virtual_network(channel: str) -> canopen.Network:
+    return connect_network(open_bus(BusConfig("virtual", channel)))
+
+
 class InProcessRig:
     """``with InProcessRig(specs, can, sim) as rig: rig.group.start() ...``"""
 
@@ -41,26 +45,17 @@ class InProcessRig:
         bus (no taps then: `tap` needs the virtual bus)."""
         self.channel = channel or f"endoservo-rig-{os.getpid()}-{next(_channels)}"
         self.direct = direct
-        if direct:
-            self.sim_network = _direct_network(self.channel)
-            self.bank = DriveBank(self.sim_network, sim_specs or specs, can.eds_path, sim,
-                                  can.period_s, initial_q)
-            self.network = _direct_network(self.channel)
-        else:
-            bus = BusConfig("virtual", self.channel)
-            self.sim_network = connect_network(open_bus(bus))
-            self.bank = DriveBank(self.sim_network, sim_specs or specs, can.eds_path, sim,
-                                  can.period_s, initial_q)
-            self.network = connect_network(open_bus(bus))
+        network = _direct_network if direct else _virtual_network
+        self.sim_network = network(self.channel)
+        self.bank = DriveBank(self.sim_network, sim_specs or specs, can.eds_path, sim,
+                              can.period_s, initial_q)
+        self.network = network(self.channel)
         self.group = DriveGroup(self.network, specs, client_can or can, clock=clock)
         self._taps: list = []
 
     def listen(self, listener) -> None:
         """Give ``listener`` every frame the controller's side receives."""
-        if self.network.notifier is not None:
-            self.network.notifier.add_listener(listener)
-        else:
-            self.network.listeners.append(listener)
+        add_listener(self.network, listener)
 
     def tap(self):
         """A further bus on the channel that sees every frame either side sends."""
@@ -74,12 +69,8 @@ class InProcessRig:
         self.group.close()
         for bus in self._taps:
             bus.shutdown()
-        for network in (self.network, self.sim_network):
-            if network.notifier is None and network.bus is not None:  # the direct bus
-                network.bus.shutdown()
-                network.bus = None
-            else:
-                network.disconnect()
+        self.network.disconnect()
+        self.sim_network.disconnect()
 
     def __enter__(self) -> InProcessRig:
         return self
