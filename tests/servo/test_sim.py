@@ -190,6 +190,15 @@ def test_the_sim_gives_the_same_run_over_either_bus(config):
     runs = [sim.run_once(config, sim.SimOptions(duration_s=2.0, camera="points", seed=6,
                                                 bus=bus), feedback=True)
             for bus in ("direct", "virtual")]
-    for key in ("true", "setpoint", "motor", "target"):
-        np.testing.assert_array_equal(runs[0]["log"][key], runs[1]["log"][key])
+    # Same frames, in the same order, on the same cycles. The two runs may still differ in the
+    # last bit (BLAS picks its kernels by the arrays' memory alignment), and such a difference
+    # can flip the rounding of one encoder count. One frame late or lost would instead move the
+    # joints by a cycle of their motion: tens of micrometres and many counts.
+    log0, log1 = runs[0]["log"], runs[1]["log"]
+    np.testing.assert_array_equal(log0["state"], log1["state"])
+    np.testing.assert_array_equal(log0["target"], log1["target"])
+    for key in ("true", "setpoint"):
+        np.testing.assert_allclose(log0[key], log1[key], rtol=0, atol=1e-4)
+    count = np.array([1.0 / d.counts_per_unit for d in config.drives[:3]])
+    assert np.all(np.abs(log0["motor"] - log1["motor"]) <= 1.01 * count)
     assert runs[0]["can"]["frames_rx"] == runs[1]["can"]["frames_rx"] > 0
