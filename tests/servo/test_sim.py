@@ -46,11 +46,10 @@ def test_closed_loop_beats_open_loop_in_simulation(config, tmp_path):
 
 
 def test_two_runs_with_one_seed_are_identical(config):
-    opts = sim.SimOptions(duration_s=3.0, camera="points", seed=4)
+    opts = sim.SimOptions(duration_s=3.5, camera="points", seed=4)  # moves from 2 s
     a = sim.run_once(config, opts, feedback=True)
     b = sim.run_once(config, opts, feedback=True)
-    np.testing.assert_array_equal(a["log"]["true"], b["log"]["true"])
-    np.testing.assert_array_equal(a["log"]["setpoint"], b["log"]["setpoint"])
+    assert_same_run(a, b, config)
 
 
 def test_sim_command_writes_the_report(tmp_path, capsys):
@@ -187,18 +186,25 @@ def test_realtime_sim_runs_on_its_own_time_axis(config):
 
 
 def test_the_sim_gives_the_same_run_over_either_bus(config):
-    runs = [sim.run_once(config, sim.SimOptions(duration_s=2.0, camera="points", seed=6,
+    runs = [sim.run_once(config, sim.SimOptions(duration_s=3.5, camera="points", seed=6,
                                                 bus=bus), feedback=True)
             for bus in ("direct", "virtual")]
-    # Same frames, in the same order, on the same cycles. The two runs may still differ in the
-    # last bit (BLAS picks its kernels by the arrays' memory alignment), and such a difference
-    # can flip the rounding of one encoder count. One frame late or lost would instead move the
-    # joints by a cycle of their motion: tens of micrometres and many counts.
-    log0, log1 = runs[0]["log"], runs[1]["log"]
+    assert_same_run(runs[0], runs[1], config)
+    assert runs[0]["can"]["frames_rx"] == runs[1]["can"]["frames_rx"] > 0
+
+
+def assert_same_run(a, b, config):
+    """The same supervisor states and targets on every cycle, the same joint motion.
+
+    Two runs may still differ in the last bit of a float (BLAS picks its kernels by the arrays'
+    memory alignment), and such a difference can flip the rounding of one encoder count. A frame
+    late, lost or reordered would instead shift the joints by a cycle of their motion: tens of
+    micrometres and many counts.
+    """
+    log0, log1 = a["log"], b["log"]
     np.testing.assert_array_equal(log0["state"], log1["state"])
     np.testing.assert_array_equal(log0["target"], log1["target"])
     for key in ("true", "setpoint"):
         np.testing.assert_allclose(log0[key], log1[key], rtol=0, atol=1e-4)
     count = np.array([1.0 / d.counts_per_unit for d in config.drives[:3]])
     assert np.all(np.abs(log0["motor"] - log1["motor"]) <= 1.01 * count)
-    assert runs[0]["can"]["frames_rx"] == runs[1]["can"]["frames_rx"] > 0
