@@ -193,8 +193,13 @@ class EndoscopeRenderer:
         specular = (ks * irradiance * ndv ** shininess)[..., None]
         return 255.0 * (1.0 - np.exp(-s.tone * (diffuse + specular))) ** (1.0 / s.gamma)
 
-    def render(self, qs: list[np.ndarray], index: int) -> tuple[np.ndarray, list[InstrumentTruth]]:
-        """The frame (H, W, 3) uint8 BGR and the truth of each instrument at joints ``qs``."""
+    def render(self, qs: list[np.ndarray], index: int, at_rest: bool = False
+               ) -> tuple[np.ndarray, list[InstrumentTruth]]:
+        """The frame (H, W, 3) uint8 BGR and the truth of each instrument at joints ``qs``.
+        Motion blur follows each tip's motion since the previous frame, unless the frame is
+        a still taken ``at_rest`` (as a calibration's are)."""
+        if at_rest:
+            self._previous_tips = [None] * len(self.shapes)
         frame = self.background.copy()
         label = self._label
         label[:] = 0

@@ -18,6 +18,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class JointTransmission:
@@ -63,3 +65,24 @@ def default_transmissions() -> tuple[JointTransmission, JointTransmission, Joint
             JointTransmission(backlash=math.radians(6.0)),
             JointTransmission(backlash=math.radians(8.0), time_constant_s=0.06,
                               friction=math.radians(0.5)))
+
+
+def approach_from_below(params: JointTransmission, targets: list[float], overshoot: float,
+                        dt: float = 0.004, settle_s: float = 1.0) -> list[float]:
+    """The true joint values reached at each motor target in turn, each approached from
+    below as a calibration takes its poses: back to ``target - overshoot`` (more than the
+    backlash), then a slow ramp up to the target, then ``settle_s`` at rest."""
+    if not targets:
+        return []
+    motor = targets[0] - overshoot
+    state = TransmissionState(params, motor)
+    out = []
+    for target in targets:
+        start = target - overshoot
+        for u in [*np.linspace(motor, start, 100), *np.linspace(start, target, 200)]:
+            state.update(float(u), dt)
+        motor = target
+        for _ in range(int(settle_s / dt)):
+            state.update(target, dt)
+        out.append(state.q)
+    return out

@@ -59,12 +59,49 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--teleop", choices=["script", "udp"], default="script")
     run.add_argument("--udp-port", type=int, default=0, help="0: any free port")
     run.add_argument("--script", default="eight", help=SCRIPT_HELP + " (with --teleop script)")
-    render = sub.add_parser("render", help="render a simulated endoscope sequence")
+    render = sub.add_parser("render", help="render a simulated endoscope sequence, board "
+                                           "views or exit-calibration images")
+    render.add_argument("what", nargs="?", choices=["sequence", "board", "exit"],
+                        default="sequence",
+                        help="sequence (default): frames at teleoperation speeds; board: "
+                             "calibration board views; exit: the instruments at the "
+                             "exit-calibration poses, approached from below")
     render.add_argument("--config", default=None)
     render.add_argument("--out", required=True, help="output folder")
-    render.add_argument("--frames", type=int, default=300)
+    render.add_argument("--frames", type=int, default=None,
+                        help="frames (default 300; board views: 20)")
     render.add_argument("--seed", type=int, default=0)
     render.add_argument("--no-markers", action="store_true", help="instruments without bands")
+    render.add_argument("--blurred", type=int, default=0,
+                        help="board: render the last N views out of focus")
+    _board_arguments(render, required=False)
+    calibrate = sub.add_parser("calibrate", help="calibrate the camera, the channel exits or "
+                                                 "the marker colours")
+    csub = calibrate.add_subparsers(dest="what", required=True)
+    cam = csub.add_parser("camera", help="intrinsics from board images")
+    cam.add_argument("--images", required=True, help="folder of board images (PNG/JPEG)")
+    _board_arguments(cam, required=True)
+    cam.add_argument("--model", choices=["pinhole", "fisheye"], required=True)
+    cam.add_argument("--out", required=True, help="TOML file for the [camera] section")
+    ext = csub.add_parser("exit", help="channel-exit poses from images at known joints")
+    ext.add_argument("--config", default=None)
+    ext.add_argument("--images", required=True)
+    ext.add_argument("--joints", required=True,
+                     help="CSV: frame,time_s,instrument,q1_mm,q2_rad,q3_rad (frame = index of "
+                          "the image in sorted order)")
+    ext.add_argument("--out", required=True, help="TOML file for the [[instruments]] blocks")
+    ext.add_argument("--fit-bending-length", action="store_true")
+    ext.add_argument("--fit-marker-offsets", action="store_true",
+                     help="also fit b_offset_mm and tip_offset_mm")
+    mk = csub.add_parser("markers", help="marker colour ranges from sample images")
+    mk.add_argument("--config", default=None)
+    mk.add_argument("--images", required=True)
+    mk.add_argument("--joints", default=None,
+                    help="joint readings of the images (default: joints.csv or encoders.csv "
+                         "beside them)")
+    mk.add_argument("--out", required=True, help="TOML file for the [markers] section")
+    mk.add_argument("--preview", default=None,
+                    help="folder for one preview image per marker (default: beside --out)")
     est = sub.add_parser("estimate", help="estimate the instruments from images or a video")
     est.add_argument("--config", default=None)
     est.add_argument("--input", required=True, help="image folder (sorted PNG/JPEG) or video")
@@ -82,12 +119,28 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _board_arguments(parser, required: bool) -> None:
+    parser.add_argument("--board", choices=["chessboard", "charuco"], required=required,
+                        default=None if required else "chessboard")
+    parser.add_argument("--rows", type=int, required=required, default=None if required else 7,
+                        help="squares down the board")
+    parser.add_argument("--cols", type=int, required=required, default=None if required else 9,
+                        help="squares across the board")
+    parser.add_argument("--square-mm", type=float, required=required,
+                        default=None if required else 2.0)
+    parser.add_argument("--marker-mm", type=float, default=None,
+                        help="charuco: the markers' side (default 0.7 of the square)")
+    parser.add_argument("--dictionary", default="4x4_50", help="charuco: the ArUco dictionary")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.command == "check-config":
             print(format_config(load_config(args.file)), end="")
             return EXIT_OK
+        if args.command == "calibrate" or args.command == "render" and args.what != "sequence":
+            return _calibrate(args)
         config = load_config(args.config)
         if args.command in ("render", "estimate"):
             return _images(args, config)
@@ -158,6 +211,55 @@ def main(argv: list[str] | None = None) -> int:
     return EXIT_OK
 
 
+def _calibrate(args) -> int:
+    from pathlib import Path
+
+    from estimator.calibration import CalibrationError
+    from estimator.calibration.board import Board
+
+    from . import calibrate, images
+
+    try:
+        board = None
+        if getattr(args, "board", None):
+            board = Board(args.board, args.rows, args.cols, args.square_mm, args.marker_mm,
+                          args.dictionary)
+        if args.command == "calibrate" and args.what == "camera":
+            return calibrate.camera_command(Path(args.images), board, args.model,
+                                            Path(args.out))
+        config = load_config(args.config)
+        if args.command == "render":
+            out = Path(args.out)
+            if args.what == "board":
+                count = 20 if args.frames is None else args.frames
+                if count < 1 or not 0 <= args.blurred <= count:
+                    raise images.InputError("--frames must be >= 1 and --blurred in "
+                                            "[0, frames]")
+                calibrate.render_board_dir(config, out, board, count, args.seed, args.blurred)
+                print(f"rendered {count} board views to {out / 'frames'}; poses in "
+                      f"{out / 'truth.csv'}, the camera in {out / 'camera_truth.toml'}")
+            else:
+                readings, _ = calibrate.render_exit_dir(config, out, args.seed)
+                print(f"rendered {len(readings)} exit-calibration images to {out / 'frames'}; "
+                      f"motor readings in {out / 'joints.csv'}, true joints in "
+                      f"{out / 'truth.csv'}")
+            return EXIT_OK
+        if args.what == "exit":
+            from estimator.calibration.exit import ExitOptions
+
+            options = ExitOptions(fit_bending_length=args.fit_bending_length,
+                                  fit_marker_offsets=args.fit_marker_offsets)
+            return calibrate.exit_command(config, Path(args.images), Path(args.joints),
+                                          Path(args.out), options)
+        return calibrate.markers_command(config, Path(args.images),
+                                         Path(args.joints) if args.joints else None,
+                                         Path(args.out),
+                                         Path(args.preview) if args.preview else None)
+    except (CalibrationError, images.InputError) as exc:
+        print(f"endoservo: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
 def _images(args, config) -> int:
     from pathlib import Path
 
@@ -165,12 +267,13 @@ def _images(args, config) -> int:
 
     try:
         if args.command == "render":
-            if args.frames < 1:
+            frames = 300 if args.frames is None else args.frames
+            if frames < 1:
                 raise images.InputError("--frames must be >= 1")
             out = Path(args.out)
-            images.render_dir(config, out, args.frames, args.seed, not args.no_markers,
+            images.render_dir(config, out, frames, args.seed, not args.no_markers,
                               images.progress_bar("render"))
-            print(f"rendered {args.frames} frames to {out / 'frames'}; truth in "
+            print(f"rendered {frames} frames to {out / 'frames'}; truth in "
                   f"{out / 'truth.csv'}, encoder readings in {out / 'encoders.csv'}")
             return EXIT_OK
         failed = images.estimate(config, Path(args.input), args.method, Path(args.out),

@@ -1,0 +1,307 @@
+"""Channel exits from images of the instruments at known joint positions.
+
+For each instrument, the pose ``T_cam_exit`` of its channel exit (and optionally its bending
+length and the offsets of B and C) is the joint least-squares fit of the model's projected
+A, B, C to the markers detected in every frame, the joints read from the motors:
+
+    min over theta  sum_frames sum_markers rho(|pi(f(q_k + delta; theta)) - uv_k|^2 / sigma^2)
+
+with ``T_cam_exit = T_nominal @ exp(xi)`` (a twist in the exit frame), ``delta = (0, 0, d3)``
+the bending reading's offset, and ``rho`` Huber's loss, so that a misdetected marker
+pulls with a bounded force. Detection and fit run twice: the second detection predicts the
+markers from the first fit.
+
+What the images can and cannot tell:
+
+- the frames must be taken quasi-statically, each joint approaching its value from the same
+  side: the backlash then leaves each joint a constant offset instead of a random one;
+- a constant insertion or roll offset is exactly a shift of the exit along, or a turn about,
+  its own axis: it is absorbed into ``T_cam_exit``, which is then the exit as the encoders
+  see it (the estimator's prior is centred on the encoders, so this is the pose it needs);
+- a constant bending offset is not such a motion (the bend turns with the roll), so ``d3`` is
+  fitted, and reported with the rest;
+- roll is unseen when the instrument is straight, so bent frames at several rolls are needed.
+
+Standard deviations: the Gauss-Newton covariance at the solution, scaled by the residual
+variance. A fit whose position or angle standard deviation exceeds the caller's bounds is
+refused as degenerate instead of written.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..camera import CameraModel
+from ..detect import MarkerDetector
+from ..markers import MarkerSet
+from ..model import InstrumentGeometry, InstrumentModel, JointLimits
+from ..se3 import exp_twist
+from .errors import CalibrationError
+
+__all__ = ["ExitCalibration", "ExitOptions", "calibrate_exits", "calibration_poses"]
+
+
+@dataclass(frozen=True)
+class ExitOptions:
+    """What to fit beyond the exit pose, and when to refuse a result."""
+
+    fit_bending_length: bool = False
+    fit_marker_offsets: bool = False
+    fit_bending_offset: bool = True
+    min_frames: int = 8
+    min_insertion_span_mm: float = 3.0
+    min_bending_span_rad: float = 0.4
+    min_roll_span_rad: float = 0.8  # over the bent frames (|q3| > 0.2 rad)
+    max_position_std_mm: float = 0.5
+    max_angle_std_deg: float = 0.5
+    loss_scale: float = 3.0  # Huber knee, in units of each marker's pixel sigma
+    rounds: int = 2
+
+
+@dataclass(frozen=True, eq=False)
+class ExitCalibration:
+    """One instrument's result: the calibrated ``geometry``, the bending reading's offset
+    ``bending_offset_rad`` (model q3 = reading + offset), 1-sigma of the exit position (mm,
+    camera axes) and rotation (deg, about the exit's axes), of the other fitted parameters by
+    name, the RMS reprojection error and per-frame RMS (px, NaN where nothing was seen), and
+    the frames and markers used."""
+
+    geometry: InstrumentGeometry
+    bending_offset_rad: float
+    position_std_mm: np.ndarray
+    rotation_std_deg: np.ndarray
+    other_std: dict
+    rms_px: float
+    frame_rms_px: np.ndarray
+    frames_used: int
+    markers_used: int
+
+
+def calibration_poses(limits: JointLimits, insertion_mm=(8.0, 11.0, 14.0),
+                      roll_rad=(-1.4, -0.7, 0.7, 1.4), bending_rad=(-0.8, -0.4, 0.4, 0.8),
+                      roll_sign: float = 1.0) -> np.ndarray:
+    """The poses to take, (K, 3): every insertion with the instrument straight, then bent
+    both ways at every roll (roll is seen only when bent, and bends in several directions
+    separate the exit's orientation from the bending section's). Clipped to ``limits``.
+    ``roll_sign`` -1 mirrors the rolls, so that two instruments posed together bend apart
+    instead of hiding each other's markers."""
+    poses = []
+    for q1 in insertion_mm:
+        poses.append((q1, 0.0, 0.0))
+        for q2 in roll_rad:
+            poses += [(q1, roll_sign * q2, q3) for q3 in bending_rad]
+    return np.array([limits.clip(np.array(p)) for p in poses])
+
+
+def calibrate_exits(camera: CameraModel, geometries: list[InstrumentGeometry],
+                    markers: list[MarkerSet], images: list[np.ndarray],
+                    readings: list[list[np.ndarray]],
+                    options: ExitOptions = ExitOptions()) -> list[ExitCalibration]:
+    """Calibrate every instrument's exit. ``readings[k][i]``: the joints (3,) of instrument i
+    in image k as the motors report them; ``geometries`` the nominal ones (the fit's start)."""
+    if len(readings) != len(images):
+        raise CalibrationError(f"{len(images)} images but joint readings for {len(readings)}")
+    q = np.array([[np.asarray(r, float) for r in row] for row in readings])  # (K, I, 3)
+    if q.ndim != 3 or q.shape[1:] != (len(geometries), 3) or not np.all(np.isfinite(q)):
+        raise CalibrationError("joint readings must give 3 finite joints per instrument per "
+                               "image")
+    for i, g in enumerate(geometries):
+        _check_spread(g.name, q[:, i], options)
+    current = list(geometries)
+    offsets = [0.0] * len(geometries)
+    results: list[ExitCalibration] = []
+    for _ in range(max(1, options.rounds)):
+        uv, sigma = _detect(camera, current, markers, images, q, offsets)
+        results = [_fit(camera, geometries[i], current[i], offsets[i], q[:, i], uv[:, i],
+                        sigma[:, i], options) for i in range(len(geometries))]
+        current = [r.geometry for r in results]
+        offsets = [r.bending_offset_rad for r in results]
+    return results
+
+
+def _check_spread(name: str, q: np.ndarray, o: ExitOptions) -> None:
+    span = np.ptp(q, axis=0)
+    bent = np.abs(q[:, 2]) > 0.2
+    roll_span = float(np.ptp(q[bent, 1])) if bent.sum() > 1 else 0.0
+    problems = []
+    if span[0] < o.min_insertion_span_mm:
+        problems.append(f"insertion spans {span[0]:.2f} mm (need {o.min_insertion_span_mm})")
+    if span[2] < o.min_bending_span_rad:
+        problems.append(f"bending spans {span[2]:.2f} rad (need {o.min_bending_span_rad})")
+    if roll_span < o.min_roll_span_rad:
+        problems.append(f"roll spans {roll_span:.2f} rad over the bent frames "
+                        f"(need {o.min_roll_span_rad})")
+    if problems:
+        raise CalibrationError(f"degenerate poses for {name}: " + "; ".join(problems))
+
+
+def _detect(camera, geometries, markers, images, q, offsets):
+    """Markers in every image, predicted from the current geometry at the readings."""
+    models = [InstrumentModel(g) for g in geometries]
+    uv = np.full((len(images), len(geometries), 3, 2), np.nan)
+    sigma = np.full((len(images), len(geometries), 3), np.nan)
+    for k, image in enumerate(images):
+        # a fresh detector per frame: the frames are not a sequence, each is searched whole
+        detector = MarkerDetector(camera, models, list(markers))
+        predicted = [q[k, i] + np.array([0.0, 0.0, offsets[i]]) for i in range(len(models))]
+        for i, det in enumerate(detector.detect(image, predicted)):
+            uv[k, i], sigma[k, i] = det.pixels, det.sigma_px
+    return uv, sigma
+
+
+def _fit(camera: CameraModel, nominal: InstrumentGeometry, start: InstrumentGeometry,
+         start_offset: float, q: np.ndarray, uv: np.ndarray, sigma: np.ndarray,
+         o: ExitOptions) -> ExitCalibration:
+    seen = np.isfinite(uv[..., 0]) & np.isfinite(sigma) & (sigma > 0)
+    frames = int(np.sum(seen.any(axis=1)))
+    if frames < o.min_frames:
+        raise CalibrationError(f"{nominal.name}: markers found in {frames} images, need "
+                               f"{o.min_frames}")
+    names = ["wx", "wy", "wz", "vx", "vy", "vz"]
+    if o.fit_bending_offset:
+        names.append("bending_offset_rad")
+    if o.fit_bending_length:
+        names.append("bending_length_mm")
+    if o.fit_marker_offsets:
+        names += ["b_offset_mm", "tip_offset_mm"]
+    T0 = nominal.T_cam_exit
+    x0 = np.zeros(len(names))
+    # start from the current geometry: its twist from the nominal, then the other values
+    x0[:6] = _log_twist(np.linalg.solve(T0, start.T_cam_exit))
+    defaults = {"bending_offset_rad": start_offset,
+                "bending_length_mm": start.bending_length_mm,
+                "b_offset_mm": start.b_offset_mm, "tip_offset_mm": start.tip_offset_mm}
+    for j, n in enumerate(names[6:], start=6):
+        x0[j] = defaults[n]
+    k_idx, m_idx = np.nonzero(seen)
+    target = uv[k_idx, m_idx]
+    weight = 1.0 / sigma[k_idx, m_idx]
+
+    def unpack(x) -> tuple[InstrumentGeometry, float]:
+        values = dict(zip(names[6:], x[6:], strict=True))
+        geometry = replace(
+            nominal, T_cam_exit=T0 @ exp_twist(x[:6]),
+            bending_length_mm=float(values.get("bending_length_mm",
+                                               nominal.bending_length_mm)),
+            b_offset_mm=float(np.clip(values.get("b_offset_mm", nominal.b_offset_mm), 0.0,
+                                      None)),
+            tip_offset_mm=float(values.get("tip_offset_mm", nominal.tip_offset_mm)))
+        return geometry, float(values.get("bending_offset_rad", 0.0))
+
+    def residuals(x) -> np.ndarray:
+        try:
+            geometry, d3 = unpack(x)
+            model = InstrumentModel(geometry)
+        except ValueError:  # a trial step outside the geometry's own bounds
+            return np.full(2 * len(k_idx), 1e3)
+        p = np.array([model.points(qk + np.array([0.0, 0.0, d3])) for qk in q])  # (K, 3, 3)
+        proj, valid = camera.project(p[k_idx, m_idx])
+        r = (proj - target) * weight[:, None]
+        r[~valid] = 1e3
+        return r.ravel()
+
+    scale = {"bending_offset_rad": 0.05, "bending_length_mm": 1.0, "b_offset_mm": 1.0,
+             "tip_offset_mm": 1.0}
+    x_scale = np.array([0.02] * 3 + [1.0] * 3 + [scale[n] for n in names[6:]])
+    solution = _robust_lm(residuals, x0, x_scale, o.loss_scale)
+    geometry, d3 = unpack(solution.x)
+    r = residuals(solution.x).reshape(-1, 2) / weight[:, None]  # back to pixels
+    err2 = np.sum(r ** 2, axis=1)
+    frame_rms = np.full(len(q), np.nan)
+    for k in range(len(q)):
+        mine = k_idx == k
+        if mine.any():
+            frame_rms[k] = math.sqrt(float(np.mean(err2[mine])))
+    std = solution.std
+    R = geometry.T_cam_exit[:3, :3]
+    # the twist's v is in the exit frame; its covariance moved to camera axes for the position
+    position_std = np.sqrt(np.maximum(np.diag(R @ np.diag(std[3:6] ** 2) @ R.T), 0.0))
+    rotation_std = np.degrees(std[:3])
+    result = ExitCalibration(geometry, d3, position_std, rotation_std,
+                             {n: float(s) for n, s in zip(names[6:], std[6:], strict=True)},
+                             math.sqrt(float(np.mean(err2))), frame_rms, frames, len(k_idx))
+    worst_p, worst_r = float(position_std.max()), float(rotation_std.max())
+    if not (worst_p <= o.max_position_std_mm and worst_r <= o.max_angle_std_deg):
+        raise CalibrationError(
+            f"{nominal.name}: the poses do not determine the exit (position std "
+            f"{worst_p:.2f} mm, angle std {worst_r:.2f} deg; bounds {o.max_position_std_mm} "
+            f"mm, {o.max_angle_std_deg} deg): add frames at other insertions, rolls and "
+            "bending angles")
+    return result
+
+
+@dataclass(frozen=True, eq=False)
+class _Solution:
+    x: np.ndarray
+    std: np.ndarray
+
+
+def _robust_lm(residuals, x0: np.ndarray, x_scale: np.ndarray, k: float,
+               max_iterations: int = 100) -> _Solution:
+    """Levenberg-Marquardt on the Huber cost (knee ``k``, residuals in sigma units) by
+    iteratively reweighted least squares; central-difference Jacobian with steps of 1e-4 of
+    each parameter's scale. The standard deviations are those of the weighted problem at the
+    solution, scaled by its residual variance."""
+    def weights(r: np.ndarray) -> np.ndarray:
+        a = np.abs(r)
+        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+
+    def cost(r: np.ndarray) -> float:
+        a = np.abs(r)
+        return float(np.sum(np.where(a <= k, 0.5 * a * a, k * a - 0.5 * k * k)))
+
+    def jacobian(x: np.ndarray) -> np.ndarray:
+        cols = []
+        for j in range(len(x)):
+            h = 1e-4 * x_scale[j]
+            xp, xm = x.copy(), x.copy()
+            xp[j] += h
+            xm[j] -= h
+            cols.append((residuals(xp) - residuals(xm)) / (2 * h))
+        return np.stack(cols, axis=1)
+
+    x, lam = np.array(x0, float), 1e-3
+    r = residuals(x)
+    for _ in range(max_iterations):
+        J, w = jacobian(x), weights(r)
+        A = J.T @ (J * w[:, None])
+        g = J.T @ (w * r)
+        improved = False
+        for _ in range(20):
+            step = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), g)
+            r_new = residuals(x + step)
+            if cost(r_new) < cost(r):
+                x, r, improved = x + step, r_new, True
+                lam = max(lam / 3.0, 1e-9)
+                break
+            lam *= 4.0
+        if not improved or np.max(np.abs(step) / x_scale) < 1e-7:
+            break
+    J, w = jacobian(x), weights(r)
+    A = J.T @ (J * w[:, None])
+    dof = max(len(r) - len(x), 1)
+    sigma2 = float(np.sum(w * r * r)) / dof
+    try:
+        std = np.sqrt(np.maximum(np.diag(np.linalg.inv(A)) * sigma2, 0.0))
+    except np.linalg.LinAlgError:
+        std = np.full(len(x), np.inf)
+    return _Solution(x, std)
+
+
+def _log_twist(T: np.ndarray) -> np.ndarray:
+    """Inverse of `exp_twist` for small motions (as the fit's restart uses): (omega, v)."""
+    R, p = T[:3, :3], T[:3, 3]
+    cos = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    theta = math.acos(cos)
+    if theta < 1e-9:
+        return np.concatenate([np.zeros(3), p])
+    w = theta / (2 * math.sin(theta)) * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0],
+                                                  R[1, 0] - R[0, 1]])
+    W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    a = math.sin(theta) / theta
+    b = (1 - math.cos(theta)) / theta ** 2
+    V_inv = np.eye(3) - 0.5 * W + (1 - a / (2 * b)) / theta ** 2 * (W @ W)
+    return np.concatenate([w, V_inv @ p])
