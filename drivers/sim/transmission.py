@@ -67,22 +67,23 @@ def default_transmissions() -> tuple[JointTransmission, JointTransmission, Joint
                               friction=math.radians(0.5)))
 
 
-def approach_from_below(params: JointTransmission, targets: list[float], overshoot: float,
-                        dt: float = 0.004, settle_s: float = 1.0) -> list[float]:
-    """The true joint values reached at each motor target in turn, each approached from
-    below as a calibration takes its poses: back to ``target - overshoot`` (more than the
-    backlash), then a slow ramp up to the target, then ``settle_s`` at rest."""
+def approach(params: JointTransmission, targets: list[float], sides: list[int],
+             overshoot: float, dt: float = 0.004, settle_s: float = 1.0) -> list[float]:
+    """The true joint values reached at each motor target in turn, as a calibration takes
+    its poses: each approached from below (side +1: back to ``target - overshoot``, more than
+    the backlash, then a slow ramp up) or from above (side -1, mirrored), then ``settle_s``
+    at rest."""
     if not targets:
         return []
-    motor = targets[0] - overshoot
+    motor = targets[0] - sides[0] * overshoot
     state = TransmissionState(params, motor)
     out = []
-    for target in targets:
-        start = target - overshoot
+    for target, side in zip(targets, sides, strict=True):
+        start = target - side * overshoot
         for u in [*np.linspace(motor, start, 100), *np.linspace(start, target, 200)]:
             state.update(float(u), dt)
-        motor = target
         for _ in range(int(settle_s / dt)):
             state.update(target, dt)
         out.append(state.q)
+        motor = target
     return out

@@ -154,8 +154,8 @@ def _refine(gray: np.ndarray, uv: np.ndarray, board: Board, ids: np.ndarray) -> 
 
 def sharpness(gray: np.ndarray, corners_uv: np.ndarray) -> float:
     """Mean squared Laplacian over the corners' convex hull over the squared contrast
-    (95th minus 5th percentile of the grey levels there); about 0.1 for a crisp board view,
-    falling as the square of the blur."""
+    (95th minus 5th percentile of the grey levels there): 0.12-0.9 for crisp rendered views,
+    below 0.045 at a lens blur of 2 px sigma, falling as the square of the blur."""
     hull = cv2.convexHull(corners_uv.astype(np.float32)).astype(np.int32)
     mask = np.zeros(gray.shape, np.uint8)
     cv2.fillConvexPoly(mask, hull, 1)

@@ -4,22 +4,27 @@ For each instrument, the pose ``T_cam_exit`` of its channel exit (and optionally
 length and the offsets of B and C) is the joint least-squares fit of the model's projected
 A, B, C to the markers detected in every frame, the joints read from the motors:
 
-    min over theta  sum_frames sum_markers rho(|pi(f(q_k + delta; theta)) - uv_k|^2 / sigma^2)
+    min over theta  sum_frames sum_markers rho(|pi(f(q_k - s_k h + delta; theta)) - uv_k|^2
+                                                / sigma^2)
 
-with ``T_cam_exit = T_nominal @ exp(xi)`` (a twist in the exit frame), ``delta = (0, 0, d3)``
-the bending reading's offset, and ``rho`` Huber's loss, so that a misdetected marker
-pulls with a bounded force. Detection and fit run twice: the second detection predicts the
-markers from the first fit.
+with ``T_cam_exit = T_nominal @ exp(xi)`` (a twist in the exit frame), ``s_k`` the side
+each joint approached its value from (+1 from below, -1 from above), ``h`` the half
+backlash per joint, ``delta = (0, 0, d3)`` the bending reading's offset, and ``rho`` Huber's
+loss, so that a misdetected marker pulls with a bounded force. Detection and fit run twice:
+the second detection predicts the markers from the first fit.
 
 What the images can and cannot tell:
 
-- the frames must be taken quasi-statically, each joint approaching its value from the same
-  side: the backlash then leaves each joint a constant offset instead of a random one;
-- a constant insertion or roll offset is exactly a shift of the exit along, or a turn about,
-  its own axis: it is absorbed into ``T_cam_exit``, which is then the exit as the encoders
-  see it (the estimator's prior is centred on the encoders, so this is the pose it needs);
+- the frames must be taken quasi-statically, each joint approaching its value from a known
+  side: the backlash then leaves each joint the offset ``-s h`` instead of a random one;
+- with every pose taken from both sides (the default procedure), ``h`` is fitted: the
+  backlash is measured, and the exit is the physical one;
+- from one side only, ``h`` cannot be told from the exit: a constant insertion or roll offset
+  is exactly a shift of the exit along, or a turn about, its own axis. It is then absorbed
+  into ``T_cam_exit``, the exit as the encoders see it from that side, biased by half the
+  backlash (0.5 mm and 3 deg with the default transmission);
 - a constant bending offset is not such a motion (the bend turns with the roll), so ``d3`` is
-  fitted, and reported with the rest;
+  fitted either way, and reported with the rest;
 - roll is unseen when the instrument is straight, so bent frames at several rolls are needed.
 
 Standard deviations: the Gauss-Newton covariance at the solution, scaled by the residual
@@ -64,13 +69,15 @@ class ExitOptions:
 @dataclass(frozen=True, eq=False)
 class ExitCalibration:
     """One instrument's result: the calibrated ``geometry``, the bending reading's offset
-    ``bending_offset_rad`` (model q3 = reading + offset), 1-sigma of the exit position (mm,
+    ``bending_offset_rad`` (model q3 = reading + offset), the ``backlash`` per joint (mm,
+    rad, rad; NaN when every pose came from one side), 1-sigma of the exit position (mm,
     camera axes) and rotation (deg, about the exit's axes), of the other fitted parameters by
     name, the RMS reprojection error and per-frame RMS (px, NaN where nothing was seen), and
     the frames and markers used."""
 
     geometry: InstrumentGeometry
     bending_offset_rad: float
+    backlash: np.ndarray
     position_std_mm: np.ndarray
     rotation_std_deg: np.ndarray
     other_std: dict
@@ -98,27 +105,36 @@ def calibration_poses(limits: JointLimits, insertion_mm=(8.0, 11.0, 14.0),
 
 def calibrate_exits(camera: CameraModel, geometries: list[InstrumentGeometry],
                     markers: list[MarkerSet], images: list[np.ndarray],
-                    readings: list[list[np.ndarray]],
+                    readings: list[list[np.ndarray]], sides: np.ndarray | None = None,
                     options: ExitOptions = ExitOptions()) -> list[ExitCalibration]:
     """Calibrate every instrument's exit. ``readings[k][i]``: the joints (3,) of instrument i
-    in image k as the motors report them; ``geometries`` the nominal ones (the fit's start)."""
+    in image k as the motors report them; ``sides[k]`` +1 when image k's joints came from
+    below, -1 from above (default all +1); ``geometries`` the nominal ones (the fit's
+    start)."""
     if len(readings) != len(images):
         raise CalibrationError(f"{len(images)} images but joint readings for {len(readings)}")
     q = np.array([[np.asarray(r, float) for r in row] for row in readings])  # (K, I, 3)
     if q.ndim != 3 or q.shape[1:] != (len(geometries), 3) or not np.all(np.isfinite(q)):
         raise CalibrationError("joint readings must give 3 finite joints per instrument per "
                                "image")
+    side = np.ones(len(images)) if sides is None else np.asarray(sides, float)
+    if side.shape != (len(images),) or not np.all(np.isin(side, (-1.0, 1.0))):
+        raise CalibrationError("approach sides must be +1 (from below) or -1 (from above), "
+                               "one per image")
     for i, g in enumerate(geometries):
         _check_spread(g.name, q[:, i], options)
     current = list(geometries)
-    offsets = [0.0] * len(geometries)
+    shifts = np.zeros((len(geometries), len(images), 3))  # model q = reading + shift
     results: list[ExitCalibration] = []
     for _ in range(max(1, options.rounds)):
-        uv, sigma = _detect(camera, current, markers, images, q, offsets)
-        results = [_fit(camera, geometries[i], current[i], offsets[i], q[:, i], uv[:, i],
-                        sigma[:, i], options) for i in range(len(geometries))]
+        uv, sigma = _detect(camera, current, markers, images, q + shifts.transpose(1, 0, 2))
+        results = [_fit(camera, geometries[i], current[i], results[i] if results else None,
+                        q[:, i], side, uv[:, i], sigma[:, i], options)
+                   for i in range(len(geometries))]
         current = [r.geometry for r in results]
-        offsets = [r.bending_offset_rad for r in results]
+        for i, r in enumerate(results):
+            h = np.nan_to_num(0.5 * r.backlash)
+            shifts[i] = -side[:, None] * h + np.array([0.0, 0.0, r.bending_offset_rad])
     return results
 
 
@@ -138,29 +154,32 @@ def _check_spread(name: str, q: np.ndarray, o: ExitOptions) -> None:
         raise CalibrationError(f"degenerate poses for {name}: " + "; ".join(problems))
 
 
-def _detect(camera, geometries, markers, images, q, offsets):
-    """Markers in every image, predicted from the current geometry at the readings."""
+def _detect(camera, geometries, markers, images, q):
+    """Markers in every image, predicted from the current geometry at joints ``q``."""
     models = [InstrumentModel(g) for g in geometries]
     uv = np.full((len(images), len(geometries), 3, 2), np.nan)
     sigma = np.full((len(images), len(geometries), 3), np.nan)
     for k, image in enumerate(images):
         # a fresh detector per frame: the frames are not a sequence, each is searched whole
         detector = MarkerDetector(camera, models, list(markers))
-        predicted = [q[k, i] + np.array([0.0, 0.0, offsets[i]]) for i in range(len(models))]
-        for i, det in enumerate(detector.detect(image, predicted)):
+        for i, det in enumerate(detector.detect(image, list(q[k]))):
             uv[k, i], sigma[k, i] = det.pixels, det.sigma_px
     return uv, sigma
 
 
 def _fit(camera: CameraModel, nominal: InstrumentGeometry, start: InstrumentGeometry,
-         start_offset: float, q: np.ndarray, uv: np.ndarray, sigma: np.ndarray,
-         o: ExitOptions) -> ExitCalibration:
+         previous: ExitCalibration | None, q: np.ndarray, side: np.ndarray, uv: np.ndarray,
+         sigma: np.ndarray, o: ExitOptions) -> ExitCalibration:
     seen = np.isfinite(uv[..., 0]) & np.isfinite(sigma) & (sigma > 0)
     frames = int(np.sum(seen.any(axis=1)))
     if frames < o.min_frames:
         raise CalibrationError(f"{nominal.name}: markers found in {frames} images, need "
                                f"{o.min_frames}")
     names = ["wx", "wy", "wz", "vx", "vy", "vz"]
+    both_sides = bool(np.any(side > 0) and np.any(side < 0))
+    if both_sides:
+        names += ["half_backlash_insertion_mm", "half_backlash_roll_rad",
+                  "half_backlash_bending_rad"]
     if o.fit_bending_offset:
         names.append("bending_offset_rad")
     if o.fit_bending_length:
@@ -171,7 +190,11 @@ def _fit(camera: CameraModel, nominal: InstrumentGeometry, start: InstrumentGeom
     x0 = np.zeros(len(names))
     # start from the current geometry: its twist from the nominal, then the other values
     x0[:6] = _log_twist(np.linalg.solve(T0, start.T_cam_exit))
-    defaults = {"bending_offset_rad": start_offset,
+    half = (np.full(3, 0.0) if previous is None or not both_sides
+            else np.nan_to_num(0.5 * previous.backlash))
+    defaults = {"bending_offset_rad": previous.bending_offset_rad if previous else 0.0,
+                "half_backlash_insertion_mm": half[0], "half_backlash_roll_rad": half[1],
+                "half_backlash_bending_rad": half[2],
                 "bending_length_mm": start.bending_length_mm,
                 "b_offset_mm": start.b_offset_mm, "tip_offset_mm": start.tip_offset_mm}
     for j, n in enumerate(names[6:], start=6):
@@ -180,8 +203,14 @@ def _fit(camera: CameraModel, nominal: InstrumentGeometry, start: InstrumentGeom
     target = uv[k_idx, m_idx]
     weight = 1.0 / sigma[k_idx, m_idx]
 
-    def unpack(x) -> tuple[InstrumentGeometry, float]:
+    def unpack(x) -> tuple[InstrumentGeometry, np.ndarray]:
+        """The geometry, and the shift (K, 3) from each reading to the model's joints."""
         values = dict(zip(names[6:], x[6:], strict=True))
+        h = np.array([values.get("half_backlash_insertion_mm", 0.0),
+                      values.get("half_backlash_roll_rad", 0.0),
+                      values.get("half_backlash_bending_rad", 0.0)])
+        shift = -side[:, None] * h[None, :]
+        shift[:, 2] += values.get("bending_offset_rad", 0.0)
         geometry = replace(
             nominal, T_cam_exit=T0 @ exp_twist(x[:6]),
             bending_length_mm=float(values.get("bending_length_mm",
@@ -189,25 +218,32 @@ def _fit(camera: CameraModel, nominal: InstrumentGeometry, start: InstrumentGeom
             b_offset_mm=float(np.clip(values.get("b_offset_mm", nominal.b_offset_mm), 0.0,
                                       None)),
             tip_offset_mm=float(values.get("tip_offset_mm", nominal.tip_offset_mm)))
-        return geometry, float(values.get("bending_offset_rad", 0.0))
+        return geometry, shift
 
     def residuals(x) -> np.ndarray:
         try:
-            geometry, d3 = unpack(x)
+            geometry, shift = unpack(x)
             model = InstrumentModel(geometry)
         except ValueError:  # a trial step outside the geometry's own bounds
             return np.full(2 * len(k_idx), 1e3)
-        p = np.array([model.points(qk + np.array([0.0, 0.0, d3])) for qk in q])  # (K, 3, 3)
+        p = np.array([model.points(qk) for qk in q + shift])  # (K, 3, 3)
         proj, valid = camera.project(p[k_idx, m_idx])
         r = (proj - target) * weight[:, None]
         r[~valid] = 1e3
         return r.ravel()
 
     scale = {"bending_offset_rad": 0.05, "bending_length_mm": 1.0, "b_offset_mm": 1.0,
-             "tip_offset_mm": 1.0}
+             "tip_offset_mm": 1.0, "half_backlash_insertion_mm": 0.5,
+             "half_backlash_roll_rad": 0.05, "half_backlash_bending_rad": 0.05}
     x_scale = np.array([0.02] * 3 + [1.0] * 3 + [scale[n] for n in names[6:]])
     solution = _robust_lm(residuals, x0, x_scale, o.loss_scale)
-    geometry, d3 = unpack(solution.x)
+    geometry, _ = unpack(solution.x)
+    fitted = dict(zip(names[6:], solution.x[6:], strict=True))
+    d3 = float(fitted.get("bending_offset_rad", 0.0))
+    backlash = (2.0 * np.array([fitted["half_backlash_insertion_mm"],
+                                fitted["half_backlash_roll_rad"],
+                                fitted["half_backlash_bending_rad"]])
+                if both_sides else np.full(3, np.nan))
     r = residuals(solution.x).reshape(-1, 2) / weight[:, None]  # back to pixels
     err2 = np.sum(r ** 2, axis=1)
     frame_rms = np.full(len(q), np.nan)
@@ -220,7 +256,7 @@ def _fit(camera: CameraModel, nominal: InstrumentGeometry, start: InstrumentGeom
     # the twist's v is in the exit frame; its covariance moved to camera axes for the position
     position_std = np.sqrt(np.maximum(np.diag(R @ np.diag(std[3:6] ** 2) @ R.T), 0.0))
     rotation_std = np.degrees(std[:3])
-    result = ExitCalibration(geometry, d3, position_std, rotation_std,
+    result = ExitCalibration(geometry, d3, backlash, position_std, rotation_std,
                              {n: float(s) for n, s in zip(names[6:], std[6:], strict=True)},
                              math.sqrt(float(np.mean(err2))), frame_rms, frames, len(k_idx))
     worst_p, worst_r = float(position_std.max()), float(rotation_std.max())

@@ -67,7 +67,7 @@ class CameraCalibration:
 
 def calibrate_camera(views: list[tuple[str, BoardDetection | None]], image_size: tuple[int, int],
                      model: str, min_views: int = 6, min_corners: int = 8,
-                     min_sharpness: float = 0.03, outlier_factor: float = 3.0,
+                     min_sharpness: float = 0.06, outlier_factor: float = 3.0,
                      outlier_floor_px: float = 0.5,
                      min_tilt_spread_deg: float = 10.0) -> CameraCalibration:
     """Calibrate ``model`` from named board detections of ``image_size`` (width, height) px."""

@@ -65,9 +65,12 @@ def _render(config, spec, seed, frames, seq, markers: bool):
 
 
 def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
-                 methods=("marker", "markerless")) -> dict:
+                 methods=("marker", "markerless"), estimator_config: Config | None = None
+                 ) -> dict:
     """Both methods on the same trajectories: the marker-less one on frames rendered without
-    bands (visibility taken from the marked rendering, where the bands say it)."""
+    bands (visibility taken from the marked rendering, where the bands say it). The world is
+    rendered from ``config``; the estimator gets ``estimator_config`` (default the same:
+    geometry, markers) and ``spec["estimator_camera"]``."""
     seq = make_sequence(config, frames, seed)
     truth_camera = make_camera(spec["camera"])
     models = [InstrumentModel(g) for g in config.instruments]
@@ -84,7 +87,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                     np.diag(1.0 / np.square(config.tracker.prior_std)))))
     out["crlb_mm"] = dict(zip(AXES, np.sqrt(np.mean(bound, axis=0)).tolist(), strict=True))
     for method in methods:
-        pipeline = ImagePipeline(config, method, spec["estimator_camera"])
+        pipeline = ImagePipeline(estimator_config or config, method, spec["estimator_camera"])
         errors, latency, valid_all, wrong = [], [], [], 0
         frames_in = rendered if method == "marker" else [
             (p[0], r[1]) for p, r in zip(plain, rendered, strict=True)]

@@ -22,7 +22,8 @@ import cv2
 import numpy as np
 
 from drivers.sim.board import BoardRenderer, board_poses
-from drivers.sim.transmission import approach_from_below
+from drivers.sim.shape import ShapeMismatch
+from drivers.sim.transmission import approach
 from estimator import make_camera
 from estimator.calibration import CalibrationError
 from estimator.calibration.board import Board, detect_board
@@ -41,7 +42,7 @@ from .config import Config, format_config
 from .images import IMAGE_SUFFIXES, InputError, make_renderer, read_encoders
 
 __all__ = ["camera_command", "exit_command", "markers_command", "render_board_dir",
-           "render_exit_dir"]
+           "render_exit_dir", "render_exit_views"]
 
 
 def image_files(folder: Path) -> list[Path]:
@@ -117,9 +118,30 @@ def camera_toml(cal: CameraCalibration, board: Board, images: int) -> str:
 
 
 # -- exit ----------------------------------------------------------------------------------
+def read_sides(joints: Path, frames: int) -> np.ndarray:
+    """Per frame, the side its joints approached from: the ``approach`` column (+1 from
+    below, -1 from above; one value per frame), +1 for all when the column is absent."""
+    sides: dict[int, int] = {}
+    with open(joints, newline="") as f:
+        reader = csv.DictReader(f)
+        if "approach" not in (reader.fieldnames or []):
+            return np.ones(frames)
+        for row in reader:
+            k = int(row["frame"])
+            try:
+                side = int(row["approach"])
+            except ValueError:
+                side = 0
+            if side not in (1, -1) or sides.get(k, side) != side:
+                raise InputError(f"{joints}: frame {k}: approach {row['approach']!r}, expected "
+                                 "+1 (from below) or -1 (from above), the same for the frame")
+            sides[k] = side
+    return np.array([sides[k] for k in range(frames)], float)
+
+
 def read_exit_input(config: Config, images: Path, joints: Path):
-    """Colour images and, per image, every instrument's joint reading; refuses readings that
-    do not match the images one to one."""
+    """Colour images, per image every instrument's joint reading, and the side the joints
+    approached from; refuses readings that do not match the images one to one."""
     files = image_files(images)
     names = [g.name for g in config.instruments]
     readings = read_encoders(joints, names)
@@ -145,14 +167,15 @@ def read_exit_input(config: Config, images: Path, joints: Path):
                              f"{size[0]}x{size[1]}")
         pictures.append(image)
         rows.append([readings[(k, n)] for n in names])
-    return pictures, rows
+    return pictures, rows, read_sides(joints, len(files))
 
 
 def exit_command(config: Config, images: Path, joints: Path, out: Path,
                  options: ExitOptions | None = None, log=print) -> int:
-    pictures, rows = read_exit_input(config, images, joints)
+    pictures, rows, sides = read_exit_input(config, images, joints)
     results = calibrate_exits(make_camera(config.camera), list(config.instruments),
-                              list(config.markers), pictures, rows, options or ExitOptions())
+                              list(config.markers), pictures, rows, sides,
+                              options or ExitOptions())
     for r in results:
         _print_exit(r, config, log)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -173,6 +196,13 @@ def _print_exit(r: ExitCalibration, config: Config, log) -> None:
     log(f"  moved {np.linalg.norm(moved[:3, 3]):.3f} mm and {angle:.3f} deg from the config")
     log(f"  bending reading offset {math.degrees(r.bending_offset_rad):+.3f} deg"
         + "".join(f"; {k} +/- {v:.4f}" for k, v in r.other_std.items()))
+    if np.all(np.isfinite(r.backlash)):
+        b = r.backlash
+        log(f"  backlash insertion {b[0]:.3f} mm, roll {math.degrees(b[1]):.2f} deg, bending "
+            f"{math.degrees(b[2]):.2f} deg")
+    else:
+        log("  every pose from one side: the exit is biased by half the insertion and roll "
+            "backlash (see the README's procedure)")
     worst = np.nanargmax(r.frame_rms_px) if np.isfinite(r.frame_rms_px).any() else None
     if worst is not None:
         log(f"  worst frame {worst}: RMS {r.frame_rms_px[worst]:.3f} px")
@@ -198,6 +228,10 @@ def exit_toml(config: Config, results: list[ExitCalibration], images: int) -> st
                   f"# RMS {r.rms_px:.4f} px over {r.markers_used} markers in "
                   f"{r.frames_used} images; bending reading offset "
                   f"{math.degrees(r.bending_offset_rad):+.3f} deg",
+                  *([f"# backlash measured: insertion {r.backlash[0]:.3f} mm, roll "
+                     f"{math.degrees(r.backlash[1]):.2f} deg, bending "
+                     f"{math.degrees(r.backlash[2]):.2f} deg"]
+                    if np.all(np.isfinite(r.backlash)) else []),
                   "", "[instruments.exit]", f"position_mm = {p.tolist()!r}",
                   f"rotation = {R.tolist()!r}",
                   "# 1-sigma position " + " ".join(f"{v:.4f}" for v in r.position_std_mm)
@@ -241,7 +275,7 @@ def markers_command(config: Config, images: Path, joints: Path | None, out: Path
         if joints is None:
             raise InputError(f"{images}: no joints.csv or encoders.csv beside the images; "
                              "give --joints")
-    pictures, rows = read_exit_input(config, images, joints)
+    pictures, rows, _ = read_exit_input(config, images, joints)
     located = locate_markerless(config, pictures, rows)
     camera = make_camera(config.camera)
     models = [InstrumentModel(g) for g in config.instruments]
@@ -336,37 +370,52 @@ def _intrinsics_toml(i: CameraIntrinsics) -> str:
                       f"distortion = {list(i.distortion)!r}", ""])
 
 
-def render_exit_dir(config: Config, out: Path, seed: int, poses: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def render_exit_views(config: Config, seed: int, poses: np.ndarray | None = None,
+                      mismatch: ShapeMismatch | None = None, both_sides: bool = True):
     """The instruments at the calibration poses (``poses`` (K, 3) for all, or by default
-    `calibration_poses`, mirrored for every other instrument), every joint approached
-    from below through the simulated transmission; returns (readings, true joints), each
-    (K, instruments, 3), and writes ``frames/``, ``joints.csv``, ``truth.csv``."""
-    names = [g.name for g in config.instruments]
+    `calibration_poses`, mirrored for every other instrument), each pose taken from below
+    and, with ``both_sides``, again from above, every joint driven through the simulated
+    transmission, rendered as stills. Returns (images, motor readings, true joints, sides):
+    readings and truth (frames, instruments, 3), sides (frames,) +1 below, -1 above."""
     if poses is None:  # every other instrument mirrored: they bend apart
-        readings = np.stack([calibration_poses(g.limits, roll_sign=(-1.0) ** i)
-                             for i, g in enumerate(config.instruments)], axis=1)
+        base = np.stack([calibration_poses(g.limits, roll_sign=(-1.0) ** i)
+                         for i, g in enumerate(config.instruments)], axis=1)
     else:
-        readings = np.repeat(np.asarray(poses, float)[:, None, :], len(names), axis=1)
+        base = np.repeat(np.asarray(poses, float)[:, None, :], len(config.instruments), axis=1)
+    repeats = 2 if both_sides else 1
+    readings = np.repeat(base, repeats, axis=0)
+    sides = np.tile([1, -1][:repeats], len(base))
     true = np.empty_like(readings)
     for j, params in enumerate(config.sim.transmissions):
         overshoot = 2.0 * params.backlash + 2.0 * params.friction + 1e-3
-        for i in range(len(names)):
-            true[:, i, j] = approach_from_below(params, list(readings[:, i, j]), overshoot)
-    renderer = make_renderer(config, seed)
+        for i in range(readings.shape[1]):
+            true[:, i, j] = approach(params, list(readings[:, i, j]), list(sides), overshoot)
+    renderer = make_renderer(config, seed, mismatch=mismatch)
+    images = [renderer.render(list(true[k]), k, at_rest=True)[0] for k in range(len(readings))]
+    return images, readings, true, sides
+
+
+def render_exit_dir(config: Config, out: Path, seed: int, poses: np.ndarray | None = None,
+                    both_sides: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """`render_exit_views` written as a recording: ``frames/``, the motor readings with the
+    side each pose was approached from in ``joints.csv``, the true joints in ``truth.csv``;
+    returns (readings, true joints)."""
+    names = [g.name for g in config.instruments]
+    images, readings, true, sides = render_exit_views(config, seed, poses,
+                                                      both_sides=both_sides)
     frames = out / "frames"
     frames.mkdir(parents=True, exist_ok=True)
     with open(out / "joints.csv", "w", newline="") as jf, \
             open(out / "truth.csv", "w", newline="") as tf:
         jw, tw = csv.writer(jf), csv.writer(tf)
         header = ["frame", "time_s", "instrument", "q1_mm", "q2_rad", "q3_rad"]
-        jw.writerow(header)
+        jw.writerow(header + ["approach"])
         tw.writerow(header)
-        for k in range(len(readings)):
-            image, truths = renderer.render(list(true[k]), k, at_rest=True)
+        for k, image in enumerate(images):
             cv2.imwrite(str(frames / f"frame_{k:06d}.png"), image)
             for i, n in enumerate(names):
-                jw.writerow([k, f"{k:.1f}", n, *(f"{v:.6f}" for v in readings[k, i])])
+                jw.writerow([k, f"{k:.1f}", n, *(f"{v:.6f}" for v in readings[k, i]),
+                             int(sides[k])])
                 tw.writerow([k, f"{k:.1f}", n, *(f"{v:.6f}" for v in true[k, i])])
     (out / "config.toml").write_text(format_config(config))
     return readings, true

@@ -27,7 +27,7 @@ def _parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check-config", help="validate a config and print it resolved")
     check.add_argument("file", help="TOML config file")
     bench = sub.add_parser("bench", help="benchmarks that print their figures")
-    bench.add_argument("what", choices=["estimator", "can", "images", "servo"])
+    bench.add_argument("what", choices=["estimator", "can", "images", "servo", "calibration"])
     bench.add_argument("--config", default=None,
                        help="TOML config (default: the embedded configs/sim.toml)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
@@ -169,6 +169,10 @@ def main(argv: list[str] | None = None) -> int:
             from . import bench_servo
 
             return bench_servo.main(config, args.json)
+        if args.command == "bench" and args.what == "calibration":
+            from . import bench_calibration
+
+            return bench_calibration.main(config, args.json, args.seed)
         if args.command == "bench" and args.what == "images":
             from . import bench_images
 
