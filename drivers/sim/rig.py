@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import os
 
+import can
 import canopen
 
 from drivers.can.bus import BusConfig, add_listener, connect_network, open_bus
@@ -52,10 +53,23 @@ class InProcessRig:
         self.network = network(self.channel)
         self.group = DriveGroup(self.network, specs, client_can or can, clock=clock)
         self._taps: list = []
+        self._notifiers: list = []
 
     def listen(self, listener) -> None:
         """Give ``listener`` every frame the controller's side receives."""
         add_listener(self.network, listener)
+
+    def record(self, listener) -> None:
+        """Give ``listener`` every frame either side sends (a CAN log), on either bus: a
+        passive peer on the channel, called in the sender's thread on the direct bus, from
+        a notifier thread on the virtual one."""
+        if self.direct:
+            bus = DirectBus(self.channel)
+            bus.listen([listener])
+            self._taps.append(bus)
+        else:
+            bus = self.tap()
+            self._notifiers.append(can.Notifier(bus, [listener], timeout=0.05))
 
     def tap(self):
         """A further bus on the channel that sees every frame either side sends."""
@@ -67,6 +81,8 @@ class InProcessRig:
 
     def close(self) -> None:
         self.group.close()
+        for notifier in self._notifiers:
+            notifier.stop()
         for bus in self._taps:
             bus.shutdown()
         self.network.disconnect()

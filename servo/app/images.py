@@ -279,11 +279,20 @@ def estimate(config: Config, source: Path, method: str, out: Path, encoders: Pat
     return failed
 
 
-def annotate(image: np.ndarray, pipeline: ImagePipeline, estimates) -> np.ndarray:
-    """Detections (circles), the fitted model (its projected centreline), and the tip's
-    2-sigma uncertainty ellipse in the image."""
+def annotate(image: np.ndarray, pipeline: ImagePipeline, estimates,
+             targets: list | None = None) -> np.ndarray:
+    """Detections (circles), the fitted model (its projected centreline, green when valid,
+    red when not), the tip's 2-sigma uncertainty ellipse, and each teleop target in C0
+    (magenta cross) when given."""
     out = image.copy()
     cam = pipeline.camera
+    for target in targets or []:
+        if target is None or not np.all(np.isfinite(target)):
+            continue
+        uv, ok = cam.project(np.asarray(target, float)[None])
+        if ok[0] and cam.in_image(uv)[0]:
+            cv2.drawMarker(out, tuple(int(v) for v in np.round(uv[0])), (255, 0, 255),
+                           cv2.MARKER_CROSS, 14, 2, cv2.LINE_AA)
     for model, det, e in zip(pipeline.models, pipeline.last_detections, estimates, strict=True):
         colour = (80, 255, 80) if e.valid else (60, 60, 255)
         s = np.linspace(0, model.total_length_mm(e.q), 60)

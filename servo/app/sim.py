@@ -37,9 +37,10 @@ from servo.loop import FixedRateLoop
 from servo.supervisor import ServoState
 
 from .bench_can import bus_load_percent
-from .config import Config
-from .images import ImagePipeline, make_renderer
+from .config import Config, format_config
+from .images import ImagePipeline, annotate, make_renderer
 from .plots import run_plots
+from .telemetry import RunRecording
 
 FPS = 30.0
 SETTLE_MM = 0.5
@@ -109,11 +110,13 @@ def recorded_scripts(closed: dict) -> dict[str, CsvScript]:
 
 
 def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
-             events=None, teleop: TeleopSource | None = None) -> dict:
+             events=None, teleop: TeleopSource | None = None,
+             recording: RunRecording | None = None) -> dict:
     """One run. ``events(k, t, rig, controllers)``, when given, is called at the start of
     every cycle: scripted incidents (a drive fault, an occlusion) for tests and studies.
     ``teleop``: a source other than ``opts.script`` (a UDP stream, a recorded run). An
-    instrument not heard from yet holds; its target is logged as NaN."""
+    instrument not heard from yet holds; its target is logged as NaN. ``recording``: the
+    run's telemetry, CAN log and annotated video, written as it goes."""
     period = config.can.period_s
     names = [g.name for g in config.instruments]
     models = [InstrumentModel(g) for g in config.instruments]
@@ -153,6 +156,8 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     with InProcessRig(list(config.drives), config.can, config.sim, initial_q=q0,
                       direct=opts.bus == "direct") as rig:
         rig.listen(frames_rx)
+        if recording is not None:
+            rig.record(recording.can)
         fb = rig.group.start()
         for c, n in zip(controllers, names, strict=True):
             q_m = fb.positions[order[names.index(n)]]
@@ -168,6 +173,8 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             latency = rng.uniform(1.0, 2.0) / FPS
             if renderer is not None:
                 image, truths = renderer.render(true_q, frame_no[0])
+                if recording is not None:
+                    recording.mcap.image(t, image)
                 queue.append((t + latency, t, ["render", image, truths, motor_q]))
             else:
                 pts = []
@@ -181,7 +188,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 queue.append((t + latency, t, ["points", pts, motor_q]))
             frame_no[0] += 1
 
-        def process(capture: float, data: list) -> None:
+        def process(capture: float, data: list, now: float) -> None:
             t0 = time.perf_counter()
             if data[0] == "render":
                 _, image, truths, motor_q = data
@@ -201,6 +208,22 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                                                    strict=True)):
                 c.on_estimate(e, px, sg)
                 estimates.append((capture, i, e.valid, e.p_cam_tip.copy(), true_tips[i]))
+                if recording is not None:
+                    recording.mcap.estimate(now, i, e, motor_q[i], px, sg)
+            if recording is not None and data[0] == "render":
+                recording.annotated(now, annotate(data[1], pipeline, ests, last_targets))
+
+        last_targets: list = [None] * len(names)
+
+        def record_cycle(k: int, t: float) -> None:
+            # the true tips (simulation only) at a quarter of the rate: for plots, and the
+            # recording stays within its share of the cycle
+            recording.mcap.cycle(t, log["setpoint"][k], log["motor"][k], last_targets,
+                                 list(log["true"][k]) if k % 4 == 0 else None)
+            for i, c in enumerate(controllers):
+                sup = c.supervisor
+                recording.mcap.state(t, i, sup.state.value,
+                                     sup.transitions[-1][3] if sup.transitions else "")
 
         def step(k: int, t: float) -> bool:
             nonlocal fb
@@ -212,9 +235,11 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 camera_frame(t, [m + c.law.offset for m, c in zip(motor, controllers,
                                                                    strict=True)])
                 next_frame[0] += 1.0 / FPS
+            if recording is not None:
+                recording.time_s = t
             while queue and queue[0][0] <= t + 1e-9:
                 _, capture, data = queue.pop(0)
-                process(capture, data)
+                process(capture, data, t)
             samples = teleop.poll(t)
             setpoints = np.array(fb.positions)
             for i, (c, n) in enumerate(zip(controllers, names, strict=True)):
@@ -226,6 +251,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 else:
                     setpoints[order[i]] = c.step(t, s.tip_mm, s.time_s, s.enable, motor[i])
                     log["target"][k, i] = s.tip_mm
+                    last_targets[i] = s.tip_mm
                 log["setpoint"][k, i] = setpoints[order[i]]
                 log["motor"][k, i] = motor[i]
                 log["state"][k, i] = state_codes[c.supervisor.state]
@@ -233,9 +259,13 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 log["true_q"][k, i] = true_q
                 log["offset"][k, i] = c.law.offset
                 log["true"][k, i] = shapes[i].tip(true_q)
+            if recording is not None:
+                record_cycle(k, t)
             fb = rig.group.cycle(setpoints)
             for f in fb.faults:
                 faults.append(f)
+                if recording is not None:
+                    recording.mcap.event(t, "error", "drives", str(f))
                 for c in controllers:
                     c.supervisor.trip(t, str(f))
             log["t"][k] = t
@@ -413,28 +443,43 @@ def print_summary(rep: dict) -> None:
 
 
 def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:
-    if opts.teleop == "udp":
-        if not opts.realtime:
-            raise SimInputError("--teleop udp needs --realtime: a master device streams in "
-                             "wall-clock time")
-        source = udp_teleop(start_homes(config), opts.udp_port)
-        print(f"sim: teleop on udp://{source.address[0]}:{source.address[1]}", flush=True)
-        try:
-            closed = run_once(config, opts, feedback=True, progress=progress, teleop=source)
-        finally:
-            source.close()
-        replay = ScriptedTeleop(closed["scripts"], config.can.period_s)
-        baseline = dataclasses.replace(opts, realtime=False, duration_s=closed["sim_s"])
-        open_loop = run_once(config, baseline, feedback=False, teleop=replay) \
-            if opts.baseline else None
-    else:
-        closed = run_once(config, opts, feedback=True, progress=progress)
-        open_loop = run_once(config, opts, feedback=False) if opts.baseline else None
+    recording = None
+    if out_dir is not None:
+        meta = {"command": "sim", "seed": opts.seed, "script": opts.script,
+                "camera": opts.camera, "law": opts.law.value, "teleop": opts.teleop,
+                "config": config.source}
+        recording = RunRecording(out_dir, [g.name for g in config.instruments],
+                                 format_config(config), meta, FPS)
+    try:
+        if opts.teleop == "udp":
+            if not opts.realtime:
+                raise SimInputError("--teleop udp needs --realtime: a master device streams "
+                                    "in wall-clock time")
+            source = udp_teleop(start_homes(config), opts.udp_port)
+            print(f"sim: teleop on udp://{source.address[0]}:{source.address[1]}", flush=True)
+            try:
+                closed = run_once(config, opts, feedback=True, progress=progress,
+                                  teleop=source, recording=recording)
+            finally:
+                source.close()
+            replay = ScriptedTeleop(closed["scripts"], config.can.period_s)
+            baseline = dataclasses.replace(opts, realtime=False, duration_s=closed["sim_s"])
+            open_loop = run_once(config, baseline, feedback=False, teleop=replay) \
+                if opts.baseline else None
+        else:
+            closed = run_once(config, opts, feedback=True, progress=progress,
+                              recording=recording)
+            open_loop = run_once(config, opts, feedback=False) if opts.baseline else None
+    finally:
+        if recording is not None:
+            recording.close()
     rep = report(config, closed, open_loop)
     if out_dir is not None:
         write_outputs(out_dir, rep, closed)
     print_summary(rep)
     if out_dir is not None:
-        print(f"\nreport: {out_dir / 'report.json'}; telemetry: {out_dir / 'telemetry.csv'}; "
-              f"plots: {out_dir}/tip_*.png")
+        print(f"\nin {out_dir}: report.html, report.json, telemetry.mcap (Foxglove, "
+              "PlotJuggler), can.log (candump), " + ("annotated.mp4, " if
+                                                    recording.video_frames else "")
+              + "telemetry.csv, estimates.csv, plots *.png")
     return 3 if rep["faults"] else 0

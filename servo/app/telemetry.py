@@ -1,0 +1,312 @@
+"""Telemetry of a run in MCAP: what the camera saw, what the estimator believed, what the
+motors did, and when the supervisor stepped in.
+
+ROS 2 message types in CDR (MCAP's ``ros2`` profile, what ``ros2 bag`` writes), so Foxglove
+and PlotJuggler show them with no plugin:
+
+==============================  ============================================  =============
+topic                           type                                          rate
+==============================  ============================================  =============
+``/joints/demand``              sensor_msgs/msg/JointState (all joints)       every cycle
+``/joints/actual``              sensor_msgs/msg/JointState                    every cycle
+``/NAME/teleop_target``         geometry_msgs/msg/PointStamped (C0, mm)       every cycle
+``/NAME/tip_true``              geometry_msgs/msg/PointStamped (simulation)   every cycle
+``/NAME/estimate/tip``          geometry_msgs/msg/PoseWithCovarianceStamped   each estimate
+``/NAME/supervisor``            std_msgs/msg/String (the state)               on change
+``/rosout``                     rcl_interfaces/msg/Log (transitions, faults)  on event
+``/camera/image``               sensor_msgs/msg/CompressedImage (JPEG)        each frame
+``/camera/annotated``           sensor_msgs/msg/CompressedImage (overlay)     each estimate
+``/NAME/estimate``              JSON: q, its covariance, validity, prior      each estimate
+==============================  ============================================  =============
+
+Positions are in mm, as everywhere here (the viewers do not care; a ROS consumer must
+scale). Message stamps and log times are the run's clock from ``start_ns`` (wall-clock epoch
+at the start, so a simulated run has a date too); an estimate is stamped with its capture
+time and logged when it was processed. The config of the run is stored as an attachment
+and its summary as metadata.
+
+The file is chunked (zstd) and flushed at least every ``flush_period_s`` of wall time, so a
+crash loses at most that much; `read_messages` reads a file cut short by a crash.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import can
+import cv2
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+from mcap.writer import CompressionType, Writer
+
+from .cdr import SCHEMAS, CdrWriter, JointStateTemplate, PointStampedTemplate
+
+__all__ = ["JOINTS", "CanLogListener", "Recorder", "RunRecording", "attachment",
+           "read_messages"]
+
+JOINTS = ("insertion", "roll", "bending")
+_LEVEL = {"info": 20, "warn": 30, "error": 40}
+_ESTIMATE_SCHEMA = {
+    "type": "object", "title": "endoservo.Estimate",
+    "properties": {
+        "capture_time_s": {"type": "number"}, "valid": {"type": "boolean"},
+        "reason": {"type": "string"}, "residual_px": {"type": "number"},
+        "q": {"type": "array", "items": {"type": "number"}},
+        "cov_q": {"type": "array", "items": {"type": "number"}},
+        "q_prior": {"type": "array", "items": {"type": "number"}},
+        "pixels": {"type": "array", "items": {"type": "number"}},
+        "sigma_px": {"type": "array", "items": {"type": "number"}},
+        "tip_mm": {"type": "array", "items": {"type": "number"}},
+        "cov_tip": {"type": "array", "items": {"type": "number"}}}}
+
+
+class Recorder:
+    """Writes one run's telemetry to ``path``; ``close()`` (or the context) finishes it."""
+
+    def __init__(self, path: Path, names: list[str], config_text: str = "",
+                 metadata: dict | None = None, flush_period_s: float = 0.5,
+                 jpeg_quality: int = 90, start_ns: int | None = None) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.names = list(names)
+        self.start_ns = time.time_ns() if start_ns is None else start_ns
+        self.flush_period_s = flush_period_s
+        self._jpeg = [int(cv2.IMWRITE_JPEG_QUALITY), int(jpeg_quality)]
+        self._file = open(self.path, "wb")  # noqa: SIM115 -- held open until close()
+        w = self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        w.start(profile="ros2", library="endoservo")
+        ids = {t: w.register_schema(t, "ros2msg", text.encode()) for t, text in SCHEMAS.items()}
+        json_id = w.register_schema("endoservo.Estimate", "jsonschema",
+                                    json.dumps(_ESTIMATE_SCHEMA).encode())
+
+        def channel(topic: str, type_: str) -> int:
+            if type_ == "endoservo.Estimate":
+                return w.register_channel(topic, "json", json_id)
+            return w.register_channel(topic, "cdr", ids[type_])
+
+        self._demand = channel("/joints/demand", "sensor_msgs/msg/JointState")
+        self._actual = channel("/joints/actual", "sensor_msgs/msg/JointState")
+        self._image = channel("/camera/image", "sensor_msgs/msg/CompressedImage")
+        self._annotated = channel("/camera/annotated", "sensor_msgs/msg/CompressedImage")
+        self._log = channel("/rosout", "rcl_interfaces/msg/Log")
+        point = "geometry_msgs/msg/PointStamped"
+        pose = "geometry_msgs/msg/PoseWithCovarianceStamped"
+        self._target = [channel(f"/{n}/teleop_target", point) for n in self.names]
+        self._true = [channel(f"/{n}/tip_true", point) for n in self.names]
+        self._tip = [channel(f"/{n}/estimate/tip", pose) for n in self.names]
+        self._estimate = [channel(f"/{n}/estimate", "endoservo.Estimate") for n in self.names]
+        self._state = [channel(f"/{n}/supervisor", "std_msgs/msg/String") for n in self.names]
+        joint_names = [f"{n}/{j}" for n in self.names for j in JOINTS]
+        self._joints = JointStateTemplate(joint_names)
+        self._point = PointStampedTemplate("camera")
+        self._last_state: list[str | None] = [None] * len(self.names)
+        self._seq = 0
+        if config_text:
+            w.add_attachment(self.start_ns, self.start_ns, "config.toml", "application/toml",
+                             config_text.encode())
+        if metadata:
+            w.add_metadata("endoservo", {k: str(v) for k, v in metadata.items()})
+        self._last_flush = time.monotonic()
+        self.closed = False
+
+    # -- per cycle ---------------------------------------------------------------------
+    def cycle(self, t_s: float, demand: np.ndarray, actual: np.ndarray,
+              targets: list[np.ndarray | None], true_tips: list[np.ndarray] | None = None
+              ) -> None:
+        """``demand``/``actual`` (instruments, 3) joints; each instrument's teleop target in
+        C0 (None: not heard yet) and, in simulation, its true tip."""
+        ns = self._ns(t_s)
+        w = self._writer
+        w.add_message(self._demand, ns, self._joints.encode(ns, demand.ravel()), ns, self._next())
+        w.add_message(self._actual, ns, self._joints.encode(ns, actual.ravel()), ns, self._next())
+        point = self._point.encode
+        for i, target in enumerate(targets):
+            if target is not None and np.all(np.isfinite(target)):
+                w.add_message(self._target[i], ns, point(ns, target), ns, self._next())
+            if true_tips is not None:
+                w.add_message(self._true[i], ns, point(ns, true_tips[i]), ns, self._next())
+        self.maybe_flush()
+
+    def state(self, t_s: float, i: int, state: str, why: str = "") -> None:
+        """The supervisor state of instrument i; recorded (and logged) when it changes."""
+        if state == self._last_state[i]:
+            return
+        ns = self._ns(t_s)
+        self._writer.add_message(self._state[i], ns, CdrWriter().string(state).bytes(), ns,
+                                 self._next())
+        before = self._last_state[i]
+        self._last_state[i] = state
+        if before is not None:
+            level = "error" if state == "fault" else "info"
+            self.event(t_s, level, f"{self.names[i]}.supervisor",
+                       f"{before} -> {state}" + (f": {why}" if why else ""))
+
+    def event(self, t_s: float, level: str, name: str, text: str) -> None:
+        """A line in ``/rosout``: ``level`` info, warn or error."""
+        ns = self._ns(t_s)
+        msg = (CdrWriter().stamp(ns).uint8(_LEVEL[level]).string(name).string(text)
+               .string("").string("").uint32(0).bytes())
+        self._writer.add_message(self._log, ns, msg, ns, self._next())
+
+    # -- per camera frame ----------------------------------------------------------------
+    def image(self, t_s: float, image: np.ndarray, annotated: bool = False) -> None:
+        """A BGR frame as JPEG: the camera's (for replay) or the overlay's."""
+        ok, jpeg = cv2.imencode(".jpg", image, self._jpeg)
+        if not ok:
+            raise ValueError("JPEG encoding failed")
+        ns = self._ns(t_s)
+        msg = CdrWriter().header(ns, "camera").string("jpeg").octets(jpeg.tobytes()).bytes()
+        channel = self._annotated if annotated else self._image
+        self._writer.add_message(channel, ns, msg, ns, self._next())
+        self.maybe_flush()
+
+    def estimate(self, t_s: float, i: int, e, q_prior: np.ndarray, pixels: np.ndarray,
+                 sigma_px: np.ndarray) -> None:
+        """Instrument i's `PoseEstimate` ``e``, processed at ``t_s``, captured at its own
+        ``time_s``, with the encoder prediction it was given and the detected points."""
+        ns, capture = self._ns(t_s), self._ns(e.time_s)
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = e.cov_tip
+        cov[3:, 3:] = np.eye(3) * 1e6  # orientation: not estimated
+        pose = (CdrWriter().header(capture, "camera").float64s(e.p_cam_tip, sequence=False)
+                .float64s([0.0, 0.0, 0.0, 1.0], sequence=False)
+                .float64s(cov.ravel(), sequence=False).bytes())
+        self._writer.add_message(self._tip[i], ns, pose, capture, self._next())
+        record = {"capture_time_s": float(e.time_s), "valid": bool(e.valid),
+                  "reason": e.reason.value, "residual_px": _num(e.residual_px),
+                  "q": _nums(e.q), "cov_q": _nums(e.cov_q), "q_prior": _nums(q_prior),
+                  "pixels": _nums(pixels), "sigma_px": _nums(sigma_px),
+                  "tip_mm": _nums(e.p_cam_tip), "cov_tip": _nums(e.cov_tip)}
+        self._writer.add_message(self._estimate[i], ns, json.dumps(record).encode(), capture,
+                                 self._next())
+
+    # -- file ----------------------------------------------------------------------------
+    def maybe_flush(self) -> None:
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_period_s:
+            self._writer.flush()
+            self._last_flush = now
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._writer.finish()
+            self._file.close()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _ns(self, t_s: float) -> int:
+        return self.start_ns + int(round(t_s * 1e9))
+
+    def _next(self) -> int:
+        self._seq += 1
+        return self._seq
+
+
+def _num(v: float):
+    return float(v) if np.isfinite(v) else None
+
+
+def _nums(a) -> list:
+    return [float(v) if np.isfinite(v) else None for v in np.asarray(a, float).ravel()]
+
+
+def read_messages(path: Path, topics: set[str] | None = None):
+    """(topic, log_time_ns, data bytes, schema name) of every message in file order, up to
+    where a crash cut the file; the second value returned says whether it was complete."""
+    out, complete = [], False
+    with open(path, "rb") as f:
+        reader = NonSeekingReader(f)
+        try:
+            for schema, channel, message in reader.iter_messages(log_time_order=False):
+                if topics is None or channel.topic in topics:
+                    out.append((channel.topic, message.log_time, message.data,
+                                schema.name if schema else ""))
+            complete = True
+        except (McapError, EOFError, ValueError, OSError):
+            pass  # cut short: what came before the cut is all there is
+    return out, complete
+
+
+def attachment(path: Path, name: str) -> bytes | None:
+    """An attachment of a complete or cut-short file, by name."""
+    with open(path, "rb") as f:
+        reader = NonSeekingReader(f)
+        try:
+            for a in reader.iter_attachments():
+                if a.name == name:
+                    return a.data
+        except (McapError, EOFError, ValueError, OSError):
+            return None
+    return None
+
+
+class CanLogListener(can.Listener):
+    """python-can's candump ``.log`` writer, each frame stamped with the run's clock
+    (``clock()`` seconds from ``start_ns``), so ``python -m can.player`` replays the run at
+    its own pace even when the simulation ran faster than real time."""
+
+    def __init__(self, path: Path, clock, start_ns: int) -> None:
+        self._logger = can.Logger(str(path))
+        self._clock = clock
+        self._start_s = start_ns / 1e9
+        self.frames = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.frames += 1
+        self._logger.on_message_received(can.Message(
+            timestamp=self._start_s + self._clock(), arbitration_id=msg.arbitration_id,
+            is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+            is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytes(msg.data),
+            channel=msg.channel))
+
+    def stop(self) -> None:
+        self._logger.stop()
+
+
+class RunRecording:
+    """Everything a run writes as it goes, in ``out_dir``: ``telemetry.mcap``, ``can.log``
+    and, with images, ``annotated.mp4`` (mp4v) of the annotated endoscope view."""
+
+    def __init__(self, out_dir: Path, names: list[str], config_text: str, metadata: dict,
+                 fps: float, start_ns: int | None = None) -> None:
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.out_dir, self.fps = out_dir, fps
+        self.mcap = Recorder(out_dir / "telemetry.mcap", names, config_text, metadata,
+                             start_ns=start_ns)
+        self.time_s = 0.0
+        self.can = CanLogListener(out_dir / "can.log", lambda: self.time_s, self.mcap.start_ns)
+        self._video: cv2.VideoWriter | None = None
+        self.video_frames = 0
+
+    def annotated(self, t_s: float, image: np.ndarray) -> None:
+        self.mcap.image(t_s, image, annotated=True)
+        if self._video is None:
+            h, w = image.shape[:2]
+            self._video = cv2.VideoWriter(str(self.out_dir / "annotated.mp4"),
+                                          cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            if not self._video.isOpened():
+                raise OSError(f"cannot write {self.out_dir / 'annotated.mp4'} (mp4v)")
+        self._video.write(image)
+        self.video_frames += 1
+
+    def close(self) -> None:
+        self.mcap.close()
+        self.can.stop()
+        if self._video is not None:
+            self._video.release()
+            self._video = None
+
+    def __enter__(self) -> RunRecording:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,158 @@
+"""Telemetry: CDR the ROS 2 decoder reads, MCAP that survives a crash, the CAN log, the video."""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import cv2
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from servo.app.cdr import SCHEMAS, CdrReader, CdrWriter, JointStateTemplate, PointStampedTemplate
+from servo.app.cli import main
+from servo.app.telemetry import Recorder, attachment, read_messages
+
+
+def decoded(path, topics=None):
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        return [(c.topic, m.log_time, d) for _, c, m, d in
+                reader.iter_decoded_messages(topics=topics, log_time_order=False)]
+
+
+def test_every_message_decodes_with_the_ros2_reference_decoder(tmp_path):
+    path = tmp_path / "t.mcap"
+    ns0 = 1_700_000_000_123_456_789
+    with Recorder(path, ["left", "right"], "x = 1\n", {"seed": 3}, start_ns=ns0) as r:
+        demand = np.array([[15.0, 0.1, -0.3], [16.0, -0.2, 0.4]])
+        r.cycle(0.004, demand, demand + 0.01, [np.array([1.0, 2.0, 30.0]), None],
+                [np.array([1.5, 2.5, 31.0]), np.array([-1.0, 2.0, 29.0])])
+        r.state(0.004, 0, "hold")
+        r.state(0.008, 0, "hold")  # no change: not recorded
+        r.state(0.012, 0, "fault", "drive 3: EMCY 0x8611")
+        r.image(0.02, np.full((48, 64, 3), 128, np.uint8))
+        r.event(0.03, "warn", "teleop", "dropped 2 datagrams")
+    got = decoded(path)
+    topics = [t for t, _, _ in got]
+    assert topics.count("/left/supervisor") == 2
+    assert "/right/teleop_target" not in topics  # nothing heard: nothing invented
+    by = {}
+    for t, log_time, d in got:
+        by.setdefault(t, []).append((log_time, d))
+    log_time, js = by["/joints/demand"][0]
+    assert log_time == ns0 + 4_000_000
+    assert (js.header.stamp.sec, js.header.stamp.nanosec) == divmod(ns0 + 4_000_000,
+                                                                    1_000_000_000)
+    assert js.name == ["left/insertion", "left/roll", "left/bending", "right/insertion",
+                       "right/roll", "right/bending"]
+    np.testing.assert_array_equal(js.position, demand.ravel())
+    np.testing.assert_array_equal(by["/joints/actual"][0][1].position, demand.ravel() + 0.01)
+    p = by["/right/tip_true"][0][1]
+    assert (p.point.x, p.point.y, p.point.z, p.header.frame_id) == (-1.0, 2.0, 29.0, "camera")
+    assert [d.data for _, d in by["/left/supervisor"]] == ["hold", "fault"]
+    logs = [d for _, d in by["/rosout"]]
+    assert [(x.level, x.name, x.msg) for x in logs] == [
+        (40, "left.supervisor", "hold -> fault: drive 3: EMCY 0x8611"),
+        (30, "teleop", "dropped 2 datagrams")]
+    img = by["/camera/image"][0][1]
+    assert img.format == "jpeg"
+    pixels = cv2.imdecode(np.frombuffer(bytes(img.data), np.uint8), cv2.IMREAD_COLOR)
+    assert pixels.shape == (48, 64, 3) and abs(int(pixels.mean()) - 128) <= 1
+    assert attachment(path, "config.toml") == b"x = 1\n"
+
+
+def test_pose_with_covariance_and_templates_match_the_generic_encoder():
+    from mcap.records import Schema
+
+    cov = np.arange(36.0)
+    w = (CdrWriter().header(5, "camera").float64s([1.0, 2.0, 3.0], sequence=False)
+         .float64s([0.0, 0.0, 0.0, 1.0], sequence=False).float64s(cov, sequence=False))
+    name = "geometry_msgs/msg/PoseWithCovarianceStamped"
+    decode = DecoderFactory().decoder_for("cdr", Schema(id=1, name=name, encoding="ros2msg",
+                                                        data=SCHEMAS[name].encode()))
+    msg = decode(w.bytes())
+    assert (msg.pose.pose.position.x, msg.pose.pose.orientation.w) == (1.0, 1.0)
+    np.testing.assert_array_equal(msg.pose.covariance, cov)
+    # the per-cycle templates give the generic encoder's bytes exactly
+    names = ["a/insertion", "a/roll", "a/bending"]
+    generic = (CdrWriter().header(7_000_000_123, "").strings(names)
+               .float64s([1.0, 2.0, 3.0]).float64s([]).float64s([]).bytes())
+    assert JointStateTemplate(names).encode(7_000_000_123, [1.0, 2.0, 3.0]) == generic
+    point = CdrWriter().header(9, "camera").float64s([4.0, 5.0, 6.0], sequence=False).bytes()
+    assert PointStampedTemplate("camera").encode(9, [4.0, 5.0, 6.0]) == point
+    r = CdrReader(point)
+    assert r.header() == (9, "camera") and list(r.float64s(3)) == [4.0, 5.0, 6.0]
+    short = CdrReader(point[:-4])
+    short.header()
+    with pytest.raises(ValueError, match="runs past"):
+        short.float64s(3)
+    with pytest.raises(ValueError, match="not little-endian plain CDR"):
+        CdrReader(b"\x00\x00\x00\x00")
+
+
+def test_a_killed_recording_keeps_all_but_its_last_second(tmp_path):
+    """The real sim, in real time, killed with SIGKILL: the file has no footer, and holds
+    every cycle up to less than a second before the last progress it reported."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "servo.app.cli", "sim", "--realtime", "--camera", "points",
+         "--duration-s", "20", "--no-baseline", "--out", str(out)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ})
+    progress, seen = "", 0.0
+    os.set_blocking(proc.stderr.fileno(), False)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        chunk = proc.stderr.read() or b""
+        progress += chunk.decode(errors="replace")
+        done = re.findall(r"(\d+)/(\d+)", progress)
+        if done:
+            seen = int(done[-1][0]) / int(done[-1][1]) * 20.0
+        if seen >= 3.0:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    progress += (proc.stderr.read() or b"").decode(errors="replace")
+    done = re.findall(r"(\d+)/(\d+)", progress)
+    last_reported = int(done[-1][0]) / int(done[-1][1]) * 20.0
+    assert last_reported >= 3.0
+    messages, complete = read_messages(out / "telemetry.mcap", {"/joints/demand"})
+    assert not complete
+    times = np.array([t for _, t, _, _ in messages])
+    recovered = (times.max() - times.min()) / 1e9
+    print(f"killed after {last_reported:.2f} s reported; {recovered:.2f} s recovered")
+    assert recovered >= last_reported - 1.0
+    assert np.all(np.diff(times) > 0) and len(times) >= 250 * (last_reported - 1.0)
+
+
+def test_sim_writes_can_log_video_and_mcap(tmp_path, capsys):
+    out = tmp_path / "sim"
+    assert main(["sim", "--duration-s", "2.5", "--no-baseline", "--out", str(out)]) == 0
+    capsys.readouterr()
+    frames = list(can.LogReader(str(out / "can.log")))
+    ids = {f.arbitration_id for f in frames}
+    assert 0x80 in ids  # SYNC
+    assert {0x201, 0x181} <= ids  # node 1's RPDO1 and TPDO1: both directions
+    stamps = np.array([f.timestamp for f in frames])
+    assert np.all(np.diff(stamps) >= 0)
+    assert 2.3 < stamps[-1] - stamps[0] < 2.6  # the run's clock, not the wall's
+    syncs = sum(f.arbitration_id == 0x80 for f in frames)
+    assert 625 <= syncs <= 625 + 100  # the loop's, after those of the enable sequence
+    # python-can's player replays it
+    played = subprocess.run([sys.executable, "-m", "can.player", "-i", "virtual", "-c",
+                             "endoservo-replay-test", "--ignore-timestamps",
+                             str(out / "can.log")], capture_output=True, timeout=120)
+    assert played.returncode == 0, played.stderr.decode()
+    video = cv2.VideoCapture(str(out / "annotated.mp4"))
+    assert video.isOpened()
+    count = int(video.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, first = video.read()
+    assert ok and first.shape == (576, 720, 3)
+    estimates, complete = read_messages(out / "telemetry.mcap", {"/left/estimate"})
+    assert complete and count == len(estimates) > 60
