@@ -4,13 +4,22 @@ Per cycle: both controllers (tip IK, law, supervisor, ruckig) and the drive grou
 on the CAN bus (encode, transmit, SYNC, decode, supervision: the wait for the drives'
 answer excluded), on the in-process virtual bus, following the default teleop script with
 estimates arriving at 30 fps. The round trip, drives included, is printed beside it.
+
+The telemetry recorder is timed on cycles paced by the wall clock, as the real loop runs
+them: what the cycle itself pays (copying the per-cycle values: joint demand and actual,
+teleop targets, the true tips every fourth cycle, supervisor states, and the estimates' onto
+the writer's queue), the writer thread's work between cycles, and how much later the cycles
+start with the writer running than without it (camera frames are not recorded here: their
+JPEG encoding releases the interpreter lock).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -21,11 +30,16 @@ from servo.controller import InstrumentController
 
 from .config import Config
 from .sim import start_pose
+from .telemetry import Recorder
 
 TARGET_US = 250.0
+RECORDING_SHARE = 0.10  # of the cycle budget
 
 
-def run(config: Config, cycles: int = 2500) -> dict:
+def _session(config: Config, cycles: int, record: bool, paced: bool) -> dict:
+    """``cycles`` servo cycles; with ``record`` into a telemetry recorder, ``paced`` on the
+    wall clock's deadlines (sleeping between them, as the real loop does) instead of back to
+    back. Times in microseconds."""
     period = config.can.period_s
     names = [g.name for g in config.instruments]
     models = [InstrumentModel(g) for g in config.instruments]
@@ -40,22 +54,36 @@ def run(config: Config, cycles: int = 2500) -> dict:
         for g, m in zip(config.instruments, models, strict=True)]
     index = {(d.instrument, d.joint.index): k for k, d in enumerate(config.drives)}
     order = [[index[(n, j)] for j in range(3)] for n in names]
-    control, can_cost, trip = [], [], []
-    with InProcessRig(list(config.drives), config.can, config.sim, initial_q=q0) as rig:
+    out = {k: [] for k in ("control", "can", "trip", "record", "late")}
+    with tempfile.TemporaryDirectory() as tmp, InProcessRig(
+            list(config.drives), config.can, config.sim, initial_q=q0) as rig:
+        recorder = Recorder(Path(tmp) / "bench.mcap", names) if record else None
         fb = rig.group.start()
         for c, o in zip(controllers, order, strict=True):
             c.hold_here(fb.positions[o])
             c.supervisor.enable(0.0)
             c.supervisor.drives_enabled(0.0)
+        start = time.perf_counter()
         for k in range(cycles):
+            if paced:
+                deadline = start + k * period
+                time.sleep(max(0.0, deadline - time.perf_counter()))
+                out["late"].append(time.perf_counter() - deadline)
             t = k * period
             motor = [fb.positions[o] for o in order]
+            recorded = 0.0
             if k % int(round(1 / (30 * period))) == 0:  # a camera frame (not timed here)
-                for c, tr, n, m in zip(controllers, trackers, names, models, strict=True):
+                for i, (c, tr, n, m) in enumerate(zip(controllers, trackers, names, models,
+                                                      strict=True)):
                     q_true = rig.bank.true_q(n)
                     uv, _ = camera.project(m.points(q_true))
-                    c.on_estimate(tr.update(uv, 0.5, motor[names.index(n)] + c.law.offset, t),
-                                  uv)
+                    prior = motor[names.index(n)] + c.law.offset
+                    e = tr.update(uv, 0.5, prior, t)
+                    c.on_estimate(e, uv)
+                    if recorder is not None:
+                        r0 = time.perf_counter()
+                        recorder.estimate(t, i, e, prior, uv, np.full(3, 0.5))
+                        recorded += time.perf_counter() - r0
             samples = teleop.poll(t)
             t0 = time.perf_counter()
             setpoints = np.array(fb.positions)
@@ -63,20 +91,59 @@ def run(config: Config, cycles: int = 2500) -> dict:
                 s = samples[n]
                 setpoints[order[i]] = c.step(t, s.tip_mm, s.time_s, s.enable, motor[i])
             t1 = time.perf_counter()
-            fb = rig.group.cycle(setpoints)
+            if recorder is not None:
+                demand = np.array([setpoints[o] for o in order])
+                true_tips = ([m.tip(q) for m, q in zip(models, motor, strict=True)]
+                             if k % 4 == 0 else None)
+                r0 = time.perf_counter()
+                recorder.cycle(t, demand, np.array(motor), [samples[n].tip_mm for n in names],
+                               true_tips)
+                for i, c in enumerate(controllers):
+                    recorder.state(t, i, c.supervisor.state.value)
+                out["record"].append(recorded + time.perf_counter() - r0)
             t2 = time.perf_counter()
-            control.append(t1 - t0)
-            can_cost.append(rig.group.last_cost_s)
-            trip.append(t2 - t1)
-    control, can_cost, trip = (np.array(x) * 1e6 for x in (control, can_cost, trip))
-    total = control + can_cost
+            fb = rig.group.cycle(setpoints)
+            t3 = time.perf_counter()
+            out["control"].append(t1 - t0)
+            out["can"].append(rig.group.last_cost_s)
+            out["trip"].append(t3 - t2)
+        if recorder is not None:
+            recorder.close()
+            out["writer"] = [recorder.busy_s / cycles]
+    return {k: np.array(v) * 1e6 for k, v in out.items()}
 
-    def stats(v):
-        return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
 
-    return {"instruments": len(names), "cycles": cycles, "rate_hz": 1.0 / period,
-            "cycle_compute_us": stats(total), "control_us": stats(control),
-            "can_client_us": stats(can_cost), "can_round_trip_us": stats(trip)}
+def _stats(v: np.ndarray) -> dict:
+    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
+            "mean": float(np.mean(v))}
+
+
+def run(config: Config, cycles: int = 2500, paced_cycles: int = 1000) -> dict:
+    """Back to back without recording: the cycle's compute. Then paced on the wall clock,
+    without and with the telemetry recorder: what recording adds to the cycle, and to how
+    late the cycle starts (the writer thread works between cycles, under the same
+    interpreter lock)."""
+    period = config.can.period_s
+    fast = _session(config, cycles, record=False, paced=False)
+    plain = _session(config, paced_cycles, record=False, paced=True)
+    recorded = _session(config, paced_cycles, record=True, paced=True)
+    return {"instruments": len(config.instruments), "cycles": cycles, "rate_hz": 1.0 / period,
+            "cycle_compute_us": _stats(fast["control"] + fast["can"]),
+            "control_us": _stats(fast["control"]), "can_client_us": _stats(fast["can"]),
+            "can_round_trip_us": _stats(fast["trip"]),
+            "paced_cycles": paced_cycles,
+            "recording_in_cycle_us": _stats(recorded["record"]),
+            "recording_writer_us_per_cycle": float(recorded["writer"][0]),
+            "start_late_us": {"without_recording": _stats(plain["late"]),
+                              "with_recording": _stats(recorded["late"])},
+            "paced_cycle_compute_us": {
+                "without_recording": _stats(plain["control"] + plain["can"]),
+                "with_recording": _stats(recorded["control"] + recorded["can"]
+                                         + recorded["record"])},
+            "recording_overhead_us": float(
+                np.median(recorded["control"] + recorded["can"] + recorded["record"])
+                - np.median(plain["control"] + plain["can"])),
+            "recording_share_of_budget": float(np.mean(recorded["record"])) / TARGET_US}
 
 
 def main(config: Config, as_json: bool) -> int:
@@ -91,8 +158,25 @@ def main(config: Config, as_json: bool) -> int:
                        ("cycle_compute_us", "cycle compute (the two)"),
                        ("can_round_trip_us", "CAN round trip, drives included")):
         print(f"{label:<46}{r[key]['median']:10.1f}{r[key]['p99']:10.1f}")
+    print(f"\npaced on the wall clock, {r['paced_cycles']} cycles [us]{'median':>23}"
+          f"{'p99':>10}{'mean':>10}")
+    rows = (("recording, in the cycle (copy, enqueue)", r["recording_in_cycle_us"]),
+            ("cycle compute, without recording", r["paced_cycle_compute_us"]
+             ["without_recording"]),
+            ("cycle compute, with recording", r["paced_cycle_compute_us"]["with_recording"]),
+            ("cycle start late, without recording", r["start_late_us"]["without_recording"]),
+            ("cycle start late, with recording", r["start_late_us"]["with_recording"]))
+    for label, v in rows:
+        print(f"{label:<46}{v['median']:10.1f}{v['p99']:10.1f}{v['mean']:10.1f}")
+    print(f"{'writer thread, between cycles (per cycle)':<46}"
+          f"{r['recording_writer_us_per_cycle']:>30.1f}")
     med = r["cycle_compute_us"]["median"]
     print(f"\n{'target':<46}{'measured':>10}  status")
     print(f"{'cycle compute <= 250 us median':<46}{med:>8.1f}us  "
           f"{'ok' if med <= TARGET_US else 'MISSED'}")
+    share = r["recording_share_of_budget"]
+    print(f"{'recording in the cycle <= 10 % of 250 us (mean)':<46}{100 * share:>9.1f}%  "
+          f"{'ok' if share <= RECORDING_SHARE else 'MISSED'}")
+    print(f"  median paced cycle compute, with recording minus without: "
+          f"{r['recording_overhead_us']:+.1f} us")
     return 0

@@ -26,12 +26,15 @@ time and logged when it was processed. The config of the run is stored as an att
 and its summary as metadata.
 
 The file is chunked (zstd) and flushed at least every ``flush_period_s`` of wall time, so a
-crash loses at most that much; `read_messages` reads a file cut short by a crash.
+crash loses at most that much (and what the writer thread had not reached yet);
+`read_messages` reads a file cut short by a crash.
 """
 
 from __future__ import annotations
 
 import json
+import queue
+import threading
 import time
 from pathlib import Path
 
@@ -64,11 +67,18 @@ _ESTIMATE_SCHEMA = {
 
 
 class Recorder:
-    """Writes one run's telemetry to ``path``; ``close()`` (or the context) finishes it."""
+    """Writes one run's telemetry to ``path``; ``close()`` (or the context) finishes it.
+
+    The servo's cycle only copies its values onto a queue; a writer thread encodes them
+    (CDR, JSON, JPEG: OpenCV releases the interpreter while it encodes), writes and flushes,
+    so file I/O and compression never sit in the control loop. A failure on that thread is
+    raised on the caller's next call, never lost. ``threaded=False`` writes in the caller's
+    thread (tests, tools)."""
 
     def __init__(self, path: Path, names: list[str], config_text: str = "",
                  metadata: dict | None = None, flush_period_s: float = 0.5,
-                 jpeg_quality: int = 90, start_ns: int | None = None) -> None:
+                 jpeg_quality: int = 90, start_ns: int | None = None,
+                 threaded: bool = True) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.names = list(names)
@@ -111,49 +121,109 @@ class Recorder:
             w.add_metadata("endoservo", {k: str(v) for k, v in metadata.items()})
         self._last_flush = time.monotonic()
         self.closed = False
+        self._error: Exception | None = None
+        self.busy_s = 0.0  # the writer thread's working time, for the benchmark
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
+            self._thread.start()
 
-    # -- per cycle ---------------------------------------------------------------------
+    # -- the caller's side: cheap copies onto the queue ------------------------------------
     def cycle(self, t_s: float, demand: np.ndarray, actual: np.ndarray,
               targets: list[np.ndarray | None], true_tips: list[np.ndarray] | None = None
               ) -> None:
         """``demand``/``actual`` (instruments, 3) joints; each instrument's teleop target in
         C0 (None: not heard yet) and, in simulation, its true tip."""
-        ns = self._ns(t_s)
-        w = self._writer
-        w.add_message(self._demand, ns, self._joints.encode(ns, demand.ravel()), ns, self._next())
-        w.add_message(self._actual, ns, self._joints.encode(ns, actual.ravel()), ns, self._next())
-        point = self._point.encode
-        for i, target in enumerate(targets):
-            if target is not None and np.all(np.isfinite(target)):
-                w.add_message(self._target[i], ns, point(ns, target), ns, self._next())
-            if true_tips is not None:
-                w.add_message(self._true[i], ns, point(ns, true_tips[i]), ns, self._next())
-        self.maybe_flush()
+        self._put(self._write_cycle, t_s, demand.ravel().tolist(), actual.ravel().tolist(),
+                  [None if p is None else tuple(p) for p in targets],
+                  None if true_tips is None else [tuple(p) for p in true_tips])
 
     def state(self, t_s: float, i: int, state: str, why: str = "") -> None:
         """The supervisor state of instrument i; recorded (and logged) when it changes."""
-        if state == self._last_state[i]:
-            return
-        ns = self._ns(t_s)
-        self._writer.add_message(self._state[i], ns, CdrWriter().string(state).bytes(), ns,
-                                 self._next())
-        before = self._last_state[i]
-        self._last_state[i] = state
-        if before is not None:
-            level = "error" if state == "fault" else "info"
-            self.event(t_s, level, f"{self.names[i]}.supervisor",
-                       f"{before} -> {state}" + (f": {why}" if why else ""))
+        if state != self._last_state[i]:
+            before = self._last_state[i]
+            self._last_state[i] = state
+            self._put(self._write_state, t_s, i, state, before, why)
 
     def event(self, t_s: float, level: str, name: str, text: str) -> None:
         """A line in ``/rosout``: ``level`` info, warn or error."""
+        if level not in _LEVEL:
+            raise ValueError(f"level {level!r}: expected one of {list(_LEVEL)}")
+        self._put(self._write_event, t_s, level, name, text)
+
+    def image(self, t_s: float, image: np.ndarray, annotated: bool = False) -> None:
+        """A BGR frame, JPEG-encoded on the writer's thread: the camera's (for replay) or
+        the overlay's. The array is handed over: the caller must not change it after."""
+        self._put(self._write_image, t_s, image, annotated)
+
+    def estimate(self, t_s: float, i: int, e, q_prior: np.ndarray, pixels: np.ndarray,
+                 sigma_px: np.ndarray) -> None:
+        """Instrument i's `PoseEstimate` ``e``, processed at ``t_s``, captured at its own
+        ``time_s``, with the encoder prediction it was given and the detected points."""
+        self._put(self._write_estimate, t_s, i, float(e.time_s), bool(e.valid),
+                  e.reason.value, float(e.residual_px), np.array(e.q), np.array(e.cov_q),
+                  np.array(e.p_cam_tip), np.array(e.cov_tip), np.array(q_prior, float),
+                  np.array(pixels, float), np.array(sigma_px, float))
+
+    def _put(self, fn, *args) -> None:
+        if self._error is not None:
+            raise RuntimeError(f"telemetry writer failed: {self._error}") from self._error
+        if self.closed:
+            raise RuntimeError(f"{self.path}: the recording is closed")
+        if self._thread is None:
+            fn(*args)
+            self.maybe_flush()
+        else:
+            self._queue.put((fn, args))
+
+    # -- the writer's side -----------------------------------------------------------------
+    def _run(self) -> None:
+        while True:
+            try:
+                item = self._queue.get(timeout=self.flush_period_s)
+            except queue.Empty:
+                item = ()
+            if item is None:
+                return
+            try:
+                t0 = time.perf_counter()
+                if item:
+                    item[0](*item[1])
+                self.maybe_flush()
+                self.busy_s += time.perf_counter() - t0
+            except Exception as exc:  # kept, and raised on the caller's next call
+                self._error = exc
+                return
+
+    def _write_cycle(self, t_s, demand, actual, targets, true_tips) -> None:
+        ns = self._ns(t_s)
+        w = self._writer
+        w.add_message(self._demand, ns, self._joints.encode(ns, demand), ns, self._next())
+        w.add_message(self._actual, ns, self._joints.encode(ns, actual), ns, self._next())
+        point = self._point.encode
+        for i, target in enumerate(targets):
+            if target is not None and all(np.isfinite(target)):
+                w.add_message(self._target[i], ns, point(ns, target), ns, self._next())
+            if true_tips is not None:
+                w.add_message(self._true[i], ns, point(ns, true_tips[i]), ns, self._next())
+
+    def _write_state(self, t_s, i, state, before, why) -> None:
+        ns = self._ns(t_s)
+        self._writer.add_message(self._state[i], ns, CdrWriter().string(state).bytes(), ns,
+                                 self._next())
+        if before is not None:
+            level = "error" if state == "fault" else "info"
+            self._write_event(t_s, level, f"{self.names[i]}.supervisor",
+                              f"{before} -> {state}" + (f": {why}" if why else ""))
+
+    def _write_event(self, t_s, level, name, text) -> None:
         ns = self._ns(t_s)
         msg = (CdrWriter().stamp(ns).uint8(_LEVEL[level]).string(name).string(text)
                .string("").string("").uint32(0).bytes())
         self._writer.add_message(self._log, ns, msg, ns, self._next())
 
-    # -- per camera frame ----------------------------------------------------------------
-    def image(self, t_s: float, image: np.ndarray, annotated: bool = False) -> None:
-        """A BGR frame as JPEG: the camera's (for replay) or the overlay's."""
+    def _write_image(self, t_s, image, annotated) -> None:
         ok, jpeg = cv2.imencode(".jpg", image, self._jpeg)
         if not ok:
             raise ValueError("JPEG encoding failed")
@@ -161,25 +231,21 @@ class Recorder:
         msg = CdrWriter().header(ns, "camera").string("jpeg").octets(jpeg.tobytes()).bytes()
         channel = self._annotated if annotated else self._image
         self._writer.add_message(channel, ns, msg, ns, self._next())
-        self.maybe_flush()
 
-    def estimate(self, t_s: float, i: int, e, q_prior: np.ndarray, pixels: np.ndarray,
-                 sigma_px: np.ndarray) -> None:
-        """Instrument i's `PoseEstimate` ``e``, processed at ``t_s``, captured at its own
-        ``time_s``, with the encoder prediction it was given and the detected points."""
-        ns, capture = self._ns(t_s), self._ns(e.time_s)
+    def _write_estimate(self, t_s, i, capture_s, valid, reason, residual, q, cov_q, tip,
+                        cov_tip, q_prior, pixels, sigma_px) -> None:
+        ns, capture = self._ns(t_s), self._ns(capture_s)
         cov = np.zeros((6, 6))
-        cov[:3, :3] = e.cov_tip
+        cov[:3, :3] = cov_tip
         cov[3:, 3:] = np.eye(3) * 1e6  # orientation: not estimated
-        pose = (CdrWriter().header(capture, "camera").float64s(e.p_cam_tip, sequence=False)
+        pose = (CdrWriter().header(capture, "camera").float64s(tip, sequence=False)
                 .float64s([0.0, 0.0, 0.0, 1.0], sequence=False)
                 .float64s(cov.ravel(), sequence=False).bytes())
         self._writer.add_message(self._tip[i], ns, pose, capture, self._next())
-        record = {"capture_time_s": float(e.time_s), "valid": bool(e.valid),
-                  "reason": e.reason.value, "residual_px": _num(e.residual_px),
-                  "q": _nums(e.q), "cov_q": _nums(e.cov_q), "q_prior": _nums(q_prior),
-                  "pixels": _nums(pixels), "sigma_px": _nums(sigma_px),
-                  "tip_mm": _nums(e.p_cam_tip), "cov_tip": _nums(e.cov_tip)}
+        record = {"capture_time_s": capture_s, "valid": valid, "reason": reason,
+                  "residual_px": _num(residual), "q": _nums(q), "cov_q": _nums(cov_q),
+                  "q_prior": _nums(q_prior), "pixels": _nums(pixels),
+                  "sigma_px": _nums(sigma_px), "tip_mm": _nums(tip), "cov_tip": _nums(cov_tip)}
         self._writer.add_message(self._estimate[i], ns, json.dumps(record).encode(), capture,
                                  self._next())
 
@@ -191,9 +257,18 @@ class Recorder:
             self._last_flush = now
 
     def close(self) -> None:
-        if not self.closed:
-            self.closed = True
+        """Write what is queued, finish the file (summary, footer) and close it."""
+        if self.closed:
+            return
+        self.closed = True
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+        try:
+            if self._error is not None:
+                raise RuntimeError(f"telemetry writer failed: {self._error}") from self._error
             self._writer.finish()
+        finally:
             self._file.close()
 
     def __enter__(self) -> Recorder:

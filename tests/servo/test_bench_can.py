@@ -2,6 +2,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from servo.app.bench_can import bus_load_percent, frame_bits
 
 
@@ -38,7 +40,11 @@ def test_bench_can_json_has_the_promised_figures():
 def test_bench_servo_reports_the_cycle_cost(config):
     from servo.app import bench_servo
 
-    r = bench_servo.run(config, cycles=300)
-    for key in ("cycle_compute_us", "control_us", "can_client_us", "can_round_trip_us"):
+    r = bench_servo.run(config, cycles=300, paced_cycles=100)
+    for key in ("cycle_compute_us", "control_us", "can_client_us", "can_round_trip_us",
+                "recording_in_cycle_us"):
         assert 0 < r[key]["median"] <= r[key]["p99"]
     assert r["instruments"] == 2 and r["rate_hz"] == 250.0
+    assert r["recording_writer_us_per_cycle"] > 0
+    assert r["recording_share_of_budget"] == pytest.approx(
+        r["recording_in_cycle_us"]["mean"] / 250.0)
