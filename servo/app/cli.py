@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from drivers.can.errors import CanError
 from drivers.teleop.scripted import ScriptError
@@ -75,6 +76,8 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--blurred", type=int, default=0,
                         help="board: render the last N views out of focus")
     _board_arguments(render, required=False)
+    rep = sub.add_parser("report", help="plots and report.html of a run folder, from its files")
+    rep.add_argument("folder", help="a folder written by 'endoservo sim'")
     calibrate = sub.add_parser("calibrate", help="calibrate the camera, the channel exits or "
                                                  "the marker colours")
     csub = calibrate.add_subparsers(dest="what", required=True)
@@ -139,14 +142,22 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "check-config":
             print(format_config(load_config(args.file)), end="")
             return EXIT_OK
+        if args.command == "report":
+            from .report import ReportError, write_report
+
+            try:
+                path = write_report(Path(args.folder))
+            except ReportError as exc:
+                print(f"endoservo: {exc}", file=sys.stderr)
+                return EXIT_BAD_INPUT
+            print(f"report: {path}")
+            return EXIT_OK
         if args.command == "calibrate" or args.command == "render" and args.what != "sequence":
             return _calibrate(args)
         config = load_config(args.config)
         if args.command in ("render", "estimate"):
             return _images(args, config)
         if args.command == "sim":
-            from pathlib import Path
-
             from servo.law import LawKind
 
             from . import sim
@@ -178,8 +189,6 @@ def main(argv: list[str] | None = None) -> int:
 
             return bench_images.main(config, args.json, args.seed)
         if args.command == "run":
-            from pathlib import Path
-
             from . import run
 
             if not args.duration_s > 0:
@@ -216,8 +225,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _calibrate(args) -> int:
-    from pathlib import Path
-
     from estimator.calibration import CalibrationError
     from estimator.calibration.board import Board
 
@@ -265,8 +272,6 @@ def _calibrate(args) -> int:
 
 
 def _images(args, config) -> int:
-    from pathlib import Path
-
     from . import images
 
     try:

@@ -39,7 +39,7 @@ from servo.supervisor import ServoState
 from .bench_can import bus_load_percent
 from .config import Config, format_config
 from .images import ImagePipeline, annotate, make_renderer
-from .plots import run_plots
+from .report import write_report
 from .telemetry import RunRecording
 
 FPS = 30.0
@@ -375,21 +375,22 @@ def report(config: Config, closed: dict, open_loop: dict | None) -> dict:
 def write_outputs(out_dir: Path, rep: dict, closed: dict) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "report.json").write_text(json.dumps(rep, indent=2))
-    run_plots(out_dir, closed)
     log = closed["log"]
     states = list(ServoState)
     with open(out_dir / "telemetry.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["t_s", "instrument", "state", "target_x_mm", "target_y_mm", "target_z_mm",
                     "tip_x_mm", "tip_y_mm", "tip_z_mm", "motor_q1_mm", "motor_q2_rad",
-                    "motor_q3_rad", "setpoint_q1_mm", "setpoint_q2_rad", "setpoint_q3_rad"])
+                    "motor_q3_rad", "setpoint_q1_mm", "setpoint_q2_rad", "setpoint_q3_rad",
+                    "true_q1_mm", "true_q2_rad", "true_q3_rad"])
         for k in range(len(log["t"])):
             for i, name in enumerate(closed["names"]):
                 w.writerow([f"{log['t'][k]:.4f}", name, states[log["state"][k, i]].value,
                             *(f"{v:.4f}" for v in log["target"][k, i]),
                             *(f"{v:.4f}" for v in log["true"][k, i]),
                             *(f"{v:.5f}" for v in log["motor"][k, i]),
-                            *(f"{v:.5f}" for v in log["setpoint"][k, i])])
+                            *(f"{v:.5f}" for v in log["setpoint"][k, i]),
+                            *(f"{v:.5f}" for v in log["true_q"][k, i])])
     with open(out_dir / "estimates.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["capture_time_s", "instrument", "valid", "est_x_mm", "est_y_mm", "est_z_mm",
@@ -397,6 +398,7 @@ def write_outputs(out_dir: Path, rep: dict, closed: dict) -> None:
         for capture, i, valid, est, true in closed["estimates"]:
             w.writerow([f"{capture:.4f}", closed["names"][i], int(valid),
                         *(f"{v:.4f}" for v in est), *(f"{v:.4f}" for v in true)])
+    write_report(out_dir)
 
 
 def print_summary(rep: dict) -> None:

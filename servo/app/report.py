@@ -1,0 +1,215 @@
+"""``endoservo report DIR``: the plots and the one-page HTML summary of a run, from its files.
+
+A run's folder holds ``report.json`` (the figures), ``telemetry.csv`` (per cycle and
+instrument: supervisor state, teleop target, true tip, motor and demanded joints, true
+joints), ``estimates.csv`` (per frame and instrument) and, when the camera was rendered,
+``annotated.mp4``. From those alone this writes, per instrument, ``tip_NAME.png`` (the tip
+per axis: target, actual, estimate; and the tracking error), ``joints_NAME.png`` (each
+joint's demand, motor and true value), ``states.png`` (the supervisor's state over time),
+``view.png`` (a frame of the annotated video) and ``report.html``. ``sim`` calls it on its
+own output, so what ``report`` regenerates is exactly what ``sim`` wrote.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from servo.supervisor import ServoState
+
+from .plots import line_plot, state_timeline
+
+__all__ = ["ReportError", "RunData", "load_run", "write_report"]
+
+JOINT_LABELS = (("insertion", "mm"), ("roll", "rad"), ("bending", "rad"))
+
+
+class ReportError(ValueError):
+    """A run folder the report cannot be made from (one line, exit code 2)."""
+
+
+@dataclass
+class RunData:
+    names: list[str]
+    t: np.ndarray  # (K,)
+    state: np.ndarray  # (K, I) codes into STATES
+    target: np.ndarray  # (K, I, 3)
+    tip: np.ndarray
+    motor: np.ndarray
+    setpoint: np.ndarray
+    true_q: np.ndarray
+    estimates: dict = field(default_factory=dict)  # name -> (times (N,), valid (N,), xyz (N, 3))
+
+
+STATES = [s.value for s in ServoState]
+
+
+def load_run(folder: Path) -> tuple[RunData, dict]:
+    """The run's data and figures; `ReportError` naming what is missing or broken."""
+    folder = Path(folder)
+    for name in ("report.json", "telemetry.csv", "estimates.csv"):
+        if not (folder / name).is_file():
+            raise ReportError(f"{folder}: no {name} (is this a run folder written by "
+                              "'endoservo sim'?)")
+    try:
+        rep = json.loads((folder / "report.json").read_text())
+    except json.JSONDecodeError as exc:
+        raise ReportError(f"{folder / 'report.json'}: not JSON ({exc})") from None
+    rows: dict[str, list] = {}
+    try:
+        with open(folder / "telemetry.csv", newline="") as f:
+            for r in csv.DictReader(f):
+                rows.setdefault(r["instrument"], []).append(r)
+    except (KeyError, csv.Error) as exc:
+        raise ReportError(f"{folder / 'telemetry.csv'}: unreadable ({exc})") from None
+    if not rows:
+        raise ReportError(f"{folder / 'telemetry.csv'}: no rows")
+    names = list(rows)
+    k = min(len(v) for v in rows.values())
+
+    def col(keys, conv=float):
+        try:
+            return np.array([[[conv(rows[n][i][key]) for key in keys] for n in names]
+                             for i in range(k)])
+        except (KeyError, ValueError) as exc:
+            raise ReportError(f"{folder / 'telemetry.csv'}: bad column ({exc})") from None
+
+    t = col(["t_s"])[:, 0, 0]
+    state = col(["state"], lambda s: STATES.index(s) if s in STATES else -1)[..., 0]
+    xyz = ["x_mm", "y_mm", "z_mm"]
+    q = ["q1_mm", "q2_rad", "q3_rad"]
+    data = RunData(names, t, state.astype(int), col([f"target_{a}" for a in xyz]),
+                   col([f"tip_{a}" for a in xyz]), col([f"motor_{a}" for a in q]),
+                   col([f"setpoint_{a}" for a in q]), col([f"true_{a}" for a in q]))
+    est: dict[str, list] = {n: [] for n in names}
+    try:
+        with open(folder / "estimates.csv", newline="") as f:
+            for r in csv.DictReader(f):
+                if r["instrument"] in est:
+                    est[r["instrument"]].append((float(r["capture_time_s"]), int(r["valid"]),
+                                                 float(r["est_x_mm"]), float(r["est_y_mm"]),
+                                                 float(r["est_z_mm"])))
+    except (KeyError, ValueError, csv.Error) as exc:
+        raise ReportError(f"{folder / 'estimates.csv'}: unreadable ({exc})") from None
+    for n, v in est.items():
+        a = np.array(v, float).reshape(-1, 5)
+        data.estimates[n] = (a[:, 0], a[:, 1].astype(bool), a[:, 2:])
+    return data, rep
+
+
+def plots(folder: Path, d: RunData) -> list[Path]:
+    written = []
+    for i, name in enumerate(d.names):
+        et, ev, exyz = d.estimates.get(name, (np.zeros(0), np.zeros(0, bool), np.zeros((0, 3))))
+        panels = []
+        for axis, label in enumerate("xyz"):
+            panels.append(line_plot(None, f"{name} tip {label}", d.t, {
+                "target": (d.t, d.target[:, i, axis]),
+                "actual": (d.t, d.tip[:, i, axis]),
+                "estimate": (et[ev], exyz[ev, axis])}, "mm"))
+        error = np.linalg.norm(d.tip[:, i] - d.target[:, i], axis=1)
+        panels.append(line_plot(None, f"{name} tracking error |actual - target|", d.t,
+                                {"error 3d": (d.t, error)}, "mm"))
+        written.append(_sheet(folder / f"tip_{name}.png", panels))
+        panels = [line_plot(None, f"{name} {joint}", d.t, {
+            "demand": (d.t, d.setpoint[:, i, j]), "motor": (d.t, d.motor[:, i, j]),
+            "true (after backlash)": (d.t, d.true_q[:, i, j])}, unit)
+            for j, (joint, unit) in enumerate(JOINT_LABELS)]
+        written.append(_sheet(folder / f"joints_{name}.png", panels))
+    path = folder / "states.png"
+    cv2.imwrite(str(path), state_timeline(d.t, d.state, d.names, STATES))
+    written.append(path)
+    return written
+
+
+def _sheet(path: Path, panels: list[np.ndarray]) -> Path:
+    cv2.imwrite(str(path), np.vstack(panels))
+    return path
+
+
+def view_still(folder: Path) -> Path | None:
+    """A frame from the middle of ``annotated.mp4`` as ``view.png``, when there is a video."""
+    video = folder / "annotated.mp4"
+    if not video.is_file():
+        return None
+    cap = cv2.VideoCapture(str(video))
+    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, max(count // 2, 0))
+    ok, frame = cap.read()
+    cap.release()
+    if not ok:
+        return None
+    path = folder / "view.png"
+    cv2.imwrite(str(path), frame)
+    return path
+
+
+def write_report(folder: Path) -> Path:
+    """Plots, the still and ``report.html`` in ``folder``; returns the HTML's path."""
+    folder = Path(folder)
+    data, rep = load_run(folder)
+    images = plots(folder, data)
+    still = view_still(folder)
+    path = folder / "report.html"
+    path.write_text(_html(folder, rep, images, still))
+    return path
+
+
+def _fmt(v, digits=3, unit=""):
+    """A figure with its unit; "-" when there is none (NaN: no step in the run, say), and
+    "never" for a time that is infinite (a step that never settled)."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if isinstance(v, float) and math.isinf(v):
+        return "never"
+    return f"{v:.{digits}f}{(' ' + unit) if unit else ''}"
+
+
+def _html(folder: Path, rep: dict, images: list[Path], still: Path | None) -> str:
+    e = html.escape
+    rows = []
+    for x in rep.get("instruments", []):
+        ol = x.get("open_loop_rms_mm", {}).get("3d")
+        rows.append(
+            "<tr>" + "".join(f"<td>{c}</td>" for c in (
+                e(x["name"]), _fmt(x["tracking_rms_mm"]["3d"]), _fmt(ol),
+                _fmt(x["estimation_rms_mm"]["3d"]), _fmt(x["max_tracking_error_mm"], 2),
+                _fmt(100 * x["estimate_valid_fraction"], 1, "%"),
+                _fmt(x["settling_time_s"], 2, "s"), _fmt(x["overshoot_percent"], 1, "%")))
+            + "</tr>")
+    lp, can = rep.get("loop", {}), rep.get("can", {})
+    faults = rep.get("faults", [])
+    links = [n for n in ("telemetry.mcap", "can.log", "annotated.mp4", "report.json",
+                         "telemetry.csv", "estimates.csv") if (folder / n).is_file()]
+    figs = ([still] if still else []) + images
+    return f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>endoservo run</title>
+<style>body{{font-family:sans-serif;max-width:960px;margin:1em auto;color:#222}}
+table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}
+th{{background:#f3f3f3}}img{{max-width:100%;border:1px solid #ddd;margin:4px 0}}
+.fault{{color:#b00}}</style></head><body>
+<h1>endoservo run</h1>
+<p>{_fmt(rep.get("sim_time_s"), 1)} s simulated in {_fmt(rep.get("wall_time_s"), 1)} s
+({_fmt(rep.get("realtime_factor"), 1)}x real time); camera {e(str(rep.get("camera")))},
+script {e(str(rep.get("script")))}.</p>
+<table><tr><th>instrument</th><th>tracking RMS 3d [mm]</th><th>open loop 3d [mm]</th>
+<th>estimation RMS 3d [mm]</th><th>max error [mm]</th><th>estimates valid</th>
+<th>step settling</th><th>overshoot</th></tr>
+{"".join(rows)}</table>
+<p>Loop {_fmt(lp.get("rate_hz"), 0)} Hz, {lp.get("cycles", "-")} cycles,
+{lp.get("overruns", "-")} overruns, compute median
+{_fmt(lp.get("cycle_compute_us", {}).get("median"), 0)} us;
+CAN {_fmt(can.get("bus_load_percent"), 1)} % load, {can.get("errors", "-")} error frames.</p>
+<p class="{"fault" if faults else ""}">Faults: {e("; ".join(faults)) if faults else "none"}.</p>
+<p>Files: {", ".join(f'<a href="{e(n)}">{e(n)}</a>' for n in links)}.
+Open <code>telemetry.mcap</code> in Foxglove or PlotJuggler.</p>
+{"".join(f'<img src="{e(p.name)}" alt="{e(p.stem)}">' for p in figs)}
+</body></html>
+"""
