@@ -76,6 +76,12 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--blurred", type=int, default=0,
                         help="board: render the last N views out of focus")
     _board_arguments(render, required=False)
+    rp = sub.add_parser("replay", help="re-run the estimator on a recording's frames and "
+                                       "compare with the recorded estimates")
+    rp.add_argument("file", help="telemetry.mcap of a run")
+    rp.add_argument("--config", default=None,
+                    help="config to estimate with (default: the one stored in the file)")
+    rp.add_argument("--json", action="store_true")
     rep = sub.add_parser("report", help="plots and report.html of a run folder, from its files")
     rep.add_argument("folder", help="a folder written by 'endoservo sim'")
     calibrate = sub.add_parser("calibrate", help="calibrate the camera, the channel exits or "
@@ -141,6 +147,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "check-config":
             print(format_config(load_config(args.file)), end="")
+            return EXIT_OK
+        if args.command == "replay":
+            import json
+
+            from .images import progress_bar
+            from .replay import ReplayError, print_result, replay
+
+            try:
+                result = replay(Path(args.file), load_config(args.config) if args.config
+                                else None, None if args.json else progress_bar("replay"))
+            except ReplayError as exc:
+                print(f"endoservo: {exc}", file=sys.stderr)
+                return EXIT_BAD_INPUT
+            if args.json:
+                print(json.dumps(result, indent=2))
+            else:
+                print_result(result)
             return EXIT_OK
         if args.command == "report":
             from .report import ReportError, write_report

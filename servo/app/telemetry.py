@@ -47,7 +47,7 @@ from mcap.writer import CompressionType, Writer
 
 from .cdr import SCHEMAS, CdrWriter, JointStateTemplate, PointStampedTemplate
 
-__all__ = ["JOINTS", "CanLogListener", "Recorder", "RunRecording", "attachment",
+__all__ = ["JOINTS", "CanLogListener", "Recorder", "RunRecording", "attachment", "metadata",
            "read_messages"]
 
 JOINTS = ("insertion", "roll", "bending")
@@ -117,8 +117,9 @@ class Recorder:
         if config_text:
             w.add_attachment(self.start_ns, self.start_ns, "config.toml", "application/toml",
                              config_text.encode())
-        if metadata:
-            w.add_metadata("endoservo", {k: str(v) for k, v in metadata.items()})
+        # the clock's origin: stamps are start_ns + run time, and replay needs it back
+        w.add_metadata("endoservo", {"start_ns": str(self.start_ns),
+                                     **{k: str(v) for k, v in (metadata or {}).items()}})
         self._last_flush = time.monotonic()
         self.closed = False
         self._error: Exception | None = None
@@ -308,6 +309,19 @@ def read_messages(path: Path, topics: set[str] | None = None):
         except (McapError, EOFError, ValueError, OSError):
             pass  # cut short: what came before the cut is all there is
     return out, complete
+
+
+def metadata(path: Path, name: str = "endoservo") -> dict | None:
+    """A metadata record of a complete or cut-short file, by name."""
+    with open(path, "rb") as f:
+        reader = NonSeekingReader(f)
+        try:
+            for m in reader.iter_metadata():
+                if m.name == name:
+                    return dict(m.metadata)
+        except (McapError, EOFError, ValueError, OSError):
+            return None
+    return None
 
 
 def attachment(path: Path, name: str) -> bytes | None:
