@@ -1,12 +1,18 @@
 """``endoservo``: the command line.
 
-Exit codes: 0 ok, 2 bad input (config, arguments, a drive that cannot be brought up),
-3 fault during a run.
+Exit codes: 0 ok, 1 an internal error (a defect: one line, the traceback with
+``--verbose``), 2 bad input (config, arguments, files, a drive that cannot be brought up),
+3 fault during a run, 130 interrupted.
+
+Every subcommand takes ``-v/--verbose`` (debug messages with time and source, tracebacks)
+and ``-q/--quiet`` (warnings and errors only, no progress bars). Messages go through
+``logging`` to stderr, each error one line starting ``endoservo:``; results go to stdout.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from pathlib import Path
 
@@ -15,7 +21,48 @@ from drivers.teleop.scripted import ScriptError
 
 from .config import ConfigError, format_config, load_config
 
-EXIT_OK, EXIT_BAD_INPUT = 0, 2
+EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+log = logging.getLogger("endoservo")
+
+
+class _Format(logging.Formatter):
+    """Errors as ``endoservo: message``, warnings flagged, info as is; with --verbose, time
+    and source on every line."""
+
+    def __init__(self, verbose: bool) -> None:
+        super().__init__()
+        self.verbose = verbose
+
+    def format(self, record: logging.LogRecord) -> str:
+        msg = record.getMessage()
+        if self.verbose:
+            text = f"{self.formatTime(record, '%H:%M:%S')} {record.levelname.lower():<7} " \
+                   f"{record.name}: {msg}"
+            if record.exc_info:
+                text += "\n" + self.formatException(record.exc_info)
+            return text
+        if record.levelno >= logging.ERROR:
+            return msg if getattr(record, "plain", False) else f"endoservo: {msg}"
+        if record.levelno >= logging.WARNING:
+            return f"endoservo: warning: {msg}"
+        return msg
+
+
+def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        if getattr(h, "_endoservo", False):
+            root.removeHandler(h)
+    handler = logging.StreamHandler(sys.stderr)
+    handler._endoservo = True
+    handler.setFormatter(_Format(verbose))
+    root.addHandler(handler)
+    root.setLevel(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO)
+
+
+def _fail(message: str) -> int:
+    log.error("%s", message)
+    return EXIT_BAD_INPUT
 SCRIPT_HELP = ("teleop script: eight (default: figure-eight and steps), circle, steps, or a CSV "
                "file (time_s, instrument, x_mm/y_mm/z_mm or dx_mm/dy_mm/dz_mm)")
 
@@ -24,7 +71,13 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="endoservo",
         description="Visual servoing of flexible endoscopic instruments.")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="store_true",
+                        help="debug messages with time and source, tracebacks")
+    common.add_argument("-q", "--quiet", action="store_true",
+                        help="warnings and errors only, no progress bars")
     sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser = _with_parents(sub.add_parser, common)
     check = sub.add_parser("check-config", help="validate a config and print it resolved")
     check.add_argument("file", help="TOML config file")
     bench = sub.add_parser("bench", help="benchmarks that print their figures")
@@ -87,6 +140,7 @@ def _parser() -> argparse.ArgumentParser:
     calibrate = sub.add_parser("calibrate", help="calibrate the camera, the channel exits or "
                                                  "the marker colours")
     csub = calibrate.add_subparsers(dest="what", required=True)
+    csub.add_parser = _with_parents(csub.add_parser, common)
     cam = csub.add_parser("camera", help="intrinsics from board images")
     cam.add_argument("--images", required=True, help="folder of board images (PNG/JPEG)")
     _board_arguments(cam, required=True)
@@ -128,6 +182,13 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _with_parents(add_parser, common):
+    """``add_parser`` giving every subcommand the common options."""
+    def add(name, **kwargs):
+        return add_parser(name, parents=[common], **kwargs)
+    return add
+
+
 def _board_arguments(parser, required: bool) -> None:
     parser.add_argument("--board", choices=["chessboard", "charuco"], required=required,
                         default=None if required else "chessboard")
@@ -144,6 +205,20 @@ def _board_arguments(parser, required: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    setup_logging(args.verbose, args.quiet)
+    try:
+        return _main(args)
+    except KeyboardInterrupt:
+        log.error("interrupted")
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # a defect: one line, the traceback with --verbose
+        log.error("internal error: %s: %s%s", type(exc).__name__, exc,
+                  "" if args.verbose else " (run with --verbose for the traceback)",
+                  exc_info=args.verbose)
+        return EXIT_INTERNAL
+
+
+def _main(args) -> int:
     try:
         if args.command == "check-config":
             print(format_config(load_config(args.file)), end="")
@@ -158,8 +233,7 @@ def main(argv: list[str] | None = None) -> int:
                 result = replay(Path(args.file), load_config(args.config) if args.config
                                 else None, None if args.json else progress_bar("replay"))
             except ReplayError as exc:
-                print(f"endoservo: {exc}", file=sys.stderr)
-                return EXIT_BAD_INPUT
+                return _fail(str(exc))
             if args.json:
                 print(json.dumps(result, indent=2))
             else:
@@ -171,8 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 path = write_report(Path(args.folder))
             except ReportError as exc:
-                print(f"endoservo: {exc}", file=sys.stderr)
-                return EXIT_BAD_INPUT
+                return _fail(str(exc))
             print(f"report: {path}")
             return EXIT_OK
         if args.command == "calibrate" or args.command == "render" and args.what != "sequence":
@@ -187,8 +260,7 @@ def main(argv: list[str] | None = None) -> int:
             from .images import progress_bar
 
             if args.duration_s is not None and not args.duration_s > 0:
-                print("endoservo: --duration-s must be > 0", file=sys.stderr)
-                return EXIT_BAD_INPUT
+                return _fail("--duration-s must be > 0")
             opts = sim.SimOptions(duration_s=args.duration_s, realtime=args.realtime,
                                   law=LawKind(args.law), camera=args.camera,
                                   baseline=not args.no_baseline, seed=args.seed,
@@ -197,8 +269,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 return sim.main(config, opts, Path(args.out), progress_bar("sim"))
             except sim.SimInputError as exc:
-                print(f"endoservo: {exc}", file=sys.stderr)
-                return EXIT_BAD_INPUT
+                return _fail(str(exc))
         if args.command == "bench" and args.what == "servo":
             from . import bench_servo
 
@@ -215,8 +286,7 @@ def main(argv: list[str] | None = None) -> int:
             from . import run
 
             if not args.duration_s > 0:
-                print("endoservo: --duration-s must be > 0", file=sys.stderr)
-                return EXIT_BAD_INPUT
+                return _fail("--duration-s must be > 0")
             return run.main(config, args.duration_s, Path(args.out), args.teleop,
                             args.udp_port, args.script)
         if args.command == "drives-sim":
@@ -231,19 +301,16 @@ def main(argv: list[str] | None = None) -> int:
             from . import bench_estimator
 
             if args.frames < 100:
-                print("endoservo: --frames must be >= 100", file=sys.stderr)
-                return EXIT_BAD_INPUT
+                return _fail("--frames must be >= 100")
             return bench_estimator.main(config, args.json, args.frames, args.seed)
     except ConfigError as exc:
         for line in exc.errors:
-            print(line, file=sys.stderr)
+            log.error("%s", line, extra={"plain": True})  # each line names its file
         return EXIT_BAD_INPUT
     except CanError as exc:  # DriveSetupError included: nothing was enabled
-        print(f"endoservo: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _fail(str(exc))
     except ScriptError as exc:
-        print(f"endoservo: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _fail(str(exc))
     return EXIT_OK
 
 
@@ -290,8 +357,7 @@ def _calibrate(args) -> int:
                                          Path(args.out),
                                          Path(args.preview) if args.preview else None)
     except (CalibrationError, images.InputError) as exc:
-        print(f"endoservo: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _fail(str(exc))
 
 
 def _images(args, config) -> int:
@@ -317,8 +383,7 @@ def _images(args, config) -> int:
                                              else ""))
         return EXIT_OK
     except images.InputError as exc:
-        print(f"endoservo: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return _fail(str(exc))
 
 
 if __name__ == "__main__":

@@ -9,8 +9,8 @@ that fails under it ends the process with exit code 3 and the reason.
 
 from __future__ import annotations
 
+import logging
 import signal
-import sys
 import threading
 
 from drivers.can.bus import CanLog, RemoteServer, connect_network, open_bus
@@ -20,6 +20,8 @@ from drivers.sim.drives import DriveBank
 from .config import Config
 
 EXIT_OK, EXIT_FAULT = 0, 3
+
+log = logging.getLogger("endoservo.drives_sim")
 
 
 def main(config: Config, start_server: bool, log_path=None) -> int:
@@ -31,26 +33,25 @@ def main(config: Config, start_server: bool, log_path=None) -> int:
         if config.bus.interface != "remote":
             raise CanError("--start-server needs can.interface = \"remote\"")
         server = RemoteServer(config.bus).start()
-    log = network = None
+    can_log = network = None
     try:
         network = connect_network(open_bus(config.bus))
         bank = DriveBank(network, list(config.drives), config.can.eds_path, config.sim,
                          config.can.period_s)
-        log = CanLog(config.bus, log_path) if log_path else None
+        can_log = CanLog(config.bus, log_path) if log_path else None
         nodes = ", ".join(str(d.node_id) for d in config.drives)
         print(f"drives-sim: {len(bank.drives)} drives (nodes {nodes}) on "
               f"{config.bus.interface} {config.bus.channel}; SYNC is the clock; "
               "SIGINT/SIGTERM stops", flush=True)
         while not stop.wait(0.1):
             if network.notifier.exception is not None:
-                print(f"drives-sim: CAN bus failed: {network.notifier.exception}",
-                      file=sys.stderr)
+                log.error("drives-sim: CAN bus failed: %s", network.notifier.exception)
                 return EXIT_FAULT
         print(f"drives-sim: stopped after {bank.sync_count} SYNCs", flush=True)
         return EXIT_OK
     finally:
-        if log is not None:
-            log.close()
+        if can_log is not None:
+            can_log.close()
         if network is not None:
             network.disconnect()
         if server is not None:

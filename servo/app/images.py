@@ -10,6 +10,7 @@ writes one row per frame and instrument. It never reads ``truth.csv``.
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import sys
 from collections.abc import Iterator
@@ -258,7 +259,8 @@ def estimate(config: Config, source: Path, method: str, out: Path, encoders: Pat
             q_enc = [readings.get((k, n)) for n in names]
             if isinstance(image, str):
                 failed += 1
-                log(f"frame {k}: {image}; written as invalid", file=sys.stderr)
+                logging.getLogger("endoservo.estimate").warning(
+                    "frame %d: %s; written as invalid", k, image)
                 for n in names:
                     rows.writerow([k, f"{t:.6f}", n, 0] + ["nan"] * 10 + [""])
                 continue
@@ -316,7 +318,12 @@ def annotate(image: np.ndarray, pipeline: ImagePipeline, estimates,
 
 
 def progress_bar(label: str):
-    """A text progress bar on stderr, redrawn every 1 %."""
+    """A text progress bar on stderr, redrawn every 1 %; nothing when logging is quieter
+    than info (``--quiet``)."""
+    import logging
+
+    if logging.getLogger().getEffectiveLevel() > logging.INFO:
+        return lambda done, total: None
     state = {"last": -1}
 
     def show(done: int, total: int) -> None:

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import signal
-import sys
 import threading
 from pathlib import Path
 
@@ -93,7 +93,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                 fb = group.cycle(setpoints)
                 for f in fb.faults:
                     faults.append(str(f))
-                    print(f"run: FAULT {f}", file=sys.stderr, flush=True)
+                    logging.getLogger("endoservo.run").error("run: FAULT %s", f)
                     for c in controllers:
                         c.supervisor.trip(t, str(f))
                 return not stop.is_set()

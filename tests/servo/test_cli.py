@@ -54,3 +54,29 @@ def test_bench_refuses_a_bad_config(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[camera]\n")
     assert main(["bench", "estimator", "--config", str(bad)]) == 2
+
+
+def test_quiet_and_verbose_and_internal_errors(tmp_path, capsys, monkeypatch):
+    import logging
+
+    assert main(["render", "--out", str(tmp_path / "a"), "--frames", "2", "-q"]) == 0
+    assert "render [" not in capsys.readouterr().err  # no progress bar when quiet
+    assert main(["render", "--out", str(tmp_path / "b"), "--frames", "2"]) == 0
+    assert "render [" in capsys.readouterr().err
+    from servo.app import images
+
+    def broken(*a, **k):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(images, "render_dir", broken)
+    assert main(["render", "--out", str(tmp_path / "c"), "--frames", "2"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["endoservo: internal error: RuntimeError: boom (run with --verbose for "
+                   "the traceback)"]
+    assert main(["render", "-v", "--out", str(tmp_path / "c"), "--frames", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "raise RuntimeError(\"boom\")" in err
+    assert logging.getLogger().level == logging.DEBUG
+    main(["check-config", str(SIM_TOML)])  # back to the default level for later tests
+    capsys.readouterr()
+    assert logging.getLogger().level == logging.INFO
