@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: sim test lint bench clean
+.PHONY: sim test lint bench figures clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,6 +26,13 @@ bench: $(STAMP)
 	$(BIN)/endoservo bench images
 	$(BIN)/endoservo bench can
 	$(BIN)/endoservo bench servo
+	$(BIN)/endoservo bench calibration
+
+# The README's pictures: the annotated endoscope view and the tracking plot of the main job.
+figures: $(STAMP)
+	$(BIN)/endoservo sim --quiet --out out/sim
+	mkdir -p .github/readme
+	cp out/sim/view.png out/sim/tip_left.png .github/readme/
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -144,3 +144,15 @@ def test_defaults_fill_the_optional_tracker_section():
     del data["tracker"]
     config = parse_config(data)
     assert config.pixel_sigma_px == 0.5 and config.tracker.max_iterations == 20
+
+
+@pytest.mark.parametrize("name", ["sim.toml", "hil.toml", "platform.toml"])
+def test_every_shipped_config_loads(name):
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "configs" / name
+    config = load_config(path)
+    assert [g.name for g in config.instruments] == ["left", "right"]
+    if name == "platform.toml":
+        assert config.bus.interface == "socketcan" and config.can.log_path is not None
+        assert max(config.servo.motion.max_velocity) <= 5.0
