@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.can.bus import connect_network, open_bus
+from drivers.can.bus import CanLog, connect_network, open_bus
 from drivers.can.drive import DriveGroup
 from drivers.teleop.scripted import ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
@@ -30,7 +30,8 @@ from servo.clock import RealClock
 from servo.controller import InstrumentController
 from servo.loop import FixedRateLoop
 
-from .config import Config
+from .config import Config, format_config
+from .telemetry import Recorder
 
 EXIT_OK, EXIT_FAULT = 0, 3
 
@@ -50,8 +51,13 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     order = [[index[(n, j)] for j in range(3)] for n in names]
     network = connect_network(open_bus(config.bus))
     group = DriveGroup(network, list(config.drives), config.can, clock=clock.now)
-    teleop = None
+    teleop = recorder = can_log = None
     try:
+        if out_dir is not None:
+            recorder = Recorder(out_dir / "telemetry.mcap", names, format_config(config),
+                                {"command": "run", "config": config.source,
+                                 "teleop": teleop_kind, "script": script})
+            can_log = CanLog(config.bus, config.can.log_path or out_dir / "can.log")
         with group:
             fb = group.start()
             law = dataclasses.replace(config.servo.law, feedback=False)
@@ -78,6 +84,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                   f"{config.bus.channel}; {config.can.cycle_rate_hz:g} Hz; SIGINT stops",
                   flush=True)
 
+            targets: list = [None] * len(names)
+
             def step(k: int, t: float) -> bool:
                 nonlocal fb
                 samples = teleop.poll(t)
@@ -90,10 +98,20 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                         continue
                     setpoints[order[i]] = c.step(t, s.tip_mm, s.time_s, s.enable, motor)
                     tip_error.append(float(np.linalg.norm(m.tip(motor) - s.tip_mm)))
+                    targets[i] = s.tip_mm
+                if recorder is not None:
+                    recorder.cycle(t, np.array([setpoints[o] for o in order]),
+                                   np.array([fb.positions[o] for o in order]), targets)
+                    for i, c in enumerate(controllers):
+                        sup = c.supervisor
+                        recorder.state(t, i, sup.state.value,
+                                       sup.transitions[-1][3] if sup.transitions else "")
                 fb = group.cycle(setpoints)
                 for f in fb.faults:
                     faults.append(str(f))
                     logging.getLogger("endoservo.run").error("run: FAULT %s", f)
+                    if recorder is not None:
+                        recorder.event(t, "error", "drives", str(f))
                     for c in controllers:
                         c.supervisor.trip(t, str(f))
                 return not stop.is_set()
@@ -125,5 +143,9 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     finally:
         if teleop is not None and hasattr(teleop, "close"):
             teleop.close()
+        if recorder is not None:
+            recorder.close()
+        if can_log is not None:
+            can_log.close()
         network.disconnect()
         signal.signal(signal.SIGINT, previous)
