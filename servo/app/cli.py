@@ -103,6 +103,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--teleop", choices=["script", "udp"], default="script",
                      help="udp: JSON datagrams on 127.0.0.1 (needs --realtime)")
     sim.add_argument("--udp-port", type=int, default=0, help="0: any free port")
+    sim.add_argument("--no-record", action="store_true",
+                     help="skip telemetry.mcap, can.log and annotated.mp4 (the report, CSVs "
+                          "and plots are still written): a faster run")
     sim.add_argument("--bus", choices=["direct", "virtual"], default="direct",
                      help="the simulated drives' CAN bus: direct (synchronous, default) or "
                           "python-can's threaded virtual bus; same frames, same results")
@@ -265,7 +268,8 @@ def _main(args) -> int:
                                   law=LawKind(args.law), camera=args.camera,
                                   baseline=not args.no_baseline, seed=args.seed,
                                   script=args.script, teleop=args.teleop,
-                                  udp_port=args.udp_port, bus=args.bus)
+                                  udp_port=args.udp_port, bus=args.bus,
+                                  record=not args.no_record)
             try:
                 return sim.main(config, opts, Path(args.out), progress_bar("sim"))
             except sim.SimInputError as exc:

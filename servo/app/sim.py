@@ -59,6 +59,7 @@ class SimOptions:
     teleop: str = "script"  # or "udp": a master device on 127.0.0.1 (needs realtime)
     udp_port: int = 0  # 0: any free port
     bus: str = "direct"  # the drives' bus: "direct" (synchronous) or python-can's "virtual"
+    record: bool = True  # with an output folder: telemetry.mcap, can.log, annotated.mp4
 
 
 def start_pose(model: InstrumentModel) -> np.ndarray:
@@ -446,7 +447,7 @@ def print_summary(rep: dict) -> None:
 
 def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:
     recording = None
-    if out_dir is not None:
+    if out_dir is not None and opts.record:
         meta = {"command": "sim", "seed": opts.seed, "script": opts.script,
                 "camera": opts.camera, "law": opts.law.value, "teleop": opts.teleop,
                 "config": config.source}
@@ -480,8 +481,9 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         write_outputs(out_dir, rep, closed)
     print_summary(rep)
     if out_dir is not None:
-        print(f"\nin {out_dir}: report.html, report.json, telemetry.mcap (Foxglove, "
-              "PlotJuggler), can.log (candump), " + ("annotated.mp4, " if
-                                                    recording.video_frames else "")
-              + "telemetry.csv, estimates.csv, plots *.png")
+        recorded = ("telemetry.mcap (Foxglove, PlotJuggler), can.log (candump), "
+                    + ("annotated.mp4, " if recording.video_frames else "")) \
+            if recording is not None else ""
+        print(f"\nin {out_dir}: report.html, report.json, {recorded}telemetry.csv, "
+              "estimates.csv, plots *.png")
     return 3 if rep["faults"] else 0

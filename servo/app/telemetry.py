@@ -349,12 +349,11 @@ class CanLogListener(can.Listener):
         self.frames = 0
 
     def on_message_received(self, msg: can.Message) -> None:
+        # the frame is this listener's own copy (each receiving bus gets one): restamped in
+        # place rather than copied, since it is called for every frame of every cycle
         self.frames += 1
-        self._logger.on_message_received(can.Message(
-            timestamp=self._start_s + self._clock(), arbitration_id=msg.arbitration_id,
-            is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-            is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytes(msg.data),
-            channel=msg.channel))
+        msg.timestamp = self._start_s + self._clock()
+        self._logger.on_message_received(msg)
 
     def stop(self) -> None:
         self._logger.stop()

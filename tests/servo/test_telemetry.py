@@ -156,3 +156,12 @@ def test_sim_writes_can_log_video_and_mcap(tmp_path, capsys):
     assert ok and first.shape == (576, 720, 3)
     estimates, complete = read_messages(out / "telemetry.mcap", {"/left/estimate"})
     assert complete and count == len(estimates) > 60
+
+
+def test_no_record_writes_the_report_but_no_recording(tmp_path, capsys):
+    out = tmp_path / "fast"
+    assert main(["sim", "--camera", "points", "--duration-s", "1", "--no-baseline",
+                 "--no-record", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert (out / "report.html").is_file() and (out / "report.json").is_file()
+    assert not any((out / n).exists() for n in ("telemetry.mcap", "can.log", "annotated.mp4"))
