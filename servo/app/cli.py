@@ -16,6 +16,7 @@ import logging
 import sys
 from pathlib import Path
 
+from drivers.camera import CameraError
 from drivers.can.errors import CanError
 from drivers.teleop.scripted import ScriptError
 
@@ -116,6 +117,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--teleop", choices=["script", "udp"], default="script")
     run.add_argument("--udp-port", type=int, default=0, help="0: any free port")
     run.add_argument("--script", default="eight", help=SCRIPT_HELP + " (with --teleop script)")
+    run.add_argument("--camera", default="off",
+                     help="camera feedback: off (default, encoders only), stream://HOST:PORT "
+                          "(e.g. drives-sim --camera-port), device:N, or a video/image folder")
     render = sub.add_parser("render", help="render a simulated endoscope sequence, board "
                                            "views or exit-calibration images")
     render.add_argument("what", nargs="?", choices=["sequence", "board", "exit"],
@@ -182,6 +186,11 @@ def _parser() -> argparse.ArgumentParser:
     drives.add_argument("--start-server", action="store_true",
                         help="also start the python-can-remote server (remote bus only)")
     drives.add_argument("--log", default=None, help="candump .log of all traffic")
+    drives.add_argument("--camera-port", type=int, default=None,
+                        help="also render the simulated endoscope at 30 fps and stream it on "
+                             "127.0.0.1:PORT (0: any free port, printed)")
+    drives.add_argument("--truth", default=None,
+                        help="with --camera-port: CSV of each frame's true tips")
     return parser
 
 
@@ -292,11 +301,12 @@ def _main(args) -> int:
             if not args.duration_s > 0:
                 return _fail("--duration-s must be > 0")
             return run.main(config, args.duration_s, Path(args.out), args.teleop,
-                            args.udp_port, args.script)
+                            args.udp_port, args.script, args.camera)
         if args.command == "drives-sim":
             from . import drives_sim
 
-            return drives_sim.main(config, args.start_server, args.log)
+            return drives_sim.main(config, args.start_server, args.log, args.camera_port,
+                                   args.truth)
         if args.command == "bench" and args.what == "can":
             from . import bench_can
 
@@ -314,6 +324,8 @@ def _main(args) -> int:
     except CanError as exc:  # DriveSetupError included: nothing was enabled
         return _fail(str(exc))
     except ScriptError as exc:
+        return _fail(str(exc))
+    except CameraError as exc:
         return _fail(str(exc))
     return EXIT_OK
 

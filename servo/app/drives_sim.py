@@ -2,6 +2,9 @@
 
 They answer on the configured bus (remote on 127.0.0.1, or SocketCAN ``vcan0``) exactly as
 in-process; SYNC from the controller is their clock, so they idle while it is silent. With
+``--camera-port`` the simulated endoscope renders the plant's true shapes at 30 fps of wall
+time and streams them (``stream://127.0.0.1:PORT``, see `drivers.camera.stream`) to the
+controller's ``run --camera``. With
 ``--start-server`` (remote bus) the python-can-remote server is started here as well, bound
 to the loopback address of the channel. Stops cleanly on SIGINT / SIGTERM (exit 0); a bus
 that fails under it ends the process with exit code 3 and the reason.
@@ -12,6 +15,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 
 from drivers.can.bus import CanLog, RemoteServer, connect_network, open_bus
 from drivers.can.errors import CanError
@@ -24,7 +28,65 @@ EXIT_OK, EXIT_FAULT = 0, 3
 log = logging.getLogger("endoservo.drives_sim")
 
 
-def main(config: Config, start_server: bool, log_path=None) -> int:
+class SimCamera:
+    """The simulated endoscope of the HIL plant: renders the true instrument shapes at
+    ``fps`` on the wall clock, in a thread, and sends each frame as JPEG to the stream's
+    receiver, stamped with the monotonic time at which the true joints were read. With
+    ``truth`` (a CSV path) each frame's true tips are written too."""
+
+    def __init__(self, config: Config, bank: DriveBank, port: int, fps: float = 30.0,
+                 truth=None, seed: int = 0) -> None:
+        import cv2
+
+        from drivers.sim.camera_stream import FrameServer
+
+        from .images import make_renderer
+
+        self._cv2 = cv2
+        self.bank, self.fps = bank, fps
+        self.names = [g.name for g in config.instruments]
+        self.renderer = make_renderer(config, seed)
+        self.server = FrameServer("127.0.0.1", port)
+        self.address = self.server.address
+        self._truth = open(truth, "w", newline="") if truth else None  # noqa: SIM115
+        if self._truth is not None:
+            self._truth.write("frame,capture_s,instrument,tip_x_mm,tip_y_mm,tip_z_mm\n")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sim-camera", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        period = 1.0 / self.fps
+        next_t = time.monotonic()
+        k = 0
+        while not self._stop.is_set():
+            next_t += period
+            if not self.server.connected:  # nobody watching: nothing rendered or counted
+                self._stop.wait(max(0.0, next_t - time.monotonic()))
+                continue
+            capture = time.monotonic()
+            qs = [self.bank.true_q(n) for n in self.names]
+            image, truths = self.renderer.render(qs, k)
+            ok, jpeg = self._cv2.imencode(".jpg", image, [self._cv2.IMWRITE_JPEG_QUALITY, 90])
+            if ok:
+                self.server.send(k, capture, jpeg.tobytes())
+            if self._truth is not None:
+                for n, tr in zip(self.names, truths, strict=True):
+                    x, y, z = tr.p_cam_points[2]
+                    self._truth.write(f"{k},{capture:.6f},{n},{x:.5f},{y:.5f},{z:.5f}\n")
+            k += 1
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.server.close()
+        if self._truth is not None:
+            self._truth.close()
+
+
+def main(config: Config, start_server: bool, log_path=None, camera_port: int | None = None,
+         truth_path=None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -33,15 +95,28 @@ def main(config: Config, start_server: bool, log_path=None) -> int:
         if config.bus.interface != "remote":
             raise CanError("--start-server needs can.interface = \"remote\"")
         server = RemoteServer(config.bus).start()
-    can_log = network = None
+    can_log = network = camera = None
     try:
         network = connect_network(open_bus(config.bus))
+        # the instruments start where `sim` starts them: bent toward the optical axis, the
+        # bands in view of the simulated endoscope
+        from estimator import InstrumentModel
+
+        from .sim import start_pose
+
+        starts = {g.name: start_pose(InstrumentModel(g)) for g in config.instruments}
         bank = DriveBank(network, list(config.drives), config.can.eds_path, config.sim,
-                         config.can.period_s)
+                         config.can.period_s, starts)
         can_log = CanLog(config.bus, log_path) if log_path else None
         nodes = ", ".join(str(d.node_id) for d in config.drives)
+        if camera_port is not None:
+            camera = SimCamera(config, bank, camera_port, truth=truth_path)
+            host, port = camera.address
+            cam = f"; camera on stream://{host}:{port}"
+        else:
+            cam = ""
         print(f"drives-sim: {len(bank.drives)} drives (nodes {nodes}) on "
-              f"{config.bus.interface} {config.bus.channel}; SYNC is the clock; "
+              f"{config.bus.interface} {config.bus.channel}; SYNC is the clock{cam}; "
               "SIGINT/SIGTERM stops", flush=True)
         while not stop.wait(0.1):
             if network.notifier.exception is not None:
@@ -50,6 +125,8 @@ def main(config: Config, start_server: bool, log_path=None) -> int:
         print(f"drives-sim: stopped after {bank.sync_count} SYNCs", flush=True)
         return EXIT_OK
     finally:
+        if camera is not None:
+            camera.close()
         if can_log is not None:
             can_log.close()
         if network is not None:

@@ -3,11 +3,13 @@
 The path real hardware takes: the CAN bus of the config (python-can-remote to
 ``endoservo drives-sim`` on 127.0.0.1, SocketCAN ``vcan0``/``can0``), the drive group
 started and enabled, the loop paced by the wall clock on absolute deadlines, the
-controllers of ``endoservo sim``. No camera is attached on this path yet, so the law runs
-with the camera feedback off (feed-forward through the tip IK; the supervisor then does not
-wait for estimates). Teleop: a script (``--script``, as in ``sim``), or UDP datagrams on 127.0.0.1
-(``--teleop udp``). SIGINT stops it cleanly: quick stop, disable, report. Exit code 3 when
-a fault occurred, 2 when the drives cannot be brought up.
+controllers of ``endoservo sim``. The camera (``--camera``): off by default, the law then
+runs on the encoders alone (feed-forward through the tip IK; the supervisor does not wait
+for estimates); or a source (``stream://`` from ``drives-sim --camera-port``, a device, a
+file), whose frames a thread of their own turns into estimates (`CameraFeed`). Teleop: a
+script (``--script``, as in ``sim``), or UDP datagrams on 127.0.0.1 (``--teleop udp``).
+SIGINT stops it cleanly: quick stop, disable, report. Exit code 3 when a fault occurred, 2
+when the drives cannot be brought up.
 """
 
 from __future__ import annotations
@@ -16,11 +18,13 @@ import dataclasses
 import json
 import logging
 import signal
+import sys
 import threading
 from pathlib import Path
 
 import numpy as np
 
+from drivers.camera import open_camera
 from drivers.can.bus import CanLog, connect_network, open_bus
 from drivers.can.drive import DriveGroup
 from drivers.teleop.scripted import ScriptedTeleop, make_scripts
@@ -30,14 +34,75 @@ from servo.clock import RealClock
 from servo.controller import InstrumentController
 from servo.loop import FixedRateLoop
 
+from .camera_worker import CameraWorker
 from .config import Config, format_config
 from .telemetry import Recorder
 
 EXIT_OK, EXIT_FAULT = 0, 3
+SWITCH_INTERVAL_S = 2e-4
+
+
+class CameraFeed:
+    """The camera side of ``run``, over `CameraWorker` (a process of its own): the loop
+    writes its encoder prediction every cycle, and takes whatever estimates have come,
+    never waiting; recorded into the telemetry when there is one."""
+
+    def __init__(self, config: Config, spec: str, names: list[str], recorder=None) -> None:
+        self.spec, self.names, self.recorder = spec, names, recorder
+        self.worker = CameraWorker(config, spec, record=recorder is not None)
+        self.origin: float | None = None  # monotonic time of the loop's t = 0
+        self.frames = self.estimates = self.valid = 0
+        self.latency_s: list[float] = []
+        self.error: str | None = None
+
+    def set_origin(self, monotonic_s: float) -> None:
+        self.origin = monotonic_s
+        self.worker.set_origin(monotonic_s)
+
+    def remember(self, t: float, predicted: list[np.ndarray]) -> None:
+        """The loop's encoder prediction of the true joints at its time ``t``."""
+        self.worker.remember(t, predicted)
+
+    def drain(self) -> list[tuple]:
+        """(estimates, pixels, sigmas) of every frame done since the last call."""
+        out = []
+        for item in self.worker.poll():
+            if item[0] == "error":
+                if self.error is None:
+                    self.error = item[1]
+                    logging.getLogger("endoservo.run").error("camera: %s; the loop holds "
+                                                             "without it", item[1])
+                continue
+            _, index, capture, done, estimates, pixels, sigmas, prior, raw, view = item
+            self.frames += 1
+            self.latency_s.append(done - capture)
+            self.estimates += len(estimates)
+            self.valid += sum(bool(e.valid) for e in estimates)
+            out.append((estimates, pixels, sigmas))
+            if self.recorder is not None:
+                if raw is not None:
+                    self.recorder.image_jpeg(capture, raw)
+                for i, e in enumerate(estimates):
+                    self.recorder.estimate(done, i, e, prior[i], pixels[i], sigmas[i], index)
+                if view is not None:
+                    self.recorder.image_jpeg(done, view, annotated=True)
+        return out
+
+    def close(self) -> None:
+        self.worker.close()
+
+    def report(self) -> dict:
+        lat = np.array(self.latency_s) * 1e3
+        return {"source": self.spec, "frames": self.frames,
+                "estimates_valid_fraction": self.valid / self.estimates if self.estimates
+                else None,
+                "latency_ms": {"median": float(np.median(lat)) if lat.size else None,
+                               "p99": float(np.percentile(lat, 99)) if lat.size else None},
+                "error": self.error}
 
 
 def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: str = "script",
-         udp_port: int = 0, script: str = "eight") -> int:
+         udp_port: int = 0, script: str = "eight", camera_spec: str = "off") -> int:
     if teleop_kind == "script":  # a broken script is refused before any drive is enabled
         make_scripts(script, {g.name: np.zeros(3) for g in config.instruments})
     stop = threading.Event()
@@ -49,18 +114,29 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     camera = make_camera(config.camera)
     index = {(d.instrument, d.joint.index): k for k, d in enumerate(config.drives)}
     order = [[index[(n, j)] for j in range(3)] for n in names]
+    # the camera is tried before anything is enabled: a wrong spec is bad input, not a fault;
+    # its worker process then opens it again and starts while the drives come up
+    if camera_spec != "off":
+        open_camera(camera_spec).close()
+    # the CAN receive and telemetry threads share the interpreter with the loop: a thread
+    # that wants it back waits up to the switch interval (5 ms by default, over a cycle)
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
     network = connect_network(open_bus(config.bus))
     group = DriveGroup(network, list(config.drives), config.can, clock=clock.now)
-    teleop = recorder = can_log = None
+    teleop = recorder = can_log = feed = None
     try:
         if out_dir is not None:
             recorder = Recorder(out_dir / "telemetry.mcap", names, format_config(config),
                                 {"command": "run", "config": config.source,
-                                 "teleop": teleop_kind, "script": script})
+                                 "teleop": teleop_kind, "script": script,
+                                 "camera": camera_spec})
             can_log = CanLog(config.bus, config.can.log_path or out_dir / "can.log")
+        if camera_spec != "off":
+            feed = CameraFeed(config, camera_spec, names, recorder)
         with group:
             fb = group.start()
-            law = dataclasses.replace(config.servo.law, feedback=False)
+            law = dataclasses.replace(config.servo.law, feedback=feed is not None)
             controllers = []
             for g, m, o in zip(config.instruments, models, order, strict=True):
                 lim = dataclasses.replace(config.servo.motion, lower=g.limits.lower,
@@ -88,6 +164,15 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
 
             def step(k: int, t: float) -> bool:
                 nonlocal fb
+                if feed is not None:
+                    if feed.origin is None:
+                        feed.set_origin(clock.now() - t)
+                    feed.remember(t, [fb.positions[o] + c.law.offset
+                                      for o, c in zip(order, controllers, strict=True)])
+                    for estimates, pixels, sigmas in feed.drain():
+                        for c, e, px, sg in zip(controllers, estimates, pixels, sigmas,
+                                                strict=True):
+                            c.on_estimate(e, px, sg)
                 samples = teleop.poll(t)
                 setpoints = np.array(fb.positions)
                 for i, (c, n, m) in enumerate(zip(controllers, names, models, strict=True)):
@@ -120,7 +205,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             stats = FixedRateLoop(period, clock, capacity=cycles + 1).run(step, cycles)
         report = {
             "bus": f"{config.bus.interface}:{config.bus.channel}",
-            "camera_feedback": False,
+            "camera_feedback": feed is not None,
+            "camera": feed.report() if feed is not None else None,
             "loop": {"rate_hz": stats.rate_hz, "cycles": stats.cycles,
                      "overruns": stats.overruns, "cycle_compute_us": stats.compute_us,
                      "jitter_us": stats.jitter_us},
@@ -141,6 +227,9 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
               f"{lp['cycle_compute_us']['median']:.0f} us; faults: {len(faults)}")
         return EXIT_FAULT if faults else EXIT_OK
     finally:
+        sys.setswitchinterval(switch)
+        if feed is not None:
+            feed.close()
         if teleop is not None and hasattr(teleop, "close"):
             teleop.close()
         if recorder is not None:

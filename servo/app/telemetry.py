@@ -55,7 +55,8 @@ _LEVEL = {"info": 20, "warn": 30, "error": 40}
 _ESTIMATE_SCHEMA = {
     "type": "object", "title": "endoservo.Estimate",
     "properties": {
-        "capture_time_s": {"type": "number"}, "valid": {"type": "boolean"},
+        "capture_time_s": {"type": "number"}, "frame": {"type": "integer"},
+        "valid": {"type": "boolean"},
         "reason": {"type": "string"}, "residual_px": {"type": "number"},
         "q": {"type": "array", "items": {"type": "number"}},
         "cov_q": {"type": "array", "items": {"type": "number"}},
@@ -158,14 +159,19 @@ class Recorder:
         the overlay's. The array is handed over: the caller must not change it after."""
         self._put(self._write_image, t_s, image, annotated)
 
+    def image_jpeg(self, t_s: float, jpeg: bytes, annotated: bool = False) -> None:
+        """A frame already JPEG-encoded (by the camera's worker process)."""
+        self._put(self._write_jpeg, t_s, bytes(jpeg), annotated)
+
     def estimate(self, t_s: float, i: int, e, q_prior: np.ndarray, pixels: np.ndarray,
-                 sigma_px: np.ndarray) -> None:
+                 sigma_px: np.ndarray, frame: int = -1) -> None:
         """Instrument i's `PoseEstimate` ``e``, processed at ``t_s``, captured at its own
-        ``time_s``, with the encoder prediction it was given and the detected points."""
+        ``time_s``, with the encoder prediction it was given, the detected points and the
+        camera's frame index (-1: none)."""
         self._put(self._write_estimate, t_s, i, float(e.time_s), bool(e.valid),
                   e.reason.value, float(e.residual_px), np.array(e.q), np.array(e.cov_q),
                   np.array(e.p_cam_tip), np.array(e.cov_tip), np.array(q_prior, float),
-                  np.array(pixels, float), np.array(sigma_px, float))
+                  np.array(pixels, float), np.array(sigma_px, float), int(frame))
 
     def _put(self, fn, *args) -> None:
         if self._error is not None:
@@ -228,13 +234,16 @@ class Recorder:
         ok, jpeg = cv2.imencode(".jpg", image, self._jpeg)
         if not ok:
             raise ValueError("JPEG encoding failed")
+        self._write_jpeg(t_s, jpeg.tobytes(), annotated)
+
+    def _write_jpeg(self, t_s, jpeg: bytes, annotated) -> None:
         ns = self._ns(t_s)
-        msg = CdrWriter().header(ns, "camera").string("jpeg").octets(jpeg.tobytes()).bytes()
+        msg = CdrWriter().header(ns, "camera").string("jpeg").octets(jpeg).bytes()
         channel = self._annotated if annotated else self._image
         self._writer.add_message(channel, ns, msg, ns, self._next())
 
     def _write_estimate(self, t_s, i, capture_s, valid, reason, residual, q, cov_q, tip,
-                        cov_tip, q_prior, pixels, sigma_px) -> None:
+                        cov_tip, q_prior, pixels, sigma_px, frame) -> None:
         ns, capture = self._ns(t_s), self._ns(capture_s)
         cov = np.zeros((6, 6))
         cov[:3, :3] = cov_tip
@@ -243,7 +252,8 @@ class Recorder:
                 .float64s([0.0, 0.0, 0.0, 1.0], sequence=False)
                 .float64s(cov.ravel(), sequence=False).bytes())
         self._writer.add_message(self._tip[i], ns, pose, capture, self._next())
-        record = {"capture_time_s": capture_s, "valid": valid, "reason": reason,
+        record = {"capture_time_s": capture_s, "frame": frame, "valid": valid,
+                  "reason": reason,
                   "residual_px": _num(residual), "q": _nums(q), "cov_q": _nums(cov_q),
                   "q_prior": _nums(q_prior), "pixels": _nums(pixels),
                   "sigma_px": _nums(sigma_px), "tip_mm": _nums(tip), "cov_tip": _nums(cov_tip)}

@@ -1,14 +1,24 @@
 """``endoservo run`` against ``endoservo drives-sim`` in another process, real time."""
 
+import csv
 import json
+import re
 import signal
 import subprocess
 import sys
 
 import can
+import numpy as np
+import pytest
 
+from drivers.can.bus import RemoteServer
+from servo.app.config import load_config
 from servo.app.telemetry import read_messages
-from tests.drivers.test_hil import hil  # noqa: F401  (the server + drives-sim fixture)
+from tests.conftest import ROOT
+from tests.drivers.test_hil import (
+    _free_port,
+    hil,  # noqa: F401  (the server + drives-sim fixture)
+)
 
 
 def test_run_follows_the_script_in_real_time(hil, tmp_path):  # noqa: F811
@@ -47,3 +57,81 @@ def test_run_reports_a_fault_when_the_drives_die(hil, tmp_path):  # noqa: F811
     assert "FAULT" in err and "feedback TPDOs missing" in err
     logs, _ = read_messages(tmp_path / "r" / "telemetry.mcap", {"/rosout"})
     assert any(b"feedback TPDOs missing" in data for _, _, data, _ in logs)
+
+
+@pytest.fixture
+def hil_camera(tmp_path):
+    """drives-sim with its simulated endoscope streaming on loopback, and its truth."""
+    text = (ROOT / "configs" / "hil.toml").read_text()
+    eds = (ROOT / "configs" / "drives" / "endoservo_csp_drive.eds").as_posix()
+    text = text.replace("ws://127.0.0.1:54701/", f"ws://127.0.0.1:{_free_port()}/")
+    text = text.replace('eds = "drives/endoservo_csp_drive.eds"', f'eds = "{eds}"')
+    path = tmp_path / "hil.toml"
+    path.write_text(text)
+    config = load_config(path)
+    truth = tmp_path / "truth.csv"
+    with RemoteServer(config.bus):
+        proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
+                                 "--config", str(path), "--camera-port", "0", "--truth",
+                                 str(truth)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True)
+        try:
+            line = proc.stdout.readline()
+            found = re.search(r"camera on (stream://127\.0\.0\.1:\d+)", line)
+            assert found, (line, proc.stderr.read())
+            yield path, found.group(1), truth, proc
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+
+
+def test_run_closes_the_loop_on_the_streamed_camera(hil_camera, tmp_path):
+    path, stream, truth, proc = hil_camera
+    out = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-m", "servo.app.cli", "run", "--config", str(path),
+                           "--duration-s", "5", "--camera", stream, "--out", str(out)],
+                          capture_output=True, text=True, timeout=90)
+    assert done.returncode == 0, done.stderr
+    rep = json.loads((out / "report.json").read_text())
+    cam = rep["camera"]
+    print(cam)
+    assert rep["camera_feedback"] and rep["faults"] == [] and cam["error"] is None
+    assert cam["frames"] >= 100  # 30 fps for 5 s, less the start
+    assert cam["estimates_valid_fraction"] >= 0.9
+    assert cam["latency_ms"]["median"] < 60
+    assert set(rep["states"].values()) == {"servoing"}  # estimates never went stale
+    # the estimates against drives-sim's truth of the same frames
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=10)
+    true_tip = {}
+    with open(truth, newline="") as f:
+        for r in csv.DictReader(f):
+            true_tip[(int(r["frame"]), r["instrument"])] = np.array(
+                [float(r["tip_x_mm"]), float(r["tip_y_mm"]), float(r["tip_z_mm"])])
+    errors = []
+    for name in ("left", "right"):
+        for _, _, data, _ in read_messages(out / "telemetry.mcap", {f"/{name}/estimate"})[0]:
+            e = json.loads(data)
+            if e["valid"] and (e["frame"], name) in true_tip:
+                errors.append(np.array(e["tip_mm"]) - true_tip[(e["frame"], name)])
+    errors = np.array(errors)
+    rms = np.sqrt(np.mean(errors ** 2, axis=0))
+    print(f"{len(errors)} estimates against the truth: RMS {np.round(rms, 3)} mm")
+    assert len(errors) >= 180 and np.all(rms < 1.0)
+
+
+def test_run_refuses_a_camera_it_cannot_open(tmp_path, capsys):
+    from servo.app.cli import main
+
+    assert main(["run", "--config", str(ROOT / "configs" / "hil.toml"), "--camera",
+                 "stream://127.0.0.1:1", "--duration-s", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot connect" in err[0]
+    assert main(["run", "--config", str(ROOT / "configs" / "hil.toml"), "--camera",
+                 "stream://192.0.2.1:5000", "--duration-s", "1"]) == 2
+    assert "not a loopback address" in capsys.readouterr().err

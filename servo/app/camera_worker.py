@@ -1,0 +1,159 @@
+"""The camera's estimator in a process of its own, for ``run``.
+
+Detection and tracking are Python-heavy (a few milliseconds a frame). In the loop's process
+they would hold the interpreter lock against the loop and the CAN receive thread, and the
+drives' heartbeats would be read late (measured: every drive "lost" within 5 s over the
+remote bus). So the camera source, the marker detector and the tracker run in a spawned
+process, and the loop process only reads what they give back:
+
+- `PriorRing`: the loop's encoder prediction of the true joints (motors plus each
+  controller's offset) every cycle, in shared memory, so the worker takes the prior at each
+  frame's capture time without a message per cycle;
+- the estimates come back on a queue with the frame's index, capture time (on the loop's
+  clock), the detections, the prior used, and, when recording, the frame and the annotated
+  view already JPEG-encoded.
+
+The loop never waits for the worker: an old estimate makes the supervisor hold.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import queue
+import time
+from multiprocessing import shared_memory
+
+import numpy as np
+
+__all__ = ["CameraWorker", "PriorRing"]
+
+RING_ROWS = 2048
+
+
+class PriorRing:
+    """Rows of (t, q of every instrument) in shared memory, written by the loop, read by
+    the worker. The write index comes last, so a reader never sees a row half-written; the
+    oldest rows are overwritten, which the reader does not need (frames are 1-3 cycles old,
+    the ring holds 8 s at 250 Hz)."""
+
+    def __init__(self, instruments: int, name: str | None = None) -> None:
+        self.width = 1 + 3 * instruments
+        size = 8 * (1 + RING_ROWS * self.width)
+        self._owner = name is None
+        self._shm = shared_memory.SharedMemory(name=name, create=self._owner, size=size)
+        self.name = self._shm.name
+        self._count = np.ndarray((1,), np.int64, self._shm.buf, 0)
+        self._rows = np.ndarray((RING_ROWS, self.width), np.float64, self._shm.buf, 8)
+        if self._owner:
+            self._count[0] = 0
+
+    def write(self, t: float, priors: list[np.ndarray]) -> None:
+        k = int(self._count[0])
+        row = self._rows[k % RING_ROWS]
+        row[0] = t
+        row[1:] = np.concatenate(priors)
+        self._count[0] = k + 1
+
+    def at(self, t: float) -> list[np.ndarray] | None:
+        """The latest prior at or before ``t`` (the oldest kept if all are later)."""
+        n = int(self._count[0])
+        if n == 0:
+            return None
+        last = min(n, RING_ROWS)
+        idx = (np.arange(n - last, n)) % RING_ROWS
+        rows = self._rows[idx]
+        before = np.flatnonzero(rows[:, 0] <= t)
+        row = rows[before[-1]] if before.size else rows[0]
+        q = row[1:].copy()
+        return [q[3 * i:3 * i + 3] for i in range((self.width - 1) // 3)]
+
+    def close(self) -> None:
+        self._count = self._rows = None
+        self._shm.close()
+        if self._owner:
+            self._shm.unlink()
+
+
+def _worker(config, spec: str, ring_name: str, origin, out, stop, record: bool) -> None:
+    """The worker process: frames in, estimates out, until ``stop`` or a camera error."""
+    import cv2
+
+    from drivers.camera import CameraError, open_camera
+
+    from .images import ImagePipeline, annotate
+
+    names = [g.name for g in config.instruments]
+    ring = PriorRing(len(names), ring_name)
+    try:
+        source = open_camera(spec)
+    except CameraError as exc:
+        out.put(("error", str(exc)))
+        ring.close()
+        return
+    pipeline = ImagePipeline(config, "marker")
+    jpeg = [int(cv2.IMWRITE_JPEG_QUALITY), 90]
+    try:
+        while not stop.is_set():
+            try:
+                frame = source.read(0.2)
+            except CameraError as exc:
+                out.put(("error", str(exc)))
+                return
+            if frame is None or origin.value < 0:
+                continue
+            capture = frame.capture_s - origin.value
+            prior = ring.at(capture)
+            if prior is None:
+                continue
+            estimates = pipeline.step(frame.image, prior, capture)
+            dets = pipeline.last_detections
+            raw = view = None
+            if record:
+                raw = cv2.imencode(".jpg", frame.image, jpeg)[1].tobytes()
+                view = cv2.imencode(".jpg", annotate(frame.image, pipeline, estimates),
+                                    jpeg)[1].tobytes()
+            out.put(("estimates", frame.index, capture, time.monotonic() - origin.value,
+                     estimates, [d.pixels for d in dets], [d.sigma_px for d in dets], prior,
+                     raw, view))
+    finally:
+        source.close()
+        ring.close()
+
+
+class CameraWorker:
+    """Starts the worker for ``spec``; ``remember`` each cycle, ``poll`` for results."""
+
+    def __init__(self, config, spec: str, record: bool) -> None:
+        ctx = mp.get_context("spawn")  # the loop process has threads: no fork under them
+        self.ring = PriorRing(len(config.instruments))
+        self.origin = ctx.Value("d", -1.0, lock=False)
+        self.out = ctx.Queue()
+        self.stop = ctx.Event()
+        self.process = ctx.Process(target=_worker, name="endoservo-camera", daemon=True,
+                                   args=(config, spec, self.ring.name, self.origin, self.out,
+                                         self.stop, record))
+        self.process.start()
+
+    def set_origin(self, monotonic_s: float) -> None:
+        self.origin.value = monotonic_s
+
+    def remember(self, t: float, priors: list[np.ndarray]) -> None:
+        self.ring.write(t, priors)
+
+    def poll(self) -> list[tuple]:
+        items = []
+        while True:
+            try:
+                items.append(self.out.get_nowait())
+            except queue.Empty:
+                return items
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        self.stop.set()
+        self.process.join(timeout_s)
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join(1.0)
+        self.out.close()
+        self.out.cancel_join_thread()
+        self.ring.close()
