@@ -97,7 +97,11 @@ class StreamCamera(CameraSource):
             raise CameraError(f"{self.describe()}: frame {index}: length {length} or capture "
                               f"time {capture_s} out of range")
         # the rest of a frame whose header has come follows at once: wait for it
-        if not self._fill(HEADER.size + length, max(timeout_s, 1.0)):
+        try:
+            complete = self._fill(HEADER.size + length, max(timeout_s, 1.0))
+        except CameraError as exc:
+            raise CameraError(f"{self.describe()}: frame {index} cut short ({exc})") from None
+        if not complete:
             raise CameraError(f"{self.describe()}: frame {index} cut short")
         jpeg = bytes(self._buf[HEADER.size:HEADER.size + length])
         del self._buf[:HEADER.size + length]

@@ -74,7 +74,8 @@ class PriorRing:
             self._shm.unlink()
 
 
-def _worker(config, spec: str, ring_name: str, origin, out, stop, record: bool) -> None:
+def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, stop,
+            record: bool) -> None:
     """The worker process: frames in, estimates out, until ``stop`` or a camera error."""
     import cv2
 
@@ -85,7 +86,7 @@ def _worker(config, spec: str, ring_name: str, origin, out, stop, record: bool) 
     names = [g.name for g in config.instruments]
     ring = PriorRing(len(names), ring_name)
     try:
-        source = open_camera(spec)
+        source = open_camera(spec, latency_s)
     except CameraError as exc:
         out.put(("error", str(exc)))
         ring.close()
@@ -123,15 +124,15 @@ def _worker(config, spec: str, ring_name: str, origin, out, stop, record: bool) 
 class CameraWorker:
     """Starts the worker for ``spec``; ``remember`` each cycle, ``poll`` for results."""
 
-    def __init__(self, config, spec: str, record: bool) -> None:
+    def __init__(self, config, spec: str, record: bool, latency_s: float = 0.0) -> None:
         ctx = mp.get_context("spawn")  # the loop process has threads: no fork under them
         self.ring = PriorRing(len(config.instruments))
         self.origin = ctx.Value("d", -1.0, lock=False)
         self.out = ctx.Queue()
         self.stop = ctx.Event()
         self.process = ctx.Process(target=_worker, name="endoservo-camera", daemon=True,
-                                   args=(config, spec, self.ring.name, self.origin, self.out,
-                                         self.stop, record))
+                                   args=(config, spec, latency_s, self.ring.name, self.origin,
+                                         self.out, self.stop, record))
         self.process.start()
 
     def set_origin(self, monotonic_s: float) -> None:

@@ -120,6 +120,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--camera", default="off",
                      help="camera feedback: off (default, encoders only), stream://HOST:PORT "
                           "(e.g. drives-sim --camera-port), device:N, or a video/image folder")
+    run.add_argument("--camera-latency-ms", type=float, default=0.0,
+                     help="device or file cameras: how long before its read a frame was taken")
     render = sub.add_parser("render", help="render a simulated endoscope sequence, board "
                                            "views or exit-calibration images")
     render.add_argument("what", nargs="?", choices=["sequence", "board", "exit"],
@@ -301,7 +303,8 @@ def _main(args) -> int:
             if not args.duration_s > 0:
                 return _fail("--duration-s must be > 0")
             return run.main(config, args.duration_s, Path(args.out), args.teleop,
-                            args.udp_port, args.script, args.camera)
+                            args.udp_port, args.script, args.camera,
+                            args.camera_latency_ms / 1e3)
         if args.command == "drives-sim":
             from . import drives_sim
 

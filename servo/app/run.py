@@ -47,9 +47,10 @@ class CameraFeed:
     writes its encoder prediction every cycle, and takes whatever estimates have come,
     never waiting; recorded into the telemetry when there is one."""
 
-    def __init__(self, config: Config, spec: str, names: list[str], recorder=None) -> None:
+    def __init__(self, config: Config, spec: str, names: list[str], recorder=None,
+                 latency_s: float = 0.0) -> None:
         self.spec, self.names, self.recorder = spec, names, recorder
-        self.worker = CameraWorker(config, spec, record=recorder is not None)
+        self.worker = CameraWorker(config, spec, recorder is not None, latency_s)
         self.origin: float | None = None  # monotonic time of the loop's t = 0
         self.frames = self.estimates = self.valid = 0
         self.latency_s: list[float] = []
@@ -102,7 +103,8 @@ class CameraFeed:
 
 
 def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: str = "script",
-         udp_port: int = 0, script: str = "eight", camera_spec: str = "off") -> int:
+         udp_port: int = 0, script: str = "eight", camera_spec: str = "off",
+         camera_latency_s: float = 0.0) -> int:
     if teleop_kind == "script":  # a broken script is refused before any drive is enabled
         make_scripts(script, {g.name: np.zeros(3) for g in config.instruments})
     stop = threading.Event()
@@ -133,7 +135,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                                  "camera": camera_spec})
             can_log = CanLog(config.bus, config.can.log_path or out_dir / "can.log")
         if camera_spec != "off":
-            feed = CameraFeed(config, camera_spec, names, recorder)
+            feed = CameraFeed(config, camera_spec, names, recorder, camera_latency_s)
         with group:
             fb = group.start()
             law = dataclasses.replace(config.servo.law, feedback=feed is not None)
