@@ -46,7 +46,8 @@ from ..model import InstrumentGeometry, InstrumentModel, JointLimits
 from ..se3 import exp_twist
 from .errors import CalibrationError
 
-__all__ = ["ExitCalibration", "ExitOptions", "calibrate_exits", "calibration_poses"]
+__all__ = ["ExitCalibration", "ExitOptions", "calibrate_exits", "calibration_poses",
+           "fit_exit"]
 
 
 @dataclass(frozen=True)
@@ -128,7 +129,7 @@ def calibrate_exits(camera: CameraModel, geometries: list[InstrumentGeometry],
     results: list[ExitCalibration] = []
     for _ in range(max(1, options.rounds)):
         uv, sigma = _detect(camera, current, markers, images, q + shifts.transpose(1, 0, 2))
-        results = [_fit(camera, geometries[i], current[i], results[i] if results else None,
+        results = [fit_exit(camera, geometries[i], current[i], results[i] if results else None,
                         q[:, i], side, uv[:, i], sigma[:, i], options)
                    for i in range(len(geometries))]
         current = [r.geometry for r in results]
@@ -167,9 +168,12 @@ def _detect(camera, geometries, markers, images, q):
     return uv, sigma
 
 
-def _fit(camera: CameraModel, nominal: InstrumentGeometry, start: InstrumentGeometry,
-         previous: ExitCalibration | None, q: np.ndarray, side: np.ndarray, uv: np.ndarray,
-         sigma: np.ndarray, o: ExitOptions) -> ExitCalibration:
+def fit_exit(camera: CameraModel, nominal: InstrumentGeometry, start: InstrumentGeometry,
+             previous: ExitCalibration | None, q: np.ndarray, side: np.ndarray,
+             uv: np.ndarray, sigma: np.ndarray, o: ExitOptions) -> ExitCalibration:
+    """One instrument's fit to given observations: readings ``q`` (K, 3), approach sides
+    (K,), marker pixels ``uv`` (K, 3, 2) NaN where unseen, their ``sigma`` (K, 3); started
+    from ``start`` (and ``previous``' backlash and offset), parametrised from ``nominal``."""
     seen = np.isfinite(uv[..., 0]) & np.isfinite(sigma) & (sigma > 0)
     frames = int(np.sum(seen.any(axis=1)))
     if frames < o.min_frames:

@@ -9,6 +9,8 @@
   measured backlash against the transmission's;
 - **markers**: the colour ranges learnt from those images (bands located by the marker-less
   tracker), their rates on the bands, tissue and metal;
+- the exit fitted the same way to the true projections of A, B, C (no detection): what the
+  constant-curvature model alone can do in that world;
 - **end to end**: the `bench images` sequence through the configured fisheye, in two worlds
   (the true shape equal to the model; the realistic one of curvature +/-15 % and exit play),
   with the estimator given the true configs (the exact camera, the true exits with their
@@ -30,7 +32,7 @@ from drivers.sim.board import BoardRenderer, board_poses
 from estimator import make_camera
 from estimator.calibration.board import Board, detect_board
 from estimator.calibration.colours import learn_colours, sample_masks
-from estimator.calibration.exit import calibrate_exits
+from estimator.calibration.exit import ExitOptions, calibrate_exits, fit_exit
 from estimator.calibration.intrinsics import calibrate_camera
 from estimator.camera import CameraIntrinsics
 from estimator.model import InstrumentModel
@@ -103,13 +105,25 @@ def exit_case(truth: Config, start: Config, seed: int, mismatch: ShapeMismatch |
     results = calibrate_exits(make_camera(camera), list(start.instruments), list(start.markers),
                               images, list(readings), sides)
     physical = true_exits(truth, seed, mismatch)
+    # the same fit on the true projections of A, B, C: what the model alone can do
+    cam = make_camera(camera)
+    shapes = make_renderer(truth, seed, mismatch=mismatch).shapes
+    ideal_fit = []
+    for i, shape in enumerate(shapes):
+        uv = np.array([cam.project(shape.points(q))[0] for q in true[:, i]])
+        ideal_fit.append(fit_exit(cam, start.instruments[i], start.instruments[i], None,
+                                  readings[:, i], sides, uv, np.full(uv.shape[:2], 0.5),
+                                  ExitOptions()))
     # the backlash the transmission leaves, from both sides: half a band each way
     band = np.array([2 * (t.backlash / 2 + t.friction) for t in truth.sim.transmissions])
     rows = []
     for i, (g, r) in enumerate(zip(physical.instruments, results, strict=True)):
         err = np.linalg.solve(g.T_cam_exit, r.geometry.T_cam_exit)
         start_err = np.linalg.solve(g.T_cam_exit, start.instruments[i].T_cam_exit)
+        pure = np.linalg.solve(g.T_cam_exit, ideal_fit[i].geometry.T_cam_exit)
         rows.append({"name": g.name, "position_mm": float(np.linalg.norm(err[:3, 3])),
+                     "true_pixels_position_mm": float(np.linalg.norm(pure[:3, 3])),
+                     "true_pixels_angle_deg": _angle_deg(pure[:3, :3]),
                      "angle_deg": _angle_deg(err[:3, :3]),
                      "start_position_mm": float(np.linalg.norm(start_err[:3, 3])),
                      "start_angle_deg": _angle_deg(start_err[:3, :3]),
@@ -181,7 +195,11 @@ def run(config: Config, seed: int = 0, frames: int = 300, log=print) -> dict:
                 "ratio": {a: c["rms_mm"][a] / t["rms_mm"][a] for a in AXES},
                 "true_valid": t["valid_fraction"], "calibrated_valid": c["valid_fraction"],
                 "exit_error_mm": [e["position_mm"] for e in world["instruments"]],
-                "exit_error_deg": [e["angle_deg"] for e in world["instruments"]]}
+                "exit_error_deg": [e["angle_deg"] for e in world["instruments"]],
+                "true_pixels_exit_error_mm": [e["true_pixels_position_mm"]
+                                              for e in world["instruments"]],
+                "true_pixels_exit_error_deg": [e["true_pixels_angle_deg"]
+                                               for e in world["instruments"]]}
     return out
 
 
@@ -221,7 +239,11 @@ def print_table(r: dict) -> None:
             print(f"{key + ', ' + arm:<40}" + "".join(f"{v[a]:8.3f}" for a in AXES)
                   + f"{100 * e[f'{arm}_valid']:7.1f}%" + extra)
         print(f"{'  ratio calibrated / true':<40}" + "".join(f"{e['ratio'][a]:8.3f}"
-                                                          for a in AXES))
+                                                          for a in AXES)
+              + "   exits fitted to the true pixels: " + ", ".join(
+                  f"{a:.2f} mm {b:.2f} deg" for a, b in zip(
+                      e["true_pixels_exit_error_mm"], e["true_pixels_exit_error_deg"],
+                      strict=True)))
     print(f"\n{'target':<58}{'measured':>10}  status")
     focal = max(max(abs(c["fx_pct"]), abs(c["fy_pct"])) for c in r["camera"])
     pp = max(max(abs(c["cx_px"]), abs(c["cy_px"])) for c in r["camera"])
