@@ -31,13 +31,15 @@ RING_ROWS = 2048
 
 
 class PriorRing:
-    """Rows of (t, q of every instrument) in shared memory, written by the loop, read by
-    the worker. The write index comes last, so a reader never sees a row half-written; the
-    oldest rows are overwritten, which the reader does not need (frames are 1-3 cycles old,
-    the ring holds 8 s at 250 Hz)."""
+    """Rows of (t, q of every instrument, teleop target of every instrument) in shared
+    memory, written by the loop, read by the worker (the targets only to draw them). The
+    write index comes last, so a reader never sees a row half-written; the oldest rows are
+    overwritten, which the reader does not need (frames are a few cycles old, the ring
+    holds 8 s at 250 Hz)."""
 
     def __init__(self, instruments: int, name: str | None = None) -> None:
-        self.width = 1 + 3 * instruments
+        self.instruments = instruments
+        self.width = 1 + 6 * instruments
         size = 8 * (1 + RING_ROWS * self.width)
         self._owner = name is None
         self._shm = shared_memory.SharedMemory(name=name, create=self._owner, size=size)
@@ -47,15 +49,38 @@ class PriorRing:
         if self._owner:
             self._count[0] = 0
 
-    def write(self, t: float, priors: list[np.ndarray]) -> None:
+    def write(self, t: float, priors: list[np.ndarray], targets: list | None = None) -> None:
+        """Cycle ``t``'s priors (3,) and teleop targets (3,) or None, per instrument."""
         k = int(self._count[0])
         row = self._rows[k % RING_ROWS]
         row[0] = t
-        row[1:] = np.concatenate(priors)
+        n = self.instruments
+        row[1:1 + 3 * n] = np.concatenate(priors)
+        for i in range(n):
+            target = None if targets is None else targets[i]
+            row[1 + 3 * n + 3 * i:4 + 3 * n + 3 * i] = np.nan if target is None else target
         self._count[0] = k + 1
+
+    def targets_at(self, t: float) -> list[np.ndarray | None]:
+        row = self._row_at(t)
+        if row is None:
+            return [None] * self.instruments
+        n = self.instruments
+        out = []
+        for i in range(n):
+            v = row[1 + 3 * n + 3 * i:4 + 3 * n + 3 * i].copy()
+            out.append(v if np.all(np.isfinite(v)) else None)
+        return out
 
     def at(self, t: float) -> list[np.ndarray] | None:
         """The latest prior at or before ``t`` (the oldest kept if all are later)."""
+        row = self._row_at(t)
+        if row is None:
+            return None
+        q = row[1:1 + 3 * self.instruments].copy()
+        return [q[3 * i:3 * i + 3] for i in range(self.instruments)]
+
+    def _row_at(self, t: float) -> np.ndarray | None:
         n = int(self._count[0])
         if n == 0:
             return None
@@ -63,9 +88,7 @@ class PriorRing:
         idx = (np.arange(n - last, n)) % RING_ROWS
         rows = self._rows[idx]
         before = np.flatnonzero(rows[:, 0] <= t)
-        row = rows[before[-1]] if before.size else rows[0]
-        q = row[1:].copy()
-        return [q[3 * i:3 * i + 3] for i in range((self.width - 1) // 3)]
+        return rows[before[-1]] if before.size else rows[0]
 
     def close(self) -> None:
         self._count = self._rows = None
@@ -111,8 +134,9 @@ def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, st
             raw = view = None
             if record:
                 raw = cv2.imencode(".jpg", frame.image, jpeg)[1].tobytes()
-                view = cv2.imencode(".jpg", annotate(frame.image, pipeline, estimates),
-                                    jpeg)[1].tobytes()
+                targets = ring.targets_at(time.monotonic() - origin.value)
+                view = cv2.imencode(".jpg", annotate(frame.image, pipeline, estimates,
+                                                     targets), jpeg)[1].tobytes()
             out.put(("estimates", frame.index, capture, time.monotonic() - origin.value,
                      estimates, [d.pixels for d in dets], [d.sigma_px for d in dets], prior,
                      raw, view))
@@ -138,8 +162,8 @@ class CameraWorker:
     def set_origin(self, monotonic_s: float) -> None:
         self.origin.value = monotonic_s
 
-    def remember(self, t: float, priors: list[np.ndarray]) -> None:
-        self.ring.write(t, priors)
+    def remember(self, t: float, priors: list[np.ndarray], targets: list | None = None) -> None:
+        self.ring.write(t, priors, targets)
 
     def poll(self) -> list[tuple]:
         items = []

@@ -60,9 +60,10 @@ class CameraFeed:
         self.origin = monotonic_s
         self.worker.set_origin(monotonic_s)
 
-    def remember(self, t: float, predicted: list[np.ndarray]) -> None:
-        """The loop's encoder prediction of the true joints at its time ``t``."""
-        self.worker.remember(t, predicted)
+    def remember(self, t: float, predicted: list[np.ndarray], targets: list) -> None:
+        """The loop's encoder prediction of the true joints at its time ``t``, and the teleop
+        targets (drawn on the annotated view)."""
+        self.worker.remember(t, predicted, targets)
 
     def drain(self) -> list[tuple]:
         """(estimates, pixels, sigmas) of every frame done since the last call."""
@@ -170,7 +171,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                     if feed.origin is None:
                         feed.set_origin(clock.now() - t)
                     feed.remember(t, [fb.positions[o] + c.law.offset
-                                      for o, c in zip(order, controllers, strict=True)])
+                                      for o, c in zip(order, controllers, strict=True)],
+                                  targets)
                     for estimates, pixels, sigmas in feed.drain():
                         for c, e, px, sg in zip(controllers, estimates, pixels, sigmas,
                                                 strict=True):
