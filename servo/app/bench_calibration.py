@@ -31,15 +31,13 @@ import numpy as np
 from drivers.sim.board import BoardRenderer, board_poses
 from estimator import make_camera
 from estimator.calibration.board import Board, detect_board
-from estimator.calibration.colours import learn_colours, sample_masks
 from estimator.calibration.exit import ExitOptions, calibrate_exits, fit_exit
 from estimator.calibration.intrinsics import calibrate_camera
 from estimator.camera import CameraIntrinsics
-from estimator.model import InstrumentModel
 from estimator.se3 import exp_twist
 
 from .bench_images import AXES, run_sequence
-from .calibrate import locate_markerless, render_exit_views, with_colours, with_exits
+from .calibrate import learn_marker_colours, render_exit_views, with_colours, with_exits
 from .config import Config
 from .images import ShapeMismatch, make_renderer
 
@@ -141,14 +139,7 @@ def _angle_deg(R: np.ndarray) -> float:
 
 
 def colour_case(config: Config, images, readings) -> list:
-    located = locate_markerless(config, images, list(readings))
-    camera = make_camera(config.camera)
-    models = [InstrumentModel(g) for g in config.instruments]
-    masks = [sample_masks(camera, models, list(config.markers), q) for q in located]
-    names = []
-    for ms in config.markers:
-        names += [m.name for m in ms.markers if m.name not in names]
-    return learn_colours(images, masks, names)
+    return learn_marker_colours(config, images, list(readings))[0]
 
 
 def run(config: Config, seed: int = 0, frames: int = 300, log=print) -> dict:

@@ -267,6 +267,19 @@ def locate_markerless(config: Config, pictures: list[np.ndarray], rows) -> list[
     return located
 
 
+def learn_marker_colours(config: Config, pictures: list[np.ndarray], rows):
+    """Each colour of the config's markers learnt from the images at their joint readings:
+    (results, the per-image sample masks, the marker-less joints located per image)."""
+    located = locate_markerless(config, pictures, rows)
+    camera = make_camera(config.camera)
+    models = [InstrumentModel(g) for g in config.instruments]
+    masks = [sample_masks(camera, models, list(config.markers), q) for q in located]
+    names: list[str] = []
+    for ms in config.markers:
+        names += [m.name for m in ms.markers if m.name not in names]
+    return learn_colours(pictures, masks, names), masks, located
+
+
 def markers_command(config: Config, images: Path, joints: Path | None, out: Path,
                     preview: Path | None = None, log=print) -> int:
     if joints is None:
@@ -276,17 +289,10 @@ def markers_command(config: Config, images: Path, joints: Path | None, out: Path
             raise InputError(f"{images}: no joints.csv or encoders.csv beside the images; "
                              "give --joints")
     pictures, rows, _ = read_exit_input(config, images, joints)
-    located = locate_markerless(config, pictures, rows)
-    camera = make_camera(config.camera)
-    models = [InstrumentModel(g) for g in config.instruments]
-    masks = [sample_masks(camera, models, list(config.markers), q) for q in located]
-    names = []
-    for ms in config.markers:
-        names += [m.name for m in ms.markers if m.name not in names]
+    results, masks, located = learn_marker_colours(config, pictures, rows)
     found = sum(q is not None for row in located for q in row)
-    log(f"located {found} of {len(located) * len(models)} instruments in {len(pictures)} "
-        "images (marker-less)")
-    results = learn_colours(pictures, masks, names)
+    log(f"located {found} of {len(located) * len(config.instruments)} instruments in "
+        f"{len(pictures)} images (marker-less)")
     preview = preview or out.parent / (out.stem + "_preview")
     preview.mkdir(parents=True, exist_ok=True)
     for r in results:

@@ -24,16 +24,21 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
-def hil(tmp_path):
-    """The HIL config on a free loopback port, the server, and drives-sim running."""
+def hil_config(tmp_path):
+    """configs/hil.toml on a free loopback port, written to ``tmp_path``: (path, config)."""
     text = (ROOT / "configs" / "hil.toml").read_text()
     eds = (ROOT / "configs" / "drives" / "endoservo_csp_drive.eds").as_posix()
     text = text.replace("ws://127.0.0.1:54701/", f"ws://127.0.0.1:{_free_port()}/")
     text = text.replace('eds = "drives/endoservo_csp_drive.eds"', f'eds = "{eds}"')
     path = tmp_path / "hil.toml"
     path.write_text(text)
-    config = load_config(path)
+    return path, load_config(path)
+
+
+@pytest.fixture
+def hil(tmp_path):
+    """The HIL config on a free loopback port, the server, and drives-sim running."""
+    path, config = hil_config(tmp_path)
     with RemoteServer(config.bus):
         proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
                                  "--config", str(path)], stdout=subprocess.PIPE,

@@ -12,12 +12,11 @@ import numpy as np
 import pytest
 
 from drivers.can.bus import RemoteServer
-from servo.app.config import load_config
 from servo.app.telemetry import read_messages
 from tests.conftest import ROOT
 from tests.drivers.test_hil import (
-    _free_port,
     hil,  # noqa: F401  (the server + drives-sim fixture)
+    hil_config,
 )
 
 
@@ -62,13 +61,7 @@ def test_run_reports_a_fault_when_the_drives_die(hil, tmp_path):  # noqa: F811
 @pytest.fixture
 def hil_camera(tmp_path):
     """drives-sim with its simulated endoscope streaming on loopback, and its truth."""
-    text = (ROOT / "configs" / "hil.toml").read_text()
-    eds = (ROOT / "configs" / "drives" / "endoservo_csp_drive.eds").as_posix()
-    text = text.replace("ws://127.0.0.1:54701/", f"ws://127.0.0.1:{_free_port()}/")
-    text = text.replace('eds = "drives/endoservo_csp_drive.eds"', f'eds = "{eds}"')
-    path = tmp_path / "hil.toml"
-    path.write_text(text)
-    config = load_config(path)
+    path, config = hil_config(tmp_path)
     truth = tmp_path / "truth.csv"
     with RemoteServer(config.bus):
         proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
