@@ -52,16 +52,22 @@ STATES = [s.value for s in ServoState]
 
 
 def load_run(folder: Path) -> tuple[RunData, dict]:
-    """The run's data and figures; `ReportError` naming what is missing or broken."""
+    """The run's data and figures; `ReportError` naming what is missing or broken. A
+    ``sim`` folder is read from its CSVs; a ``run`` folder (real time, no truth) from its
+    ``telemetry.mcap``."""
     folder = Path(folder)
-    for name in ("report.json", "telemetry.csv", "estimates.csv"):
-        if not (folder / name).is_file():
-            raise ReportError(f"{folder}: no {name} (is this a run folder written by "
-                              "'endoservo sim'?)")
+    if not (folder / "report.json").is_file():
+        raise ReportError(f"{folder}: no report.json (is this a folder written by "
+                          "'endoservo sim' or 'endoservo run'?)")
     try:
         rep = json.loads((folder / "report.json").read_text())
     except json.JSONDecodeError as exc:
         raise ReportError(f"{folder / 'report.json'}: not JSON ({exc})") from None
+    if not (folder / "telemetry.csv").is_file() and (folder / "telemetry.mcap").is_file():
+        return _load_mcap(folder / "telemetry.mcap"), rep
+    for name in ("telemetry.csv", "estimates.csv"):
+        if not (folder / name).is_file():
+            raise ReportError(f"{folder}: no {name} and no telemetry.mcap")
     rows: dict[str, list] = {}
     try:
         with open(folder / "telemetry.csv", newline="") as f:
@@ -104,6 +110,68 @@ def load_run(folder: Path) -> tuple[RunData, dict]:
     return data, rep
 
 
+def _load_mcap(path: Path) -> RunData:
+    """A recording's per-cycle joints, targets and states and its estimates. What only a
+    simulation knows (the true tip, the true joints) is NaN unless it was recorded."""
+    from .cdr import CdrReader
+    from .telemetry import metadata, read_messages
+
+    meta = metadata(path) or {}
+    messages, _ = read_messages(path)
+    if "start_ns" not in meta or not messages:
+        raise ReportError(f"{path}: not a recording of this program, or empty")
+    start = int(meta["start_ns"])
+    demand, actual, names = [], [], None
+    points: dict[str, dict[int, np.ndarray]] = {}
+    states: dict[str, list[tuple[int, str]]] = {}
+    estimates: dict[str, list] = {}
+    for topic, ns, data, _ in messages:
+        if topic in ("/joints/demand", "/joints/actual"):
+            r = CdrReader(data)
+            r.header()
+            joint_names = r.strings()
+            (demand if topic.endswith("demand") else actual).append((ns, r.float64s()))
+            names = names or list(dict.fromkeys(n.split("/")[0] for n in joint_names))
+        elif topic.endswith(("/teleop_target", "/tip_true")):
+            r = CdrReader(data)
+            r.header()
+            points.setdefault(topic, {})[ns] = r.float64s(3)
+        elif topic.endswith("/supervisor"):
+            states.setdefault(topic.split("/")[1], []).append((ns, CdrReader(data).string()))
+        elif topic.endswith("/estimate"):
+            e = json.loads(data)
+            estimates.setdefault(topic.split("/")[1], []).append(
+                (e["capture_time_s"], e["valid"], [np.nan if v is None else v
+                                                    for v in e["tip_mm"]]))
+    if not demand or names is None:
+        raise ReportError(f"{path}: no joint messages")
+    k = min(len(demand), len(actual))
+    stamps = np.array([ns for ns, _ in demand[:k]])
+    n = len(names)
+    d = RunData(names, (stamps - start) / 1e9, np.zeros((k, n), int),
+                np.full((k, n, 3), np.nan), np.full((k, n, 3), np.nan),
+                np.array([q for _, q in actual[:k]]).reshape(k, n, 3),
+                np.array([q for _, q in demand[:k]]).reshape(k, n, 3),
+                np.full((k, n, 3), np.nan))
+    for i, name in enumerate(names):
+        for key, out in (("teleop_target", d.target), ("tip_true", d.tip)):
+            got = points.get(f"/{name}/{key}", {})
+            for j, ns in enumerate(stamps):
+                if ns in got:
+                    out[j, i] = got[ns]
+        code, changes = 0, sorted(states.get(name, []))
+        m = 0
+        for j, ns in enumerate(stamps):
+            while m < len(changes) and changes[m][0] <= ns:
+                code = STATES.index(changes[m][1]) if changes[m][1] in STATES else -1
+                m += 1
+            d.state[j, i] = code
+        a = np.array([(t, v, *tip) for t, v, tip in estimates.get(name, [])],
+                     float).reshape(-1, 5)
+        d.estimates[name] = (a[:, 0], a[:, 1].astype(bool), a[:, 2:])
+    return d
+
+
 def plots(folder: Path, d: RunData) -> list[Path]:
     written = []
     for i, name in enumerate(d.names):
@@ -114,9 +182,17 @@ def plots(folder: Path, d: RunData) -> list[Path]:
                 "target": (d.t, d.target[:, i, axis]),
                 "actual": (d.t, d.tip[:, i, axis]),
                 "estimate": (et[ev], exyz[ev, axis])}, "mm"))
-        error = np.linalg.norm(d.tip[:, i] - d.target[:, i], axis=1)
-        panels.append(line_plot(None, f"{name} tracking error |actual - target|", d.t,
-                                {"error 3d": (d.t, error)}, "mm"))
+        if np.isfinite(d.tip[:, i]).any():
+            error = np.linalg.norm(d.tip[:, i] - d.target[:, i], axis=1)
+            panels.append(line_plot(None, f"{name} tracking error |actual - target|", d.t,
+                                    {"error 3d": (d.t, error)}, "mm"))
+        else:  # no truth (a real-time run): the camera's view of the error
+            target = np.stack([np.interp(et[ev], d.t, d.target[:, i, a]) for a in range(3)],
+                              axis=1) if ev.any() else np.zeros((0, 3))
+            error = np.linalg.norm(exyz[ev] - target, axis=1)
+            panels.append(line_plot(None, f"{name} tracking error |estimate - target| (no "
+                                    "truth on this path)", d.t,
+                                    {"error 3d": (et[ev], error)}, "mm"))
         written.append(_sheet(folder / f"tip_{name}.png", panels))
         panels = [line_plot(None, f"{name} {joint}", d.t, {
             "demand": (d.t, d.setpoint[:, i, j]), "motor": (d.t, d.motor[:, i, j]),
@@ -172,6 +248,22 @@ def _fmt(v, digits=3, unit=""):
     return f"{v:.{digits}f}{(' ' + unit) if unit else ''}"
 
 
+def _summary(rep: dict) -> str:
+    e = html.escape
+    if "sim_time_s" in rep:
+        return (f'{_fmt(rep.get("sim_time_s"), 1)} s simulated in '
+                f'{_fmt(rep.get("wall_time_s"), 1)} s ({_fmt(rep.get("realtime_factor"), 1)}x '
+                f'real time); camera {e(str(rep.get("camera")))}, script '
+                f'{e(str(rep.get("script")))}.')
+    cam = rep.get("camera") or {}
+    camera = (f'camera {e(str(cam.get("source")))}: {cam.get("frames")} frames, '
+              f'{_fmt(100 * (cam.get("estimates_valid_fraction") or math.nan), 1)} % valid, '
+              f'latency {_fmt((cam.get("latency_ms") or {}).get("median"), 1)} ms median'
+              if cam else "no camera (encoders only)")
+    return (f'Real time on {e(str(rep.get("bus")))}; {camera}; final states '
+            f'{e(", ".join(f"{k} {v}" for k, v in (rep.get("states") or {}).items()))}.')
+
+
 def _html(folder: Path, rep: dict, images: list[Path], still: Path | None) -> str:
     e = html.escape
     rows = []
@@ -185,6 +277,12 @@ def _html(folder: Path, rep: dict, images: list[Path], still: Path | None) -> st
                 _fmt(x["settling_time_s"], 2, "s"), _fmt(x["overshoot_percent"], 1, "%")))
             + "</tr>")
     lp, can = rep.get("loop", {}), rep.get("can", {})
+    table = ("<table><tr><th>instrument</th><th>tracking RMS 3d [mm]</th><th>open loop 3d "
+             "[mm]</th><th>estimation RMS 3d [mm]</th><th>max error [mm]</th><th>estimates "
+             "valid</th><th>step settling</th><th>overshoot</th></tr>" + "".join(rows)
+             + "</table>") if rows else ""
+    can_text = (f'; CAN {_fmt(can.get("bus_load_percent"), 1)} % load, '
+                f'{can.get("errors", "-")} error frames') if can else ""
     faults = rep.get("faults", [])
     links = [n for n in ("telemetry.mcap", "can.log", "annotated.mp4", "report.json",
                          "telemetry.csv", "estimates.csv") if (folder / n).is_file()]
@@ -196,17 +294,11 @@ table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:3px 8px;te
 th{{background:#f3f3f3}}img{{max-width:100%;border:1px solid #ddd;margin:4px 0}}
 .fault{{color:#b00}}</style></head><body>
 <h1>endoservo run</h1>
-<p>{_fmt(rep.get("sim_time_s"), 1)} s simulated in {_fmt(rep.get("wall_time_s"), 1)} s
-({_fmt(rep.get("realtime_factor"), 1)}x real time); camera {e(str(rep.get("camera")))},
-script {e(str(rep.get("script")))}.</p>
-<table><tr><th>instrument</th><th>tracking RMS 3d [mm]</th><th>open loop 3d [mm]</th>
-<th>estimation RMS 3d [mm]</th><th>max error [mm]</th><th>estimates valid</th>
-<th>step settling</th><th>overshoot</th></tr>
-{"".join(rows)}</table>
+<p>{_summary(rep)}</p>
+{table}
 <p>Loop {_fmt(lp.get("rate_hz"), 0)} Hz, {lp.get("cycles", "-")} cycles,
 {lp.get("overruns", "-")} overruns, compute median
-{_fmt(lp.get("cycle_compute_us", {}).get("median"), 0)} us;
-CAN {_fmt(can.get("bus_load_percent"), 1)} % load, {can.get("errors", "-")} error frames.</p>
+{_fmt(lp.get("cycle_compute_us", {}).get("median"), 0)} us{can_text}.</p>
 <p class="{"fault" if faults else ""}">Faults: {e("; ".join(faults)) if faults else "none"}.</p>
 <p>Files: {", ".join(f'<a href="{e(n)}">{e(n)}</a>' for n in links)}.
 Open <code>telemetry.mcap</code> in Foxglove or PlotJuggler.</p>

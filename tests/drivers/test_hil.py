@@ -24,9 +24,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def hil_config(tmp_path):
-    """configs/hil.toml on a free loopback port, written to ``tmp_path``: (path, config)."""
+def hil_config(tmp_path, heartbeat_timeout_ms: float | None = None):
+    """configs/hil.toml on a free loopback port, written to ``tmp_path``: (path, config);
+    with ``heartbeat_timeout_ms`` the heartbeat timeout replaced."""
     text = (ROOT / "configs" / "hil.toml").read_text()
+    if heartbeat_timeout_ms is not None:
+        text = text.replace("heartbeat_timeout_ms = 125.0",
+                            f"heartbeat_timeout_ms = {heartbeat_timeout_ms}")
     eds = (ROOT / "configs" / "drives" / "endoservo_csp_drive.eds").as_posix()
     text = text.replace("ws://127.0.0.1:54701/", f"ws://127.0.0.1:{_free_port()}/")
     text = text.replace('eds = "drives/endoservo_csp_drive.eds"', f'eds = "{eds}"')

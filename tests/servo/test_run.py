@@ -60,8 +60,14 @@ def test_run_reports_a_fault_when_the_drives_die(hil, tmp_path):  # noqa: F811
 
 @pytest.fixture
 def hil_camera(tmp_path):
-    """drives-sim with its simulated endoscope streaming on loopback, and its truth."""
-    path, config = hil_config(tmp_path)
+    """drives-sim with its simulated endoscope streaming on loopback, and its truth.
+
+    Four busy processes share this machine's two cores here (the remote-bus server, the
+    drives with their renderer, the controller, its camera worker), and heartbeats over the
+    remote bus have been seen 130-150 ms apart under other load; the heartbeat timeout is
+    raised to 400 ms for this test, which is about the camera, not about bus timing."""
+    path, config = hil_config(tmp_path, heartbeat_timeout_ms=400.0)
+    assert config.can.heartbeat_timeout_ms == 400.0
     truth = tmp_path / "truth.csv"
     with RemoteServer(config.bus):
         proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
@@ -116,6 +122,17 @@ def test_run_closes_the_loop_on_the_streamed_camera(hil_camera, tmp_path):
     rms = np.sqrt(np.mean(errors ** 2, axis=0))
     print(f"{len(errors)} estimates against the truth: RMS {np.round(rms, 3)} mm")
     assert len(errors) >= 180 and np.all(rms < 1.0)
+    # the report of a real-time run, from its recording
+    from servo.app.report import load_run, write_report
+
+    page = write_report(out).read_text()
+    assert "Real time on remote:" in page and "% valid" in page
+    for n in ("tip_left.png", "joints_right.png", "states.png"):
+        assert (out / n).is_file()
+    data, _ = load_run(out)
+    assert abs(len(data.t) - 1250) <= 1 and np.isnan(data.tip).all()
+    assert data.state[-1].tolist() == [3, 3]  # servoing at the end
+    assert np.isfinite(data.target).all(axis=(1, 2)).mean() > 0.99
 
 
 def test_run_refuses_a_camera_it_cannot_open(tmp_path, capsys):
