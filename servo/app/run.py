@@ -134,7 +134,10 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                                 {"command": "run", "config": config.source,
                                  "teleop": teleop_kind, "script": script,
                                  "camera": camera_spec})
-            can_log = CanLog(config.bus, config.can.log_path or out_dir / "can.log")
+        if config.can.log_path is not None:
+            # a listening bus of its own: on the remote bus it doubles this process's receive
+            # work, so it is on only when the config asks (drives-sim --log is the other way)
+            can_log = CanLog(config.bus, config.can.log_path)
         if camera_spec != "off":
             feed = CameraFeed(config, camera_spec, names, recorder, camera_latency_s)
         with group:

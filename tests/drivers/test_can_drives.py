@@ -312,9 +312,11 @@ def test_every_transition_pair_over_the_bus(rig, src, dst):
 
 
 def test_lockstep_runs_are_deterministic_per_seed(config, make_rig):
+    # on the synchronous bus: over python-can's threaded one a TPDO that a busy machine
+    # delivers after the 20 ms feedback timeout is, rightly, a missed one, and the runs part
     runs = []
     for _ in range(2):
-        rig = make_rig(seed=11, drop_tpdo_probability=0.05)
+        rig = make_rig(seed=11, drop_tpdo_probability=0.05, direct=True)
         fb = rig.group.start()
         q0 = fb.positions.copy()
         trace = []

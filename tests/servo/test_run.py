@@ -7,7 +7,6 @@ import signal
 import subprocess
 import sys
 
-import can
 import numpy as np
 import pytest
 
@@ -34,11 +33,10 @@ def test_run_follows_the_script_in_real_time(hil, tmp_path):  # noqa: F811
     assert rep["loop"]["jitter_us"]["median"] < 1000  # real time, on its deadlines
     assert rep["model_tip_vs_target_mm"]["median"] < 0.5
     assert set(rep["states"].values()) == {"servoing"}
-    # the telemetry and the CAN log of the real-time path
+    # the telemetry of the real-time path (a CAN log only when the config asks for one)
     demand, complete = read_messages(out / "telemetry.mcap", {"/joints/demand"})
     assert complete and len(demand) == 750
-    frames = list(can.LogReader(str(out / "can.log")))
-    assert sum(f.arbitration_id == 0x80 for f in frames) >= 750  # every SYNC
+    assert not (out / "can.log").exists()
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=10) == 0
 
