@@ -41,8 +41,13 @@ def hil_config(tmp_path, heartbeat_timeout_ms: float | None = None):
 
 @pytest.fixture
 def hil(tmp_path):
-    """The HIL config on a free loopback port, the server, and drives-sim running."""
-    path, config = hil_config(tmp_path)
+    """The HIL config on a free loopback port, the server, and drives-sim running.
+
+    Over python-can-remote, three processes on this machine's two cores, heartbeats have
+    been seen up to ~190 ms apart when the test process had run other suites before (125 ms
+    is the configured timeout). These tests are about the cross-process path; the heartbeat
+    supervision itself is tested in process (test_can_drives), so here it allows 500 ms."""
+    path, config = hil_config(tmp_path, heartbeat_timeout_ms=500.0)
     with RemoteServer(config.bus):
         proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
                                  "--config", str(path)], stdout=subprocess.PIPE,

@@ -61,11 +61,10 @@ def hil_camera(tmp_path):
     """drives-sim with its simulated endoscope streaming on loopback, and its truth.
 
     Four busy processes share this machine's two cores here (the remote-bus server, the
-    drives with their renderer, the controller, its camera worker), and heartbeats over the
-    remote bus have been seen 130-150 ms apart under other load; the heartbeat timeout is
-    raised to 400 ms for this test, which is about the camera, not about bus timing."""
-    path, config = hil_config(tmp_path, heartbeat_timeout_ms=400.0)
-    assert config.can.heartbeat_timeout_ms == 400.0
+    drives with their renderer, the controller, its camera worker); as in the `hil`
+    fixture, the heartbeat timeout is 500 ms: the test is about the camera, not bus timing."""
+    path, config = hil_config(tmp_path, heartbeat_timeout_ms=500.0)
+    assert config.can.heartbeat_timeout_ms == 500.0
     truth = tmp_path / "truth.csv"
     with RemoteServer(config.bus):
         proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
