@@ -27,9 +27,10 @@ What the images can and cannot tell:
   fitted either way, and reported with the rest;
 - roll is unseen when the instrument is straight, so bent frames at several rolls are needed.
 
-Standard deviations: the Gauss-Newton covariance at the solution, scaled by the residual
-variance. A fit whose position or angle standard deviation exceeds the caller's bounds is
-refused as degenerate instead of written.
+Standard deviations: the larger of the Gauss-Newton covariance at the solution (scaled by
+the residual variance) and the cluster-robust one with each frame a cluster. A fit whose
+position or angle standard deviation exceeds the caller's bounds is refused as degenerate
+instead of written.
 """
 
 from __future__ import annotations
@@ -63,7 +64,9 @@ class ExitOptions:
     min_roll_span_rad: float = 0.8  # over the bent frames (|q3| > 0.2 rad)
     max_position_std_mm: float = 0.5
     max_angle_std_deg: float = 0.5
-    loss_scale: float = 3.0  # Huber knee, in units of each marker's pixel sigma
+    # Huber knee in pixel sigmas: of 1, 1.5, 2 and 3, 1 fitted the exits best over four seeds
+    # (the detector's biased markers at strong bends pull least)
+    loss_scale: float = 1.0
     rounds: int = 2
 
 
@@ -240,7 +243,7 @@ def fit_exit(camera: CameraModel, nominal: InstrumentGeometry, start: Instrument
              "tip_offset_mm": 1.0, "half_backlash_insertion_mm": 0.5,
              "half_backlash_roll_rad": 0.05, "half_backlash_bending_rad": 0.05}
     x_scale = np.array([0.02] * 3 + [1.0] * 3 + [scale[n] for n in names[6:]])
-    solution = _robust_lm(residuals, x0, x_scale, o.loss_scale)
+    solution = _robust_lm(residuals, x0, x_scale, o.loss_scale, np.repeat(k_idx, 2))
     geometry, _ = unpack(solution.x)
     fitted = dict(zip(names[6:], solution.x[6:], strict=True))
     d3 = float(fitted.get("bending_offset_rad", 0.0))
@@ -280,11 +283,15 @@ class _Solution:
 
 
 def _robust_lm(residuals, x0: np.ndarray, x_scale: np.ndarray, k: float,
-               max_iterations: int = 100) -> _Solution:
+               clusters: np.ndarray | None = None, max_iterations: int = 100) -> _Solution:
     """Levenberg-Marquardt on the Huber cost (knee ``k``, residuals in sigma units) by
     iteratively reweighted least squares; central-difference Jacobian with steps of 1e-4 of
-    each parameter's scale. The standard deviations are those of the weighted problem at the
-    solution, scaled by its residual variance."""
+    each parameter's scale.
+
+    Standard deviations: the larger of the weighted problem's (scaled by its residual
+    variance) and the cluster-robust (sandwich) one with each residual row's ``clusters``
+    (its frame). A frame's markers share its pose error and the model's misfit at that pose,
+    so they are not independent, and the classical figure alone understates the error."""
     def weights(r: np.ndarray) -> np.ndarray:
         a = np.abs(r)
         return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
@@ -325,10 +332,18 @@ def _robust_lm(residuals, x0: np.ndarray, x_scale: np.ndarray, k: float,
     dof = max(len(r) - len(x), 1)
     sigma2 = float(np.sum(w * r * r)) / dof
     try:
-        std = np.sqrt(np.maximum(np.diag(np.linalg.inv(A)) * sigma2, 0.0))
+        A_inv = np.linalg.inv(A)
     except np.linalg.LinAlgError:
-        std = np.full(len(x), np.inf)
-    return _Solution(x, std)
+        return _Solution(x, np.full(len(x), np.inf))
+    var = np.diag(A_inv) * sigma2
+    if clusters is not None:
+        scores = J * (w * r)[:, None]
+        ids = np.unique(clusters)
+        S = np.stack([scores[clusters == c].sum(axis=0) for c in ids])
+        n = len(ids)
+        B = S.T @ S * (n / max(n - 1, 1))
+        var = np.maximum(var, np.diag(A_inv @ B @ A_inv))
+    return _Solution(x, np.sqrt(np.maximum(var, 0.0)))
 
 
 def _log_twist(T: np.ndarray) -> np.ndarray:
