@@ -15,6 +15,7 @@ when the drives cannot be brought up.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import logging
 import signal
@@ -209,6 +210,11 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                 return not stop.is_set()
 
             cycles = int(round(duration_s / period))
+            # everything built so far lives for the whole run: keep it out of the cyclic
+            # collector, whose full passes over a large heap take tens of milliseconds,
+            # longer than the drives' 20 ms feedback timeout
+            gc.collect()
+            gc.freeze()
             stats = FixedRateLoop(period, clock, capacity=cycles + 1).run(step, cycles)
         report = {
             "bus": f"{config.bus.interface}:{config.bus.channel}",
