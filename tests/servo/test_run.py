@@ -28,7 +28,8 @@ def test_run_follows_the_script_in_real_time(hil, tmp_path):  # noqa: F811
                           text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     rep = json.loads((out / "report.json").read_text())
-    assert rep["faults"] == [] and rep["missed_feedback"] == 0
+    # as in test_hil: a late cycle is counted and tolerated, a fault would not be
+    assert rep["faults"] == [] and rep["missed_feedback"] <= 3 * len(config.drives)
     assert rep["loop"]["cycles"] == 750
     assert rep["loop"]["jitter_us"]["median"] < 1000  # real time, on its deadlines
     assert rep["model_tip_vs_target_mm"]["median"] < 0.5
