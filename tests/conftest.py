@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gc
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,22 @@ SIM_TOML = ROOT / "configs" / "sim.toml"
 @pytest.fixture(scope="session")
 def config():
     return load_config(SIM_TOML)
+
+
+@pytest.fixture
+def no_gc_pauses():
+    """For tests on python-can's threaded buses, which wait 20 ms for each TPDO: a full pass
+    of the cyclic collector over what the suite has built took 29 ms here, and a TPDO held
+    up by it is, rightly, a missed one. The heap so far is frozen and collection is off for
+    the test."""
+    gc.collect()
+    gc.freeze()
+    enabled = gc.isenabled()
+    gc.disable()
+    yield
+    if enabled:
+        gc.enable()
+    gc.unfreeze()
 
 
 @pytest.fixture(scope="session")

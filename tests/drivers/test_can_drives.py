@@ -337,7 +337,8 @@ class _Recorder(can.Listener):
         self.ids.append(msg.arbitration_id)
 
 
-def test_the_direct_bus_runs_the_same_frames_as_the_virtual_bus(config, make_rig):
+def test_the_direct_bus_runs_the_same_frames_as_the_virtual_bus(config, make_rig,
+                                                                no_gc_pauses):
     """The sim's synchronous bus: same start-up, same cycles, same drops, same results."""
     runs, frames = [], []
     for direct in (False, True):

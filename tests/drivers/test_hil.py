@@ -1,7 +1,6 @@
 """Hardware-in-the-loop across processes: python-can-remote on 127.0.0.1, the simulated
 drives in `endoservo drives-sim`, the drive client here, paced by the wall clock."""
 
-import gc
 import math
 import signal
 import socket
@@ -41,7 +40,7 @@ def hil_config(tmp_path, heartbeat_timeout_ms: float | None = None):
 
 
 @pytest.fixture
-def hil(tmp_path):
+def hil(tmp_path, no_gc_pauses):
     """The HIL config on a free loopback port, the server, and drives-sim running.
 
     Over python-can-remote, three processes on this machine's two cores, heartbeats have
@@ -49,11 +48,6 @@ def hil(tmp_path):
     is the configured timeout). These tests are about the cross-process path; the heartbeat
     supervision itself is tested in process (test_can_drives), so here it allows 500 ms."""
     path, config = hil_config(tmp_path, heartbeat_timeout_ms=500.0)
-    # what earlier tests left in this process is frozen out of the cyclic collector: a full
-    # pass over it took 29 ms here, longer than the 20 ms feedback timeout (`run` does the
-    # same with what it built before its loop)
-    gc.collect()
-    gc.freeze()
     with RemoteServer(config.bus):
         proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
                                  "--config", str(path)], stdout=subprocess.PIPE,
@@ -67,7 +61,6 @@ def hil(tmp_path):
             group.close()
             network.disconnect()
         finally:
-            gc.unfreeze()
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()

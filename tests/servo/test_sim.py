@@ -185,7 +185,7 @@ def test_realtime_sim_runs_on_its_own_time_axis(config):
     np.testing.assert_allclose(closed["log"]["target"][0, 0], targets[0])
 
 
-def test_the_sim_gives_the_same_run_over_either_bus(config):
+def test_the_sim_gives_the_same_run_over_either_bus(config, no_gc_pauses):
     runs = [sim.run_once(config, sim.SimOptions(duration_s=3.5, camera="points", seed=6,
                                                 bus=bus), feedback=True)
             for bus in ("direct", "virtual")]
