@@ -190,7 +190,11 @@ def test_the_sim_gives_the_same_run_over_either_bus(config, no_gc_pauses):
                                                 bus=bus), feedback=True)
             for bus in ("direct", "virtual")]
     assert_same_run(runs[0], runs[1], config)
-    assert runs[0]["can"]["frames_rx"] == runs[1]["can"]["frames_rx"] > 0
+    # the frame counts agree here run after run, but one clean-clone run saw the threaded bus
+    # count 156 of 6084 fewer with the run itself identical: the count is its listener's, on
+    # a notifier thread, so it is held to 5 % and the run, above, to the cycle
+    direct, virtual = runs[0]["can"]["frames_rx"], runs[1]["can"]["frames_rx"]
+    assert direct > 0 and abs(virtual - direct) <= 0.05 * direct
 
 
 def assert_same_run(a, b, config):
