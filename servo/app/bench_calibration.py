@@ -88,10 +88,9 @@ def perturbed(config: Config, seed: int) -> Config:
     return dataclasses.replace(config, instruments=tuple(inst))
 
 
-def true_exits(config: Config, seed: int, mismatch: ShapeMismatch | None) -> Config:
-    """``config`` with the exits the renderer's true shapes have (the play included): what
-    a perfect calibration would find."""
-    shapes = make_renderer(config, seed, mismatch=mismatch).shapes
+def true_exits(config: Config, shapes) -> Config:
+    """``config`` with the exits of the renderer's true ``shapes`` (the play included):
+    what a perfect calibration would find."""
     return dataclasses.replace(config, instruments=tuple(
         dataclasses.replace(g, T_cam_exit=s.T_cam_exit)
         for g, s in zip(config.instruments, shapes, strict=True)))
@@ -102,10 +101,10 @@ def exit_case(truth: Config, start: Config, seed: int, mismatch: ShapeMismatch |
     images, readings, true, sides = render_exit_views(truth, seed, mismatch=mismatch)
     results = calibrate_exits(make_camera(camera), list(start.instruments), list(start.markers),
                               images, list(readings), sides)
-    physical = true_exits(truth, seed, mismatch)
+    shapes = make_renderer(truth, seed, mismatch=mismatch).shapes
+    physical = true_exits(truth, shapes)
     # the same fit on the true projections of A, B, C: what the model alone can do
     cam = make_camera(camera)
-    shapes = make_renderer(truth, seed, mismatch=mismatch).shapes
     ideal_fit = []
     for i, shape in enumerate(shapes):
         uv = np.array([cam.project(shape.points(q))[0] for q in true[:, i]])

@@ -98,8 +98,7 @@ def _session(config: Config, cycles: int, record: bool, paced: bool) -> dict:
                 r0 = time.perf_counter()
                 recorder.cycle(t, demand, np.array(motor), [samples[n].tip_mm for n in names],
                                true_tips)
-                for i, c in enumerate(controllers):
-                    recorder.state(t, i, c.supervisor.state.value)
+                recorder.supervisors(t, [c.supervisor for c in controllers])
                 out["record"].append(recorded + time.perf_counter() - r0)
             t2 = time.perf_counter()
             fb = rig.group.cycle(setpoints)

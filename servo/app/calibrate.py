@@ -249,10 +249,6 @@ def with_exits(config: Config, results: list[ExitCalibration]) -> Config:
                                              for g in config.instruments))
 
 
-def with_camera(config: Config, intrinsics: CameraIntrinsics) -> Config:
-    return replace(config, camera=intrinsics)
-
-
 # -- markers -------------------------------------------------------------------------------
 def locate_markerless(config: Config, pictures: list[np.ndarray], rows) -> list[list]:
     """Each image's joints per instrument from the marker-less tracker (None where it gives

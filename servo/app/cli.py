@@ -19,8 +19,10 @@ from pathlib import Path
 from drivers.camera import CameraError
 from drivers.can.errors import CanError
 from drivers.teleop.scripted import ScriptError
+from estimator.calibration.errors import CalibrationError
 
 from .config import ConfigError, format_config, load_config
+from .errors import InputError
 
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 log = logging.getLogger("endoservo")
@@ -241,26 +243,19 @@ def _main(args) -> int:
             import json
 
             from .images import progress_bar
-            from .replay import ReplayError, print_result, replay
+            from .replay import print_result, replay
 
-            try:
-                result = replay(Path(args.file), load_config(args.config) if args.config
-                                else None, None if args.json else progress_bar("replay"))
-            except ReplayError as exc:
-                return _fail(str(exc))
+            result = replay(Path(args.file), load_config(args.config) if args.config
+                            else None, None if args.json else progress_bar("replay"))
             if args.json:
                 print(json.dumps(result, indent=2))
             else:
                 print_result(result)
             return EXIT_OK
         if args.command == "report":
-            from .report import ReportError, write_report
+            from .report import write_report
 
-            try:
-                path = write_report(Path(args.folder))
-            except ReportError as exc:
-                return _fail(str(exc))
-            print(f"report: {path}")
+            print(f"report: {write_report(Path(args.folder))}")
             return EXIT_OK
         if args.command == "calibrate" or args.command == "render" and args.what != "sequence":
             return _calibrate(args)
@@ -281,10 +276,7 @@ def _main(args) -> int:
                                   script=args.script, teleop=args.teleop,
                                   udp_port=args.udp_port, bus=args.bus,
                                   record=not args.no_record)
-            try:
-                return sim.main(config, opts, Path(args.out), progress_bar("sim"))
-            except sim.SimInputError as exc:
-                return _fail(str(exc))
+            return sim.main(config, opts, Path(args.out), progress_bar("sim"))
         if args.command == "bench" and args.what == "servo":
             from . import bench_servo
 
@@ -328,81 +320,74 @@ def _main(args) -> int:
         return _fail(str(exc))
     except ScriptError as exc:
         return _fail(str(exc))
-    except CameraError as exc:
+    except (CameraError, CalibrationError, InputError) as exc:
         return _fail(str(exc))
     return EXIT_OK
 
 
 def _calibrate(args) -> int:
-    from estimator.calibration import CalibrationError
     from estimator.calibration.board import Board
 
     from . import calibrate, images
 
-    try:
-        board = None
-        if getattr(args, "board", None):
-            board = Board(args.board, args.rows, args.cols, args.square_mm, args.marker_mm,
-                          args.dictionary)
-        if args.command == "calibrate" and args.what == "camera":
-            return calibrate.camera_command(Path(args.images), board, args.model,
-                                            Path(args.out))
-        config = load_config(args.config)
-        if args.command == "render":
-            out = Path(args.out)
-            if args.what == "board":
-                count = 20 if args.frames is None else args.frames
-                if count < 1 or not 0 <= args.blurred <= count:
-                    raise images.InputError("--frames must be >= 1 and --blurred in "
-                                            "[0, frames]")
-                calibrate.render_board_dir(config, out, board, count, args.seed, args.blurred)
-                print(f"rendered {count} board views to {out / 'frames'}; poses in "
-                      f"{out / 'truth.csv'}, the camera in {out / 'camera_truth.toml'}")
-            else:
-                readings, _ = calibrate.render_exit_dir(config, out, args.seed)
-                print(f"rendered {len(readings)} exit-calibration images to {out / 'frames'}; "
-                      f"motor readings in {out / 'joints.csv'}, true joints in "
-                      f"{out / 'truth.csv'}")
-            return EXIT_OK
-        if args.what == "exit":
-            from estimator.calibration.exit import ExitOptions
+    board = None
+    if getattr(args, "board", None):
+        board = Board(args.board, args.rows, args.cols, args.square_mm, args.marker_mm,
+                      args.dictionary)
+    if args.command == "calibrate" and args.what == "camera":
+        return calibrate.camera_command(Path(args.images), board, args.model,
+                                        Path(args.out))
+    config = load_config(args.config)
+    if args.command == "render":
+        out = Path(args.out)
+        if args.what == "board":
+            count = 20 if args.frames is None else args.frames
+            if count < 1 or not 0 <= args.blurred <= count:
+                raise images.InputError("--frames must be >= 1 and --blurred in "
+                                        "[0, frames]")
+            calibrate.render_board_dir(config, out, board, count, args.seed, args.blurred)
+            print(f"rendered {count} board views to {out / 'frames'}; poses in "
+                  f"{out / 'truth.csv'}, the camera in {out / 'camera_truth.toml'}")
+        else:
+            readings, _ = calibrate.render_exit_dir(config, out, args.seed)
+            print(f"rendered {len(readings)} exit-calibration images to {out / 'frames'}; "
+                  f"motor readings in {out / 'joints.csv'}, true joints in "
+                  f"{out / 'truth.csv'}")
+        return EXIT_OK
+    if args.what == "exit":
+        from estimator.calibration.exit import ExitOptions
 
-            options = ExitOptions(fit_bending_length=args.fit_bending_length,
-                                  fit_marker_offsets=args.fit_marker_offsets)
-            return calibrate.exit_command(config, Path(args.images), Path(args.joints),
-                                          Path(args.out), options)
-        return calibrate.markers_command(config, Path(args.images),
-                                         Path(args.joints) if args.joints else None,
-                                         Path(args.out),
-                                         Path(args.preview) if args.preview else None)
-    except (CalibrationError, images.InputError) as exc:
-        return _fail(str(exc))
+        options = ExitOptions(fit_bending_length=args.fit_bending_length,
+                              fit_marker_offsets=args.fit_marker_offsets)
+        return calibrate.exit_command(config, Path(args.images), Path(args.joints),
+                                      Path(args.out), options)
+    return calibrate.markers_command(config, Path(args.images),
+                                     Path(args.joints) if args.joints else None,
+                                     Path(args.out),
+                                     Path(args.preview) if args.preview else None)
 
 
 def _images(args, config) -> int:
     from . import images
 
-    try:
-        if args.command == "render":
-            frames = 300 if args.frames is None else args.frames
-            if frames < 1:
-                raise images.InputError("--frames must be >= 1")
-            out = Path(args.out)
-            images.render_dir(config, out, frames, args.seed, not args.no_markers,
-                              images.progress_bar("render"))
-            print(f"rendered {frames} frames to {out / 'frames'}; truth in "
-                  f"{out / 'truth.csv'}, encoder readings in {out / 'encoders.csv'}")
-            return EXIT_OK
-        failed = images.estimate(config, Path(args.input), args.method, Path(args.out),
-                                 Path(args.encoders) if args.encoders else None,
-                                 Path(args.video) if args.video else None,
-                                 images.progress_bar("estimate"),
-                                 log=lambda *a, **k: print(*a, **k))
-        print(f"estimates in {args.out}" + (f"; {failed} frames could not be read" if failed
-                                             else ""))
+    if args.command == "render":
+        frames = 300 if args.frames is None else args.frames
+        if frames < 1:
+            raise images.InputError("--frames must be >= 1")
+        out = Path(args.out)
+        images.render_dir(config, out, frames, args.seed, not args.no_markers,
+                          images.progress_bar("render"))
+        print(f"rendered {frames} frames to {out / 'frames'}; truth in "
+              f"{out / 'truth.csv'}, encoder readings in {out / 'encoders.csv'}")
         return EXIT_OK
-    except images.InputError as exc:
-        return _fail(str(exc))
+    failed = images.estimate(config, Path(args.input), args.method, Path(args.out),
+                             Path(args.encoders) if args.encoders else None,
+                             Path(args.video) if args.video else None,
+                             images.progress_bar("estimate"),
+                             log=lambda *a, **k: print(*a, **k))
+    print(f"estimates in {args.out}" + (f"; {failed} frames could not be read" if failed
+                                         else ""))
+    return EXIT_OK
 
 
 if __name__ == "__main__":

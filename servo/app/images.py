@@ -29,15 +29,12 @@ from estimator.markerless import MarkerlessDetector
 
 from .bench_estimator import FPS
 from .config import Config, format_config
+from .errors import InputError  # the image commands' own, re-exported
 
 ESTIMATE_COLUMNS = ("frame", "time_s", "instrument", "valid", "q1_mm", "q2_rad", "q3_rad",
                     "tip_x_mm", "tip_y_mm", "tip_z_mm", "tip_std_x_mm", "tip_std_y_mm",
                     "tip_std_z_mm", "residual_px", "markers_used")
 METHODS = ("marker", "markerless")
-
-
-class InputError(ValueError):
-    """Input the image commands cannot use (one line, exit code 2)."""
 
 
 # -- simulated sequences ---------------------------------------------------------------------

@@ -20,6 +20,7 @@ import numpy as np
 
 from .cdr import CdrReader
 from .config import Config, ConfigError, parse_config
+from .errors import InputError
 from .images import ImagePipeline
 from .telemetry import attachment, metadata, read_messages
 
@@ -28,7 +29,7 @@ __all__ = ["ReplayError", "replay"]
 AXES = ("x", "y", "z")
 
 
-class ReplayError(ValueError):
+class ReplayError(InputError):
     """A recording that cannot be replayed (one line, exit code 2)."""
 
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from servo.supervisor import ServoState
 
+from .errors import InputError
 from .plots import line_plot, state_timeline
 
 __all__ = ["ReportError", "RunData", "load_run", "write_report"]
@@ -31,7 +32,7 @@ __all__ = ["ReportError", "RunData", "load_run", "write_report"]
 JOINT_LABELS = (("insertion", "mm"), ("roll", "rad"), ("bending", "rad"))
 
 
-class ReportError(ValueError):
+class ReportError(InputError):
     """A run folder the report cannot be made from (one line, exit code 2)."""
 
 

@@ -195,10 +195,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                 if recorder is not None:
                     recorder.cycle(t, np.array([setpoints[o] for o in order]),
                                    np.array([fb.positions[o] for o in order]), targets)
-                    for i, c in enumerate(controllers):
-                        sup = c.supervisor
-                        recorder.state(t, i, sup.state.value,
-                                       sup.transitions[-1][3] if sup.transitions else "")
+                    recorder.supervisors(t, [c.supervisor for c in controllers])
                 fb = group.cycle(setpoints)
                 for f in fb.faults:
                     faults.append(str(f))

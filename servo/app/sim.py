@@ -38,6 +38,7 @@ from servo.supervisor import ServoState
 
 from .bench_can import bus_load_percent
 from .config import Config, format_config
+from .errors import InputError
 from .images import ImagePipeline, annotate, make_renderer
 from .report import write_report
 from .telemetry import RunRecording
@@ -77,7 +78,7 @@ class _Counter(can.Listener):
         self.frames += 1
 
 
-class SimInputError(ValueError):
+class SimInputError(InputError):
     """A simulation that cannot be run as asked (a UDP run without real time, a UDP run
     that heard nothing)."""
 
@@ -221,10 +222,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             # recording stays within its share of the cycle
             recording.mcap.cycle(t, log["setpoint"][k], log["motor"][k], last_targets,
                                  list(log["true"][k]) if k % 4 == 0 else None)
-            for i, c in enumerate(controllers):
-                sup = c.supervisor
-                recording.mcap.state(t, i, sup.state.value,
-                                     sup.transitions[-1][3] if sup.transitions else "")
+            recording.mcap.supervisors(t, [c.supervisor for c in controllers])
 
         def step(k: int, t: float) -> bool:
             nonlocal fb

@@ -148,6 +148,13 @@ class Recorder:
             self._last_state[i] = state
             self._put(self._write_state, t_s, i, state, before, why)
 
+    def supervisors(self, t_s: float, supervisors) -> None:
+        """Each instrument's `Supervisor`, in instrument order: its state when it changes,
+        with the reason of its last transition."""
+        for i, sup in enumerate(supervisors):
+            self.state(t_s, i, sup.state.value, sup.transitions[-1][3] if sup.transitions
+                       else "")
+
     def event(self, t_s: float, level: str, name: str, text: str) -> None:
         """A line in ``/rosout``: ``level`` info, warn or error."""
         if level not in _LEVEL:
@@ -356,12 +363,10 @@ class CanLogListener(can.Listener):
         self._logger = can.Logger(str(path))
         self._clock = clock
         self._start_s = start_ns / 1e9
-        self.frames = 0
 
     def on_message_received(self, msg: can.Message) -> None:
         # the frame is this listener's own copy (each receiving bus gets one): restamped in
         # place rather than copied, since it is called for every frame of every cycle
-        self.frames += 1
         msg.timestamp = self._start_s + self._clock()
         self._logger.on_message_received(msg)
 
