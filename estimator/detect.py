@@ -15,13 +15,15 @@ the whole frame):
    band that faces it, and where the tube bends away from the camera its nearer part hides
    the near side of the band behind it: the blob is a crescent whose centroid lies well off
    the axis point. So the detector synthesises the view of its own model at the predicted
-   pose (the tube's camera-facing facets, drawn far to near into a coarse label image), takes
+   pose (the tube's camera-facing facets of every instrument, drawn far to near into one
+   coarse label image, so the other instrument's tube covers a band as it does), takes
    the expected centroid of each band's visible facets, and subtracts its offset from the
    axis projection; a band predicted hidden is not searched for. The result estimates the
    projection of the axis point the model uses.
 
 The pixel noise reported with each point grows when the blob is smaller than the band would
-be (partly occluded, at the image edge). Nothing is an exception: a marker not found is NaN.
+be (partly occluded, at the image edge) and with the size of the visible-side correction.
+Nothing is an exception: a marker not found is NaN.
 """
 
 from __future__ import annotations
@@ -35,7 +37,14 @@ import numpy as np
 from .camera import CameraModel
 from .markers import MarkerSet
 from .model import InstrumentModel
-from .tube import arc_samples, quad_areas, ring_basis, tube_facets, visible_labels
+from .tube import (
+    TubeFacets,
+    arc_samples,
+    quad_areas,
+    ring_basis,
+    tube_facets,
+    visible_labels,
+)
 
 __all__ = ["DetectorSettings", "MarkerDetection", "MarkerDetector"]
 
@@ -49,6 +58,10 @@ class DetectorSettings:
     min_fill: float = 0.12  # blob area over its bounding box (a diagonal band fills ~0.2)
     synthesis_scale: float = 0.5  # resolution of the predicted view, relative to the image
     sigma_px: float = 0.5
+    # the visible-side correction comes from a coarse model of the view: this fraction of
+    # its size is taken as its 1-sigma error (measured on rendered views: 0.9 px RMS for
+    # 10-15 px corrections, 2.2 px beyond 25 px)
+    bias_uncertainty: float = 0.06
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,11 +111,12 @@ class MarkerDetector:
         """Markers of each instrument, given each one's predicted joints (3,)."""
         h, w = image.shape[:2]
         predictions, partial = [], []
-        for model, q, ms in zip(self.models, q_predicted, self.markers, strict=True):
-            predictions.append(self._predict(model, q, ms))
+        for pred in self._predict(q_predicted):
+            predictions.append(pred[:3])
             # the less of a band is in view, the less its centroid can be trusted: the
             # occlusion is predicted from a coarse model, never exactly
-            partial.append(0.5 * (1.0 - self._visible_fraction) * self._band_size)
+            visible_fraction, band_size = pred[3:]
+            partial.append(0.5 * (1.0 - visible_fraction) * band_size)
         full = [self._missing[i] >= self.settings.lost_after_frames
                 for i in range(len(self.models))]
         windows = [self._window(p[0], w, h, f) for p, f in zip(predictions, full, strict=True)]
@@ -123,54 +137,69 @@ class MarkerDetector:
                 ratio = expected[m] / a if a > 0 else np.inf
                 base = self.settings.sigma_px * float(np.clip(math.sqrt(max(ratio, 1.0)),
                                                               1.0, 5.0))
-                sigma[m] = math.hypot(base, float(partial[i][m]))
+                sigma[m] = math.hypot(base, float(partial[i][m]),
+                                      self.settings.bias_uncertainty * math.hypot(*bias[m]))
             found = np.isfinite(pixels[:, 0]).any()
             self._missing[i] = 0 if found else self._missing[i] + 1
             out.append(MarkerDetection(pixels, sigma, area, full[i]))
         return out
 
     # -- steps ---------------------------------------------------------------------------
-    def _predict(self, model: InstrumentModel, q: np.ndarray, markers: MarkerSet):
-        """Predicted axis pixels (3, 2) (NaN for a band predicted hidden), the offset of each
-        band's expected visible centroid from them (3, 2) px, and the expected visible area
-        of each band in pixels (3,)."""
-        g = model.geometry
-        P = model.points(q)
-        uv, ok = self.camera.project(P)
-        L = g.bending_length_mm
-        q1 = float(q[0])
-        centres = q1 + np.array([0.5 * L, L + g.b_offset_mm, L + g.tip_offset_mm])
-        arc, material = arc_samples(q1, L, g.distal_length_mm, centres, markers.width_mm, 0.8)
-        Pc, Rc = model.centreline(q, arc)
-        f = tube_facets(self.camera, Pc, Rc, 0.5 * g.diameter_mm, self._basis)
-        mat = material[f.segment]
+    def _predict(self, q_predicted: list[np.ndarray]) -> list[tuple]:
+        """Per instrument: predicted axis pixels (3, 2) (NaN for a band predicted hidden),
+        the offset of each band's expected visible centroid from them (3, 2) px, the
+        expected visible area of each band in pixels (3,), its visible fraction (3,) and
+        its size (square root of its whole area, px) (3,). All instruments are drawn into
+        one view, so a band that the other instrument's tube covers is seen as covered."""
+        parts = []
+        for i, (model, q, markers) in enumerate(zip(self.models, q_predicted, self.markers,
+                                                    strict=True)):
+            g = model.geometry
+            L = g.bending_length_mm
+            q1 = float(q[0])
+            centres = q1 + np.array([0.5 * L, L + g.b_offset_mm, L + g.tip_offset_mm])
+            arc, material = arc_samples(q1, L, g.distal_length_mm, centres, markers.width_mm,
+                                        0.8)
+            Pc, Rc = model.centreline(q, arc)
+            f = tube_facets(self.camera, Pc, Rc, 0.5 * g.diameter_mm, self._basis)
+            parts.append((f, material[f.segment] + 1 + 4 * i))
+        facets = TubeFacets(*(np.concatenate([getattr(f, k) for f, _ in parts])
+                              for k in ("corners", "centre", "normal", "dist", "ndv",
+                                        "segment")))
+        codes = np.concatenate([c for _, c in parts])
         scale = self.settings.synthesis_scale
-        label = visible_labels(f, mat + 1, (self.camera.height_px, self.camera.width_px),
+        label = visible_labels(facets, codes, (self.camera.height_px, self.camera.width_px),
                                scale, self._label)
-        centre_uv, cok = self.camera.project(f.centre)
-        areas = quad_areas(f.corners)
         h, w = label.shape
-        px = np.clip(np.round(np.nan_to_num(centre_uv) * scale).astype(int), 0, [w - 1, h - 1])
-        seen = cok & (label[px[:, 1], px[:, 0]] == mat + 1)
-        bias = np.zeros((3, 2))
-        expected = np.zeros(3)
-        self._visible_fraction = np.zeros(3)
-        self._band_size = np.zeros(3)
-        uv = uv.copy()
-        for m in range(3):
-            band = mat == m + 1
-            visible = band & seen
-            total = areas[band].sum()
-            a = areas[visible].sum()
-            if not ok[m] or total <= 0 or a < 0.25 * total:
-                uv[m] = np.nan  # predicted hidden: not searched for
-                continue
-            centroid = (centre_uv[visible] * areas[visible, None]).sum(axis=0) / a
-            bias[m] = centroid - uv[m]
-            expected[m] = a
-            self._visible_fraction[m] = a / total
-            self._band_size[m] = float(np.sqrt(total))
-        return uv, bias, expected
+        out = []
+        for i, (model, q) in enumerate(zip(self.models, q_predicted, strict=True)):
+            f, code = parts[i]
+            uv, ok = self.camera.project(model.points(q))
+            centre_uv, cok = self.camera.project(f.centre)
+            areas = quad_areas(f.corners)
+            px = np.clip(np.round(np.nan_to_num(centre_uv) * scale).astype(int), 0,
+                         [w - 1, h - 1])
+            seen = cok & (label[px[:, 1], px[:, 0]] == code)
+            bias = np.zeros((3, 2))
+            expected = np.zeros(3)
+            visible_fraction = np.zeros(3)
+            band_size = np.zeros(3)
+            uv = uv.copy()
+            for m in range(3):
+                band = code == 4 * i + m + 2
+                visible = band & seen
+                total = areas[band].sum()
+                a = areas[visible].sum()
+                if not ok[m] or total <= 0 or a < 0.25 * total:
+                    uv[m] = np.nan  # predicted hidden: not searched for
+                    continue
+                centroid = (centre_uv[visible] * areas[visible, None]).sum(axis=0) / a
+                bias[m] = centroid - uv[m]
+                expected[m] = a
+                visible_fraction[m] = a / total
+                band_size[m] = float(np.sqrt(total))
+            out.append((uv, bias, expected, visible_fraction, band_size))
+        return out
 
     def _window(self, uv: np.ndarray, w: int, h: int, full: bool):
         if full or not np.all(np.isfinite(uv)):

@@ -13,14 +13,16 @@ import math
 
 import numpy as np
 
-from estimator import InstrumentModel, PoseEstimate
+from estimator import EstimateReason, InstrumentModel, PointStatus, PoseEstimate
 from estimator.camera import CameraModel
 
-from .law import LawSettings, ServoLaw
+from .law import LawKind, LawSettings, ServoLaw
 from .smoothing import JointSmoother, MotionLimits
 from .supervisor import ServoState, Supervisor, SupervisorSettings, roll_scale
 
 __all__ = ["InstrumentController", "MotorHistory"]
+
+MIN_POINTS_UNCERTAIN = 2  # points an uncertain estimate needs to feed the image law
 
 
 class MotorHistory:
@@ -60,7 +62,7 @@ class InstrumentController:
                  limits: MotionLimits, supervisor: SupervisorSettings, period_s: float,
                  q0: np.ndarray) -> None:
         self.model = model
-        self.law = ServoLaw(model, camera, law, q0)
+        self.law = ServoLaw(model, camera, law, q0, period_s)
         self.smoother = JointSmoother(limits, period_s, q0)
         self.supervisor = Supervisor(supervisor)
         self.history = MotorHistory()
@@ -73,11 +75,25 @@ class InstrumentController:
 
     def on_estimate(self, estimate: PoseEstimate, pixels: np.ndarray,
                     sigma_px: np.ndarray | None = None) -> None:
-        """A processed frame: correct the law with it, compared with the model's state at its
-        capture time."""
+        """A processed frame: correct the law with the points the tracker used, compared
+        with the model's state at its capture time.
+
+        The tip law needs a valid tip estimate. The image law weighs each point by its own
+        pixel noise, so a frame whose tip estimate is too uncertain to be reported (a band
+        hidden behind the other instrument) still measures the joints and keeps the
+        feedback alive when two points were used. One point does not: it leaves a joint
+        unmeasured, and a partly covered band's bias, the same frame after frame, would
+        walk the offset along that joint."""
         state = self.history.state_at(estimate.time_s)
-        if not estimate.valid or state is None:  # nothing to compare with before a cycle
+        if state is None:  # nothing to compare with before the first cycle
             return
+        used = np.array([st is PointStatus.USED for st in estimate.point_status])
+        seen = estimate.valid or (self.law.settings.kind is LawKind.IBVS
+                                  and used.sum() >= MIN_POINTS_UNCERTAIN
+                                  and estimate.reason is EstimateReason.UNCERTAIN)
+        if not seen:
+            return
+        pixels = np.where(used[:, None], pixels, np.nan)
         self.law.correct(estimate, pixels, *state, sigma_px=sigma_px)
         self.estimate_time_s = estimate.time_s
 
@@ -85,7 +101,7 @@ class InstrumentController:
              q_motor: np.ndarray) -> np.ndarray:
         """The setpoint (3,) for this cycle."""
         engaged = self.law.advance(q_motor)
-        self.history.push(t, q_motor, self.law.band, engaged)
+        self.history.push(t, q_motor, self.law.output, engaged)
         sup = self.supervisor
         estimate_time = self.estimate_time_s if self.law.settings.feedback else t
         state = sup.update(t, estimate_time, teleop_time_s, deadman) \
@@ -102,7 +118,11 @@ class InstrumentController:
             self.target = np.array((t0 + f * d0, t1 + f * d1, t2 + f * d2))
             q_before = self.law.q_star.copy()
             q_star = self.law.target_joints(self.target)
-            reference = self.law.reference()
+            velocity = (q_star - q_before) / self.period_s if self._servoing else None
+            # the lag is led on a target the master moves within the speed limit; a jump
+            # the limit ramps ends abruptly, and a lead there would have to be pulled back
+            # through the backlash at the ramp's end: an overshoot
+            reference = self.law.reference(velocity if f == 1.0 else None)
             # the condition number only climbs near straight; far from it roll moves the tip
             scale = 1.0 if abs(q_star[2]) > 0.3 else roll_scale(
                 self.model.tip_jacobian(q_star), sup.settings.singular_low,
@@ -112,7 +132,6 @@ class InstrumentController:
                 reference[1] = self.reference[1] + scale * (reference[1] - self.reference[1])
             # feed-forward: the target's own motion; the camera's corrections of the offset
             # are steps ruckig takes as positions
-            velocity = (q_star - q_before) / self.period_s if self._servoing else None
             self.reference = reference
             self._servoing = True
             return self.smoother.step(self.reference, velocity)
@@ -127,4 +146,5 @@ class InstrumentController:
         self.smoother.reset(q)
         self.reference = self.smoother.position.copy()
         self.law.band = np.asarray(q, float).copy()
+        self.law.output = self.law.band.copy()
         self.law.q_star = self.law.band + self.law.d0

@@ -31,7 +31,14 @@ at the frame's capture time (the error's gradient with respect to ``b`` is -1/2 
 below, +1/2 from above, 0 inside). The reference inverts the operator: the motor is aimed
 half a band beyond the target in the direction the output must go, so a reversal crosses the
 band at once instead of waiting for the camera to see the tip lag. ``backlash_compensation=
-False`` keeps the plain offset law (``b`` stays 0); `backlash` is the online estimate.
+False`` keeps the plain offset law (``b`` stays 0); `backlash` is the online estimate,
+starting from the configured width (``calibrate exit`` measures it).
+
+Behind the band sits the tendon (``lag_s``, ``friction``): the output follows the band with a
+first-order lag once the pull exceeds the static friction, and sticks inside it. The law
+predicts the joints through that model (so the camera seeing the tip lag during a move is not
+taken for an offset, which made the motors hunt across the band at rest), pushes the band
+the friction further, and leads a target moving within the speed limit by the lag.
 """
 
 from __future__ import annotations
@@ -67,6 +74,12 @@ class LawSettings:
     pixel_sigma_px: float = 0.7
     max_backlash: tuple[float, float, float] = (3.0, 0.3, 0.4)  # mm, rad, rad
     hysteresis: tuple[float, float, float] = (0.01, 0.001, 0.001)  # a reversal's threshold
+    # the transmission behind the band, per joint (mm or rad; 0 for none): the width the
+    # band starts from (``calibrate exit`` measures it), the tendon's first-order lag, and
+    # its static friction (the output sticks while the pull stays inside it)
+    backlash: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    lag_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    friction: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 def _dls(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarray:
@@ -85,13 +98,21 @@ class ServoLaw:
     camera correction ``correct``."""
 
     def __init__(self, model: InstrumentModel, camera: CameraModel, settings: LawSettings,
-                 q0: np.ndarray) -> None:
+                 q0: np.ndarray, period_s: float = 0.004) -> None:
         self.model = model
         self.camera = camera
         self.settings = settings
-        self.d0 = np.zeros(3)  # slow offset: true joints minus the band's centre
-        self.width = np.zeros(3)  # the band's estimated width (the backlash)
+        self.d0 = np.zeros(3)  # slow offset: true joints minus the modelled output
+        # the band's estimated width (the backlash), from the configured one
+        # (the open-loop baseline is the IK alone: no model of the transmission either)
+        model_on = settings.feedback and settings.backlash_compensation
+        self.width = np.asarray(settings.backlash, float) * model_on
         self.band = np.asarray(q0, float).copy()  # where the band's centre is, joint units
+        self.output = self.band.copy()  # the band seen through the tendon's lag and friction
+        lag = np.asarray(settings.lag_s, float) * settings.feedback
+        self._alpha = np.where(lag > 0.0, -np.expm1(-period_s / np.maximum(lag, 1e-12)), 1.0)
+        self._lag = lag
+        self._friction = np.asarray(settings.friction, float) * settings.feedback
         self.q_star = np.asarray(q0, float).copy()
         self.unreachable = 0
         self._max = np.asarray(settings.max_offset)
@@ -105,7 +126,7 @@ class ServoLaw:
     @property
     def offset(self) -> np.ndarray:
         """True joints minus motor joints as the model predicts them now (3,)."""
-        return self.band + self.d0 - self._motor
+        return self.output + self.d0 - self._motor
 
     @property
     def backlash(self) -> np.ndarray:
@@ -118,6 +139,12 @@ class ServoLaw:
         low, high = q_motor - half, q_motor + half
         engaged = np.where(self.band < low, -1, np.where(self.band > high, 1, 0))
         self.band = np.clip(self.band, low, high)
+        # the tendon: the output follows the band with its lag once the pull exceeds the
+        # static friction, and sticks inside it (as the transmission is modelled)
+        gap = self.band - self.output
+        pull = gap - np.sign(gap) * self._friction
+        self.output = self.output + np.where(np.abs(gap) > self._friction,
+                                             self._alpha * pull, 0.0)
         self._motor = np.asarray(q_motor, float).copy()
         return engaged
 
@@ -131,24 +158,28 @@ class ServoLaw:
         self.q_star = result.q
         return result.q
 
-    def reference(self) -> np.ndarray:
-        """Motor reference: the band's centre must reach ``q* - d0``; aim the motor half a
-        band past it in the direction it must move (held inside the hysteresis)."""
+    def reference(self, velocity: np.ndarray | None = None) -> np.ndarray:
+        """Motor reference, the transmission inverted: the output must reach ``q* - d0``;
+        the band leads it by the lag times the target's joint velocity and by the friction
+        in the direction it must move, and the motor pushes the band from half a band
+        behind (the direction held inside the hysteresis)."""
         goal = self.q_star - self.d0
-        gap = goal - self.band
+        lead = goal if velocity is None else goal + self._lag * velocity
+        gap = lead - self.output
         aim = np.where(gap > self._hyst, 1.0, np.where(gap < -self._hyst, -1.0, self._aim))
         self._aim = aim
-        return goal + aim * 0.5 * self.width
+        return lead + aim * (0.5 * self.width + self._friction)
 
     def correct(self, estimate: PoseEstimate, pixels: np.ndarray,
-                band_at_capture: np.ndarray, engaged_at_capture: np.ndarray,
+                output_at_capture: np.ndarray, engaged_at_capture: np.ndarray,
                 sigma_px: np.ndarray | None = None) -> None:
-        """Update ``d0`` (and the backlash) from one valid estimate and its pixels (IBVS):
-        compared with what the model predicted at the frame's capture time."""
+        """Update ``d0`` (and the backlash) from one estimate (the tip law: a valid one)
+        and its pixels (IBVS: NaN for the points not to use), compared with what the
+        model predicted at the frame's capture time."""
         s = self.settings
-        if not (s.feedback and estimate.valid):
+        if not s.feedback or (s.kind is LawKind.TIP and not estimate.valid):
             return
-        q_pred = band_at_capture + self.d0
+        q_pred = output_at_capture + self.d0
         if s.kind is LawKind.TIP:
             e = estimate.p_cam_tip - self.model.tip(q_pred)
             J = self.model.tip_jacobian(estimate.q)

@@ -506,6 +506,9 @@ def _servo(t: _Table) -> ServoConfig | None:
     b_gain = t.number("backlash_gain", "per frame", 0, 1, default=dl.backlash_gain)
     drift = t.vector("offset_drift", 3, "[mm, rad, rad] per frame",
                      default=list(dl.offset_drift))
+    width = t.vector("backlash", 3, "[mm, rad, rad]", default=list(dl.backlash))
+    lag = t.vector("tendon_lag_s", 3, "[s, s, s]", default=list(dl.lag_s))
+    friction = t.vector("tendon_friction", 3, "[mm, rad, rad]", default=list(dl.friction))
     vel = t.vector("max_velocity", 3, "[mm/s, rad/s, rad/s]", default=list(dm.max_velocity))
     acc = t.vector("max_acceleration", 3, "[mm/s^2, rad/s^2, rad/s^2]",
                    default=list(dm.max_acceleration))
@@ -532,14 +535,20 @@ def _servo(t: _Table) -> ServoConfig | None:
     if drift is not None and not all(x >= 0 for x in drift):
         t.error("offset_drift", list(drift), "three numbers >= 0")
         return None
-    parts = (law, gain, damping, backlash, b_gain, drift, vel, acc, jerk, margin, est_to,
-             tel_to, tip_speed, low, high)
+    for key, v, hi in (("backlash", width, dl.max_backlash), ("tendon_lag_s", lag, (1.0,) * 3),
+                       ("tendon_friction", friction, (1.0, 0.2, 0.2))):
+        if v is not None and not all(0 <= x <= h for x, h in zip(v, hi, strict=True)):
+            t.error(key, list(v), "three numbers from 0 to " + ", ".join(f"{h:g}" for h in hi))
+            return None
+    parts = (law, gain, damping, backlash, b_gain, drift, width, lag, friction, vel, acc, jerk,
+             margin, est_to, tel_to, tip_speed, low, high)
     if any(p is None for p in parts):
         return None
     return ServoConfig(
         law=LawSettings(kind=LawKind(law), gain=gain, damping=damping,
                         backlash_compensation=backlash, backlash_gain=b_gain,
-                        offset_drift=drift),
+                        offset_drift=drift, backlash=tuple(width), lag_s=tuple(lag),
+                        friction=tuple(friction)),
         motion=MotionLimits(max_velocity=vel, max_acceleration=acc, max_jerk=jerk,
                             margin=margin),
         supervisor=SupervisorSettings(estimate_timeout_s=est_to, teleop_timeout_s=tel_to,
@@ -640,6 +649,8 @@ def _format_servo(s: ServoConfig) -> list[str]:
             f"backlash_compensation = {str(law.backlash_compensation).lower()}",
             f"backlash_gain = {law.backlash_gain!r}",
             f"offset_drift = {list(law.offset_drift)!r}",
+            f"backlash = {list(law.backlash)!r}", f"tendon_lag_s = {list(law.lag_s)!r}",
+            f"tendon_friction = {list(law.friction)!r}",
             f"max_velocity = {list(m.max_velocity)!r}",
             f"max_acceleration = {list(m.max_acceleration)!r}",
             f"max_jerk = {list(m.max_jerk)!r}", f"limit_margin = {list(m.margin)!r}",

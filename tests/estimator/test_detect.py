@@ -45,8 +45,8 @@ def test_visible_side_bias_correction_helps(config, scene):
     with_fix, without = [], []
     for image, truth in frames:
         found = det.detect(image, [tr.q for tr in truth])
-        for i, (d, tr) in enumerate(zip(found, truth, strict=True)):
-            _, bias, _ = det._predict(models[i], tr.q, config.markers[i])
+        predicted = det._predict([tr.q for tr in truth])
+        for d, tr, (_, bias, *_) in zip(found, truth, predicted, strict=True):
             for m in range(3):
                 if tr.visible[m] and np.isfinite(d.pixels[m, 0]):
                     with_fix.append(np.hypot(*(d.pixels[m] - tr.pixels[m])))
@@ -83,3 +83,37 @@ def test_full_frame_reacquisition_after_a_loss(config, scene):
     found = det.detect(image, offset)
     assert all(d.full_frame for d in found)
     assert sum(np.isfinite(d.pixels[:, 0]).sum() for d in found) >= 3
+
+
+def test_a_band_behind_the_other_instrument_is_predicted_hidden(config):
+    """Both instruments are drawn into one predicted view: where the left one's distal
+    bands pass behind the right one's tube (a pose of the default scenario, rendered: the
+    truth has them hidden), they are not searched for, so no covered crescent is taken for
+    the band; alone in the view they would be."""
+    models = [InstrumentModel(g) for g in config.instruments]
+    qs = [np.array([12.5, 0.45, 0.61]), np.array([9.15, -1.313, -0.268])]
+    _, truths = make_renderer(config, seed=0).render(qs, 0)
+    assert list(truths[0].visible) == [True, False, False]
+    both = _detector(config, models)._predict(qs)
+    alone = MarkerDetector(make_camera(config.camera), models[:1],
+                           list(config.markers)[:1])._predict(qs[:1])
+    assert np.all(np.isnan(both[0][0][1:])) and np.all(np.isfinite(both[0][0][0]))
+    assert np.all(np.isfinite(alone[0][0]))
+
+
+def test_the_reported_noise_grows_with_the_visible_side_correction(config, scene):
+    _, frames, models = scene
+    det = _detector(config, models)
+    pairs = []
+    for image, truth in frames:
+        found = det.detect(image, [tr.q for tr in truth])
+        predicted = det._predict([tr.q for tr in truth])
+        for d, (_, bias, *_) in zip(found, predicted, strict=True):
+            for m in range(3):
+                if np.isfinite(d.sigma_px[m]):
+                    pairs.append((np.hypot(*bias[m]), d.sigma_px[m]))
+    pairs = np.array(pairs)
+    floor = det.settings.bias_uncertainty * pairs[:, 0]
+    assert np.all(pairs[:, 1] >= floor - 1e-9)
+    big = pairs[:, 0] > np.median(pairs[:, 0])
+    assert np.median(pairs[big, 1]) > np.median(pairs[~big, 1])

@@ -129,3 +129,45 @@ def test_an_estimate_before_the_first_cycle_is_ignored(model, fisheye):
     c.on_estimate(Tracker(model, fisheye).update(uv, 0.5, q, 0.0), uv)
     np.testing.assert_array_equal(c.law.d0, 0.0)
     assert math.isnan(c.estimate_time_s)
+
+
+def _estimate(q, statuses, valid, reason, t):
+    from estimator import PoseEstimate
+
+    return PoseEstimate(q=np.asarray(q, float), cov_q=np.eye(3), p_cam_tip=np.zeros(3),
+                        cov_tip=np.eye(3) * (0.01 if valid else 4.0), residual_px=0.5,
+                        point_status=tuple(statuses), valid=valid, reason=reason,
+                        iterations=3, time_s=t)
+
+
+def test_uncertain_frames_feed_the_image_law_only_with_two_points(model, fisheye):
+    """A frame whose tip estimate is too uncertain (bands behind the other instrument) keeps
+    the feedback fresh with two points used, not with one; points the tracker rejected never
+    reach the law."""
+    from estimator import EstimateReason, PointStatus
+
+    used, gone = PointStatus.USED, PointStatus.NOT_FINITE
+    q0 = np.array([20.0, 0.6, 0.8])
+    c = _controller(model, fisheye, q0)
+    c.step(0.0, model.tip(q0), 0.0, True, q0)
+    uv, _ = fisheye.project(model.points(q0 + np.array([0.3, 0.02, 0.03])))
+    c.on_estimate(_estimate(q0, (used, gone, gone), False, EstimateReason.UNCERTAIN, 0.0),
+                  uv)
+    assert math.isnan(c.estimate_time_s)
+    np.testing.assert_array_equal(c.law.d0, 0.0)  # nothing learnt from one point
+    c.on_estimate(_estimate(q0, (used, gone, used), False, EstimateReason.UNCERTAIN, 0.0),
+                  uv)
+    assert c.estimate_time_s == 0.0 and np.any(c.law.d0 != 0.0)
+    # a point the tracker gated out is not used, whatever its pixels say
+    c2 = _controller(model, fisheye, q0)
+    c2.step(0.0, model.tip(q0), 0.0, True, q0)
+    bad = uv.copy()
+    bad[1] += 40.0
+    gated = (used, PointStatus.GATED, used)
+    c2.on_estimate(_estimate(q0, gated, False, EstimateReason.UNCERTAIN, 0.0), bad)
+    np.testing.assert_allclose(c2.law.d0, c.law.d0)
+    c3 = _controller(model, fisheye, q0)
+    c3.step(0.0, model.tip(q0), 0.0, True, q0)
+    c3.on_estimate(_estimate(q0, (used, gone, gone), False, EstimateReason.NO_POINTS, 0.0),
+                   uv)
+    assert math.isnan(c3.estimate_time_s)

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -136,3 +137,67 @@ def test_target_joints_feed_forward_the_ik(model, fisheye):
 
 def test_fisheye_fixture_is_the_config_camera(config, fisheye):
     assert make_camera(config.camera).intrinsics == fisheye.intrinsics
+
+
+def _hold_behind_a_tendon(model, fisheye, settings, q0, q_goal, seconds=8.0):
+    """The law holding one target through a plant with backlash on every joint and a
+    lagging, sticking tendon on bending (the sim's defaults), an ideal drive, a camera frame
+    every 8 cycles seen 2 cycles late. Returns the tip error over the last half and the
+    number of bending reversals of the motor there."""
+    from drivers.sim.transmission import JointTransmission, TransmissionState
+
+    plant = [TransmissionState(JointTransmission(backlash=1.0), q0[0]),
+             TransmissionState(JointTransmission(backlash=math.radians(6.0)), q0[1]),
+             TransmissionState(JointTransmission(backlash=math.radians(8.0),
+                                                 time_constant_s=0.06,
+                                                 friction=math.radians(0.5)), q0[2])]
+    law = ServoLaw(model, fisheye, settings, q0)
+    tracker = Tracker(model, fisheye)
+    pending = []
+    errors, motors = [], []
+    n = int(seconds / 0.004)
+    for k in range(n):
+        t = k * 0.004
+        law.q_star = q_goal
+        motor = law.reference()
+        engaged = law.advance(motor)
+        q_true = np.array([p.update(m, 0.004) for p, m in zip(plant, motor, strict=True)])
+        if k % 8 == 0:
+            pending.append((k + 2, t, q_true.copy(), motor + law.offset, law.output.copy(),
+                            engaged))
+        while pending and pending[0][0] <= k:
+            _, tc, qc, prior, out, eng = pending.pop(0)
+            uv, _ = fisheye.project(model.points(qc))
+            law.correct(tracker.update(uv, 0.3, prior, time_s=tc), uv, out, eng)
+        if k >= n // 2:
+            errors.append(np.linalg.norm(model.tip(q_true) - model.tip(q_goal)))
+            motors.append(motor[2])
+    steps = np.diff(motors)
+    steps = steps[np.abs(steps) > 1e-6]
+    reversals = int(np.sum(np.diff(np.sign(steps)) != 0))
+    return float(np.sqrt(np.mean(np.square(errors)))), reversals
+
+
+def test_the_tendon_model_stops_the_motors_hunting_at_rest(model, fisheye):
+    """Without the tendon's lag and friction in its model, the law takes the lag it sees for
+    an offset, overshoots, reverses across the band and hunts; with them it settles."""
+    q0 = np.array([18.0, 0.6, 0.8])
+    q_goal = q0 + np.array([1.5, -0.15, -0.2])  # every joint reverses on the way
+    base = LawSettings(backlash=(1.0, math.radians(6.0), math.radians(8.0)))
+    plain = _hold_behind_a_tendon(model, fisheye, base, q0, q_goal)
+    tendon = _hold_behind_a_tendon(
+        model, fisheye, dataclasses.replace(base, lag_s=(0.0, 0.0, 0.06),
+                                            friction=(0.0, 0.0, math.radians(0.5))),
+        q0, q_goal)
+    assert tendon[1] <= 2, tendon  # at rest: the motor stays put
+    assert plain[1] >= 3 * max(tendon[1], 1), (plain, tendon)
+    assert tendon[0] < 0.1 and tendon[0] < 0.5 * plain[0], (plain, tendon)
+
+
+def test_the_open_loop_baseline_has_no_transmission_model(model, fisheye):
+    q = np.array([18.0, 0.5, 0.8])
+    law = ServoLaw(model, fisheye, LawSettings(feedback=False, backlash=(1.0, 0.1, 0.1),
+                                               lag_s=(0.0, 0.0, 0.06)), q)
+    law.q_star = q + 0.05
+    np.testing.assert_array_equal(law.backlash, 0.0)
+    np.testing.assert_allclose(law.reference(np.ones(3)), q + 0.05)  # the IK, nothing else
