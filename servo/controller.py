@@ -71,6 +71,7 @@ class InstrumentController:
         self.target: np.ndarray | None = None  # the rate-limited tip target
         self.reference = np.asarray(q0, float).copy()
         self.roll_scaled = 0
+        self.confirmed_only = 0  # frames that kept the feedback fresh by one band's check
         self._servoing = False
 
     def on_estimate(self, estimate: PoseEstimate, pixels: np.ndarray,
@@ -88,14 +89,17 @@ class InstrumentController:
         if state is None:  # nothing to compare with before the first cycle
             return
         used = np.array([st is PointStatus.USED for st in estimate.point_status])
-        seen = estimate.valid or (self.law.settings.kind is LawKind.IBVS
-                                  and used.sum() >= MIN_POINTS_UNCERTAIN
-                                  and estimate.reason is EstimateReason.UNCERTAIN)
-        if not seen:
-            return
+        uncertain = (self.law.settings.kind is LawKind.IBVS
+                     and estimate.reason is EstimateReason.UNCERTAIN)
         pixels = np.where(used[:, None], pixels, np.nan)
-        self.law.correct(estimate, pixels, *state, sigma_px=sigma_px)
-        self.estimate_time_s = estimate.time_s
+        if estimate.valid or (uncertain and used.sum() >= MIN_POINTS_UNCERTAIN):
+            self.law.correct(estimate, pixels, *state, sigma_px=sigma_px)
+            self.estimate_time_s = estimate.time_s
+        elif uncertain and used.sum() == 1 and self.law.confirms(pixels, state[0], sigma_px):
+            # one band in view: it corrects nothing, but it shows the model right where
+            # it can see, so the model carries the motion until that check fails
+            self.estimate_time_s = estimate.time_s
+            self.confirmed_only += 1
 
     def step(self, t: float, tip_target: np.ndarray, teleop_time_s: float, deadman: bool,
              q_motor: np.ndarray) -> np.ndarray:

@@ -53,6 +53,8 @@ from estimator.camera import CameraModel
 
 __all__ = ["LawKind", "LawSettings", "ServoLaw"]
 
+CONFIRM_GATE = 11.8  # chi-square, 2 dof, 99.7 %: a seen point that confirms the model
+
 
 class LawKind(enum.Enum):
     IBVS = "ibvs"
@@ -169,6 +171,22 @@ class ServoLaw:
         aim = np.where(gap > self._hyst, 1.0, np.where(gap < -self._hyst, -1.0, self._aim))
         self._aim = aim
         return lead + aim * (0.5 * self.width + self._friction)
+
+    def confirms(self, pixels: np.ndarray, output_at_capture: np.ndarray,
+                 sigma_px: np.ndarray | None = None, gate: float = CONFIRM_GATE) -> bool:
+        """Whether the seen points (NaN rows not) lie where the model predicted them at
+        the frame's capture time, each within ``gate`` of its pixel noise (chi-square,
+        two degrees of freedom: 11.8 is 99.7 %)."""
+        seen = np.all(np.isfinite(pixels), axis=1)
+        if not seen.any():
+            return False
+        uv, ok = self.camera.project(self.model.points(output_at_capture + self.d0))
+        sig = np.full(3, self.settings.pixel_sigma_px) if sigma_px is None else np.where(
+            np.isfinite(sigma_px), sigma_px, self.settings.pixel_sigma_px)
+        if not np.all(ok[seen]):
+            return False
+        d2 = np.sum(np.square(pixels[seen] - uv[seen]), axis=1) / np.square(sig[seen])
+        return bool(np.all(d2 <= gate))
 
     def correct(self, estimate: PoseEstimate, pixels: np.ndarray,
                 output_at_capture: np.ndarray, engaged_at_capture: np.ndarray,

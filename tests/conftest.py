@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,46 @@ from servo.app.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_TOML = ROOT / "configs" / "sim.toml"
+
+
+class HostStalls:
+    """When the whole machine stalled: a separate, idle process sleeps 1 ms at a time and
+    reports every wake-up later than ``threshold_s``, on the system-wide monotonic clock.
+
+    On this virtual machine a bare sleep loop has been seen waking up to 90 ms late, tens of
+    times a minute, with nothing else running: a drive's TPDO is then late past the 20 ms
+    feedback timeout through no fault of the code. The cross-process tests check each late
+    cycle against these stalls instead of a fixed count that such a minute would break."""
+
+    _CODE = ("import sys, time\n"
+             "th = float(sys.argv[1])\n"
+             "while True:\n"
+             "    t = time.monotonic(); time.sleep(0.001); d = time.monotonic()\n"
+             "    if d - t > th: print(t, d, flush=True)\n")
+
+    def __init__(self, threshold_s: float = 0.008) -> None:
+        self._proc = subprocess.Popen([sys.executable, "-c", self._CODE, str(threshold_s)],
+                                      stdout=subprocess.PIPE, text=True)
+        self.intervals: list[tuple[float, float]] = []
+
+    def stop(self) -> list[tuple[float, float]]:
+        if self._proc.poll() is None:
+            self._proc.kill()
+            out = self._proc.communicate()[0]
+            self.intervals = [tuple(map(float, line.split())) for line in out.splitlines()
+                              if line.strip()]
+        return self.intervals
+
+    def during(self, t0: float, t1: float) -> bool:
+        """Whether a stall overlapped [t0, t1]."""
+        return any(a < t1 and b > t0 for a, b in self.intervals)
+
+
+@pytest.fixture
+def host_stalls():
+    stalls = HostStalls()
+    yield stalls
+    stalls.stop()
 
 
 @pytest.fixture(scope="session")

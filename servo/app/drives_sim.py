@@ -12,8 +12,10 @@ that fails under it ends the process with exit code 3 and the reason.
 
 from __future__ import annotations
 
+import gc
 import logging
 import signal
+import sys
 import threading
 import time
 
@@ -22,6 +24,7 @@ from drivers.can.errors import CanError
 from drivers.sim.drives import DriveBank
 
 from .config import Config
+from .run import SWITCH_INTERVAL_S
 
 EXIT_OK, EXIT_FAULT = 0, 3
 
@@ -115,6 +118,13 @@ def main(config: Config, start_server: bool, log_path=None, camera_port: int | N
             cam = f"; camera on stream://{host}:{port}"
         else:
             cam = ""
+        # the simulated drives answer each SYNC on the bus's receive thread: it gets the
+        # interpreter back within 0.2 ms (not the default 5 ms), and the collector's full
+        # passes over what was built (tens of ms, over the 20 ms feedback timeout) are
+        # kept off it, as `run` does on its side
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+        gc.collect()
+        gc.freeze()
         print(f"drives-sim: {len(bank.drives)} drives (nodes {nodes}) on "
               f"{config.bus.interface} {config.bus.channel}; SYNC is the clock{cam}; "
               "SIGINT/SIGTERM stops", flush=True)

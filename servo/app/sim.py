@@ -353,6 +353,7 @@ def report(config: Config, closed: dict, open_loop: dict | None) -> dict:
                  "settling_times_s": settling,
                  "overshoot_percent": max(overshoot) if overshoot else math.nan,
                  "roll_scaled_cycles": closed["controllers"][i].roll_scaled,
+                 "model_carried_frames": closed["controllers"][i].confirmed_only,
                  "unreachable_targets": closed["controllers"][i].law.unreachable}
         if open_loop is not None:
             ot = open_loop["log"]["true"][:, i]

@@ -67,14 +67,19 @@ def hil(tmp_path, no_gc_pauses):
 
 
 def _paced(group, targets_at, cycles, period_s, on_cycle=None):
-    """Fixed rate on absolute deadlines; returns (feedbacks, start times, durations)."""
+    """Fixed rate on absolute deadlines, without a catch-up burst after a stall (deadlines
+    more than a period past are dropped, as `FixedRateLoop` does: a burst of SYNCs would
+    only queue up behind the stall in the other processes); returns (feedbacks, start
+    times, durations)."""
     feedbacks, starts, durations = [], [], []
-    t0 = time.monotonic()
+    deadline = time.monotonic()
     for k in range(cycles):
-        deadline = t0 + k * period_s
         delay = deadline - time.monotonic()
         if delay > 0:
             time.sleep(delay)
+        elif delay < -period_s:
+            deadline = time.monotonic()
+        deadline += period_s
         start = time.monotonic()
         fb = group.cycle(targets_at(k))
         durations.append(time.monotonic() - start)
@@ -85,24 +90,46 @@ def _paced(group, targets_at, cycles, period_s, on_cycle=None):
     return feedbacks, np.array(starts), np.array(durations)
 
 
-def test_enable_2000_csp_cycles_at_250_hz_disable(hil):
+def late_cycles_not_explained(missed_by_cycle, starts, durations, stalls) -> list[int]:
+    """The cycles whose feedback was late (their missed count rose) without the machine
+    stalling during them or in the 20 ms before."""
+    rises = np.nonzero(np.diff(np.concatenate([[0], missed_by_cycle])))[0]
+    return [int(k) for k in rises
+            if not stalls.during(starts[k] - 0.02, starts[k] + durations[k])]
+
+
+def test_enable_2000_csp_cycles_at_250_hz_disable(hil, host_stalls):
     config, group, proc = hil
     fb = group.start()
     q0 = fb.positions.copy()
     period = config.can.period_s
     amplitude = np.array([2.0, 0.3, 0.2, 2.0, 0.3, 0.2])
+    missed = []
 
     def targets(k):
         return q0 + amplitude * math.sin(2 * math.pi * 0.5 * k * period)
 
-    feedbacks, starts, durations = _paced(group, targets, 2000, period)
+    feedbacks, starts, durations = _paced(
+        group, targets, 2000, period, lambda k, fb: missed.append(group.missed_feedback))
+    stalls = host_stalls.stop()
     assert not any(f.faults for f in feedbacks), [f.faults for f in feedbacks if f.faults]
     # a cycle whose TPDOs cross three processes later than the 20 ms timeout is counted and
-    # tolerated (five in a row would be a fault, and there is none); on this two-core
-    # machine one such cycle in 2000 has been seen about one run in four
-    assert group.missed_feedback <= 3 * len(config.drives)
-    # positions: each TPDO reports the motor after it followed the previous target
-    errors = np.array([np.abs(feedbacks[k].positions - targets(k)) for k in range(1000, 2000)])
+    # tolerated (five in a row would be a fault, and there is none). Every late one seen
+    # here came with the whole machine stalling (tens of ms, `HostStalls`); one cycle
+    # without is allowed, for a stall the watching process slept through
+    unexplained = late_cycles_not_explained(missed, np.array(starts), np.array(durations),
+                                            host_stalls)
+    assert len(unexplained) <= 1, (unexplained, group.missed_feedback, stalls)
+    # positions: each TPDO reports the motor after it followed the previous target. Near a
+    # stall the feedback is the last received, which may answer an earlier SYNC (TPDOs
+    # carry no SYNC count: a late one is the drive's newest state, as in any process
+    # image), so the check takes the cycles with no stall and no late cycle in 100 ms
+    rises = np.nonzero(np.diff(np.concatenate([[0], missed])))[0]
+    fresh = [k for k in range(1000, 2000)
+             if not host_stalls.during(starts[k] - 0.1, starts[k] + durations[k])
+             and not np.any((rises <= k) & (rises > k - 25))]
+    assert len(fresh) >= 800, len(fresh)
+    errors = np.array([np.abs(feedbacks[k].positions - targets(k)) for k in fresh])
     assert errors[:, [0, 3]].max() < 0.02  # mm
     assert errors[:, [1, 2, 4, 5]].max() < 0.005  # rad
     # timing: the rate held, and the round trip over two processes fits in the period

@@ -19,7 +19,7 @@ from tests.drivers.test_hil import (
 )
 
 
-def test_run_follows_the_script_in_real_time(hil, tmp_path):  # noqa: F811
+def test_run_follows_the_script_in_real_time(hil, tmp_path, host_stalls):  # noqa: F811
     config, group, proc = hil
     path = next(p for p in tmp_path.iterdir() if p.suffix == ".toml")
     out = tmp_path / "run"
@@ -28,8 +28,12 @@ def test_run_follows_the_script_in_real_time(hil, tmp_path):  # noqa: F811
                           text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     rep = json.loads((out / "report.json").read_text())
-    # as in test_hil: a late cycle is counted and tolerated, a fault would not be
-    assert rep["faults"] == [] and rep["missed_feedback"] <= 3 * len(config.drives)
+    # as in test_hil: a late cycle is counted and tolerated, a fault would not be; beyond
+    # three, each must have a stall of the whole machine (15 ms or more) to answer for it
+    long_stalls = sum(b - a >= 0.015 for a, b in host_stalls.stop())
+    late_cycles = rep["missed_feedback"] / len(config.drives)
+    assert rep["faults"] == [] and late_cycles <= 3 + long_stalls, (rep["missed_feedback"],
+                                                                    host_stalls.intervals)
     assert rep["loop"]["cycles"] == 750
     assert rep["loop"]["jitter_us"]["median"] < 1000  # real time, on its deadlines
     assert rep["model_tip_vs_target_mm"]["median"] < 0.5

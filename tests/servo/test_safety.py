@@ -141,9 +141,9 @@ def _estimate(q, statuses, valid, reason, t):
 
 
 def test_uncertain_frames_feed_the_image_law_only_with_two_points(model, fisheye):
-    """A frame whose tip estimate is too uncertain (bands behind the other instrument) keeps
-    the feedback fresh with two points used, not with one; points the tracker rejected never
-    reach the law."""
+    """A frame whose tip estimate is too uncertain (bands behind the other instrument)
+    corrects the law with two points used; one point only keeps the feedback fresh when it
+    lies where the model predicts it; points the tracker rejected never reach the law."""
     from estimator import EstimateReason, PointStatus
 
     used, gone = PointStatus.USED, PointStatus.NOT_FINITE
@@ -151,10 +151,18 @@ def test_uncertain_frames_feed_the_image_law_only_with_two_points(model, fisheye
     c = _controller(model, fisheye, q0)
     c.step(0.0, model.tip(q0), 0.0, True, q0)
     uv, _ = fisheye.project(model.points(q0 + np.array([0.3, 0.02, 0.03])))
-    c.on_estimate(_estimate(q0, (used, gone, gone), False, EstimateReason.UNCERTAIN, 0.0),
+    c.on_estimate(_estimate(q0, (gone, gone, used), False, EstimateReason.UNCERTAIN, 0.0),
                   uv)
-    assert math.isnan(c.estimate_time_s)
+    assert math.isnan(c.estimate_time_s)  # one point, away from the model's prediction
     np.testing.assert_array_equal(c.law.d0, 0.0)  # nothing learnt from one point
+    # one point where the model predicts it confirms the model: fresh, nothing corrected
+    c1 = _controller(model, fisheye, q0)
+    c1.step(0.0, model.tip(q0), 0.0, True, q0)
+    right, _ = fisheye.project(model.points(q0))
+    c1.on_estimate(_estimate(q0, (gone, gone, used), False, EstimateReason.UNCERTAIN, 0.0),
+                   right + 0.3)
+    assert c1.estimate_time_s == 0.0 and c1.confirmed_only == 1
+    np.testing.assert_array_equal(c1.law.d0, 0.0)
     c.on_estimate(_estimate(q0, (used, gone, used), False, EstimateReason.UNCERTAIN, 0.0),
                   uv)
     assert c.estimate_time_s == 0.0 and np.any(c.law.d0 != 0.0)

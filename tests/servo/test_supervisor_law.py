@@ -201,3 +201,16 @@ def test_the_open_loop_baseline_has_no_transmission_model(model, fisheye):
     law.q_star = q + 0.05
     np.testing.assert_array_equal(law.backlash, 0.0)
     np.testing.assert_allclose(law.reference(np.ones(3)), q + 0.05)  # the IK, nothing else
+
+
+def test_one_seen_point_confirms_the_model_only_where_it_is_predicted(model, fisheye):
+    q = np.array([18.0, 0.5, 0.8])
+    law = ServoLaw(model, fisheye, LawSettings(), q)
+    uv, _ = fisheye.project(model.points(q))
+    one = np.full((3, 2), np.nan)
+    one[2] = uv[2] + 1.0  # 1.4 px off, the noise 0.7 px: 2 sigma
+    assert law.confirms(one, q)
+    one[2] = uv[2] + 5.0  # 10 sigma
+    assert not law.confirms(one, q)
+    assert law.confirms(one, q, sigma_px=np.full(3, 3.0))  # a noisier band: within it
+    assert not law.confirms(np.full((3, 2), np.nan), q)  # nothing seen confirms nothing
