@@ -64,6 +64,12 @@ class InstrumentController:
         self.model = model
         self.law = ServoLaw(model, camera, law, q0, period_s)
         self.smoother = JointSmoother(limits, period_s, q0)
+        # the backlash crossing, added to the smoothed reference, with its own limits
+        self.crossing = JointSmoother(limits.crossing(self.law.crossing_reach), period_s,
+                                      np.zeros(3))
+        self._split = limits.split
+        self._lo = np.asarray(limits.lower) + np.asarray(limits.margin)
+        self._hi = np.asarray(limits.upper) - np.asarray(limits.margin)
         self.supervisor = Supervisor(supervisor)
         self.history = MotorHistory()
         self.period_s = period_s
@@ -126,7 +132,9 @@ class InstrumentController:
             # the lag is led on a target the master moves within the speed limit; a jump
             # the limit ramps ends abruptly, and a lead there would have to be pulled back
             # through the backlash at the ramp's end: an overshoot
-            reference = self.law.reference(velocity if f == 1.0 else None)
+            reference, crossing = self.law.reference_parts(velocity if f == 1.0 else None)
+            reference = reference + np.where(self._split, 0.0, crossing)
+            crossing = np.where(self._split, crossing, 0.0)
             # the condition number only climbs near straight; far from it roll moves the tip
             scale = 1.0 if abs(q_star[2]) > 0.3 else roll_scale(
                 self.model.tip_jacobian(q_star), sup.settings.singular_low,
@@ -134,20 +142,28 @@ class InstrumentController:
             if scale < 1.0:
                 self.roll_scaled += 1
                 reference[1] = self.reference[1] + scale * (reference[1] - self.reference[1])
+                crossing[1] = self.crossing.position[1] + scale * (
+                    crossing[1] - self.crossing.position[1])
             # feed-forward: the target's own motion; the camera's corrections of the offset
             # are steps ruckig takes as positions
             self.reference = reference
             self._servoing = True
-            return self.smoother.step(self.reference, velocity)
+            return self._sum(self.smoother.step(self.reference, velocity),
+                             self.crossing.step(crossing))
         # HOLD and the rest: brake to rest within the limits, no reversal, and stay there
         self._servoing = False
         setpoint = self.smoother.brake()
         self.reference = setpoint.copy()
-        return setpoint
+        return self._sum(setpoint, self.crossing.brake())
+
+    def _sum(self, main: np.ndarray, crossing: np.ndarray) -> np.ndarray:
+        """The setpoint: the smoothed reference plus the crossing, inside the joint range."""
+        return np.clip(main + crossing, self._lo, self._hi)
 
     def hold_here(self, q: np.ndarray) -> None:
         """After enabling or a reset: everything starts from rest at the motors."""
         self.smoother.reset(q)
+        self.crossing.reset(np.zeros(3))
         self.reference = self.smoother.position.copy()
         self.law.band = np.asarray(q, float).copy()
         self.law.output = self.law.band.copy()

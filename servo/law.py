@@ -165,12 +165,25 @@ class ServoLaw:
         the band leads it by the lag times the target's joint velocity and by the friction
         in the direction it must move, and the motor pushes the band from half a band
         behind (the direction held inside the hysteresis)."""
+        lead, crossing = self.reference_parts(velocity)
+        return lead + crossing
+
+    def reference_parts(self, velocity: np.ndarray | None = None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """`reference` in two parts: where the band must lead the output, and the motor's
+        place relative to the band (half a band and the friction, on the side it must push
+        from), which a reversal crosses while the tip stays put."""
         goal = self.q_star - self.d0
         lead = goal if velocity is None else goal + self._lag * velocity
         gap = lead - self.output
         aim = np.where(gap > self._hyst, 1.0, np.where(gap < -self._hyst, -1.0, self._aim))
         self._aim = aim
-        return lead + aim * (0.5 * self.width + self._friction)
+        return lead, aim * (0.5 * self.width + self._friction)
+
+    @property
+    def crossing_reach(self) -> np.ndarray:
+        """How far the crossing part can ever go: half the largest band, and the friction."""
+        return 0.5 * self._max_b + self._friction
 
     def confirms(self, pixels: np.ndarray, output_at_capture: np.ndarray,
                  sigma_px: np.ndarray | None = None, gate: float = CONFIRM_GATE) -> bool:

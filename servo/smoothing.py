@@ -37,6 +37,33 @@ class MotionLimits:
     lower: tuple[float, float, float] = (5.0, -3.14159265, -1.6)
     upper: tuple[float, float, float] = (35.0, 3.14159265, 1.6)
     margin: tuple[float, float, float] = (0.5, 0.05, 0.05)
+    # crossing the backlash band the tip does not move: on a joint with a crossing velocity
+    # above 0 that part of the motion is smoothed on its own, with these limits, and added
+    # (the sum of both velocities must stay within the motor's); 0: it goes with the rest
+    crossing_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    crossing_acceleration: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    crossing_jerk: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def split(self) -> np.ndarray:
+        """The joints whose band crossing is smoothed on its own (3,) bool."""
+        return np.asarray(self.crossing_velocity, float) > 0.0
+
+    def crossing(self, reach: np.ndarray) -> MotionLimits:
+        """The limits of the band-crossing part, which stays within ``reach`` (3,) of 0 (a
+        joint not split keeps it at 0, its limits then the joint's own)."""
+        split = self.split
+        reach = tuple(float(x) for x in reach)
+
+        def pick(own, other):
+            return tuple(float(o if s else x) for s, o, x in zip(split, own, other,
+                                                                   strict=True))
+
+        return MotionLimits(max_velocity=pick(self.crossing_velocity, self.max_velocity),
+                            max_acceleration=pick(self.crossing_acceleration,
+                                                  self.max_acceleration),
+                            max_jerk=pick(self.crossing_jerk, self.max_jerk),
+                            lower=tuple(-x for x in reach), upper=reach, margin=(0.0,) * 3)
 
 
 class JointSmoother:

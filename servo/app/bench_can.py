@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import socket
 import subprocess
 import sys
@@ -29,6 +30,7 @@ from drivers.can.drive import DriveGroup
 from drivers.sim.rig import InProcessRig
 
 from .config import Config, format_config
+from .run import EXIT_FAULT
 
 RATES_HZ = (250, 500, 1000)
 TARGET_LOAD_PERCENT = 60.0
@@ -66,7 +68,7 @@ def _measure(group: DriveGroup, cycles: int) -> tuple[np.ndarray, np.ndarray]:
         trip.append(time.perf_counter() - t0)
         cost.append(group.last_cost_s)
     if fb.faults or group.faulted:
-        raise RuntimeError(f"fault during the benchmark: {group.faults}")
+        raise BenchFault("; ".join(str(f) for f in group.faults) or "drive fault")
     return np.array(cost) * 1e6, np.array(trip) * 1e6
 
 
@@ -110,8 +112,21 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+class BenchFault(RuntimeError):
+    """A drive fault stopped the measurement: its figures would not be a clean run's."""
+
+
+# across processes the heartbeats are allowed 500 ms, as in the HIL tests: what is measured
+# is the cycle's cost, and a stall of this machine's (tens of ms) is not the drives' fault
+REMOTE_HEARTBEAT_TIMEOUT_MS = 500.0
+
+
 def _remote(config: Config, cycles: int) -> tuple[np.ndarray, np.ndarray]:
     bus = BusConfig("remote", f"ws://127.0.0.1:{_free_port()}/", config.bus.bitrate)
+    can_settings = dataclasses.replace(
+        config.can, heartbeat_timeout_ms=max(config.can.heartbeat_timeout_ms,
+                                             REMOTE_HEARTBEAT_TIMEOUT_MS))
+    config = dataclasses.replace(config, can=can_settings)
     remote_config = dataclasses.replace(config, bus=bus)
     with tempfile.TemporaryDirectory() as tmp, RemoteServer(bus):
         path = Path(tmp) / "hil.toml"
@@ -181,7 +196,12 @@ def print_table(r: dict) -> None:
 def main(config: Config, as_json: bool) -> int:
     log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
     log(f"endoservo bench can: config {config.source}")
-    result = run(config, log=log)
+    try:
+        result = run(config, log=log)
+    except BenchFault as exc:
+        logging.getLogger("endoservo.bench").error("a drive fault during the benchmark: %s",
+                                                   exc)
+        return EXIT_FAULT
     if as_json:
         print(json.dumps(result, indent=2))
     else:

@@ -514,6 +514,12 @@ def _servo(t: _Table) -> ServoConfig | None:
                    default=list(dm.max_acceleration))
     jerk = t.vector("max_jerk", 3, "[mm/s^3, rad/s^3, rad/s^3]", default=list(dm.max_jerk))
     margin = t.vector("limit_margin", 3, "[mm, rad, rad]", default=list(dm.margin))
+    c_vel = t.vector("crossing_velocity", 3, "[mm/s, rad/s, rad/s] (0: not split)",
+                     default=list(dm.crossing_velocity))
+    c_acc = t.vector("crossing_acceleration", 3, "[mm/s^2, rad/s^2, rad/s^2]",
+                     default=list(dm.crossing_acceleration))
+    c_jerk = t.vector("crossing_jerk", 3, "[mm/s^3, rad/s^3, rad/s^3]",
+                      default=list(dm.crossing_jerk))
     est_to = t.number("estimate_timeout_s", "s", 0, 10, lo_open=True,
                       default=ds.estimate_timeout_s)
     tel_to = t.number("teleop_timeout_s", "s", 0, 10, lo_open=True, default=ds.teleop_timeout_s)
@@ -525,6 +531,17 @@ def _servo(t: _Table) -> ServoConfig | None:
     for key, v in (("max_velocity", vel), ("max_acceleration", acc), ("max_jerk", jerk)):
         if v is not None and not all(x > 0 for x in v):
             t.error(key, list(v), "three numbers > 0")
+            return None
+    if c_vel is not None and c_acc is not None and c_jerk is not None:
+        for key, v in (("crossing_velocity", c_vel), ("crossing_acceleration", c_acc),
+                       ("crossing_jerk", c_jerk)):
+            if not all(x >= 0 for x in v):
+                t.error(key, list(v), "three numbers >= 0")
+                return None
+        bad = [j for j in range(3) if c_vel[j] > 0 and not (c_acc[j] > 0 and c_jerk[j] > 0)]
+        if bad:
+            t.error("crossing_acceleration", list(c_acc), "a number > 0 (and crossing_jerk "
+                    "too) for every joint with a crossing_velocity above 0")
             return None
     if margin is not None and not all(x >= 0 for x in margin):
         t.error("limit_margin", list(margin), "three numbers >= 0")
@@ -541,7 +558,7 @@ def _servo(t: _Table) -> ServoConfig | None:
             t.error(key, list(v), "three numbers from 0 to " + ", ".join(f"{h:g}" for h in hi))
             return None
     parts = (law, gain, damping, backlash, b_gain, drift, width, lag, friction, vel, acc, jerk,
-             margin, est_to, tel_to, tip_speed, low, high)
+             margin, c_vel, c_acc, c_jerk, est_to, tel_to, tip_speed, low, high)
     if any(p is None for p in parts):
         return None
     return ServoConfig(
@@ -550,7 +567,8 @@ def _servo(t: _Table) -> ServoConfig | None:
                         offset_drift=drift, backlash=tuple(width), lag_s=tuple(lag),
                         friction=tuple(friction)),
         motion=MotionLimits(max_velocity=vel, max_acceleration=acc, max_jerk=jerk,
-                            margin=margin),
+                            margin=margin, crossing_velocity=tuple(c_vel),
+                            crossing_acceleration=tuple(c_acc), crossing_jerk=tuple(c_jerk)),
         supervisor=SupervisorSettings(estimate_timeout_s=est_to, teleop_timeout_s=tel_to,
                                       tip_speed_mm_s=tip_speed, singular_low=low,
                                       singular_high=high))
@@ -654,6 +672,9 @@ def _format_servo(s: ServoConfig) -> list[str]:
             f"max_velocity = {list(m.max_velocity)!r}",
             f"max_acceleration = {list(m.max_acceleration)!r}",
             f"max_jerk = {list(m.max_jerk)!r}", f"limit_margin = {list(m.margin)!r}",
+            f"crossing_velocity = {list(m.crossing_velocity)!r}",
+            f"crossing_acceleration = {list(m.crossing_acceleration)!r}",
+            f"crossing_jerk = {list(m.crossing_jerk)!r}",
             f"estimate_timeout_s = {sup.estimate_timeout_s!r}",
             f"teleop_timeout_s = {sup.teleop_timeout_s!r}",
             f"tip_speed_mm_s = {sup.tip_speed_mm_s!r}",

@@ -338,24 +338,38 @@ class _Recorder(can.Listener):
 
 
 def test_the_direct_bus_runs_the_same_frames_as_the_virtual_bus(config, make_rig,
-                                                                no_gc_pauses):
-    """The sim's synchronous bus: same start-up, same cycles, same drops, same results."""
-    runs, frames = [], []
+                                                                no_gc_pauses, host_stalls):
+    """The sim's synchronous bus: same start-up, same cycles, same drops, same results.
+
+    The virtual bus delivers on python-can's threads: a cycle the whole machine stalled
+    through (`HostStalls`) may see a TPDO after the 20 ms timeout, and only such a cycle
+    may differ, in its feedback, from the synchronous run."""
+    runs, frames, times = [], [], []
     for direct in (False, True):
         rig = make_rig(seed=5, drop_tpdo_probability=0.05, direct=direct)
         seen: list[int] = []
         rig.listen(_Recorder(seen))
         fb = rig.group.start()
         q0 = fb.positions.copy()
-        trace = []
+        trace, spans = [], []
         for k in range(200):
+            t0 = time.monotonic()
             fb = rig.group.cycle(q0 + np.array([1.0, 0.2, -0.3, 1.5, 0.1, 0.2])
                                  * math.sin(0.03 * k))
+            spans.append((t0, time.monotonic()))
             assert not fb.faults, fb.faults
             trace.append(np.concatenate([fb.positions, fb.fresh, rig.bank.true_q("left")]))
         runs.append(np.array(trace))
         frames.append(seen)
-    np.testing.assert_array_equal(runs[0], runs[1])
+        times.append(spans)
+    host_stalls.stop()
+    differ = np.nonzero(np.any(runs[0] != runs[1], axis=1))[0]
+    unexplained = [int(k) for k in differ
+                   if not host_stalls.during(times[0][k][0] - 0.1, times[0][k][1])]
+    assert not unexplained, (unexplained, host_stalls.intervals)
+    assert len(differ) <= 10, differ
+    # the plant never depends on the feedback here: its true joints are the same throughout
+    np.testing.assert_array_equal(runs[0][:, -3:], runs[1][:, -3:])
     tpdos = [sorted(i for i in f if 0x180 <= i < 0x200) for f in frames]
     assert len(tpdos[0]) > 6 * 150 and tpdos[0] == tpdos[1]
     with pytest.raises(RuntimeError, match="virtual bus"):

@@ -89,6 +89,13 @@ def _mutate(path, value):
     (("instruments",), [], "instruments = []: expected an array of [[instruments]] tables"),
     (("servo", "law"), "pid", "servo.law = 'pid': expected one of 'ibvs', 'tip'"),
     (("servo", "max_jerk"), [1.0, 0.0, 1.0], "servo.max_jerk = [1.0, 0.0, 1.0]: expected three"),
+    (("servo", "tendon_lag_s"), [0.0, 0.0, 2.0],
+     "servo.tendon_lag_s = [0.0, 0.0, 2.0]: expected three numbers from 0 to 1, 1, 1"),
+    (("servo", "backlash"), [-1.0, 0.1, 0.1], "servo.backlash = [-1.0, 0.1, 0.1]: expected three"),
+    (("servo", "crossing_acceleration"), [0.0, 0.0, 200.0],
+     "servo.crossing_acceleration = [0.0, 0.0, 200.0]: expected a number > 0"),
+    (("servo", "crossing_velocity"), [0.0, -7.5, 7.5],
+     "servo.crossing_velocity = [0.0, -7.5, 7.5]: expected three numbers >= 0"),
 ])
 def test_bad_values_name_file_key_value_and_expectation(path, value, expected):
     errors = _errors(_mutate(path, value))

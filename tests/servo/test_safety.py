@@ -15,10 +15,18 @@ from servo.supervisor import ServoState, SupervisorSettings
 PERIOD = 0.004
 
 
-def _controller(model, fisheye, q0=(20.0, 0.6, 0.8)):
+# the sim's transmission model and the backlash crossing split off, faster (configs/sim.toml)
+SPLIT_LAW = LawSettings(backlash=(1.0, 0.105, 0.14), lag_s=(0.0, 0.0, 0.06),
+                        friction=(0.0, 0.0, 0.0087))
+SPLIT = {"crossing_velocity": (0.0, 7.5, 7.5), "crossing_acceleration": (0.0, 200.0, 200.0),
+         "crossing_jerk": (0.0, 10000.0, 10000.0)}
+
+
+def _controller(model, fisheye, q0=(20.0, 0.6, 0.8), law=None, split=False):
     g = model.geometry
-    c = InstrumentController(model, fisheye, LawSettings(),
-                             MotionLimits(lower=g.limits.lower, upper=g.limits.upper),
+    c = InstrumentController(model, fisheye, law or LawSettings(),
+                             MotionLimits(lower=g.limits.lower, upper=g.limits.upper,
+                                          **(SPLIT if split else {})),
                              SupervisorSettings(), PERIOD, np.array(q0))
     c.supervisor.enable(0.0)
     c.supervisor.drives_enabled(0.0)
@@ -83,7 +91,16 @@ def test_markers_occluded_for_1_s_stop_motion_within_150_ms_then_resume(model, f
 @given(st.lists(st.tuples(st.floats(-60, 60), st.floats(-60, 60), st.floats(-20, 120)),
                 min_size=3, max_size=12))
 def test_random_targets_never_take_a_joint_past_its_limit(model, fisheye, targets):
-    c = _controller(model, fisheye)
+    _never_past_a_limit(_controller(model, fisheye), model, targets)
+
+
+@given(st.lists(st.tuples(st.floats(-60, 60), st.floats(-60, 60), st.floats(-20, 120)),
+                min_size=3, max_size=12))
+def test_nor_with_the_backlash_crossing_split_off(model, fisheye, targets):
+    _never_past_a_limit(_controller(model, fisheye, law=SPLIT_LAW, split=True), model, targets)
+
+
+def _never_past_a_limit(c, model, targets):
     lo, hi = np.asarray(model.limits.lower), np.asarray(model.limits.upper)
     q = c.smoother.position.copy()
     k = 0
@@ -179,3 +196,32 @@ def test_uncertain_frames_feed_the_image_law_only_with_two_points(model, fisheye
     c3.on_estimate(_estimate(q0, (used, gone, gone), False, EstimateReason.NO_POINTS, 0.0),
                    uv)
     assert math.isnan(c3.estimate_time_s)
+
+
+def test_the_split_crossing_reverses_faster_and_ends_in_the_same_place(model, fisheye):
+    """A reversal with the sim's bands: split off with the motor's limits, the motor crosses
+    the 8 deg band (and the friction, both sides) in under 0.12 s, where the joint's own
+    acceleration limit (10 rad/s^2) needs 2 sqrt(d / a) = 0.25 s at the least; either way
+    the motor ends in the same place."""
+    q0 = np.array([20.0, 0.6, 0.8])
+    runs, flips = {}, {}
+    for split in (False, True):
+        c = _controller(model, fisheye, q0, law=SPLIT_LAW, split=split)
+        q = c.smoother.position.copy()
+        k, crossing = 0, []
+        for goal in (q0 + [0.0, 0.0, 0.2], q0 + [0.0, 0.0, 0.1]):  # up, then back down
+            target = model.tip(goal)
+            for _ in range(250):
+                c.estimate_time_s = k * PERIOD
+                q = c.step(k * PERIOD, target, k * PERIOD, True, q)
+                crossing.append((k * PERIOD, c.law._aim[2], c.crossing.position[2]))
+                k += 1
+        runs[split], flips[split] = c, crossing
+    slow, fast = runs[False], runs[True]
+    np.testing.assert_allclose(slow.smoother.position + slow.crossing.position,
+                               fast.smoother.position + fast.crossing.position, atol=1e-6)
+    np.testing.assert_array_equal(slow.crossing.position, 0.0)
+    reach = 0.5 * 0.14 + 0.0087
+    t_flip = next(t for t, aim, _ in flips[True] if t > 0.5 and aim < 0)
+    t_done = next(t for t, _, x in flips[True] if t > t_flip and x <= -reach + 1e-6)
+    assert t_done - t_flip < 0.12 < 0.6 * 2 * math.sqrt(2 * reach / 10.0)
