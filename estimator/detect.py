@@ -202,11 +202,14 @@ class MarkerDetector:
         return out
 
     def _window(self, uv: np.ndarray, w: int, h: int, full: bool):
-        if full or not np.all(np.isfinite(uv)):
+        """Around the bands predicted in view (a band predicted hidden is not searched
+        for); the whole frame after a loss, or when none is predicted in view."""
+        seen = np.all(np.isfinite(uv), axis=1)
+        if full or not seen.any():
             return 0, 0, w, h
         k = self.settings.window_px
-        x0, y0 = np.floor(uv.min(axis=0)).astype(int) - k
-        x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + k
+        x0, y0 = np.floor(uv[seen].min(axis=0)).astype(int) - k
+        x1, y1 = np.ceil(uv[seen].max(axis=0)).astype(int) + k
         return max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
 
     def _blobs(self, image: np.ndarray, windows) -> list[list[tuple[np.ndarray, float]]]:

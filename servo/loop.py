@@ -66,9 +66,10 @@ class FixedRateLoop:
             late = clock.now() - (start + k * period)
             if late > 0:  # the next deadline has already passed: skip, do not catch up
                 self.overruns += 1
-                missed = int(late // period) + 1
-                self.skipped += missed
-                k += missed
+                if keep_going is not False and self.cycles < cycles:
+                    missed = int(late // period) + 1  # (none after the last cycle)
+                    self.skipped += missed
+                    k += missed
             if keep_going is False:
                 break
         return self.stats()

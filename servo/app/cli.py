@@ -61,6 +61,10 @@ def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
     handler.setFormatter(_Format(verbose))
     root.addHandler(handler)
     root.setLevel(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO)
+    # the CAN libraries narrate every NMT command and SDO transfer at INFO: theirs only
+    # with --verbose; their warnings and errors always
+    for name in ("canopen", "can"):
+        logging.getLogger(name).setLevel(logging.DEBUG if verbose else logging.WARNING)
 
 
 def _fail(message: str) -> int:

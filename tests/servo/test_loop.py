@@ -63,3 +63,17 @@ def test_step_gets_the_run_time_whatever_the_clock_origin():
     starts = []
     FixedRateLoop(0.004, clock).run(lambda k, t: starts.append(t) or True, 10)
     np.testing.assert_allclose(starts, 0.004 * np.arange(10), atol=1e-9)
+
+
+def test_an_overrun_of_the_last_cycle_skips_nothing():
+    """The last cycle's overrun is counted; no deadline follows it to be skipped, so the run
+    time of every cycle stays (k + skipped before it) periods."""
+    clock = SimulatedClock()
+
+    def step(k, t):
+        if k == 9:
+            clock.advance(0.0105)
+        return True
+
+    stats = FixedRateLoop(0.004, clock).run(step, 10)
+    assert stats.overruns == 1 and stats.skipped_deadlines == 0

@@ -1,5 +1,6 @@
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -185,16 +186,41 @@ def test_realtime_sim_runs_on_its_own_time_axis(config):
     np.testing.assert_allclose(closed["log"]["target"][0, 0], targets[0])
 
 
-def test_the_sim_gives_the_same_run_over_either_bus(config, no_gc_pauses):
+def test_the_sim_gives_the_same_run_over_either_bus(config, no_gc_pauses, host_stalls):
+    """Over python-can's threaded virtual bus a TPDO can be late past the 20 ms timeout
+    when the whole machine stalls (`HostStalls`), and the closed loop then goes its own
+    way: the runs must agree up to such a stall, and wherever no stall explains it."""
+    walls = []
     runs = [sim.run_once(config, sim.SimOptions(duration_s=3.5, camera="points", seed=6,
-                                                bus=bus), feedback=True)
+                                                bus=bus), feedback=True,
+                         events=None if bus == "direct" else
+                         lambda k, t, rig, controllers: walls.append(time.monotonic()))
             for bus in ("direct", "virtual")]
+    host_stalls.stop()
+    first = first_difference(runs[0], runs[1], config)
+    if first is not None:  # only after a stall, in the cycle or the two before it
+        walls.append(time.monotonic())
+        assert host_stalls.during(walls[max(first - 2, 0)] - 0.02, walls[first + 1]), (
+            first, host_stalls.intervals)
+        runs = [dict(r, log={k: v[:first] for k, v in r["log"].items()}) for r in runs]
     assert_same_run(runs[0], runs[1], config)
     # the frame counts agree here run after run, but one clean-clone run saw the threaded bus
     # count 156 of 6084 fewer with the run itself identical: the count is its listener's, on
     # a notifier thread, so it is held to 5 % and the run, above, to the cycle
     direct, virtual = runs[0]["can"]["frames_rx"], runs[1]["can"]["frames_rx"]
     assert direct > 0 and abs(virtual - direct) <= 0.05 * direct
+
+
+def first_difference(a, b, config) -> int | None:
+    """The first cycle where `assert_same_run` would find the runs apart, or None."""
+    log0, log1 = a["log"], b["log"]
+    count = np.array([1.0 / d.counts_per_unit for d in config.drives[:3]])
+    apart = (np.any(log0["state"] != log1["state"], axis=1)
+             | np.any(log0["target"] != log1["target"], axis=(1, 2))
+             | np.any(np.abs(log0["true"] - log1["true"]) > 1e-4, axis=(1, 2))
+             | np.any(np.abs(log0["setpoint"] - log1["setpoint"]) > 1e-4, axis=(1, 2))
+             | np.any(np.abs(log0["motor"] - log1["motor"]) > 1.01 * count, axis=(1, 2)))
+    return int(np.argmax(apart)) if apart.any() else None
 
 
 def assert_same_run(a, b, config):
