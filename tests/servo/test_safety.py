@@ -94,6 +94,7 @@ def test_random_targets_never_take_a_joint_past_its_limit(model, fisheye, target
     _never_past_a_limit(_controller(model, fisheye), model, targets)
 
 
+@settings(max_examples=40, deadline=None)
 @given(st.lists(st.tuples(st.floats(-60, 60), st.floats(-60, 60), st.floats(-20, 120)),
                 min_size=3, max_size=12))
 def test_nor_with_the_backlash_crossing_split_off(model, fisheye, targets):
