@@ -26,21 +26,21 @@ MIN_POINTS_UNCERTAIN = 2  # points an uncertain estimate needs to feed the image
 
 
 class MotorHistory:
-    """Motor positions and the backlash model's state over the last seconds, to look up the
+    """Motor positions and the transmission model's state over the last seconds, to look up the
     state at a frame's capture time (latency-aware correction). Preallocated ring buffer."""
 
     def __init__(self, capacity: int = 1024) -> None:
         self.t = np.full(capacity, -np.inf)
         self.q = np.zeros((capacity, 3))
-        self.band = np.zeros((capacity, 3))
+        self.output = np.zeros((capacity, 3))
         self.engaged = np.zeros((capacity, 3))
         self.n = 0
 
-    def push(self, t: float, q: np.ndarray, band: np.ndarray, engaged: np.ndarray) -> None:
+    def push(self, t: float, q: np.ndarray, output: np.ndarray, engaged: np.ndarray) -> None:
         i = self.n % self.t.size
         self.t[i] = t
         self.q[i] = q
-        self.band[i] = band
+        self.output[i] = output
         self.engaged[i] = engaged
         self.n += 1
 
@@ -49,12 +49,12 @@ class MotorHistory:
         return int(np.argmin(np.abs(self.t[:m] - t)))
 
     def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """(band centre, engagement) of the backlash model at the cycle nearest ``t``; None
-        before the first cycle."""
+        """(modelled output, engagement) of the transmission model at the cycle nearest
+        ``t``; None before the first cycle."""
         if self.n == 0:
             return None
         k = self._nearest(t)
-        return self.band[k].copy(), self.engaged[k].copy()
+        return self.output[k].copy(), self.engaged[k].copy()
 
 
 class InstrumentController:
