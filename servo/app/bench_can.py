@@ -30,7 +30,7 @@ from drivers.can.drive import DriveGroup
 from drivers.sim.rig import InProcessRig
 
 from .config import Config, format_config
-from .run import EXIT_FAULT
+from .errors import EXIT_FAULT
 
 RATES_HZ = (250, 500, 1000)
 TARGET_LOAD_PERCENT = 60.0

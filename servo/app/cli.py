@@ -22,9 +22,8 @@ from drivers.teleop.scripted import ScriptError
 from estimator.calibration.errors import CalibrationError
 
 from .config import ConfigError, format_config, load_config
-from .errors import InputError
+from .errors import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, InputError
 
-EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 log = logging.getLogger("endoservo")
 
 

@@ -12,10 +12,8 @@ that fails under it ends the process with exit code 3 and the reason.
 
 from __future__ import annotations
 
-import gc
 import logging
 import signal
-import sys
 import threading
 import time
 
@@ -24,9 +22,8 @@ from drivers.can.errors import CanError
 from drivers.sim.drives import DriveBank
 
 from .config import Config
-from .run import SWITCH_INTERVAL_S
-
-EXIT_OK, EXIT_FAULT = 0, 3
+from .errors import EXIT_FAULT, EXIT_OK
+from .realtime import freeze_heap, short_switch_interval
 
 log = logging.getLogger("endoservo.drives_sim")
 
@@ -118,20 +115,17 @@ def main(config: Config, start_server: bool, log_path=None, camera_port: int | N
             cam = f"; camera on stream://{host}:{port}"
         else:
             cam = ""
-        # the simulated drives answer each SYNC on the bus's receive thread: it gets the
-        # interpreter back within 0.2 ms (not the default 5 ms), and the collector's full
-        # passes over what was built (tens of ms, over the 20 ms feedback timeout) are
-        # kept off it, as `run` does on its side
-        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
-        gc.collect()
-        gc.freeze()
+        # the simulated drives answer each SYNC on the bus's receive thread: set up as
+        # `run` sets up its loop
+        freeze_heap()
         print(f"drives-sim: {len(bank.drives)} drives (nodes {nodes}) on "
               f"{config.bus.interface} {config.bus.channel}; SYNC is the clock{cam}; "
               "SIGINT/SIGTERM stops", flush=True)
-        while not stop.wait(0.1):
-            if network.notifier.exception is not None:
-                log.error("drives-sim: CAN bus failed: %s", network.notifier.exception)
-                return EXIT_FAULT
+        with short_switch_interval():
+            while not stop.wait(0.1):
+                if network.notifier.exception is not None:
+                    log.error("drives-sim: CAN bus failed: %s", network.notifier.exception)
+                    return EXIT_FAULT
         print(f"drives-sim: stopped after {bank.sync_count} SYNCs", flush=True)
         return EXIT_OK
     finally:

@@ -1,4 +1,5 @@
-"""The shell's one exception for bad input, under which each command's own is drawn:
+"""The shell's exit codes, and its one exception for bad input, under which each command's
+own is drawn:
 
 ::
 
@@ -12,7 +13,11 @@ The CLI turns any of them into one line and exit code 2; the image commands rais
 `InputError` itself.
 """
 
-__all__ = ["InputError"]
+__all__ = ["EXIT_BAD_INPUT", "EXIT_FAULT", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "EXIT_OK",
+           "InputError"]
+
+# the shell's exit codes: ok, a defect, bad input, a fault during a run, interrupted
+EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_FAULT, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 class InputError(ValueError):

@@ -14,12 +14,11 @@ when the drives cannot be brought up.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import gc
 import json
 import logging
 import signal
-import sys
 import threading
 from pathlib import Path
 
@@ -37,10 +36,9 @@ from servo.loop import FixedRateLoop
 
 from .camera_worker import CameraWorker
 from .config import Config, format_config
+from .errors import EXIT_FAULT, EXIT_OK
+from .realtime import freeze_heap, short_switch_interval
 from .telemetry import Recorder
-
-EXIT_OK, EXIT_FAULT = 0, 3
-SWITCH_INTERVAL_S = 2e-4
 
 
 class CameraFeed:
@@ -122,10 +120,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     # its worker process then opens it again and starts while the drives come up
     if camera_spec != "off":
         open_camera(camera_spec).close()
-    # the CAN receive and telemetry threads share the interpreter with the loop: a thread
-    # that wants it back waits up to the switch interval (5 ms by default, over a cycle)
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
+    realtime = contextlib.ExitStack()
+    realtime.enter_context(short_switch_interval())  # the CAN and telemetry threads
     network = connect_network(open_bus(config.bus))
     group = DriveGroup(network, list(config.drives), config.can, clock=clock.now)
     teleop = recorder = can_log = feed = None
@@ -207,11 +203,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                 return not stop.is_set()
 
             cycles = int(round(duration_s / period))
-            # everything built so far lives for the whole run: keep it out of the cyclic
-            # collector, whose full passes over a large heap take tens of milliseconds,
-            # longer than the drives' 20 ms feedback timeout
-            gc.collect()
-            gc.freeze()
+            freeze_heap()  # everything built so far lives for the whole run
             stats = FixedRateLoop(period, clock, capacity=cycles + 1).run(step, cycles)
         report = {
             "bus": f"{config.bus.interface}:{config.bus.channel}",
@@ -237,7 +229,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
               f"{lp['cycle_compute_us']['median']:.0f} us; faults: {len(faults)}")
         return EXIT_FAULT if faults else EXIT_OK
     finally:
-        sys.setswitchinterval(switch)
+        realtime.close()
         if feed is not None:
             feed.close()
         if teleop is not None and hasattr(teleop, "close"):
