@@ -68,8 +68,7 @@ class InstrumentController:
         self.crossing = JointSmoother(limits.crossing(self.law.crossing_reach), period_s,
                                       np.zeros(3))
         self._split = limits.split
-        self._lo = np.asarray(limits.lower) + np.asarray(limits.margin)
-        self._hi = np.asarray(limits.upper) - np.asarray(limits.margin)
+        self._any_split = bool(self._split.any())  # else the crossing stays at 0: no update
         self.supervisor = Supervisor(supervisor)
         self.history = MotorHistory()
         self.period_s = period_s
@@ -149,22 +148,22 @@ class InstrumentController:
             self.reference = reference
             self._servoing = True
             return self._sum(self.smoother.step(self.reference, velocity),
-                             self.crossing.step(crossing))
+                             self.crossing.step(crossing) if self._any_split
+                             else self.crossing.position)
         # HOLD and the rest: brake to rest within the limits, no reversal, and stay there
         self._servoing = False
         setpoint = self.smoother.brake()
         self.reference = setpoint.copy()
-        return self._sum(setpoint, self.crossing.brake())
+        return self._sum(setpoint, self.crossing.brake() if self._any_split
+                         else self.crossing.position)
 
     def _sum(self, main: np.ndarray, crossing: np.ndarray) -> np.ndarray:
         """The setpoint: the smoothed reference plus the crossing, inside the joint range."""
-        return np.clip(main + crossing, self._lo, self._hi)
+        return self.smoother.clip(main + crossing)
 
     def hold_here(self, q: np.ndarray) -> None:
         """After enabling or a reset: everything starts from rest at the motors."""
         self.smoother.reset(q)
         self.crossing.reset(np.zeros(3))
         self.reference = self.smoother.position.copy()
-        self.law.band = np.asarray(q, float).copy()
-        self.law.output = self.law.band.copy()
-        self.law.q_star = self.law.band + self.law.d0
+        self.law.reset_at(q)

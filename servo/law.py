@@ -134,6 +134,14 @@ class ServoLaw:
     def backlash(self) -> np.ndarray:
         return self.width.copy()
 
+    def reset_at(self, q: np.ndarray) -> None:
+        """At rest at the motors ``q`` (after enabling, after a reset): the band and the
+        output there, the target where the offset puts them."""
+        self.band = np.asarray(q, float).copy()
+        self.output = self.band.copy()
+        self._motor = self.band.copy()
+        self.q_star = self.band + self.d0
+
     def advance(self, q_motor: np.ndarray) -> np.ndarray:
         """The play operator driven by the motors this cycle; returns the band's state
         (whether each joint is pushed from below, -1, from above, +1, or free, 0)."""

@@ -84,9 +84,13 @@ class JointSmoother:
         self.reset(q0)
         self.clamped = 0
 
+    def clip(self, q: np.ndarray) -> np.ndarray:
+        """``q`` inside the joint range with its margin."""
+        return np.clip(q, self._lo, self._hi)
+
     def reset(self, q: np.ndarray) -> None:
         """Start from rest at ``q`` (after enabling, after a fault)."""
-        q = np.clip(np.asarray(q, float), self._lo, self._hi)
+        q = self.clip(np.asarray(q, float))
         self._in.current_position = q.tolist()
         self._in.current_velocity = [0.0, 0.0, 0.0]
         self._in.current_acceleration = [0.0, 0.0, 0.0]
