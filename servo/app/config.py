@@ -538,8 +538,8 @@ def _servo(t: _Table) -> ServoConfig | None:
             if not all(x >= 0 for x in v):
                 t.error(key, list(v), "three numbers >= 0")
                 return None
-        bad = [j for j in range(3) if c_vel[j] > 0 and not (c_acc[j] > 0 and c_jerk[j] > 0)]
-        if bad:
+        if any(v > 0 and not (a > 0 and j > 0) for v, a, j in zip(c_vel, c_acc, c_jerk,
+                                                                  strict=True)):
             t.error("crossing_acceleration", list(c_acc), "a number > 0 (and crossing_jerk "
                     "too) for every joint with a crossing_velocity above 0")
             return None

@@ -39,18 +39,25 @@ def test_markers_are_found_near_the_truth(config, scene):
     assert np.median(errors[found]) < 1.5  # px, the visible-side bias removed
 
 
-def test_visible_side_bias_correction_helps(config, scene):
-    _, frames, models = scene
-    det = _detector(config, models)
-    with_fix, without = [], []
+def _with_corrections(det, frames):
+    """(detection, truth, visible-side correction) per instrument and frame, detected and
+    predicted at the true joints."""
     for image, truth in frames:
         found = det.detect(image, [tr.q for tr in truth])
         predicted = det._predict([tr.q for tr in truth])
         for d, tr, (_, bias, *_) in zip(found, truth, predicted, strict=True):
-            for m in range(3):
-                if tr.visible[m] and np.isfinite(d.pixels[m, 0]):
-                    with_fix.append(np.hypot(*(d.pixels[m] - tr.pixels[m])))
-                    without.append(np.hypot(*(d.pixels[m] + bias[m] - tr.pixels[m])))
+            yield d, tr, bias
+
+
+def test_visible_side_bias_correction_helps(config, scene):
+    _, frames, models = scene
+    det = _detector(config, models)
+    with_fix, without = [], []
+    for d, tr, bias in _with_corrections(det, frames):
+        for m in range(3):
+            if tr.visible[m] and np.isfinite(d.pixels[m, 0]):
+                with_fix.append(np.hypot(*(d.pixels[m] - tr.pixels[m])))
+                without.append(np.hypot(*(d.pixels[m] + bias[m] - tr.pixels[m])))
     assert np.median(with_fix) < 0.5 * np.median(without)
 
 
@@ -105,13 +112,10 @@ def test_the_reported_noise_grows_with_the_visible_side_correction(config, scene
     _, frames, models = scene
     det = _detector(config, models)
     pairs = []
-    for image, truth in frames:
-        found = det.detect(image, [tr.q for tr in truth])
-        predicted = det._predict([tr.q for tr in truth])
-        for d, (_, bias, *_) in zip(found, predicted, strict=True):
-            for m in range(3):
-                if np.isfinite(d.sigma_px[m]):
-                    pairs.append((np.hypot(*bias[m]), d.sigma_px[m]))
+    for d, _, bias in _with_corrections(det, frames):
+        for m in range(3):
+            if np.isfinite(d.sigma_px[m]):
+                pairs.append((np.hypot(*bias[m]), d.sigma_px[m]))
     pairs = np.array(pairs)
     floor = det.settings.bias_uncertainty * pairs[:, 0]
     assert np.all(pairs[:, 1] >= floor - 1e-9)
