@@ -92,12 +92,18 @@ def make_sequence(config: Config, frames: int, seed: int) -> Sequence:
     return Sequence(q_true, q_enc)
 
 
+def true_shapes(config: Config, seed: int,
+                mismatch: ShapeMismatch | None = None) -> list[TrueShape]:
+    """The instruments' true shapes the renderer of ``seed`` draws."""
+    rng = np.random.default_rng(seed + 7919)
+    return [TrueShape(g, mismatch or config.shape, rng) for g in config.instruments]
+
+
 def make_renderer(config: Config, seed: int, markers: bool = True,
                   mismatch: ShapeMismatch | None = None,
                   camera: CameraIntrinsics | None = None,
                   settings: RenderSettings | None = None) -> EndoscopeRenderer:
-    rng = np.random.default_rng(seed + 7919)
-    shapes = [TrueShape(g, mismatch or config.shape, rng) for g in config.instruments]
+    shapes = true_shapes(config, seed, mismatch)
     settings = settings or RenderSettings()
     if not markers:
         settings = RenderSettings(**{**settings.__dict__, "markers": False})

@@ -13,6 +13,7 @@ a UDP run, the targets it received are replayed).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -39,8 +40,9 @@ from servo.supervisor import ServoState
 from .bench_can import bus_load_percent
 from .config import Config, format_config
 from .errors import InputError
-from .images import ImagePipeline, annotate, make_renderer
+from .images import true_shapes
 from .report import write_report
+from .sim_camera import CameraProcess, Capture, LocalCamera
 from .telemetry import RunRecording
 
 FPS = 30.0
@@ -61,6 +63,7 @@ class SimOptions:
     udp_port: int = 0  # 0: any free port
     bus: str = "direct"  # the drives' bus: "direct" (synchronous) or python-can's "virtual"
     record: bool = True  # with an output folder: telemetry.mcap, can.log, annotated.mp4
+    camera_process: bool = True  # render and estimate in a process of their own
 
 
 def start_pose(model: InstrumentModel) -> np.ndarray:
@@ -125,12 +128,13 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     camera = make_camera(config.camera)
     q0 = {g.name: start_pose(m) for g, m in zip(config.instruments, models, strict=True)}
     rng = np.random.default_rng(opts.seed)
-    renderer = make_renderer(config, opts.seed) if (feedback and opts.camera == "render") \
-        else None
-    shapes = renderer.shapes if renderer else [
+    rendered = feedback and opts.camera == "render"
+    shapes = true_shapes(config, opts.seed) if rendered else [
         TrueShape(g, config.shape, np.random.default_rng(opts.seed + 7919))
         for g in config.instruments]
-    pipeline = ImagePipeline(config, "marker") if renderer else None
+    # started first: the worker's start-up overlaps the drives'
+    sim_camera = (CameraProcess if opts.camera_process else LocalCamera)(
+        config, opts.seed, recording is not None) if rendered else contextlib.nullcontext()
     trackers = [Tracker(m, camera, config.tracker) for m in models]
     if teleop is None:
         teleop = ScriptedTeleop(make_scripts(opts.script, start_homes(config)), period)
@@ -155,8 +159,8 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     faults: list = []
     state_codes = {s: i for i, s in enumerate(ServoState)}
     # direct: the simulated drives answer each SYNC inside the send, no bus threads
-    with InProcessRig(list(config.drives), config.can, config.sim, initial_q=q0,
-                      direct=opts.bus == "direct") as rig:
+    with sim_camera, InProcessRig(list(config.drives), config.can, config.sim, initial_q=q0,
+                                  direct=opts.bus == "direct") as rig:
         rig.listen(frames_rx)
         if recording is not None:
             rig.record(recording.can)
@@ -173,11 +177,9 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
         def camera_frame(t: float, motor_q: list[np.ndarray]) -> None:
             true_q = [rig.bank.true_q(n) for n in names]
             latency = rng.uniform(1.0, 2.0) / FPS
-            if renderer is not None:
-                image, truths = renderer.render(true_q, frame_no[0])
-                if recording is not None:
-                    recording.mcap.image(t, image)
-                queue.append((t + latency, t, ["render", image, truths, motor_q]))
+            if rendered:
+                sim_camera.capture(Capture(frame_no[0], t, true_q, motor_q, list(last_targets)))
+                queue.append((t + latency, t, ["render", motor_q]))
             else:
                 pts = []
                 for shape, q in zip(shapes, true_q, strict=True):
@@ -191,29 +193,32 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             frame_no[0] += 1
 
         def process(capture: float, data: list, now: float) -> None:
-            t0 = time.perf_counter()
+            view = None
             if data[0] == "render":
-                _, image, truths, motor_q = data
-                ests = pipeline.step(image, motor_q, capture)
-                pixels = [d.pixels for d in pipeline.last_detections]
-                sigmas = [d.sigma_px for d in pipeline.last_detections]
-                true_tips = [tr.p_cam_points[2] for tr in truths]
+                _, motor_q = data
+                frame = sim_camera.result()
+                ests, pixels, sigmas = frame.estimates, frame.pixels, frame.sigmas
+                true_tips, view = frame.true_tips, frame.view
+                est_latency.append(frame.latency_s)
+                if recording is not None:
+                    recording.mcap.image(capture, frame.image)
             else:
+                t0 = time.perf_counter()
                 _, pts, motor_q = data
                 ests = [tr.update(uv, config.pixel_sigma_px, q, capture)
                         for tr, (uv, _), q in zip(trackers, pts, motor_q, strict=True)]
                 pixels = [uv for uv, _ in pts]
                 sigmas = [np.full(3, config.pixel_sigma_px)] * len(pts)
                 true_tips = [P[2] for _, P in pts]
-            est_latency.append(time.perf_counter() - t0)
+                est_latency.append(time.perf_counter() - t0)
             for i, (c, e, px, sg) in enumerate(zip(controllers, ests, pixels, sigmas,
                                                    strict=True)):
                 c.on_estimate(e, px, sg)
                 estimates.append((capture, i, e.valid, e.p_cam_tip.copy(), true_tips[i]))
                 if recording is not None:
                     recording.mcap.estimate(now, i, e, motor_q[i], px, sg)
-            if recording is not None and data[0] == "render":
-                recording.annotated(now, annotate(data[1], pipeline, ests, last_targets))
+            if recording is not None and view is not None:
+                recording.annotated(now, view)
 
         last_targets: list = [None] * len(names)
 

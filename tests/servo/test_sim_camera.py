@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+
+from estimator import InstrumentModel
+from servo.app import sim
+from servo.app.sim_camera import IMAGE_SLOTS, CameraProcess, Capture, LocalCamera
+
+
+def _captures(config, n: int) -> list[Capture]:
+    models = [InstrumentModel(g) for g in config.instruments]
+    rng = np.random.default_rng(5)
+    out = []
+    for k in range(n):
+        true_q = [sim.start_pose(m) + rng.normal(0.0, [0.3, 0.05, 0.05]) for m in models]
+        prior = [q + rng.normal(0.0, [0.2, 0.02, 0.02]) for q in true_q]
+        targets = [m.tip(q) for m, q in zip(models, true_q, strict=True)]
+        out.append(Capture(k, k / 30.0, true_q, prior, targets))
+    return out
+
+
+def test_the_worker_process_gives_what_the_local_camera_gives_bit_for_bit(config):
+    captures = _captures(config, 4)
+    results = {}
+    for kind in (LocalCamera, CameraProcess):
+        with kind(config, 3, record=True) as cam:
+            for c in captures[:2]:  # two in flight, as the loop has them
+                cam.capture(c)
+            got = [cam.result()]
+            for c in captures[2:]:
+                cam.capture(c)
+                got.append(cam.result())
+            got.append(cam.result())
+        results[kind] = got
+    local, worker = results[LocalCamera], results[CameraProcess]
+    assert [r.frame for r in worker] == [0, 1, 2, 3]
+    for a, b in zip(local, worker, strict=True):
+        assert a.frame == b.frame and a.time_s == b.time_s
+        for ea, eb in zip(a.estimates, b.estimates, strict=True):
+            assert ea.valid == eb.valid and ea.reason == eb.reason
+            np.testing.assert_array_equal(ea.q, eb.q)
+            np.testing.assert_array_equal(ea.cov_tip, eb.cov_tip)
+        for pa, pb in zip(a.pixels, b.pixels, strict=True):
+            np.testing.assert_array_equal(pa, pb)
+        np.testing.assert_array_equal(a.image, b.image)  # through the shared slots
+        np.testing.assert_array_equal(a.view, b.view)
+        assert a.image.any() and a.view.any()
+    assert any(e.valid for r in worker for e in r.estimates)
+
+
+def test_a_run_is_the_same_with_the_camera_in_its_own_process(config):
+    runs = [sim.run_once(config, sim.SimOptions(duration_s=1.5, seed=2, camera_process=p),
+                         feedback=True) for p in (True, False)]
+    for key in ("setpoint", "motor", "true", "offset"):
+        np.testing.assert_array_equal(runs[0]["log"][key], runs[1]["log"][key])
+    assert len(runs[0]["estimates"]) == len(runs[1]["estimates"]) > 60
+    for a, b in zip(runs[0]["estimates"], runs[1]["estimates"], strict=True):
+        assert a[:3] == b[:3]
+        np.testing.assert_array_equal(a[3], b[3])
+
+
+def test_a_failing_worker_is_reported_with_its_error(config):
+    c = _captures(config, 1)[0]
+    broken = Capture(0, 0.0, [np.zeros(2)] * len(c.true_q), c.prior, None)  # q of 2 joints
+    with CameraProcess(config, 0, record=False) as cam:
+        cam.capture(broken)
+        with pytest.raises(RuntimeError, match="the worker failed"):
+            cam.result()
+
+
+def test_a_worker_that_dies_is_reported_with_its_exit_code(config):
+    with CameraProcess(config, 0, record=False) as cam:
+        cam._process.kill()
+        cam._process.join()
+        cam.capture(_captures(config, 1)[0])
+        with pytest.raises(RuntimeError, match=r"died \(exit code -9\)"):
+            cam.result()
+
+
+def test_the_worker_refuses_more_frames_in_flight_than_its_image_slots(config):
+    c = _captures(config, 1)[0]
+    with CameraProcess(config, 0, record=True) as cam:
+        with pytest.raises(RuntimeError, match="no frame captured"):
+            cam.result()
+        for _ in range(IMAGE_SLOTS):
+            cam.capture(c)
+        with pytest.raises(RuntimeError, match="frames in flight"):
+            cam.capture(c)
+        assert cam.result().frame == 0  # what was captured is still delivered
