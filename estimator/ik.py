@@ -32,21 +32,26 @@ class IKResult:
 
 
 def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: float,
-            max_iterations: int) -> tuple[np.ndarray, float, int]:
+            max_iterations: int, cache: dict | None = None) -> tuple[np.ndarray, float, int]:
     """Damped Newton (Levenberg-Marquardt) on the tip, projected on the joint limits, in
-    plain floats on the model's scalar kinematics: the servo calls this every cycle."""
-    lo, hi = model.limits.lower, model.limits.upper
-    tx, ty, tz = (float(v) for v in target)
+    plain floats on the model's scalar kinematics: the servo calls this every cycle.
+    ``cache``: the tip and its Jacobian at the q this returned last time, kept in the dict
+    between calls; a start at that q skips computing them again."""
+    (lo0, lo1, lo2), (hi0, hi1, hi2) = model.limits.lower, model.limits.upper
+    tx, ty, tz = target.tolist()
 
-    def clip(q):
-        return tuple(min(max(q[j], lo[j]), hi[j]) for j in range(3))
+    def clip(a, b, c):
+        return (min(max(a, lo0), hi0), min(max(b, lo1), hi1), min(max(c, lo2), hi2))
 
     def tip_and_columns(q):
         points, columns = model.kinematics(q[0], q[1], q[2], (2,))
         return points[0], columns[0]
 
-    q = clip(tuple(float(v) for v in q0))
-    p, cols = tip_and_columns(q)
+    q = clip(*np.asarray(q0, float).tolist())
+    if cache is not None and cache.get("q") == q:
+        p, cols = cache["p"], cache["cols"]
+    else:
+        p, cols = tip_and_columns(q)
     e = (tx - p[0], ty - p[1], tz - p[2])
     err = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
     lam = 1e-3
@@ -65,17 +70,19 @@ def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: 
         g = [c0x * e[0] + c0y * e[1] + c0z * e[2], c1x * e[0] + c1y * e[1] + c1z * e[2],
              c2x * e[0] + c2y * e[1] + c2z * e[2]]
         step = _solve3(a, g)
-        q_new = clip((q[0] + step[0], q[1] + step[1], q[2] + step[2]))
+        q_new = clip(q[0] + step[0], q[1] + step[1], q[2] + step[2])
         p_new, cols_new = tip_and_columns(q_new)
         e_new = (tx - p_new[0], ty - p_new[1], tz - p_new[2])
         err_new = math.sqrt(e_new[0] ** 2 + e_new[1] ** 2 + e_new[2] ** 2)
         if err_new < err:
-            q, e, err, cols = q_new, e_new, err_new, cols_new
+            q, p, e, err, cols = q_new, p_new, e_new, err_new, cols_new
             lam = max(lam * 0.3, 1e-12)
         else:
             lam *= 10.0
             if lam > 1e10:
                 break
+    if cache is not None:
+        cache.update(q=q, p=p, cols=cols)
     return np.array(q), err, iterations
 
 
@@ -131,21 +138,23 @@ def _joint_distance(model: InstrumentModel, a: np.ndarray, b: np.ndarray) -> flo
 
 def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarray,
               tol_mm: float = 1e-4, max_iterations: int = 60,
-              same_branch: bool = False) -> IKResult:
+              same_branch: bool = False, cache: dict | None = None) -> IKResult:
     """q with the tip at ``p_cam_target`` (3,) mm in C0, on the branch nearest ``q_seed``.
 
     Of the solution found and its mirror ``(q1, q2 +/- pi, -q3)`` (same shape), the one
     nearer the seed in range-normalised joint distance is returned. ``same_branch``: only the
     Newton iteration from the seed, never the other starts: a servo calling this every cycle
     gets the closest reachable pose on its own branch, never a jump to the other one.
+    ``cache``: a dict the caller keeps between calls, holding the kinematics at the last
+    answer, for a caller whose seed is usually its last answer (the servo).
     """
     target = np.asarray(p_cam_target, dtype=float)
     seed = np.asarray(q_seed, dtype=float)
-    if not (target.shape == (3,) and np.all(np.isfinite(target))):
+    if not (target.shape == (3,) and all(math.isfinite(x) for x in target.tolist())):
         return IKResult(model.limits.clip(np.nan_to_num(seed)), False, math.inf, 0,
                         f"target {target.tolist()} is not a finite 3-vector")
     total = 0
-    q, err, it = _newton(model, target, seed, tol_mm, max_iterations)
+    q, err, it = _newton(model, target, seed, tol_mm, max_iterations, cache)
     total += it
     if err >= tol_mm and not same_branch:
         start = _closed_form_start(model, target)

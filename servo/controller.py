@@ -68,6 +68,7 @@ class InstrumentController:
         self.crossing = JointSmoother(limits.crossing(self.law.crossing_reach), period_s,
                                       np.zeros(3))
         self._split = limits.split
+        self._split_t = tuple(bool(x) for x in self._split)
         self._any_split = bool(self._split.any())  # else the crossing stays at 0: no update
         self.supervisor = Supervisor(supervisor)
         self.history = MotorHistory()
@@ -119,21 +120,29 @@ class InstrumentController:
             self.target = np.asarray(tip_target, float).copy()
         if state is ServoState.SERVOING:
             # the tip target moves no faster than the tip speed limit (floats: per cycle)
-            t0, t1, t2 = self.target
-            d0, d1, d2 = tip_target[0] - t0, tip_target[1] - t1, tip_target[2] - t2
+            t0, t1, t2 = self.target.tolist()
+            g0, g1, g2 = (tip_target.tolist() if isinstance(tip_target, np.ndarray)
+                          else (float(x) for x in tip_target))
+            d0, d1, d2 = g0 - t0, g1 - t1, g2 - t2
             norm = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
             limit = sup.settings.tip_speed_mm_s * self.period_s
             f = 1.0 if norm <= limit else limit / norm
             self.target = np.array((t0 + f * d0, t1 + f * d1, t2 + f * d2))
-            q_before = self.law.q_star.copy()
+            b0, b1, b2 = self.law.q_star.tolist()
             q_star = self.law.target_joints(self.target)
-            velocity = (q_star - q_before) / self.period_s if self._servoing else None
+            if self._servoing:
+                a0, a1, a2 = q_star.tolist()
+                dt = self.period_s
+                velocity = [(a0 - b0) / dt, (a1 - b1) / dt, (a2 - b2) / dt]
+            else:
+                velocity = None
             # the lag is led on a target the master moves within the speed limit; a jump
             # the limit ramps ends abruptly, and a lead there would have to be pulled back
             # through the backlash at the ramp's end: an overshoot
-            reference, crossing = self.law.reference_parts(velocity if f == 1.0 else None)
-            reference = reference + np.where(self._split, 0.0, crossing)
-            crossing = np.where(self._split, crossing, 0.0)
+            lead, cross = self.law.reference_floats(velocity if f == 1.0 else None)
+            split = self._split_t
+            reference = [lead[j] + (0.0 if split[j] else cross[j]) for j in range(3)]
+            crossing = [cross[j] if split[j] else 0.0 for j in range(3)]
             # the condition number only climbs near straight; far from it roll moves the tip
             scale = 1.0 if abs(q_star[2]) > 0.3 else roll_scale(
                 self.model.tip_jacobian(q_star), sup.settings.singular_low,
@@ -145,9 +154,9 @@ class InstrumentController:
                     crossing[1] - self.crossing.position[1])
             # feed-forward: the target's own motion; the camera's corrections of the offset
             # are steps ruckig takes as positions
-            self.reference = reference
+            self.reference = np.array(reference)
             self._servoing = True
-            return self._sum(self.smoother.step(self.reference, velocity),
+            return self._sum(self.smoother.step(reference, velocity),
                              self.crossing.step(crossing) if self._any_split
                              else self.crossing.position)
         # HOLD and the rest: brake to rest within the limits, no reversal, and stay there
@@ -159,7 +168,8 @@ class InstrumentController:
 
     def _sum(self, main: np.ndarray, crossing: np.ndarray) -> np.ndarray:
         """The setpoint: the smoothed reference plus the crossing, inside the joint range."""
-        return self.smoother.clip(main + crossing)
+        a, b = main.tolist(), crossing.tolist()
+        return np.array(self.smoother.clip_floats([a[0] + b[0], a[1] + b[1], a[2] + b[2]]))
 
     def hold_here(self, q: np.ndarray) -> None:
         """After enabling or a reset: everything starts from rest at the motors."""

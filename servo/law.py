@@ -44,6 +44,7 @@ the friction further, and leads a target moving within the speed limit by the la
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,6 +116,13 @@ class ServoLaw:
         self._alpha = np.where(lag > 0.0, -np.expm1(-period_s / np.maximum(lag, 1e-12)), 1.0)
         self._lag = lag
         self._friction = np.asarray(settings.friction, float) * settings.feedback
+        # the same as floats, for the per-cycle path (numpy's call overhead on 3-vectors
+        # would dominate it)
+        self._alpha_t = tuple(self._alpha.tolist())
+        self._lag_t = tuple(lag.tolist())
+        self._friction_t = tuple(self._friction.tolist())
+        self._hyst_t = tuple(float(x) for x in settings.hysteresis)
+        self._ik_cache: dict = {}  # the tip's kinematics at the last q*, for the next IK
         self.q_star = np.asarray(q0, float).copy()
         self.unreachable = 0
         self._max = np.asarray(settings.max_offset)
@@ -145,24 +153,33 @@ class ServoLaw:
     def advance(self, q_motor: np.ndarray) -> np.ndarray:
         """The play operator driven by the motors this cycle; returns the band's state
         (whether each joint is pushed from below, -1, from above, +1, or free, 0)."""
-        half = 0.5 * self.width
-        low, high = q_motor - half, q_motor + half
-        engaged = np.where(self.band < low, -1, np.where(self.band > high, 1, 0))
-        self.band = np.clip(self.band, low, high)
-        # the tendon: the output follows the band with its lag once the pull exceeds the
-        # static friction, and sticks inside it (as the transmission is modelled)
-        gap = self.band - self.output
-        pull = gap - np.sign(gap) * self._friction
-        self.output = self.output + np.where(np.abs(gap) > self._friction,
-                                             self._alpha * pull, 0.0)
-        self._motor = np.asarray(q_motor, float).copy()
-        return engaged
+        qm = [float(x) for x in q_motor]
+        width, band, out = self.width.tolist(), self.band.tolist(), self.output.tolist()
+        friction, alpha = self._friction_t, self._alpha_t
+        engaged = [0, 0, 0]
+        for j in range(3):
+            half = 0.5 * width[j]
+            low, high = qm[j] - half, qm[j] + half
+            b = band[j]
+            if b < low:
+                engaged[j], b = -1, low
+            elif b > high:
+                engaged[j], b = 1, high
+            band[j] = b
+            # the tendon: the output follows the band with its lag once the pull exceeds
+            # the static friction, and sticks inside it (as the transmission is modelled)
+            gap = b - out[j]
+            if abs(gap) > friction[j]:
+                out[j] += alpha[j] * (gap - math.copysign(friction[j], gap))
+        self.band, self.output = np.array(band), np.array(out)
+        self._motor = np.array(qm)
+        return np.array(engaged)
 
     def target_joints(self, p_target: np.ndarray) -> np.ndarray:
         """q* for a tip target, on the branch of the last one; the closest reachable pose
         when the target is out of reach (counted)."""
         result = solve_tip(self.model, p_target, self.q_star, max_iterations=20,
-                           same_branch=True)
+                           same_branch=True, cache=self._ik_cache)
         if not result.converged:
             self.unreachable += 1
         self.q_star = result.q
@@ -181,12 +198,30 @@ class ServoLaw:
         """`reference` in two parts: where the band must lead the output, and the motor's
         place relative to the band (half a band and the friction, on the side it must push
         from), which a reversal crosses while the tip stays put."""
-        goal = self.q_star - self.d0
-        lead = goal if velocity is None else goal + self._lag * velocity
-        gap = lead - self.output
-        aim = np.where(gap > self._hyst, 1.0, np.where(gap < -self._hyst, -1.0, self._aim))
-        self._aim = aim
-        return lead, aim * (0.5 * self.width + self._friction)
+        lead, crossing = self.reference_floats(velocity)
+        return np.array(lead), np.array(crossing)
+
+    def reference_floats(self, velocity: np.ndarray | None = None
+                         ) -> tuple[list[float], list[float]]:
+        """`reference_parts` as lists of floats, for the per-cycle path."""
+        q_star, d0, out = self.q_star.tolist(), self.d0.tolist(), self.output.tolist()
+        width, aim = self.width.tolist(), self._aim.tolist()
+        lag, hyst, friction = self._lag_t, self._hyst_t, self._friction_t
+        vel = None if velocity is None else [float(v) for v in velocity]
+        lead, crossing = [0.0] * 3, [0.0] * 3
+        for j in range(3):
+            x = q_star[j] - d0[j]
+            if vel is not None:
+                x = x + lag[j] * vel[j]
+            gap = x - out[j]
+            if gap > hyst[j]:
+                aim[j] = 1.0
+            elif gap < -hyst[j]:
+                aim[j] = -1.0
+            lead[j] = x
+            crossing[j] = aim[j] * (0.5 * width[j] + friction[j])
+        self._aim = np.array(aim)
+        return lead, crossing
 
     @property
     def crossing_reach(self) -> np.ndarray:

@@ -88,6 +88,11 @@ class JointSmoother:
         """``q`` inside the joint range with its margin."""
         return np.clip(q, self._lo, self._hi)
 
+    def clip_floats(self, q: list[float]) -> list[float]:
+        """`clip` on a list of floats."""
+        lo, hi = self._lo_t, self._hi_t
+        return [min(max(q[j], lo[j]), hi[j]) for j in range(3)]
+
     def reset(self, q: np.ndarray) -> None:
         """Start from rest at ``q`` (after enabling, after a fault)."""
         q = self.clip(np.asarray(q, float))
@@ -102,23 +107,25 @@ class JointSmoother:
         """The next setpoint (3,) toward ``reference``, arriving with ``reference_velocity``
         (the reference's own motion, so a moving target is followed without lag; clamped to
         the velocity limits, and zero at a range limit). Plain floats: once per cycle."""
-        lo, hi, vmax = self._lo_t, self._hi_t, self.limits.max_velocity
-        ref = [float(x) for x in reference]
-        if not all(math.isfinite(x) for x in ref):
-            ref = self.position.tolist()  # a broken reference holds position
-        target = [min(max(ref[j], lo[j]), hi[j]) for j in range(3)]
+        (lo0, lo1, lo2), (hi0, hi1, hi2) = self._lo_t, self._hi_t
+        r0, r1, r2 = reference.tolist() if isinstance(reference, np.ndarray) else reference
+        if not (math.isfinite(r0) and math.isfinite(r1) and math.isfinite(r2)):
+            r0, r1, r2 = self.position.tolist()  # a broken reference holds position
+        target = [min(max(r0, lo0), hi0), min(max(r1, lo1), hi1), min(max(r2, lo2), hi2)]
         if reference_velocity is None:
             vel = [0.0, 0.0, 0.0]
         else:
-            vel = [float(x) for x in reference_velocity]
+            vel = (reference_velocity.tolist() if isinstance(reference_velocity, np.ndarray)
+                   else [float(x) for x in reference_velocity])
             if not all(math.isfinite(x) for x in vel):
                 vel = [0.0, 0.0, 0.0]
+            lo, hi, vmax = self._lo_t, self._hi_t, self.limits.max_velocity
             vel = [0.0 if target[j] <= lo[j] or target[j] >= hi[j]
                    else min(max(vel[j], -vmax[j]), vmax[j]) for j in range(3)]
         self._in.control_interface = ControlInterface.Position
         self._in.target_position = target
         self._in.target_velocity = vel
-        return self._advance(np.array(target))
+        return self._advance(target)
 
     def brake(self) -> np.ndarray:
         """The next setpoint of a stop: velocity to zero within the acceleration and jerk
@@ -126,23 +133,25 @@ class JointSmoother:
         self._in.control_interface = ControlInterface.Velocity
         self._in.target_velocity = [0.0, 0.0, 0.0]
         self._in.target_acceleration = [0.0, 0.0, 0.0]
-        return self._advance(self.position)
+        return self._advance(self.position.tolist())
 
-    def _advance(self, target: np.ndarray) -> np.ndarray:
+    def _advance(self, target: list[float]) -> np.ndarray:
         result = self._otg.update(self._in, self._out)
         if result not in (Result.Working, Result.Finished):
-            raise RuntimeError(f"ruckig: {result} for target {target.tolist()}")
-        p = np.array(self._out.new_position)
-        v = np.array(self._out.new_velocity)
-        a = np.array(self._out.new_acceleration)
-        outside = (p < self._lo) | (p > self._hi)
-        if outside.any():  # ours: ruckig does not know the range
+            raise RuntimeError(f"ruckig: {result} for target {target}")
+        out, lo, hi = self._out, self._lo_t, self._hi_t
+        p, v = out.new_position, out.new_velocity
+        outside = [p[j] < lo[j] or p[j] > hi[j] for j in range(3)]
+        if any(outside):  # ours: ruckig does not know the range
             self.clamped += 1
-            p = np.clip(p, self._lo, self._hi)
-            v[outside] = 0.0
-            a[outside] = 0.0
-        self._in.current_position = p.tolist()
-        self._in.current_velocity = v.tolist()
-        self._in.current_acceleration = a.tolist()
-        self.position, self.velocity = p, v
-        return p
+            a = out.new_acceleration
+            p = [min(max(p[j], lo[j]), hi[j]) for j in range(3)]
+            v = [0.0 if outside[j] else v[j] for j in range(3)]
+            a = [0.0 if outside[j] else a[j] for j in range(3)]
+            self._in.current_position = p
+            self._in.current_velocity = v
+            self._in.current_acceleration = a
+        else:
+            out.pass_to_input(self._in)  # the new state becomes the next cycle's current
+        self.position, self.velocity = np.array(p), np.array(v)
+        return self.position

@@ -55,6 +55,8 @@ TPDO_OBJECTS = (0x6041, 0x6064, 0x6061)  # statusword, position actual, mode dis
 _REQUIRED = (0x1000, 0x1017, 0x1400, 0x1600, 0x1800, 0x1A00, 0x6060, 0x6502) + RPDO_OBJECTS \
     + TPDO_OBJECTS
 _FORMATS = {8: "bB", 16: "hH", 32: "iI"}
+_ENABLE_OPERATION = cia402.Command.ENABLE_OPERATION.value
+_FAULT_STATES = frozenset((State.FAULT, State.FAULT_REACTION_ACTIVE))
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,6 +82,8 @@ class _Drive:
     def __init__(self, spec: DriveSpec, node: BaseNode402) -> None:
         self.spec = spec
         self.node = node
+        self.node_id = spec.node_id
+        self.counts_per_unit = spec.counts_per_unit  # joint = counts / this (spec.to_joint)
         self.rpdo: tuple[int, struct.Struct] | None = None
         self.rpdo_message: can.Message | None = None
         self.tpdo: tuple[int, struct.Struct] | None = None
@@ -117,6 +121,7 @@ class DriveGroup:
         self._reported: set[tuple[FaultKind, int]] = set()
         self._started = False
         self._decode_s = 0.0
+        self._waiting = 0  # TPDOs still to come in this cycle
         self.last_cost_s = math.nan  # controller time of the last cycle, without the wait
         self._sync = can.Message(arbitration_id=0x80, is_extended_id=False, data=b"")
         self.watcher = BusWatcher()
@@ -298,6 +303,7 @@ class DriveGroup:
         with self._lock:
             for d in self.drives:
                 d.received = False
+            self._waiting = len(self.drives)
             self._all_in.clear()
             self._decode_s = 0.0
         try:
@@ -315,7 +321,7 @@ class DriveGroup:
                     elif hold:
                         d.target = d.position
                     elif d.state is State.OPERATION_ENABLED:
-                        d.controlword = cia402.Command.ENABLE_OPERATION.value
+                        d.controlword = _ENABLE_OPERATION
                     msg = d.rpdo_message
                     msg.data = d.rpdo[1].pack(d.controlword, d.target)
                     bus.send(msg)
@@ -338,12 +344,14 @@ class DriveGroup:
         if d.tpdo is None or len(data) != d.tpdo[1].size:
             return
         statusword, position, mode = d.tpdo[1].unpack(data)
+        state = cia402.state_of(statusword)
         with self._lock:
-            d.statusword, d.position, d.mode = statusword, position, mode
-            d.state = cia402.state_of(statusword)
-            d.received = d.ever_received = True
-            if all(x.received for x in self.drives):
-                self._all_in.set()
+            d.statusword, d.position, d.mode, d.state = statusword, position, mode, state
+            if not d.received:
+                d.received = d.ever_received = True
+                self._waiting -= 1
+                if self._waiting == 0:
+                    self._all_in.set()
             self._decode_s += time.perf_counter() - t0
 
     def _on_heartbeat(self, d: _Drive) -> None:
@@ -379,8 +387,10 @@ class DriveGroup:
         bus_state = getattr(self.network.bus, "state", can.BusState.ACTIVE)
         if bus_state is can.BusState.ERROR:
             fault(FaultKind.BUS_OFF, 0, "interface reports bus state ERROR")
+        started = self._started
+        heartbeat = started and s.heartbeat_period_ms > 0
         for d in self.drives:
-            n = d.spec.node_id
+            n = d.node_id
             if d.received:
                 d.missed_run = 0
             elif d.tpdo is not None:
@@ -390,16 +400,17 @@ class DriveGroup:
                     fault(FaultKind.FEEDBACK_MISSING, n,
                           f"{d.missed_run} cycles in a row without TPDO 0x{d.tpdo[0]:03X}")
             state = d.state
-            if state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+            if state in _FAULT_STATES:
                 fault(FaultKind.DRIVE_FAULT, n, f"statusword 0x{d.statusword:04X} ({state.label})")
-            if self._started and d.ever_received and d.mode != MODE_CSP:
+            if started and d.mode != MODE_CSP and d.ever_received:
                 fault(FaultKind.MODE_CHANGED, n, f"mode display {d.mode}")
-            if self._started and s.heartbeat_period_ms > 0:
-                age = now - d.last_heartbeat_s if math.isfinite(d.last_heartbeat_s) else None
-                if age is None:
-                    d.last_heartbeat_s = now  # supervision starts with the first cycle
-                elif age * 1000.0 > s.heartbeat_timeout_ms:
-                    fault(FaultKind.HEARTBEAT_LOST, n, f"no heartbeat for {age * 1000:.0f} ms")
+            if heartbeat:
+                last = d.last_heartbeat_s
+                if last != last:  # NaN: supervision starts with the first cycle
+                    d.last_heartbeat_s = now
+                elif (now - last) * 1000.0 > s.heartbeat_timeout_ms:
+                    fault(FaultKind.HEARTBEAT_LOST, n,
+                          f"no heartbeat for {(now - last) * 1000:.0f} ms")
         if new:
             for f in new:
                 log.error("%s", f)
@@ -409,9 +420,10 @@ class DriveGroup:
 
     def _feedback(self, now: float, faults: list[DriveFault]) -> Feedback:
         with self._lock:
-            positions = np.array([d.spec.to_joint(d.position) for d in self.drives])
-            fresh = np.array([d.received for d in self.drives])
-            states = tuple(d.state for d in self.drives)
+            drives = self.drives
+            positions = np.array([d.position / d.counts_per_unit for d in drives])
+            fresh = np.array([d.received for d in drives])
+            states = tuple([d.state for d in drives])
         return Feedback(cycle=self._cycle, time_s=now, positions=positions, states=states,
                         fresh=fresh, faults=tuple(faults), faulted=self.faulted)
 
