@@ -89,6 +89,11 @@ class CameraModel(ABC):
         """
 
     @abstractmethod
+    def _distort_point(self, x: float, y: float) -> tuple[float, ...]:
+        """`_distort` and `_distort_jacobian` at one point in plain floats:
+        ``(xd, yd, d00, d01, d10, d11)``."""
+
+    @abstractmethod
     def _max_radius(self) -> float:
         """Largest normalised radius at which the distortion is still one-to-one."""
 
@@ -135,6 +140,30 @@ class CameraModel(ABC):
         uv[~valid] = np.nan
         J[~valid] = np.nan
         return uv, J, valid
+
+    def project_point(self, px: float, py: float, pz: float,
+                      jacobian: bool = False) -> tuple[float, ...] | None:
+        """One point in the camera frame -> ``(u, v)``, with ``jacobian`` ``(u, v, j00, j01,
+        j02, j10, j11, j12)`` (d uv / d p, row-major); None where `project` says invalid.
+
+        The per-frame path of the servo law: the same maps as `project` and
+        `project_jacobian`, without numpy's per-call cost on a handful of points.
+        """
+        if not (math.isfinite(px) and math.isfinite(py) and pz > MIN_DEPTH_MM
+                and math.isfinite(pz)):
+            return None
+        x, y = px / pz, py / pz
+        if not x * x + y * y < self.max_radius**2:
+            return None
+        xd, yd, d00, d01, d10, d11 = self._distort_point(x, y)
+        u, v = self.fx * xd + self.cx, self.fy * yd + self.cy
+        if not (math.isfinite(u) and math.isfinite(v)):
+            return None
+        if not jacobian:
+            return u, v
+        fx, fy = self.fx / pz, self.fy / pz
+        return (u, v, fx * d00, fx * d01, -fx * (d00 * x + d01 * y),
+                fy * d10, fy * d11, -fy * (d10 * x + d11 * y))
 
     def undistort(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (..., 2) -> (normalised coordinates (..., 2), valid (...,) bool).
@@ -241,6 +270,18 @@ class PinholeCamera(CameraModel):
         D[..., 1, 1] = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
         return D
 
+    def _distort_point(self, x, y):
+        k1, k2, k3, p1, p2 = self.k1, self.k2, self.k3, self.p1, self.p2
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+        xy = x * y
+        b = 2.0 * xy * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+        return (x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x),
+                y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy,
+                radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x, b, b,
+                radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x)
+
     def _undistort(self, xd, yd):
         x, y = np.array(xd, dtype=float), np.array(yd, dtype=float)
         for _ in range(_NEWTON_ITERATIONS):
@@ -337,6 +378,21 @@ class FisheyeCamera(CameraModel):
         D[..., 1, 0] = dscale * x * y
         D[..., 1, 1] = scale + dscale * y * y
         return D
+
+    def _distort_point(self, x, y):
+        r = math.sqrt(x * x + y * y)
+        if r < 1e-8:
+            scale, dscale = 1.0, 2.0 * (self.k[0] - 1.0 / 3.0)
+        else:
+            k1, k2, k3, k4 = self.k
+            t = math.atan(r)
+            t2 = t * t
+            td = t * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+            tdp = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            scale = td / r
+            dscale = (tdp / (1.0 + r * r) * r - td) / (r**3)
+        xy = dscale * x * y
+        return x * scale, y * scale, scale + dscale * x * x, xy, xy, scale + dscale * y * y
 
     def _undistort(self, xd, yd):
         td = np.sqrt(xd * xd + yd * yd)

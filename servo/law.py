@@ -233,16 +233,58 @@ class ServoLaw:
         """Whether the seen points (NaN rows not) lie where the model predicted them at
         the frame's capture time, each within ``gate`` of its pixel noise (chi-square,
         two degrees of freedom: 11.8 is 99.7 %)."""
-        seen = np.all(np.isfinite(pixels), axis=1)
-        if not seen.any():
-            return False
-        uv, ok = self.camera.project(self.model.points(output_at_capture + self.d0))
-        sig = np.full(3, self.settings.pixel_sigma_px) if sigma_px is None else np.where(
-            np.isfinite(sigma_px), sigma_px, self.settings.pixel_sigma_px)
-        if not np.all(ok[seen]):
-            return False
-        d2 = np.sum(np.square(pixels[seen] - uv[seen]), axis=1) / np.square(sig[seen])
-        return bool(np.all(d2 <= gate))
+        pixels = np.asarray(pixels, float).tolist()
+        sig = None if sigma_px is None else np.asarray(sigma_px, float).tolist()
+        q1, q2, q3 = (np.asarray(output_at_capture, float) + self.d0).tolist()
+        points, _ = self.model.kinematics(q1, q2, q3)
+        seen = 0
+        for i, (u, v) in enumerate(pixels):
+            if not (math.isfinite(u) and math.isfinite(v)):
+                continue
+            seen += 1
+            uv = self.camera.project_point(*points[i])
+            if uv is None:
+                return False
+            s = self._sigma(sig, i)
+            if ((u - uv[0]) ** 2 + (v - uv[1]) ** 2) / (s * s) > gate:
+                return False
+        return seen > 0
+
+    def _sigma(self, sigma_px: list | None, i: int) -> float:
+        """Point i's pixel noise: the detector's, else the configured one."""
+        if sigma_px is None or not math.isfinite(sigma_px[i]):
+            return self.settings.pixel_sigma_px
+        return sigma_px[i]
+
+    def _features(self, pixels: np.ndarray, q_pred: np.ndarray, q_est: np.ndarray,
+                  sigma_px: np.ndarray | None):
+        """The image law's error ``e`` (2m,) of the m usable points (seen, and projecting
+        both at the prediction and at the estimate), its Jacobian ``J`` (2m, 3) at the
+        estimate (the projection's through the points') and each feature's variance; None
+        without a usable point. Plain floats per point (the numpy calls would cost more
+        than the arithmetic), numpy for the result."""
+        pixels = np.asarray(pixels, float).tolist()
+        sig = None if sigma_px is None else np.asarray(sigma_px, float).tolist()
+        predicted, _ = self.model.kinematics(*np.asarray(q_pred, float).tolist())
+        points, columns = self.model.kinematics(*np.asarray(q_est, float).tolist())
+        project = self.camera.project_point
+        e, J, var = [], [], []
+        for i, (u, v) in enumerate(pixels):
+            if not (math.isfinite(u) and math.isfinite(v)):
+                continue
+            uv = project(*predicted[i])
+            pj = project(*points[i], jacobian=True)
+            if uv is None or pj is None:
+                continue
+            _, _, a0, a1, a2, b0, b1, b2 = pj
+            e += [u - uv[0], v - uv[1]]
+            J += [[a0 * c[0] + a1 * c[1] + a2 * c[2] for c in columns[i]],
+                  [b0 * c[0] + b1 * c[1] + b2 * c[2] for c in columns[i]]]
+            s2 = self._sigma(sig, i) ** 2
+            var += [s2, s2]
+        if not e:
+            return None
+        return np.array(e), np.array(J), np.array(var)
 
     def correct(self, estimate: PoseEstimate, pixels: np.ndarray,
                 output_at_capture: np.ndarray, engaged_at_capture: np.ndarray,
@@ -258,21 +300,10 @@ class ServoLaw:
             e = estimate.p_cam_tip - self.model.tip(q_pred)
             J = self.model.tip_jacobian(estimate.q)
         else:
-            seen = np.all(np.isfinite(pixels), axis=1)
-            if not seen.any():
+            features = self._features(pixels, q_pred, estimate.q, sigma_px)
+            if features is None:
                 return
-            P_pred = self.model.points(q_pred)
-            uv_pred, ok = self.camera.project(P_pred)
-            P, Jq = self.model.points_and_jacobian(estimate.q)
-            _, Jpx, ok2 = self.camera.project_jacobian(P)
-            use = seen & ok & ok2
-            if not use.any():
-                return
-            e = (pixels[use] - uv_pred[use]).ravel()
-            J = np.concatenate([Jpx[i] @ Jq[3 * i:3 * i + 3] for i in np.nonzero(use)[0]])
-            sig = np.full(3, s.pixel_sigma_px) if sigma_px is None else np.where(
-                np.isfinite(sigma_px), sigma_px, s.pixel_sigma_px)
-            feature_var = np.repeat(np.square(sig[use]), 2)
+            e, J, feature_var = features
         if np.any(self._Q):
             # Kalman: each joint corrected by what this frame tells about it, so a weakly
             # seen joint (insertion, mostly along the view) takes little of the pixel noise

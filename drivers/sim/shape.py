@@ -102,8 +102,34 @@ class TrueShape:
         return float(q[0]) + np.array([0.5 * L, L + g.b_offset_mm, L + g.tip_offset_mm])
 
     def points(self, q: np.ndarray) -> np.ndarray:
-        """A, B, C in C0, (3, 3)."""
-        return self.centreline(q, self.marker_arc_lengths(q), frames=False)[0]
+        """A, B, C in C0, (3, 3): `centreline` at their arc lengths, in scalars when the
+        bend is the model's arc (the simulated camera takes them every frame)."""
+        if self.mismatch.curvature_variation != 0.0:
+            return self.centreline(q, self.marker_arc_lengths(q), frames=False)[0]
+        g = self.geometry
+        q1, q2, q3 = (float(v) for v in q)
+        L = g.bending_length_mm
+        end = L + g.distal_length_mm
+        c2, s2 = math.cos(q2), math.sin(q2)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.T_cam_exit[:3, :3].tolist()
+        px, py, pz = self.T_cam_exit[:3, 3].tolist()
+        ox, oy, oz = px + q1 * r02, py + q1 * r12, pz + q1 * r22
+        out = []
+        for rel in (0.5 * L, L + g.b_offset_mm, L + g.tip_offset_mm):
+            rel = min(max(rel, -q1), end)  # the centreline's own clip to [0, total]
+            u = min(max(rel, 0.0), L)
+            theta = q3 * u / L
+            if abs(theta) < 1e-9:
+                x, z = 0.5 * theta * u, u
+            else:
+                x, z = u * (1 - math.cos(theta)) / theta, u * math.sin(theta) / theta
+            beyond, before = max(rel - L, 0.0), min(rel, 0.0)
+            lx = x + beyond * math.sin(theta)
+            lz = before + z + beyond * math.cos(theta)
+            vx, vy = c2 * lx, s2 * lx  # Rz(q2) (lx, 0, lz)
+            out.append((ox + r00 * vx + r01 * vy + r02 * lz, oy + r10 * vx + r11 * vy + r12 * lz,
+                        oz + r20 * vx + r21 * vy + r22 * lz))
+        return np.array(out)
 
     def tip(self, q: np.ndarray) -> np.ndarray:
         """C, the tip, in C0 (3,): `centreline` at the tip's arc length, in scalars when

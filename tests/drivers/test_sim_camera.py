@@ -18,6 +18,18 @@ def test_true_shape_equals_the_model_without_mismatch(config):
         np.testing.assert_allclose(shape.points(q), model.points(q), atol=1e-9)
 
 
+def test_points_in_scalars_are_the_centreline_at_the_markers(config):
+    g = config.instruments[0]
+    shape = TrueShape(g, ShapeMismatch(exit_play_deg=0.8, exit_play_mm=0.3),
+                      np.random.default_rng(2))
+    rng = np.random.default_rng(3)
+    qs = list(rng.uniform(g.limits.lower, g.limits.upper, (50, 3))) + [
+        np.array([10.0, 0.4, 0.0]), np.array([10.0, 0.4, -1e-12])]  # straight
+    for q in qs:
+        along = shape.centreline(q, shape.marker_arc_lengths(q), frames=False)[0]
+        np.testing.assert_allclose(shape.points(q), along, rtol=0, atol=1e-12)
+
+
 def test_curvature_variation_keeps_the_bending_angle(config):
     g = config.instruments[0]
     shape = TrueShape(g, ShapeMismatch(curvature_variation=0.15), np.random.default_rng(0))

@@ -71,6 +71,24 @@ def test_scalar_undistortion_agrees_with_the_vectorised_one(name, request):
         np.testing.assert_allclose([[d00, d01], [d10, d11]], D[k], rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("name", ["fisheye", "pinhole"])
+def test_scalar_projection_agrees_with_the_vectorised_one(name, request):
+    camera = request.getfixturevalue(name)
+    P = _points(np.random.default_rng(6), 500)
+    P[:5] = [[1.0, 2.0, -5.0], [0.0, 0.0, 0.0], [np.nan, 1.0, 10.0], [1.0, 1.0, np.inf],
+             [0.0, 0.0, 20.0]]  # behind, at the camera, not finite; on the optical axis
+    uv, J, valid = camera.project_jacobian(P)
+    assert 0 < valid.sum() < len(P)  # the far corners lie outside a pinhole's domain
+    for k in range(len(P)):
+        got, with_j = camera.project_point(*P[k]), camera.project_point(*P[k], jacobian=True)
+        assert (got is not None) == valid[k] == (with_j is not None), k
+        if valid[k]:
+            np.testing.assert_allclose(got, uv[k], rtol=0, atol=1e-9)
+            np.testing.assert_allclose(with_j[:2], uv[k], rtol=0, atol=1e-9)
+            np.testing.assert_allclose(np.reshape(with_j[2:], (2, 3)), J[k], rtol=1e-9,
+                                       atol=1e-9 * np.abs(J[k]).max())
+
+
 def test_undistortion_agrees_with_opencv(fisheye, pinhole):
     rng = np.random.default_rng(5)
     uv = rng.uniform([40, 40], [680, 536], (200, 2))
