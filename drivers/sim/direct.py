@@ -41,8 +41,9 @@ class DirectBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         with _lock:
-            peers = [b for b in _channels[self._channel] if b is not self]
-            for bus in peers:
+            for bus in tuple(_channels[self._channel]):  # a callback may shut a bus down
+                if bus is self:
+                    continue
                 bus._receive(can.Message(
                     timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
                     is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,

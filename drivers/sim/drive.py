@@ -289,5 +289,6 @@ class SimulatedDrive:
             self.dropped_tpdos += 1
             return
         cob_id, layout, fields = self._tpdo_layout
-        values = [self._on_read(index, 0, None) for index in fields]
+        live = self._LIVE
+        values = [live[index](self) if index in live else None for index in fields]
         self.network.send_message(cob_id, layout.pack(*values))

@@ -32,15 +32,22 @@ class Motor:
 
     def follow(self, start: float, end: float, period_s: float) -> None:
         """Track a target ramping from ``start`` to ``end`` over one period."""
-        n = self.params.substeps
+        p = self.params
+        n = p.substeps
         dt = period_s / n
         v_ref = (end - start) / period_s
-        wn, zeta = self._wn, self.params.damping
-        for k in range(n):
+        wn, zeta = self._wn, p.damping
+        a_max, v_max = p.max_accel_counts_s2, p.max_speed_counts_s
+        x, v = self.position, self.velocity
+        for k in range(n):  # `_integrate`, inline: six drives, every SYNC
             # the reference where this sub-step begins, like the state the law sees
             x_ref = start + (end - start) * k / n
-            a = wn * wn * (x_ref - self.position) + 2 * zeta * wn * (v_ref - self.velocity)
-            self._integrate(a, dt)
+            a = wn * wn * (x_ref - x) + 2 * zeta * wn * (v_ref - v)
+            a = max(-a_max, min(a_max, a))
+            v_new = max(-v_max, min(v_max, v + a * dt))
+            x += 0.5 * (v + v_new) * dt
+            v = v_new
+        self.position, self.velocity = x, v
 
     def decelerate(self, decel_counts_s2: float, period_s: float) -> None:
         """Brake at ``decel`` toward standstill (quick stop, fault reaction)."""

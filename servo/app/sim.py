@@ -41,9 +41,9 @@ from .bench_can import bus_load_percent
 from .config import Config, format_config
 from .errors import InputError
 from .images import true_shapes
+from .recording import RunRecording
 from .report import write_report
 from .sim_camera import CameraProcess, Capture, LocalCamera
-from .telemetry import RunRecording
 
 FPS = 30.0
 SETTLE_MM = 0.5
@@ -198,10 +198,10 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 _, motor_q = data
                 frame = sim_camera.result()
                 ests, pixels, sigmas = frame.estimates, frame.pixels, frame.sigmas
-                true_tips, view = frame.true_tips, frame.view
+                true_tips, view = frame.true_tips, frame.view_jpeg
                 est_latency.append(frame.latency_s)
                 if recording is not None:
-                    recording.mcap.image(capture, frame.image)
+                    recording.mcap.image_jpeg(capture, frame.image_jpeg)
             else:
                 t0 = time.perf_counter()
                 _, pts, motor_q = data
@@ -218,7 +218,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 if recording is not None:
                     recording.mcap.estimate(now, i, e, motor_q[i], px, sg)
             if recording is not None and view is not None:
-                recording.annotated(now, view)
+                recording.annotated_jpeg(now, view)
 
         last_targets: list = [None] * len(names)
 

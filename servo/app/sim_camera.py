@@ -10,26 +10,26 @@ due, waiting only if the worker is behind. Frames are processed in capture order
 same renderer, detector and tracker as `LocalCamera` runs in the loop's process, so either
 gives the same estimates, bit for bit: a run stays deterministic per seed.
 
+When the run is recorded the frame and its annotated view come back JPEG-encoded (a pipe
+moves 2.4 MB of raw pixels a frame slowly, and holds the sender while the receiver is busy).
+
 A worker that fails sends its error back, raised by the loop at the next frame; a worker
 that dies without a word is noticed within `POLL_S` and reported with its exit code.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import multiprocessing as mp
 import queue
 import time
 import traceback
 from dataclasses import dataclass
-from multiprocessing import shared_memory
-
-import numpy as np
 
 __all__ = ["CameraProcess", "Capture", "FrameResult", "LocalCamera"]
 
 POLL_S = 0.5  # how often a waiting loop checks that the worker is alive
-IMAGE_SLOTS = 6  # frames in flight the worker's images can be in; latency keeps it <= 3
+MAX_IN_FLIGHT = 6  # frames captured and not taken; the latency keeps it at 3 or fewer
+JPEG_QUALITY = 90
 RESULT_TIMEOUT_S = 60.0  # no frame takes this long: the worker is stuck
 
 
@@ -51,8 +51,8 @@ class FrameResult:
     sigmas: list  # (3,) their pixel noise
     true_tips: list  # (3,) true tip in C0 per instrument
     latency_s: float  # detection and tracking, wall clock
-    image: np.ndarray | None  # the frame (when recording)
-    view: np.ndarray | None  # the annotated view (when recording)
+    image_jpeg: bytes | None  # the frame, JPEG (when recording)
+    view_jpeg: bytes | None  # the annotated view, JPEG (when recording)
 
 
 class _Estimator:
@@ -66,6 +66,8 @@ class _Estimator:
         self.record = record
 
     def frame(self, c: Capture) -> FrameResult:
+        import cv2
+
         from .images import annotate
 
         image, truths = self.renderer.render(c.true_q, c.frame)
@@ -73,10 +75,15 @@ class _Estimator:
         estimates = self.pipeline.step(image, c.prior, c.time_s)
         latency = time.perf_counter() - t0
         dets = self.pipeline.last_detections
-        view = annotate(image, self.pipeline, estimates, c.targets) if self.record else None
+        raw = view = None
+        if self.record:  # encoded here, where it costs the loop nothing
+            quality = [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY]
+            raw = cv2.imencode(".jpg", image, quality)[1].tobytes()
+            view = cv2.imencode(".jpg", annotate(image, self.pipeline, estimates, c.targets),
+                                quality)[1].tobytes()
         return FrameResult(c.frame, c.time_s, estimates, [d.pixels for d in dets],
                            [d.sigma_px for d in dets], [tr.p_cam_points[2] for tr in truths],
-                           latency, image if self.record else None, view)
+                           latency, raw, view)
 
 
 class LocalCamera:
@@ -103,47 +110,15 @@ class LocalCamera:
         self.close()
 
 
-class _Images:
-    """Slots for the frame and its annotated view, in shared memory: a pipe moves 2.4 MB a
-    frame slowly, and holds the sender while the receiver is busy."""
-
-    def __init__(self, shape: tuple[int, int, int], name: str | None = None) -> None:
-        size = IMAGE_SLOTS * 2 * int(np.prod(shape))
-        self._owner = name is None
-        self._shm = shared_memory.SharedMemory(name=name, create=self._owner, size=size)
-        self.name = self._shm.name
-        self.slots = np.ndarray((IMAGE_SLOTS, 2, *shape), np.uint8, self._shm.buf)
-
-    def close(self) -> None:
-        self.slots = None
-        self._shm.close()
-        if self._owner:
-            self._shm.unlink()
-
-
-def _shape(config) -> tuple[int, int, int]:
-    return (config.camera.height_px, config.camera.width_px, 3)
-
-
-def _work(config, seed: int, images: str | None, requests, results) -> None:
+def _work(config, seed: int, record: bool, requests, results) -> None:
     """The worker process: captures in, results out, until None."""
-    slots = None
     try:
-        estimator = _Estimator(config, seed, images is not None)
-        slots = _Images(_shape(config), images) if images is not None else None
+        estimator = _Estimator(config, seed, record)
         results.put(("ready",))
         while (c := requests.get()) is not None:
-            r = estimator.frame(c)
-            if slots is not None:
-                slot = slots.slots[c.frame % IMAGE_SLOTS]
-                slot[0], slot[1] = r.image, r.view
-                r = dataclasses.replace(r, image=None, view=None)
-            results.put(("frame", r))
+            results.put(("frame", estimator.frame(c)))
     except BaseException:  # noqa: BLE001 - every failure goes back to the loop
         results.put(("error", traceback.format_exc(limit=6)))
-    finally:
-        if slots is not None:
-            slots.close()
 
 
 class CameraProcess:
@@ -154,18 +129,16 @@ class CameraProcess:
         ctx = mp.get_context("spawn")
         self._requests = ctx.Queue()
         self._results = ctx.Queue()
-        self._images = _Images(_shape(config)) if record else None
         self._process = ctx.Process(
             target=_work, name="endoservo-sim-camera", daemon=True,
-            args=(config, seed, self._images.name if record else None, self._requests,
-                  self._results))
+            args=(config, seed, record, self._requests, self._results))
         self._process.start()
         self._pending = 0
 
     def capture(self, c: Capture) -> None:
-        if self._pending >= IMAGE_SLOTS:  # its images would overwrite one not taken yet
+        if self._pending >= MAX_IN_FLIGHT:  # the loop has stopped taking them
             raise RuntimeError(f"sim camera: {self._pending} frames in flight, more than "
-                               f"the {IMAGE_SLOTS} it has room for")
+                               f"the {MAX_IN_FLIGHT} a frame's latency allows")
         self._requests.put(c)
         self._pending += 1
 
@@ -177,11 +150,7 @@ class CameraProcess:
             if item[0] == "ready":
                 continue
             self._pending -= 1
-            r = item[1]
-            if self._images is None:
-                return r
-            slot = self._images.slots[r.frame % IMAGE_SLOTS]
-            return dataclasses.replace(r, image=slot[0].copy(), view=slot[1].copy())
+            return item[1]
 
     def _get(self) -> tuple:
         waited = 0.0
@@ -211,8 +180,6 @@ class CameraProcess:
         for q in (self._requests, self._results):
             q.close()
             q.cancel_join_thread()
-        if self._images is not None:
-            self._images.close()
 
     def __enter__(self) -> CameraProcess:
         return self

@@ -47,7 +47,7 @@ from mcap.writer import CompressionType, Writer
 
 from .cdr import SCHEMAS, CdrWriter, JointStateTemplate, PointStampedTemplate
 
-__all__ = ["JOINTS", "CanLogListener", "Recorder", "RunRecording", "attachment", "metadata",
+__all__ = ["JOINTS", "CanLogListener", "Recorder", "attachment", "metadata",
            "read_messages"]
 
 JOINTS = ("insertion", "roll", "bending")
@@ -372,70 +372,3 @@ class CanLogListener(can.Listener):
 
     def stop(self) -> None:
         self._logger.stop()
-
-
-VIDEO_QUEUE = 16  # annotated frames waiting to be encoded; a full queue waits for the encoder
-
-
-class RunRecording:
-    """Everything a run writes as it goes, in ``out_dir``: ``telemetry.mcap``, ``can.log``
-    and, with images, ``annotated.mp4`` (mp4v) of the annotated endoscope view."""
-
-    def __init__(self, out_dir: Path, names: list[str], config_text: str, metadata: dict,
-                 fps: float, start_ns: int | None = None) -> None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        self.out_dir, self.fps = out_dir, fps
-        self.mcap = Recorder(out_dir / "telemetry.mcap", names, config_text, metadata,
-                             start_ns=start_ns)
-        self.time_s = 0.0
-        self.can = CanLogListener(out_dir / "can.log", lambda: self.time_s, self.mcap.start_ns)
-        self._video: cv2.VideoWriter | None = None
-        self.video_frames = 0
-        # the video is encoded on a thread of its own (OpenCV lets go of the interpreter
-        # while it encodes): the run hands each frame over and goes on
-        self._frames: queue.Queue = queue.Queue(maxsize=VIDEO_QUEUE)
-        self._encoder: threading.Thread | None = None
-        self._encode_error: BaseException | None = None
-
-    def annotated(self, t_s: float, image: np.ndarray) -> None:
-        """One annotated frame: into the recording, and onto the video's queue (``image``
-        is the video's from here: not to be changed by the caller)."""
-        self.mcap.image(t_s, image, annotated=True)
-        if self._encode_error is not None:
-            raise OSError(f"annotated.mp4: {self._encode_error}")
-        if self._video is None:  # opened here, so a failure is the caller's to see
-            h, w = image.shape[:2]
-            self._video = cv2.VideoWriter(str(self.out_dir / "annotated.mp4"),
-                                          cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
-            if not self._video.isOpened():
-                raise OSError(f"cannot write {self.out_dir / 'annotated.mp4'} (mp4v)")
-            self._encoder = threading.Thread(target=self._encode, name="endoservo-video",
-                                             daemon=True)
-            self._encoder.start()
-        self._frames.put(image)
-        self.video_frames += 1
-
-    def _encode(self) -> None:
-        while (image := self._frames.get()) is not None:
-            try:
-                self._video.write(image)
-            except Exception as exc:  # noqa: BLE001 - reported by the next annotated()
-                self._encode_error = exc
-
-    def close(self) -> None:
-        self.mcap.close()
-        self.can.stop()
-        if self._video is not None:
-            if self._encoder is not None:
-                self._frames.put(None)
-                self._encoder.join()
-                self._encoder = None
-            self._video.release()
-            self._video = None
-
-    def __enter__(self) -> RunRecording:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()

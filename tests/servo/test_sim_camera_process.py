@@ -1,9 +1,10 @@
+import cv2
 import numpy as np
 import pytest
 
 from estimator import InstrumentModel
 from servo.app import sim
-from servo.app.sim_camera import IMAGE_SLOTS, CameraProcess, Capture, LocalCamera
+from servo.app.sim_camera import MAX_IN_FLIGHT, CameraProcess, Capture, LocalCamera
 
 
 def _captures(config, n: int) -> list[Capture]:
@@ -41,9 +42,9 @@ def test_the_worker_process_gives_what_the_local_camera_gives_bit_for_bit(config
             np.testing.assert_array_equal(ea.cov_tip, eb.cov_tip)
         for pa, pb in zip(a.pixels, b.pixels, strict=True):
             np.testing.assert_array_equal(pa, pb)
-        np.testing.assert_array_equal(a.image, b.image)  # through the shared slots
-        np.testing.assert_array_equal(a.view, b.view)
-        assert a.image.any() and a.view.any()
+        assert a.image_jpeg == b.image_jpeg and a.view_jpeg == b.view_jpeg
+        image = cv2.imdecode(np.frombuffer(a.image_jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert image.shape == (config.camera.height_px, config.camera.width_px, 3)
     assert any(e.valid for r in worker for e in r.estimates)
 
 
@@ -76,12 +77,12 @@ def test_a_worker_that_dies_is_reported_with_its_exit_code(config):
             cam.result()
 
 
-def test_the_worker_refuses_more_frames_in_flight_than_its_image_slots(config):
+def test_the_worker_refuses_more_frames_in_flight_than_a_latency_allows(config):
     c = _captures(config, 1)[0]
     with CameraProcess(config, 0, record=True) as cam:
         with pytest.raises(RuntimeError, match="no frame captured"):
             cam.result()
-        for _ in range(IMAGE_SLOTS):
+        for _ in range(MAX_IN_FLIGHT):
             cam.capture(c)
         with pytest.raises(RuntimeError, match="frames in flight"):
             cam.capture(c)

@@ -96,9 +96,10 @@ def test_pose_with_covariance_and_templates_match_the_generic_encoder():
         CdrReader(b"\x00\x00\x00\x00")
 
 
-def test_a_killed_recording_keeps_all_but_its_last_second(tmp_path):
-    """The real sim, in real time, killed with SIGKILL: the file has no footer, and holds
-    every cycle up to less than a second before the last progress it reported."""
+def test_a_killed_run_leaves_its_writer_to_finish_the_recording(tmp_path):
+    """The real sim, in real time, killed with SIGKILL: its recording process sees the run
+    gone, finishes the file (footer and all), and it holds every cycle up to less than half
+    a second before the last progress the run reported."""
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "servo.app.cli", "sim", "--realtime", "--camera", "points",
@@ -122,13 +123,19 @@ def test_a_killed_recording_keeps_all_but_its_last_second(tmp_path):
     done = re.findall(r"(\d+)/(\d+)", progress)
     last_reported = int(done[-1][0]) / int(done[-1][1]) * 20.0
     assert last_reported >= 3.0
-    messages, complete = read_messages(out / "telemetry.mcap", {"/joints/demand"})
-    assert not complete
+    deadline = time.monotonic() + 30  # the orphaned writer finishes on its own
+    while time.monotonic() < deadline:
+        messages, complete = read_messages(out / "telemetry.mcap", {"/joints/demand"})
+        if complete:
+            break
+        time.sleep(0.2)
+    assert complete
     times = np.array([t for _, t, _, _ in messages])
     recovered = (times.max() - times.min()) / 1e9
     print(f"killed after {last_reported:.2f} s reported; {recovered:.2f} s recovered")
-    assert recovered >= last_reported - 1.0
-    assert np.all(np.diff(times) > 0) and len(times) >= 250 * (last_reported - 1.0)
+    assert recovered >= last_reported - 0.5
+    assert np.all(np.diff(times) > 0) and len(times) >= 250 * (last_reported - 0.5)
+    assert (out / "can.log").stat().st_size > 0
 
 
 def test_sim_writes_can_log_video_and_mcap(tmp_path, capsys):

@@ -1,0 +1,304 @@
+"""The recording of a simulation run (``telemetry.mcap``, ``can.log``, ``annotated.mp4``), in
+a process of its own.
+
+Encoding a cycle's telemetry (CDR, MCAP records, zstd) and a candump line for each of its
+thirteen CAN frames costs more interpreter time than the cycle itself; on a writer thread it
+would still hold the interpreter lock against the loop. So `RunRecording` only batches what
+it is given, as plain values (a CAN frame as a tuple, a camera frame as its JPEG), and sends
+each batch to a spawned process that owns the files and writes them with `Recorder` and
+python-can's candump writer. Batches go at least every `BATCH_PERIOD_S` of wall time; the
+process flushes the MCAP file every 0.5 s, so a crash loses little, and a run that dies
+leaves the writer to finish the files from what it received.
+
+A failure on the writer's side (a full disk, a video that cannot be opened) is raised on
+the run's next batch; a writer that died is reported with its exit code.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import pickle
+import queue
+import struct
+import threading
+import time
+import traceback
+from pathlib import Path
+
+import can
+import numpy as np
+
+__all__ = ["RunRecording"]
+
+BATCH_ITEMS = 256  # a batch is sent when it holds this many records ...
+BATCH_PERIOD_S = 0.1  # ... or is this old
+CLOSE_TIMEOUT_S = 120.0  # to write out what is queued and finish the files
+OUTBOX_BATCHES = 4096  # batches waiting for the writer (it starts up while the run goes on)
+_LEVELS = ("info", "warn", "error")
+
+
+class _Telemetry:
+    """The `Recorder` calls a run makes, turned into records of the batch."""
+
+    def __init__(self, add, instruments: int) -> None:
+        self._add = add
+        self._last_state: list[str | None] = [None] * instruments
+
+    def cycle(self, t_s: float, demand: np.ndarray, actual: np.ndarray,
+              targets: list, true_tips: list | None = None) -> None:
+        self._add(("cycle", t_s, np.asarray(demand, float).tolist(),
+                   np.asarray(actual, float).tolist(),
+                   [None if p is None else tuple(float(v) for v in p) for p in targets],
+                   None if true_tips is None else [tuple(float(v) for v in p)
+                                                   for p in true_tips]))
+
+    def supervisors(self, t_s: float, supervisors) -> None:
+        """Each supervisor's state when it changes (as `Recorder.supervisors`)."""
+        for i, sup in enumerate(supervisors):
+            state = sup.state.value
+            if state != self._last_state[i]:
+                self._last_state[i] = state
+                why = sup.transitions[-1][3] if sup.transitions else ""
+                self._add(("state", t_s, i, state, why))
+
+    def event(self, t_s: float, level: str, name: str, text: str) -> None:
+        if level not in _LEVELS:
+            raise ValueError(f"level {level!r}: expected one of {list(_LEVELS)}")
+        self._add(("event", t_s, level, name, text))
+
+    def image_jpeg(self, t_s: float, jpeg: bytes, annotated: bool = False) -> None:
+        self._add(("image", t_s, bytes(jpeg), bool(annotated)))
+
+    def estimate(self, t_s: float, i: int, e, q_prior: np.ndarray, pixels: np.ndarray,
+                 sigma_px: np.ndarray, frame: int = -1) -> None:
+        self._add(("estimate", t_s, i, e, np.array(q_prior, float), np.array(pixels, float),
+                   np.array(sigma_px, float), int(frame)))
+
+
+# a CAN frame in a batch: stamp, identifier, flags (extended, remote, error, received),
+# length, 8 data bytes (a record of packed frames pickles in no time; tuples would not)
+_FRAME = struct.Struct("<dIBB8s")
+_EXTENDED, _REMOTE, _ERROR, _RX = 1, 2, 4, 8
+
+
+class _CanLog(can.Listener):
+    """Every frame on the bus, stamped with the run's clock, packed into the batch."""
+
+    def __init__(self, recording: RunRecording) -> None:
+        self._recording = recording
+        self._start_s = recording.start_ns / 1e9
+        self.channel: str | None = None  # the bus's, as the log names it
+
+    def on_message_received(self, msg: can.Message) -> None:
+        r = self._recording
+        if msg.channel != self.channel:
+            self.channel = msg.channel
+            r._add(("channel", msg.channel))
+        flags = (msg.is_extended_id * _EXTENDED | msg.is_remote_frame * _REMOTE
+                 | msg.is_error_frame * _ERROR | msg.is_rx * _RX)
+        r._frames += _FRAME.pack(self._start_s + r.time_s, msg.arbitration_id, flags,
+                                 msg.dlc, bytes(msg.data))
+        r._count += 1
+
+
+class RunRecording:
+    """Everything a simulation run writes as it goes, in ``out_dir``: ``telemetry.mcap``,
+    ``can.log`` and, with camera frames, ``annotated.mp4`` (mp4v) of the annotated view.
+    ``mcap`` takes the telemetry calls, ``can`` is the bus listener, ``time_s`` the run's
+    clock for the CAN stamps."""
+
+    def __init__(self, out_dir: Path, names: list[str], config_text: str, metadata: dict,
+                 fps: float, start_ns: int | None = None) -> None:
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.start_ns = time.time_ns() if start_ns is None else start_ns
+        ctx = mp.get_context("spawn")  # the run's process has threads: no fork under them
+        data_in, self._data = ctx.Pipe(duplex=False)  # batches to the writer
+        self._status, status_out = ctx.Pipe(duplex=False)  # its errors and its last word
+        self._process = ctx.Process(
+            target=_serve, name="endoservo-recording", daemon=True,
+            args=(data_in, status_out, str(self.out_dir), list(names), config_text,
+                  dict(metadata), fps, self.start_ns))
+        self._process.start()
+        data_in.close()
+        status_out.close()
+        # a thread of ours writes the batches to the pipe, so the run never waits on it
+        # (the writer takes a second to start; the pipe holds 64 kB)
+        self._outbox: queue.Queue = queue.Queue(maxsize=OUTBOX_BATCHES)
+        self._send_error: OSError | None = None
+        self._sender = threading.Thread(target=self._send_loop, name="endoservo-recording",
+                                        daemon=True)
+        self._sender.start()
+        self.time_s = 0.0
+        self.video_frames = 0
+        self.mcap = _Telemetry(self._add, len(names))
+        self.can = _CanLog(self)
+        self._batch: list[tuple] = []
+        self._frames = bytearray()  # CAN frames since the last record of the batch
+        self._count = 0  # records and frames in the batch
+        self._sent_at = time.monotonic()
+        self.closed = False
+
+    def annotated_jpeg(self, t_s: float, jpeg: bytes) -> None:
+        """One annotated frame (JPEG): into the telemetry and the video."""
+        self._add(("annotated", t_s, bytes(jpeg)))
+        self.video_frames += 1
+
+    def _add(self, item: tuple) -> None:
+        if self.closed:
+            raise RuntimeError(f"{self.out_dir}: the recording is closed")
+        if self._frames:  # the frames before this record keep their place
+            self._batch.append(("can", bytes(self._frames)))
+            self._frames.clear()
+        self._batch.append(item)
+        self._count += 1
+        if self._count >= BATCH_ITEMS or time.monotonic() - self._sent_at >= BATCH_PERIOD_S:
+            self._send()
+
+    def _send(self) -> None:
+        self._check()
+        if self._frames:
+            self._batch.append(("can", bytes(self._frames)))
+            self._frames.clear()
+        batch, self._batch, self._count = self._batch, [], 0
+        self._sent_at = time.monotonic()
+        self._outbox.put(pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
+
+    def _send_loop(self) -> None:
+        while (data := self._outbox.get()) is not None:
+            try:
+                self._data.send_bytes(data)
+            except OSError as exc:
+                self._send_error = exc
+                return
+
+    def _check(self) -> None:
+        """Raise what the writer reported, or that it is gone."""
+        try:
+            waiting = self._status.poll()
+        except OSError:
+            waiting = False
+        if waiting:
+            try:
+                kind, text = self._status.recv()
+            except (EOFError, OSError):
+                kind, text = "gone", ""
+            if kind == "error":
+                raise RuntimeError(f"recording failed: {text}")
+        if self._send_error is not None or not self._process.is_alive():
+            raise RuntimeError(f"recording: the writer process is gone (exit code "
+                               f"{self._process.exitcode})")
+
+    def close(self) -> None:
+        """Send what is batched, let the writer finish the files, and wait for it."""
+        if self.closed:
+            return
+        self.closed = True
+        if self._frames:
+            self._batch.append(("can", bytes(self._frames)))
+        self._outbox.put(pickle.dumps(self._batch + [("close",)]))
+        self._outbox.put(None)
+        self._batch = []
+        try:
+            self._sender.join(CLOSE_TIMEOUT_S)
+            if not self._status.poll(CLOSE_TIMEOUT_S):
+                raise RuntimeError(f"recording: the writer did not finish within "
+                                   f"{CLOSE_TIMEOUT_S:g} s")
+            kind, value = self._status.recv()
+        except (EOFError, OSError):
+            raise RuntimeError(f"recording: the writer process died (exit code "
+                               f"{self._process.exitcode})") from None
+        finally:
+            self._process.join(5.0)
+            if self._process.is_alive():
+                self._process.terminate()
+            self._data.close()
+            self._status.close()
+        if kind == "error":
+            raise RuntimeError(f"recording failed: {value}")
+        self.video_frames = value
+
+    def __enter__(self) -> RunRecording:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metadata: dict,
+           fps: float, start_ns: int) -> None:
+    """The writer process: batches in, files out, until "close" (or the run is gone)."""
+    import cv2
+
+    from .telemetry import Recorder
+
+    out = Path(out_dir)
+    mcap = log = video = channel = None
+    frames = 0
+    try:
+        mcap = Recorder(out / "telemetry.mcap", names, config_text, metadata,
+                        start_ns=start_ns, threaded=False)
+        log = can.Logger(str(out / "can.log"))
+        while True:
+            try:
+                batch = pickle.loads(conn.recv_bytes())
+            except EOFError:
+                break  # the run's process went away: finish the files with what came
+            for item in batch:
+                kind = item[0]
+                if kind == "can":
+                    for ts, cid, flags, dlc, data in _FRAME.iter_unpack(item[1]):
+                        log.on_message_received(can.Message(
+                            timestamp=ts, arbitration_id=cid,
+                            is_extended_id=bool(flags & _EXTENDED),
+                            is_remote_frame=bool(flags & _REMOTE),
+                            is_error_frame=bool(flags & _ERROR), dlc=dlc,
+                            data=data[:min(dlc, 8)], channel=channel,
+                            is_rx=bool(flags & _RX)))
+                elif kind == "channel":
+                    channel = item[1]
+                elif kind == "cycle":
+                    t, demand, actual, targets, true_tips = item[1:]
+                    mcap.cycle(t, np.array(demand), np.array(actual), targets, true_tips)
+                elif kind == "state":
+                    mcap.state(*item[1:])
+                elif kind == "event":
+                    mcap.event(*item[1:])
+                elif kind == "image":
+                    mcap.image_jpeg(*item[1:])
+                elif kind == "estimate":
+                    mcap.estimate(*item[1:])
+                elif kind == "annotated":
+                    t, jpeg = item[1:]
+                    mcap.image_jpeg(t, jpeg, annotated=True)
+                    view = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+                    if video is None:
+                        h, w = view.shape[:2]
+                        video = cv2.VideoWriter(str(out / "annotated.mp4"),
+                                                cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                        if not video.isOpened():
+                            raise OSError(f"cannot write {out / 'annotated.mp4'} (mp4v)")
+                    video.write(view)
+                    frames += 1
+                elif kind == "close":
+                    mcap.close()
+                    log.stop()
+                    mcap = log = None
+                    if video is not None:
+                        video.release()
+                        video = None
+                    status.send(("closed", frames))
+                    return
+                else:
+                    raise ValueError(f"unknown record {kind!r}")
+    except BaseException:  # noqa: BLE001 - every failure goes back to the run
+        with contextlib.suppress(OSError):
+            status.send(("error", traceback.format_exc(limit=4).strip().splitlines()[-1]))
+    finally:
+        for closer in (mcap.close if mcap is not None else None,
+                       log.stop if log is not None else None,
+                       video.release if video is not None else None):
+            if closer is not None:
+                with contextlib.suppress(Exception):  # finishing what can be finished
+                    closer()

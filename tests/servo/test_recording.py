@@ -1,0 +1,85 @@
+from types import SimpleNamespace
+
+import can
+import cv2
+import numpy as np
+import pytest
+
+from servo.app.recording import RunRecording
+from servo.app.telemetry import read_messages
+from servo.supervisor import ServoState
+
+
+def _jpeg(value: int) -> bytes:
+    return cv2.imencode(".jpg", np.full((48, 64, 3), value, np.uint8))[1].tobytes()
+
+
+def test_what_the_run_records_reaches_the_files_in_order(tmp_path):
+    ns0 = 1_700_000_000_000_000_000
+    rec = RunRecording(tmp_path, ["left", "right"], "x = 1\n", {"seed": 1}, 30.0, ns0)
+    sent = []
+    for k in range(400):  # more than a batch: records and frames interleave across batches
+        rec.time_s = k * 0.004
+        demand = np.array([[10.0 + k, 0.1, 0.2], [11.0, -0.1, 0.3]])
+        rec.mcap.cycle(rec.time_s, demand, demand + 0.5, [np.array([1.0, 2.0, 30.0]), None])
+        for msg in (can.Message(arbitration_id=0x201, data=bytes([k % 256, 1, 2, 3, 4, 5]),
+                                is_extended_id=False, channel="bus0"),
+                    can.Message(arbitration_id=0x1ABCDE, data=b"", is_extended_id=True,
+                                is_remote_frame=True, dlc=2, channel="bus0"),
+                    can.Message(is_error_frame=True, arbitration_id=0x20000004, dlc=8,
+                                data=bytes(8), channel="bus0")):
+            rec.can.on_message_received(msg)
+            sent.append((rec.time_s, msg))
+    sups = [SimpleNamespace(state=ServoState.HOLD, transitions=[]),
+            SimpleNamespace(state=ServoState.FAULT, transitions=[(0, 0, 0, "drive 3: EMCY")])]
+    rec.mcap.supervisors(1.6, sups)
+    rec.mcap.supervisors(1.604, sups)  # no change: nothing new
+    rec.mcap.event(1.7, "warn", "teleop", "dropped 2 datagrams")
+    rec.mcap.image_jpeg(1.7, _jpeg(100))
+    rec.annotated_jpeg(1.71, _jpeg(200))
+    rec.annotated_jpeg(1.75, _jpeg(50))
+    with pytest.raises(ValueError, match="level"):
+        rec.mcap.event(1.8, "loud", "x", "y")
+    rec.close()
+    assert rec.video_frames == 2
+
+    demand, complete = read_messages(tmp_path / "telemetry.mcap", {"/joints/demand"})
+    assert complete and len(demand) == 400
+    assert [t for _, t, _, _ in demand] == [ns0 + round(k * 0.004 * 1e9) for k in range(400)]
+    topics = [m[0] for m in read_messages(tmp_path / "telemetry.mcap")[0]]
+    assert topics.count("/left/supervisor") == topics.count("/right/supervisor") == 1
+    assert topics.count("/camera/image") == 1 and topics.count("/camera/annotated") == 2
+    assert topics.count("/left/teleop_target") == 400
+    assert "/right/teleop_target" not in topics
+    frames = list(can.LogReader(str(tmp_path / "can.log")))
+    assert len(frames) == len(sent)
+    for got, (t, msg) in zip(frames, sent, strict=True):
+        assert got.timestamp == pytest.approx(ns0 / 1e9 + t, abs=2e-6)
+        assert (got.is_remote_frame, got.is_error_frame) == (msg.is_remote_frame,
+                                                             msg.is_error_frame)
+        if not msg.is_error_frame:  # candump writes an error frame as its class, not its id
+            assert (got.arbitration_id, got.is_extended_id) == (msg.arbitration_id,
+                                                                msg.is_extended_id)
+        if not (msg.is_remote_frame or msg.is_error_frame):
+            assert bytes(got.data) == bytes(msg.data)
+    video = cv2.VideoCapture(str(tmp_path / "annotated.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 2
+
+
+def test_a_writer_that_cannot_write_says_why(tmp_path):
+    (tmp_path / "telemetry.mcap").mkdir()  # where the file should go
+    rec = RunRecording(tmp_path, ["left"], "", {}, 30.0)
+    with pytest.raises(RuntimeError, match="recording failed: IsADirectoryError"):
+        for k in range(100000):  # the failure comes back with a later batch, or at close
+            rec.mcap.cycle(k * 0.004, np.zeros((1, 3)), np.zeros((1, 3)), [None])
+        rec.close()
+
+
+def test_a_writer_that_died_is_reported_with_its_exit_code(tmp_path):
+    rec = RunRecording(tmp_path, ["left"], "", {}, 30.0)
+    rec._process.kill()
+    rec._process.join()
+    with pytest.raises(RuntimeError, match=r"writer process (is gone|died) \(exit code -9\)"):
+        for k in range(100000):
+            rec.mcap.cycle(k * 0.004, np.zeros((1, 3)), np.zeros((1, 3)), [None])
+        rec.close()
