@@ -75,7 +75,7 @@ class InstrumentController:
         self.period_s = period_s
         self.estimate_time_s = math.nan if law.feedback else 0.0
         self.target: np.ndarray | None = None  # the rate-limited tip target
-        self.reference = np.asarray(q0, float).copy()
+        self._reference = np.asarray(q0, float).tolist()
         self.roll_scaled = 0
         self.confirmed_only = 0  # frames that kept the feedback fresh by one band's check
         self._servoing = False
@@ -110,8 +110,8 @@ class InstrumentController:
     def step(self, t: float, tip_target: np.ndarray, teleop_time_s: float, deadman: bool,
              q_motor: np.ndarray) -> np.ndarray:
         """The setpoint (3,) for this cycle."""
-        engaged = self.law.advance(q_motor)
-        self.history.push(t, q_motor, self.law.output, engaged)
+        engaged = self.law.advance_floats(q_motor)
+        self.history.push(t, q_motor, self.law._out, engaged)
         sup = self.supervisor
         estimate_time = self.estimate_time_s if self.law.settings.feedback else t
         state = sup.update(t, estimate_time, teleop_time_s, deadman) \
@@ -149,31 +149,35 @@ class InstrumentController:
                 sup.settings.singular_high, self.model.geometry.bending_length_mm)
             if scale < 1.0:
                 self.roll_scaled += 1
-                reference[1] = self.reference[1] + scale * (reference[1] - self.reference[1])
-                crossing[1] = self.crossing.position[1] + scale * (
-                    crossing[1] - self.crossing.position[1])
+                previous, held = self._reference[1], self.crossing._p[1]
+                reference[1] = previous + scale * (reference[1] - previous)
+                crossing[1] = held + scale * (crossing[1] - held)
             # feed-forward: the target's own motion; the camera's corrections of the offset
             # are steps ruckig takes as positions
-            self.reference = np.array(reference)
+            self._reference = reference
             self._servoing = True
-            return self._sum(self.smoother.step(reference, velocity),
-                             self.crossing.step(crossing) if self._any_split
-                             else self.crossing.position)
+            return self._sum(self.smoother.step_floats(reference, velocity),
+                             self.crossing.step_floats(crossing) if self._any_split
+                             else self.crossing._p)
         # HOLD and the rest: brake to rest within the limits, no reversal, and stay there
         self._servoing = False
-        setpoint = self.smoother.brake()
-        self.reference = setpoint.copy()
-        return self._sum(setpoint, self.crossing.brake() if self._any_split
-                         else self.crossing.position)
+        setpoint = self.smoother.brake_floats()
+        self._reference = list(setpoint)
+        return self._sum(setpoint, self.crossing.brake_floats() if self._any_split
+                         else self.crossing._p)
 
-    def _sum(self, main: np.ndarray, crossing: np.ndarray) -> np.ndarray:
+    @property
+    def reference(self) -> np.ndarray:
+        """The joint reference the smoother was last given (3,)."""
+        return np.array(self._reference)
+
+    def _sum(self, a: list[float], b: list[float]) -> np.ndarray:
         """The setpoint: the smoothed reference plus the crossing, inside the joint range."""
-        a, b = main.tolist(), crossing.tolist()
         return np.array(self.smoother.clip_floats([a[0] + b[0], a[1] + b[1], a[2] + b[2]]))
 
     def hold_here(self, q: np.ndarray) -> None:
         """After enabling or a reset: everything starts from rest at the motors."""
         self.smoother.reset(q)
         self.crossing.reset(np.zeros(3))
-        self.reference = self.smoother.position.copy()
+        self._reference = self.smoother.position.tolist()
         self.law.reset_at(q)

@@ -110,8 +110,11 @@ class ServoLaw:
         # (the open-loop baseline is the IK alone: no model of the transmission either)
         model_on = settings.feedback and settings.backlash_compensation
         self.width = np.asarray(settings.backlash, float) * model_on
-        self.band = np.asarray(q0, float).copy()  # where the band's centre is, joint units
-        self.output = self.band.copy()  # the band seen through the tendon's lag and friction
+        # per joint, plain floats (the per-cycle path): where the band's centre is, the
+        # band seen through the tendon's lag and friction (the output), the motors
+        self._band = np.asarray(q0, float).tolist()
+        self._out = list(self._band)
+        self._motor_f = list(self._band)
         lag = np.asarray(settings.lag_s, float) * settings.feedback
         self._alpha = np.where(lag > 0.0, -np.expm1(-period_s / np.maximum(lag, 1e-12)), 1.0)
         self._lag = lag
@@ -128,15 +131,54 @@ class ServoLaw:
         self._max = np.asarray(settings.max_offset)
         self._max_b = np.asarray(settings.max_backlash)
         self._hyst = np.asarray(settings.hysteresis)
-        self._aim = np.zeros(3)  # -1 / +1: the side the motor was last aimed past
-        self._motor = self.band.copy()
+        self._aim = [0.0, 0.0, 0.0]  # -1 / +1: the side the motor was last aimed past
         self._P = np.diag(np.square(self._max))  # the offset's covariance: unknown at first
         self._Q = np.diag(np.square(np.asarray(settings.offset_drift, float)))
 
     @property
+    def band(self) -> np.ndarray:
+        """Where each joint's band is centred (3,)."""
+        return np.array(self._band)
+
+    @band.setter
+    def band(self, q: np.ndarray) -> None:
+        self._band = np.asarray(q, float).tolist()
+
+    @property
+    def output(self) -> np.ndarray:
+        """The modelled joint output (3,): the band through the tendon."""
+        return np.array(self._out)
+
+    @output.setter
+    def output(self, q: np.ndarray) -> None:
+        self._out = np.asarray(q, float).tolist()
+
+    @property
+    def d0(self) -> np.ndarray:
+        """The slow offset (3,): true joints minus the modelled output."""
+        return self._d0
+
+    @d0.setter
+    def d0(self, d: np.ndarray) -> None:
+        self._d0 = np.array(d, float)
+        self._d0.flags.writeable = False  # set it whole: the floats follow it
+        self._d0_f = self._d0.tolist()
+
+    @property
+    def width(self) -> np.ndarray:
+        """The band's estimated width per joint (3,): the backlash."""
+        return self._width
+
+    @width.setter
+    def width(self, w: np.ndarray) -> None:
+        self._width = np.array(w, float)
+        self._width.flags.writeable = False  # set it whole: the floats follow it
+        self._width_f = self._width.tolist()
+
+    @property
     def offset(self) -> np.ndarray:
         """True joints minus motor joints as the model predicts them now (3,)."""
-        return self.output + self.d0 - self._motor
+        return np.array(self._out) + self.d0 - np.array(self._motor_f)
 
     @property
     def backlash(self) -> np.ndarray:
@@ -145,16 +187,21 @@ class ServoLaw:
     def reset_at(self, q: np.ndarray) -> None:
         """At rest at the motors ``q`` (after enabling, after a reset): the band and the
         output there, the target where the offset puts them."""
-        self.band = np.asarray(q, float).copy()
-        self.output = self.band.copy()
-        self._motor = self.band.copy()
-        self.q_star = self.band + self.d0
+        self._band = np.asarray(q, float).tolist()
+        self._out = list(self._band)
+        self._motor_f = list(self._band)
+        self.q_star = np.asarray(q, float) + self.d0
 
     def advance(self, q_motor: np.ndarray) -> np.ndarray:
         """The play operator driven by the motors this cycle; returns the band's state
         (whether each joint is pushed from below, -1, from above, +1, or free, 0)."""
-        qm = [float(x) for x in q_motor]
-        width, band, out = self.width.tolist(), self.band.tolist(), self.output.tolist()
+        return np.array(self.advance_floats(q_motor))
+
+    def advance_floats(self, q_motor) -> list[int]:
+        """`advance` in plain floats (a list or an array in, a list out)."""
+        qm = q_motor.tolist() if isinstance(q_motor, np.ndarray) else [float(x)
+                                                                       for x in q_motor]
+        width, band, out = self._width_f, self._band, self._out
         friction, alpha = self._friction_t, self._alpha_t
         engaged = [0, 0, 0]
         for j in range(3):
@@ -171,9 +218,8 @@ class ServoLaw:
             gap = b - out[j]
             if abs(gap) > friction[j]:
                 out[j] += alpha[j] * (gap - math.copysign(friction[j], gap))
-        self.band, self.output = np.array(band), np.array(out)
-        self._motor = np.array(qm)
-        return np.array(engaged)
+        self._motor_f = qm
+        return engaged
 
     def target_joints(self, p_target: np.ndarray) -> np.ndarray:
         """q* for a tip target, on the branch of the last one; the closest reachable pose
@@ -204,8 +250,8 @@ class ServoLaw:
     def reference_floats(self, velocity: np.ndarray | None = None
                          ) -> tuple[list[float], list[float]]:
         """`reference_parts` as lists of floats, for the per-cycle path."""
-        q_star, d0, out = self.q_star.tolist(), self.d0.tolist(), self.output.tolist()
-        width, aim = self.width.tolist(), self._aim.tolist()
+        q_star, d0, out = self.q_star.tolist(), self._d0_f, self._out
+        width, aim = self._width_f, self._aim
         lag, hyst, friction = self._lag_t, self._hyst_t, self._friction_t
         vel = None if velocity is None else [float(v) for v in velocity]
         lead, crossing = [0.0] * 3, [0.0] * 3
@@ -220,7 +266,6 @@ class ServoLaw:
                 aim[j] = -1.0
             lead[j] = x
             crossing[j] = aim[j] * (0.5 * width[j] + friction[j])
-        self._aim = np.array(aim)
         return lead, crossing
 
     @property

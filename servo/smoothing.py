@@ -99,18 +99,32 @@ class JointSmoother:
         self._in.current_position = q.tolist()
         self._in.current_velocity = [0.0, 0.0, 0.0]
         self._in.current_acceleration = [0.0, 0.0, 0.0]
-        self.position = q.copy()
-        self.velocity = np.zeros(3)
+        self._p, self._v = q.tolist(), [0.0, 0.0, 0.0]  # the setpoint and its velocity
+        self._rest: list[float] | None = None  # at rest at this position (a position target)
+
+    @property
+    def position(self) -> np.ndarray:
+        """The last setpoint (3,)."""
+        return np.array(self._p)
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Its velocity (3,)."""
+        return np.array(self._v)
 
     def step(self, reference: np.ndarray,
              reference_velocity: np.ndarray | None = None) -> np.ndarray:
         """The next setpoint (3,) toward ``reference``, arriving with ``reference_velocity``
         (the reference's own motion, so a moving target is followed without lag; clamped to
-        the velocity limits, and zero at a range limit). Plain floats: once per cycle."""
+        the velocity limits, and zero at a range limit)."""
+        return np.array(self.step_floats(reference, reference_velocity))
+
+    def step_floats(self, reference, reference_velocity=None) -> list[float]:
+        """`step` in plain floats (lists or arrays in, a list out): once per cycle."""
         (lo0, lo1, lo2), (hi0, hi1, hi2) = self._lo_t, self._hi_t
         r0, r1, r2 = reference.tolist() if isinstance(reference, np.ndarray) else reference
         if not (math.isfinite(r0) and math.isfinite(r1) and math.isfinite(r2)):
-            r0, r1, r2 = self.position.tolist()  # a broken reference holds position
+            r0, r1, r2 = self._p  # a broken reference holds position
         target = [min(max(r0, lo0), hi0), min(max(r1, lo1), hi1), min(max(r2, lo2), hi2)]
         if reference_velocity is None:
             vel = [0.0, 0.0, 0.0]
@@ -122,6 +136,8 @@ class JointSmoother:
             lo, hi, vmax = self._lo_t, self._hi_t, self.limits.max_velocity
             vel = [0.0 if target[j] <= lo[j] or target[j] >= hi[j]
                    else min(max(vel[j], -vmax[j]), vmax[j]) for j in range(3)]
+        if self._rest == target and vel == [0.0, 0.0, 0.0]:
+            return self._p  # standing at the target: what ruckig would return
         self._in.control_interface = ControlInterface.Position
         self._in.target_position = target
         self._in.target_velocity = vel
@@ -130,12 +146,16 @@ class JointSmoother:
     def brake(self) -> np.ndarray:
         """The next setpoint of a stop: velocity to zero within the acceleration and jerk
         limits, no reversal (ruckig's velocity interface), then rest where it stopped."""
+        return np.array(self.brake_floats())
+
+    def brake_floats(self) -> list[float]:
+        """`brake` in plain floats."""
         self._in.control_interface = ControlInterface.Velocity
         self._in.target_velocity = [0.0, 0.0, 0.0]
         self._in.target_acceleration = [0.0, 0.0, 0.0]
-        return self._advance(self.position.tolist())
+        return self._advance(self._p)
 
-    def _advance(self, target: list[float]) -> np.ndarray:
+    def _advance(self, target: list[float]) -> list[float]:
         result = self._otg.update(self._in, self._out)
         if result not in (Result.Working, Result.Finished):
             raise RuntimeError(f"ruckig: {result} for target {target}")
@@ -153,5 +173,10 @@ class JointSmoother:
             self._in.current_acceleration = a
         else:
             out.pass_to_input(self._in)  # the new state becomes the next cycle's current
-        self.position, self.velocity = np.array(p), np.array(v)
-        return self.position
+            a = out.new_acceleration
+        # at rest there: the next cycle with the same target needs no ruckig
+        self._rest = list(p) if (v == [0.0, 0.0, 0.0] and a == [0.0, 0.0, 0.0]
+                                 and self._in.control_interface is ControlInterface.Position
+                                 ) else None
+        self._p, self._v = list(p), list(v)
+        return self._p
