@@ -70,6 +70,9 @@ class SimulatedDrive:
         self.target = int(round(initial_counts))
         self._prev_target = float(initial_counts)
         self._last_cw = 0
+        self._fixed_state: State | None = None  # a state the last controlword left alone
+        self._sw_state: State | None = None  # the state `_sw_base` was made for
+        self._sw_base = 0
         self.error_code = 0
         self._following_error_s = 0.0
         self._rng = random.Random(seed)
@@ -144,6 +147,13 @@ class SimulatedDrive:
 
     # -- 402 -----------------------------------------------------------------------------
     def _apply_controlword(self, cw: int) -> None:
+        if cw == self._last_cw and self.state is self._fixed_state:
+            return  # the same word, in the state it last left unchanged: nothing to do
+        before = self.state
+        self._apply_new_controlword(cw)
+        self._fixed_state = self.state if self.state is before else None
+
+    def _apply_new_controlword(self, cw: int) -> None:
         rising_reset = bool(cw & CW_FAULT_RESET) and not self._last_cw & CW_FAULT_RESET
         self._last_cw = cw
         if self.state is State.FAULT:
@@ -179,10 +189,13 @@ class SimulatedDrive:
 
     @property
     def statusword(self) -> int:
-        sw = self.state.bits | SW_REMOTE
-        if self.state in _POWERED:
-            sw |= SW_VOLTAGE_ENABLED
-        if self.state is State.OPERATION_ENABLED and self.mode == MODE_CSP:
+        state = self.state
+        if state is not self._sw_state:  # the state's own bits, made once per state
+            self._sw_state = state
+            self._sw_base = state.bits | SW_REMOTE | (SW_VOLTAGE_ENABLED if state in _POWERED
+                                                      else 0)
+        sw = self._sw_base
+        if state is State.OPERATION_ENABLED and self.mode == MODE_CSP:
             sw |= SW_DRIVE_FOLLOWS
             if abs(self.target - self.motor.encoder) <= self._window() // 10:
                 sw |= SW_TARGET_REACHED
