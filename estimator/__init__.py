@@ -6,7 +6,7 @@ imports neither ``servo`` nor ``drivers``. Data flow: camera model -> (detect) -
 
 from .camera import CameraIntrinsics, CameraModel, FisheyeCamera, PinholeCamera, make_camera
 from .errors import CameraModelError, EstimatorError, GeometryError
-from .ik import IKResult, solve_tip
+from .ik import IKResult, solve_tip, track_tip
 from .model import POINT_NAMES, InstrumentGeometry, InstrumentModel, JointLimits
 from .track import EstimateReason, PointStatus, PoseEstimate, Tracker, TrackerSettings
 
@@ -30,4 +30,5 @@ __all__ = [
     "TrackerSettings",
     "make_camera",
     "solve_tip",
+    "track_tip",
 ]

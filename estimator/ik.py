@@ -16,7 +16,7 @@ import numpy as np
 
 from .model import InstrumentModel
 
-__all__ = ["IKResult", "solve_tip"]
+__all__ = ["IKResult", "solve_tip", "track_tip"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,7 +38,7 @@ def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: 
     ``cache``: the tip and its Jacobian at the q this returned last time, kept in the dict
     between calls; a start at that q skips computing them again."""
     (lo0, lo1, lo2), (hi0, hi1, hi2) = model.limits.lower, model.limits.upper
-    tx, ty, tz = target.tolist()
+    tx, ty, tz = target.tolist() if isinstance(target, np.ndarray) else target
 
     def clip(a, b, c):
         return (min(max(a, lo0), hi0), min(max(b, lo1), hi1), min(max(c, lo2), hi2))
@@ -47,7 +47,7 @@ def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: 
         points, columns = model.kinematics(q[0], q[1], q[2], (2,))
         return points[0], columns[0]
 
-    q = clip(*np.asarray(q0, float).tolist())
+    q = clip(*(q0.tolist() if isinstance(q0, np.ndarray) else q0))
     if cache is not None and cache.get("q") == q:
         p, cols = cache["p"], cache["cols"]
     else:
@@ -83,7 +83,7 @@ def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: 
                 break
     if cache is not None:
         cache.update(q=q, p=p, cols=cols)
-    return np.array(q), err, iterations
+    return q, err, iterations
 
 
 def _solve3(a, g):
@@ -136,6 +136,23 @@ def _joint_distance(model: InstrumentModel, a: np.ndarray, b: np.ndarray) -> flo
     return float(np.sum(((a - b) / span) ** 2))
 
 
+def track_tip(model: InstrumentModel, target: tuple[float, float, float],
+              seed: tuple[float, float, float], tol_mm: float = 1e-4,
+              max_iterations: int = 20, cache: dict | None = None
+              ) -> tuple[tuple[float, float, float], float]:
+    """`solve_tip` with ``same_branch`` for a caller that tracks a moving target every cycle
+    (the servo): plain floats in and out, no result object. Returns ``(q, residual_mm)``:
+    converged when the residual is below ``tol_mm``, else the closest reachable pose on
+    the seed's branch. A target that is not finite leaves ``seed`` (clipped) with an
+    infinite residual."""
+    if not all(math.isfinite(x) for x in target):
+        lo, hi = model.limits.lower, model.limits.upper
+        return tuple(min(max(float(v) if math.isfinite(v) else 0.0, lo[j]), hi[j])
+                     for j, v in enumerate(seed)), math.inf
+    q, err, _ = _newton(model, target, seed, tol_mm, max_iterations, cache)
+    return q, err
+
+
 def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarray,
               tol_mm: float = 1e-4, max_iterations: int = 60,
               same_branch: bool = False, cache: dict | None = None) -> IKResult:
@@ -155,6 +172,7 @@ def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarr
                         f"target {target.tolist()} is not a finite 3-vector")
     total = 0
     q, err, it = _newton(model, target, seed, tol_mm, max_iterations, cache)
+    q = np.array(q)
     total += it
     if err >= tol_mm and not same_branch:
         start = _closed_form_start(model, target)
@@ -164,7 +182,7 @@ def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarr
             q_try, err_try, it = _newton(model, target, q0, tol_mm, max_iterations)
             total += it
             if err_try < err:
-                q, err = q_try, err_try
+                q, err = np.array(q_try), err_try
     if err >= tol_mm:
         closest = model.tip(q)
         return IKResult(q, False, err, total,

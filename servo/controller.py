@@ -30,18 +30,21 @@ class MotorHistory:
     state at a frame's capture time (latency-aware correction). Preallocated ring buffer."""
 
     def __init__(self, capacity: int = 1024) -> None:
-        self.t = np.full(capacity, -np.inf)
-        self.q = np.zeros((capacity, 3))
-        self.output = np.zeros((capacity, 3))
-        self.engaged = np.zeros((capacity, 3))
+        # one row per cycle: t, q (3), output (3), engaged (3); the columns as views
+        self._rows = np.zeros((capacity, 10))
+        self._rows[:, 0] = -np.inf
+        self.t = self._rows[:, 0]
+        self.q = self._rows[:, 1:4]
+        self.output = self._rows[:, 4:7]
+        self.engaged = self._rows[:, 7:10]
         self.n = 0
 
-    def push(self, t: float, q: np.ndarray, output: np.ndarray, engaged: np.ndarray) -> None:
-        i = self.n % self.t.size
-        self.t[i] = t
-        self.q[i] = q
-        self.output[i] = output
-        self.engaged[i] = engaged
+    def push(self, t: float, q, output, engaged) -> None:
+        """One cycle's motors, modelled output and engagement (each 3 values)."""
+        q0, q1, q2 = q.tolist() if isinstance(q, np.ndarray) else q
+        o0, o1, o2 = output.tolist() if isinstance(output, np.ndarray) else output
+        e0, e1, e2 = engaged.tolist() if isinstance(engaged, np.ndarray) else engaged
+        self._rows[self.n % self._rows.shape[0]] = (t, q0, q1, q2, o0, o1, o2, e0, e1, e2)
         self.n += 1
 
     def _nearest(self, t: float) -> int:

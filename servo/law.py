@@ -49,11 +49,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator import InstrumentModel, PoseEstimate, solve_tip
+from estimator import InstrumentModel, PoseEstimate, track_tip
 from estimator.camera import CameraModel
 
 __all__ = ["LawKind", "LawSettings", "ServoLaw"]
 
+IK_TOL_MM = 1e-4  # the tip IK's tolerance: farther, the target is out of reach
 CONFIRM_GATE = 11.8  # chi-square, 2 dof, 99.7 %: a seen point that confirms the model
 
 
@@ -224,12 +225,13 @@ class ServoLaw:
     def target_joints(self, p_target: np.ndarray) -> np.ndarray:
         """q* for a tip target, on the branch of the last one; the closest reachable pose
         when the target is out of reach (counted)."""
-        result = solve_tip(self.model, p_target, self.q_star, max_iterations=20,
-                           same_branch=True, cache=self._ik_cache)
-        if not result.converged:
+        target = p_target.tolist() if isinstance(p_target, np.ndarray) else p_target
+        q, err = track_tip(self.model, target, self.q_star.tolist(), IK_TOL_MM,
+                           cache=self._ik_cache)
+        if not err < IK_TOL_MM:
             self.unreachable += 1
-        self.q_star = result.q
-        return result.q
+        self.q_star = np.array(q)
+        return self.q_star
 
     def reference(self, velocity: np.ndarray | None = None) -> np.ndarray:
         """Motor reference, the transmission inverted: the output must reach ``q* - d0``;

@@ -372,8 +372,10 @@ class DriveGroup:
             self._reported.add((kind, node))
             new.append(DriveFault(kind, node, now, detail))
 
-        with self._lock:
-            emcy, self._emcy = self._emcy, []
+        emcy = []
+        if self._emcy:  # one read without the lock; one arriving now is taken next cycle
+            with self._lock:
+                emcy, self._emcy = self._emcy, []
         for d, code, register in emcy:
             fault(FaultKind.EMCY, d.spec.node_id, describe_emcy(code, register), once=False)
         for kind, text in self.watcher.drain():

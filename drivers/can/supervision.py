@@ -62,6 +62,8 @@ class BusWatcher(can.Listener):
             self._events.append(("failed", f"{type(exc).__name__}: {exc}"))
 
     def drain(self) -> list[tuple[str, str]]:
+        if not self._events:  # the usual cycle: nothing to take (one read, no lock)
+            return []
         with self._lock:
             events, self._events = self._events, []
         return events

@@ -5,12 +5,12 @@ on the CAN bus (encode, transmit, SYNC, decode, supervision: the wait for the dr
 answer excluded), on the in-process virtual bus, following the default teleop script with
 estimates arriving at 30 fps. The round trip, drives included, is printed beside it.
 
-The telemetry recorder is timed on cycles paced by the wall clock, as the real loop runs
-them: what the cycle itself pays (copying the per-cycle values: joint demand and actual,
-teleop targets, the true tips every fourth cycle, supervisor states, and the estimates' onto
-the writer's queue), the writer thread's work between cycles, and how much later the cycles
-start with the writer running than without it (camera frames are not recorded here: their
-JPEG encoding releases the interpreter lock).
+The telemetry recording (`RunRecording`, as ``run`` and ``sim`` write it) is timed on
+cycles paced by the wall clock, as the real loop runs them: what the cycle itself pays
+(the per-cycle values as plain data into the batch: joint demand and actual, teleop targets,
+the true tips every fourth cycle, supervisor states, the estimates; and each batch handed to
+the sender thread), the writer process's CPU time per cycle, and how much later the cycles
+start with the recording on than without it.
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from estimator import InstrumentModel, Tracker, make_camera
 from servo.controller import InstrumentController
 
 from .config import Config
+from .recording import RunRecording
 from .sim import start_pose
-from .telemetry import Recorder
 
 TARGET_US = 250.0
 RECORDING_SHARE = 0.10  # of the cycle budget
@@ -57,7 +57,8 @@ def _session(config: Config, cycles: int, record: bool, paced: bool) -> dict:
     out = {k: [] for k in ("control", "can", "trip", "record", "late")}
     with tempfile.TemporaryDirectory() as tmp, InProcessRig(
             list(config.drives), config.can, config.sim, initial_q=q0) as rig:
-        recorder = Recorder(Path(tmp) / "bench.mcap", names) if record else None
+        recording = RunRecording(Path(tmp), names, "", {}, 0.0) if record else None
+        recorder = recording.mcap if recording is not None else None
         fb = rig.group.start()
         for c, o in zip(controllers, order, strict=True):
             c.hold_here(fb.positions[o])
@@ -106,9 +107,9 @@ def _session(config: Config, cycles: int, record: bool, paced: bool) -> dict:
             out["control"].append(t1 - t0)
             out["can"].append(rig.group.last_cost_s)
             out["trip"].append(t3 - t2)
-        if recorder is not None:
-            recorder.close()
-            out["writer"] = [recorder.busy_s / cycles]
+        if recording is not None:
+            recording.close()
+            out["writer"] = [recording.writer_cpu_s / cycles]
     return {k: np.array(v) * 1e6 for k, v in out.items()}
 
 
@@ -167,7 +168,7 @@ def main(config: Config, as_json: bool) -> int:
             ("cycle start late, with recording", r["start_late_us"]["with_recording"]))
     for label, v in rows:
         print(f"{label:<46}{v['median']:10.1f}{v['p99']:10.1f}{v['mean']:10.1f}")
-    print(f"{'writer thread, between cycles (per cycle)':<46}"
+    print(f"{'writer process, CPU time per cycle':<46}"
           f"{r['recording_writer_us_per_cycle']:>30.1f}")
     med = r["cycle_compute_us"]["median"]
     print(f"\n{'target':<46}{'measured':>10}  status")

@@ -1,5 +1,5 @@
-"""The recording of a simulation run (``telemetry.mcap``, ``can.log``, ``annotated.mp4``), in
-a process of its own.
+"""The recording of a run (``telemetry.mcap``; in simulation also ``can.log`` and
+``annotated.mp4``), in a process of its own.
 
 Encoding a cycle's telemetry (CDR, MCAP records, zstd) and a candump line for each of its
 thirteen CAN frames costs more interpreter time than the cycle itself; on a writer thread it
@@ -123,8 +123,8 @@ class RunRecording:
         self._process.start()
         data_in.close()
         status_out.close()
-        # a thread of ours writes the batches to the pipe, so the run never waits on it
-        # (the writer takes a second to start; the pipe holds 64 kB)
+        # a thread of ours pickles the batches and writes them to the pipe, so the run never
+        # waits on it (the writer takes a second to start; the pipe holds 64 kB)
         self._outbox: queue.Queue = queue.Queue(maxsize=OUTBOX_BATCHES)
         self._send_error: OSError | None = None
         self._sender = threading.Thread(target=self._send_loop, name="endoservo-recording",
@@ -132,6 +132,7 @@ class RunRecording:
         self._sender.start()
         self.time_s = 0.0
         self.video_frames = 0
+        self.writer_cpu_s = float("nan")  # the writer's CPU time after its start-up, at close
         self.mcap = _Telemetry(self._add, len(names))
         self.can = _CanLog(self)
         self._batch: list[tuple] = []
@@ -163,12 +164,12 @@ class RunRecording:
             self._frames.clear()
         batch, self._batch, self._count = self._batch, [], 0
         self._sent_at = time.monotonic()
-        self._outbox.put(pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
+        self._outbox.put(batch)  # the records are the sender's from here
 
     def _send_loop(self) -> None:
-        while (data := self._outbox.get()) is not None:
+        while (batch := self._outbox.get()) is not None:
             try:
-                self._data.send_bytes(data)
+                self._data.send_bytes(pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
             except OSError as exc:
                 self._send_error = exc
                 return
@@ -197,7 +198,7 @@ class RunRecording:
         self.closed = True
         if self._frames:
             self._batch.append(("can", bytes(self._frames)))
-        self._outbox.put(pickle.dumps(self._batch + [("close",)]))
+        self._outbox.put(self._batch + [("close",)])
         self._outbox.put(None)
         self._batch = []
         try:
@@ -217,7 +218,7 @@ class RunRecording:
             self._status.close()
         if kind == "error":
             raise RuntimeError(f"recording failed: {value}")
-        self.video_frames = value
+        self.video_frames, self.writer_cpu_s = value
 
     def __enter__(self) -> RunRecording:
         return self
@@ -239,7 +240,7 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
     try:
         mcap = Recorder(out / "telemetry.mcap", names, config_text, metadata,
                         start_ns=start_ns, threaded=False)
-        log = can.Logger(str(out / "can.log"))
+        cpu0 = time.process_time()  # the writing's own, after the start-up
         while True:
             try:
                 batch = pickle.loads(conn.recv_bytes())
@@ -248,6 +249,8 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
             for item in batch:
                 kind = item[0]
                 if kind == "can":
+                    if log is None:  # a run that records no frames writes no log
+                        log = can.Logger(str(out / "can.log"))
                     for ts, cid, flags, dlc, data in _FRAME.iter_unpack(item[1]):
                         log.on_message_received(can.Message(
                             timestamp=ts, arbitration_id=cid,
@@ -283,12 +286,13 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
                     frames += 1
                 elif kind == "close":
                     mcap.close()
-                    log.stop()
+                    if log is not None:
+                        log.stop()
                     mcap = log = None
                     if video is not None:
                         video.release()
                         video = None
-                    status.send(("closed", frames))
+                    status.send(("closed", (frames, time.process_time() - cpu0)))
                     return
                 else:
                     raise ValueError(f"unknown record {kind!r}")

@@ -38,7 +38,7 @@ from .camera_worker import CameraWorker
 from .config import Config, format_config
 from .errors import EXIT_FAULT, EXIT_OK
 from .realtime import freeze_heap, short_switch_interval
-from .telemetry import Recorder
+from .recording import RunRecording
 
 
 class CameraFeed:
@@ -124,13 +124,16 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     realtime.enter_context(short_switch_interval())  # the CAN and telemetry threads
     network = connect_network(open_bus(config.bus))
     group = DriveGroup(network, list(config.drives), config.can, clock=clock.now)
-    teleop = recorder = can_log = feed = None
+    teleop = recording = recorder = can_log = feed = None
     try:
         if out_dir is not None:
-            recorder = Recorder(out_dir / "telemetry.mcap", names, format_config(config),
-                                {"command": "run", "config": config.source,
-                                 "teleop": teleop_kind, "script": script,
-                                 "camera": camera_spec})
+            # written by a process of its own: its encoding never holds the interpreter
+            # against the loop
+            recording = RunRecording(out_dir, names, format_config(config),
+                                     {"command": "run", "config": config.source,
+                                      "teleop": teleop_kind, "script": script,
+                                      "camera": camera_spec}, fps=0.0)
+            recorder = recording.mcap
         if config.can.log_path is not None:
             # a listening bus of its own: on the remote bus it doubles this process's receive
             # work, so it is on only when the config asks (drives-sim --log is the other way)
@@ -234,8 +237,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             feed.close()
         if teleop is not None and hasattr(teleop, "close"):
             teleop.close()
-        if recorder is not None:
-            recorder.close()
+        if recording is not None:
+            recording.close()
         if can_log is not None:
             can_log.close()
         network.disconnect()

@@ -1,6 +1,8 @@
+import math
+
 import numpy as np
 
-from estimator import solve_tip
+from estimator import solve_tip, track_tip
 from tests.conftest import random_q
 
 
@@ -79,3 +81,20 @@ def test_scalar_3x3_solve_matches_numpy():
         g = rng.normal(size=3)
         np.testing.assert_allclose(_solve3(a.tolist(), g.tolist()), np.linalg.solve(a, g),
                                    rtol=1e-9, atol=1e-9)
+
+
+def test_tracking_in_floats_is_the_same_branch_solve(model):
+    rng = np.random.default_rng(11)
+    lo, hi = np.asarray(model.limits.lower), np.asarray(model.limits.upper)
+    cache: dict = {}
+    seed = tuple(((lo + hi) / 2).tolist())
+    for _ in range(200):
+        target = model.tip(rng.uniform(lo, hi)) + rng.normal(0.0, 0.5, 3)  # some unreachable
+        ref = solve_tip(model, target, np.array(seed), max_iterations=20, same_branch=True)
+        q, err = track_tip(model, tuple(target.tolist()), seed, max_iterations=20,
+                           cache=cache)
+        np.testing.assert_array_equal(q, ref.q)
+        assert err == ref.residual_mm and (err < 1e-4) == ref.converged
+        seed = q  # the next call starts where this one ended, its kinematics cached
+    q, err = track_tip(model, (np.nan, 0.0, 30.0), (1e9, np.nan, 0.0))
+    assert err == math.inf and np.array_equal(q, model.limits.clip(np.array([1e9, 0.0, 0.0])))
