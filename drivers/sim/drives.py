@@ -8,6 +8,7 @@ joint values, which the camera renderer draws.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -69,6 +70,7 @@ class DriveBank:
         # after the drives' own SYNC handlers: the motors have moved when this runs
         network.subscribe(0x80, self._on_sync)
         self.sync_count = 0
+        self._joints_of: dict[str, list] = {}
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         self.sync_count += 1
@@ -77,14 +79,14 @@ class DriveBank:
 
     def true_q(self, instrument: str) -> np.ndarray:
         """The instrument's true joint values after the transmission, (3,)."""
-        return self._collect(instrument, lambda k: self.joints[k].q)
-
-    def _collect(self, instrument: str, value) -> np.ndarray:
-        q = np.full(3, np.nan)
-        for k, spec in enumerate(self.specs):
-            if spec.instrument == instrument:
-                q[spec.joint.index] = value(k)
-        return q
+        joints = self._joints_of.get(instrument)
+        if joints is None:  # made once: each instrument's transmissions in joint order
+            joints = [None, None, None]
+            for spec, joint in zip(self.specs, self.joints, strict=True):
+                if spec.instrument == instrument:
+                    joints[spec.joint.index] = joint
+            self._joints_of[instrument] = joints
+        return np.array([math.nan if j is None else j.q for j in joints])
 
     def drive(self, node_id: int) -> SimulatedDrive:
         for d in self.drives:

@@ -50,6 +50,8 @@ class TrueShape:
         shift *= mismatch.exit_play_mm * rng.uniform(0.5, 1.0) / np.linalg.norm(shift)
         play = exp_twist(np.concatenate([axis * angle, np.zeros(3)]))
         self.T_cam_exit = geometry.T_cam_exit @ transform(play[:3, :3], shift)
+        self._R_t = tuple(tuple(row) for row in self.T_cam_exit[:3, :3].tolist())
+        self._p_t = tuple(self.T_cam_exit[:3, 3].tolist())
         self._u = np.linspace(0.0, geometry.bending_length_mm, samples)
 
     def _bend(self, q3: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -137,7 +139,7 @@ class TrueShape:
         g = self.geometry
         if self.mismatch.curvature_variation != 0.0 or g.tip_offset_mm < 0.0:
             return self.centreline(q, self.marker_arc_lengths(q)[2:], frames=False)[0][0]
-        q1, q2, q3 = (float(v) for v in q)
+        q1, q2, q3 = q.tolist() if isinstance(q, np.ndarray) else (float(v) for v in q)
         L, beyond = g.bending_length_mm, g.tip_offset_mm
         if abs(q3) < 1e-9:
             x, z = 0.5 * q3 * L, L
@@ -145,7 +147,10 @@ class TrueShape:
             x, z = L * (1 - math.cos(q3)) / q3, L * math.sin(q3) / q3
         lx, lz = x + beyond * math.sin(q3), z + beyond * math.cos(q3)
         c2, s2 = math.cos(q2), math.sin(q2)
-        R = self.T_cam_exit[:3, :3]
-        # R02 = R Rz(q2); R02 @ (lx, 0, lz)
-        v = np.array([c2 * lx, s2 * lx, lz])
-        return self.T_cam_exit[:3, 3] + q1 * R[:, 2] + R @ v
+        # R02 = R Rz(q2); R02 @ (lx, 0, lz), in floats
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R_t
+        px, py, pz = self._p_t
+        vx, vy = c2 * lx, s2 * lx
+        return np.array((px + q1 * r02 + (r00 * vx + r01 * vy + r02 * lz),
+                         py + q1 * r12 + (r10 * vx + r11 * vy + r12 * lz),
+                         pz + q1 * r22 + (r20 * vx + r21 * vy + r22 * lz)))

@@ -28,6 +28,7 @@ def test_points_in_scalars_are_the_centreline_at_the_markers(config):
     for q in qs:
         along = shape.centreline(q, shape.marker_arc_lengths(q), frames=False)[0]
         np.testing.assert_allclose(shape.points(q), along, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(shape.tip(q), along[2], rtol=0, atol=1e-12)
 
 
 def test_curvature_variation_keeps_the_bending_angle(config):
