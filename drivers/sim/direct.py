@@ -16,10 +16,25 @@ import threading
 
 import can
 
-__all__ = ["DirectBus"]
+__all__ = ["DirectBus", "monitor", "unmonitor"]
 
 _channels: dict[str, list[DirectBus]] = collections.defaultdict(list)
+_monitors: dict[str, list] = collections.defaultdict(list)
 _lock = threading.RLock()
+
+
+def monitor(channel: str, callback) -> None:
+    """Call ``callback(msg, channel)`` with every frame sent on ``channel``, in the sender's
+    thread, before its peers get it: a passive listener (a CAN log) that needs no copy of
+    its own. ``msg`` is the sender's: read it, never keep or change it."""
+    with _lock:
+        _monitors[channel].append(callback)
+
+
+def unmonitor(channel: str, callback) -> None:
+    with _lock:
+        if callback in _monitors[channel]:
+            _monitors[channel].remove(callback)
 
 
 class DirectBus(can.BusABC):
@@ -41,6 +56,8 @@ class DirectBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         with _lock:
+            for callback in _monitors[self._channel]:
+                callback(msg, self._channel)
             for bus in tuple(_channels[self._channel]):  # a callback may shut a bus down
                 if bus is self:
                     continue

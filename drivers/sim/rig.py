@@ -16,7 +16,7 @@ from drivers.can.bus import BusConfig, add_listener, connect_network, open_bus
 from drivers.can.config import CanSettings, DriveSpec
 from drivers.can.drive import DriveGroup
 
-from .direct import DirectBus
+from .direct import DirectBus, monitor, unmonitor
 from .drives import DriveBank, SimSettings
 
 _channels = itertools.count()
@@ -54,6 +54,7 @@ class InProcessRig:
         self.group = DriveGroup(self.network, specs, client_can or can, clock=clock)
         self._taps: list = []
         self._notifiers: list = []
+        self._monitors: list = []
 
     def listen(self, listener) -> None:
         """Give ``listener`` every frame the controller's side receives."""
@@ -64,9 +65,18 @@ class InProcessRig:
         passive peer on the channel, called in the sender's thread on the direct bus, from
         a notifier thread on the virtual one."""
         if self.direct:
-            bus = DirectBus(self.channel)
-            bus.listen([listener])
-            self._taps.append(bus)
+            # no bus of its own: the frames as sent, each received frame's copy spared
+            frame = getattr(listener, "frame", None)
+            if frame is None:
+                def frame(msg, channel, listener=listener):
+                    listener.on_message_received(can.Message(
+                        timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
+                        is_extended_id=msg.is_extended_id,
+                        is_remote_frame=msg.is_remote_frame,
+                        is_error_frame=msg.is_error_frame, dlc=msg.dlc,
+                        data=bytes(msg.data), channel=channel))
+            monitor(self.channel, frame)
+            self._monitors.append(frame)
         else:
             bus = self.tap()
             self._notifiers.append(can.Notifier(bus, [listener], timeout=0.05))
@@ -81,6 +91,8 @@ class InProcessRig:
 
     def close(self) -> None:
         self.group.close()
+        for callback in self._monitors:
+            unmonitor(self.channel, callback)
         for notifier in self._notifiers:
             notifier.stop()
         for bus in self._taps:

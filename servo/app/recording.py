@@ -91,10 +91,14 @@ class _CanLog(can.Listener):
         self.channel: str | None = None  # the bus's, as the log names it
 
     def on_message_received(self, msg: can.Message) -> None:
+        self.frame(msg, msg.channel)
+
+    def frame(self, msg: can.Message, channel: str | None) -> None:
+        """A frame as sent on ``channel`` (the in-process bus's monitor calls this)."""
         r = self._recording
-        if msg.channel != self.channel:
-            self.channel = msg.channel
-            r._add(("channel", msg.channel))
+        if channel != self.channel:
+            self.channel = channel
+            r._add(("channel", channel))
         flags = (msg.is_extended_id * _EXTENDED | msg.is_remote_frame * _REMOTE
                  | msg.is_error_frame * _ERROR | msg.is_rx * _RX)
         r._frames += _FRAME.pack(self._start_s + r.time_s, msg.arbitration_id, flags,

@@ -9,6 +9,7 @@ import pytest
 
 from drivers.can import DriveSetupError, FaultKind, SetpointRefused
 from drivers.can.cia402 import State
+from drivers.sim import direct as direct_bus
 
 
 def _drain(bus, settle_s=0.05):
@@ -409,3 +410,36 @@ def test_a_drive_that_dies_mid_run_faults_the_group(rig):
     assert (FaultKind.FEEDBACK_MISSING, 4) in kinds and (FaultKind.HEARTBEAT_LOST, 4) in kinds
     assert fb.faulted and all(s is State.QUICK_STOP_ACTIVE for i, s in enumerate(fb.states)
                               if i != 3)
+
+
+class _Frames(can.Listener):
+    def __init__(self) -> None:
+        self.frames: list[can.Message] = []
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.frames.append(msg)
+
+
+def test_a_recording_listener_sees_every_frame_of_either_side_on_either_bus(make_rig):
+    """`record`: both directions, as sent, in order, on the direct bus (a monitor of the
+    channel: a copy per frame made only for a plain listener) as on the virtual one."""
+    for direct in (True, False):
+        rig = make_rig(seed=2, direct=direct)
+        log = _Frames()
+        rig.record(log)
+        fb = rig.group.start()
+        for _ in range(20):
+            fb = rig.group.cycle(fb.positions)
+        rig.close()
+        if not direct:
+            time.sleep(0.2)  # the notifier thread delivers what is in flight
+        ids = [f.arbitration_id for f in log.frames]
+        syncs = ids.count(0x80)
+        assert syncs >= 20 and ids.count(0x201) >= 20 and ids.count(0x181) >= 20
+        first_sync = ids.index(0x80, ids.index(0x201))
+        assert 0x181 in ids[first_sync:first_sync + 8]  # the TPDOs answer the SYNC after it
+        assert all(f.channel == rig.channel for f in log.frames)
+        rpdo = next(f for f in reversed(log.frames) if f.arbitration_id == 0x201)
+        assert len(rpdo.data) == 6 and rpdo.dlc == 6  # controlword + target: its own bytes
+        if direct:
+            assert not direct_bus._monitors[rig.channel]  # closing the rig removed it
