@@ -170,6 +170,8 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             c.hold_here(q_m)
             c.supervisor.enable(0.0)
             c.supervisor.drives_enabled(0.0)
+        if rendered:  # its start-up, like the drives', is not the simulation's time
+            sim_camera.wait_ready()
         next_frame = [0.0]
         frame_no = [0]
         wall0 = time.perf_counter()

@@ -100,6 +100,9 @@ class LocalCamera:
         """The oldest frame captured and not yet taken."""
         return self._done.pop(0)
 
+    def wait_ready(self) -> None:
+        """Ready at once (see `CameraProcess.wait_ready`)."""
+
     def close(self) -> None:
         self._done.clear()
 
@@ -134,6 +137,19 @@ class CameraProcess:
             args=(config, seed, record, self._requests, self._results))
         self._process.start()
         self._pending = 0
+        self._ready = False
+
+    def wait_ready(self) -> None:
+        """Wait until the worker has started (a second or so: the interpreter, numpy,
+        OpenCV, the renderer), so a run's clock starts with a camera that keeps up."""
+        if self._ready:
+            return
+        if self._pending:
+            raise RuntimeError("sim camera: wait_ready comes before the first capture")
+        item = self._get()  # the worker's first word: "ready", or its error (raised)
+        if item[0] != "ready":
+            raise RuntimeError(f"sim camera: {item[0]!r} from the worker before it was ready")
+        self._ready = True
 
     def capture(self, c: Capture) -> None:
         if self._pending >= MAX_IN_FLIGHT:  # the loop has stopped taking them
@@ -148,6 +164,7 @@ class CameraProcess:
         while True:
             item = self._get()
             if item[0] == "ready":
+                self._ready = True
                 continue
             self._pending -= 1
             return item[1]

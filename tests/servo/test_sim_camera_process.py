@@ -59,6 +59,19 @@ def test_a_run_is_the_same_with_the_camera_in_its_own_process(config):
         np.testing.assert_array_equal(a[3], b[3])
 
 
+def test_the_run_can_wait_for_the_worker_to_start_before_its_clock(config):
+    c = _captures(config, 1)[0]
+    with CameraProcess(config, 0, record=False) as cam:
+        cam.wait_ready()
+        cam.wait_ready()  # once ready, at once
+        cam.capture(c)
+        assert cam.result().frame == 0
+    with CameraProcess(config, 0, record=False) as cam:
+        cam.capture(c)
+        with pytest.raises(RuntimeError, match="before the first capture"):
+            cam.wait_ready()
+
+
 def test_a_failing_worker_is_reported_with_its_error(config):
     c = _captures(config, 1)[0]
     broken = Capture(0, 0.0, [np.zeros(2)] * len(c.true_q), c.prior, None)  # q of 2 joints
