@@ -79,6 +79,7 @@ class SimulatedDrive:
         self.drop_tpdo_probability = drop_tpdo_probability
         self.refused_modes: set[int] = set()
         self.sync_count = 0
+        self.on_stepped = None  # called after each SYNC's motor step, before the TPDO
         self._rpdo_data: bytes | None = None
         self._rpdo_layout = self._tpdo_layout = None
         self._layouts_dirty = True
@@ -218,6 +219,8 @@ class SimulatedDrive:
             if self._rpdo_data is not None:
                 self._latch_rpdo(self._rpdo_data)
         self._step()
+        if self.on_stepped is not None:  # the plant behind the motor, before it is reported
+            self.on_stepped()
         if operational and self._tpdo_layout is not None:
             self._send_tpdo()
         self._heartbeat()
