@@ -369,8 +369,10 @@ def test_the_direct_bus_runs_the_same_frames_as_the_virtual_bus(config, make_rig
                    if not host_stalls.during(times[0][k][0] - 0.1, times[0][k][1])]
     assert not unexplained, (unexplained, host_stalls.intervals)
     assert len(differ) <= 10, differ
-    # the plant never depends on the feedback here: its true joints are the same throughout
-    np.testing.assert_array_equal(runs[0][:, -3:], runs[1][:, -3:])
+    # the plant never depends on the feedback here: its true joints are the same, but for
+    # the stalled cycles, where they were read before the stalled drives had stepped
+    calm = np.setdiff1d(np.arange(len(runs[0])), differ)
+    np.testing.assert_array_equal(runs[0][calm, -3:], runs[1][calm, -3:])
     tpdos = [sorted(i for i in f if 0x180 <= i < 0x200) for f in frames]
     assert len(tpdos[0]) > 6 * 150 and tpdos[0] == tpdos[1]
     with pytest.raises(RuntimeError, match="virtual bus"):
