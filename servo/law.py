@@ -141,40 +141,10 @@ class ServoLaw:
         """Where each joint's band is centred (3,)."""
         return np.array(self._band)
 
-    @band.setter
-    def band(self, q: np.ndarray) -> None:
-        self._band = np.asarray(q, float).tolist()
-
     @property
     def output(self) -> np.ndarray:
         """The modelled joint output (3,): the band through the tendon."""
         return np.array(self._out)
-
-    @output.setter
-    def output(self, q: np.ndarray) -> None:
-        self._out = np.asarray(q, float).tolist()
-
-    @property
-    def d0(self) -> np.ndarray:
-        """The slow offset (3,): true joints minus the modelled output."""
-        return self._d0
-
-    @d0.setter
-    def d0(self, d: np.ndarray) -> None:
-        self._d0 = np.array(d, float)
-        self._d0.flags.writeable = False  # set it whole: the floats follow it
-        self._d0_f = self._d0.tolist()
-
-    @property
-    def width(self) -> np.ndarray:
-        """The band's estimated width per joint (3,): the backlash."""
-        return self._width
-
-    @width.setter
-    def width(self, w: np.ndarray) -> None:
-        self._width = np.array(w, float)
-        self._width.flags.writeable = False  # set it whole: the floats follow it
-        self._width_f = self._width.tolist()
 
     @property
     def offset(self) -> np.ndarray:
@@ -202,7 +172,7 @@ class ServoLaw:
         """`advance` in plain floats (a list or an array in, a list out)."""
         qm = q_motor.tolist() if isinstance(q_motor, np.ndarray) else [float(x)
                                                                        for x in q_motor]
-        width, band, out = self._width_f, self._band, self._out
+        width, band, out = self.width.tolist(), self._band, self._out
         friction, alpha = self._friction_t, self._alpha_t
         engaged = [0, 0, 0]
         for j in range(3):
@@ -252,8 +222,8 @@ class ServoLaw:
     def reference_floats(self, velocity: np.ndarray | None = None
                          ) -> tuple[list[float], list[float]]:
         """`reference_parts` as lists of floats, for the per-cycle path."""
-        q_star, d0, out = self.q_star.tolist(), self._d0_f, self._out
-        width, aim = self._width_f, self._aim
+        q_star, d0, out = self.q_star.tolist(), self.d0.tolist(), self._out
+        width, aim = self.width.tolist(), self._aim
         lag, hyst, friction = self._lag_t, self._hyst_t, self._friction_t
         vel = None if velocity is None else [float(v) for v in velocity]
         lead, crossing = [0.0] * 3, [0.0] * 3

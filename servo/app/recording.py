@@ -243,7 +243,7 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
     frames = 0
     try:
         mcap = Recorder(out / "telemetry.mcap", names, config_text, metadata,
-                        start_ns=start_ns, threaded=False)
+                        start_ns=start_ns)
         cpu0 = time.process_time()  # the writing's own, after the start-up
         while True:
             try:

@@ -26,15 +26,13 @@ time and logged when it was processed. The config of the run is stored as an att
 and its summary as metadata.
 
 The file is chunked (zstd) and flushed at least every ``flush_period_s`` of wall time, so a
-crash loses at most that much (and what the writer thread had not reached yet);
-`read_messages` reads a file cut short by a crash.
+crash of the writer loses at most that much; `read_messages` reads a file cut short. (A run
+that dies leaves its writer process to finish the file: `servo.app.recording`.)
 """
 
 from __future__ import annotations
 
 import json
-import queue
-import threading
 import time
 from pathlib import Path
 
@@ -70,16 +68,12 @@ _ESTIMATE_SCHEMA = {
 class Recorder:
     """Writes one run's telemetry to ``path``; ``close()`` (or the context) finishes it.
 
-    The servo's cycle only copies its values onto a queue; a writer thread encodes them
-    (CDR, JSON, JPEG: OpenCV releases the interpreter while it encodes), writes and flushes,
-    so file I/O and compression never sit in the control loop. A failure on that thread is
-    raised on the caller's next call, never lost. ``threaded=False`` writes in the caller's
-    thread (tests, tools)."""
+    It writes in the caller's thread. A run's loop does not call it: `RunRecording`
+    (``servo/app/recording.py``) runs it in a process of its own and feeds it batches."""
 
     def __init__(self, path: Path, names: list[str], config_text: str = "",
                  metadata: dict | None = None, flush_period_s: float = 0.5,
-                 jpeg_quality: int = 90, start_ns: int | None = None,
-                 threaded: bool = True) -> None:
+                 jpeg_quality: int = 90, start_ns: int | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.names = list(names)
@@ -123,13 +117,6 @@ class Recorder:
                                      **{k: str(v) for k, v in (metadata or {}).items()}})
         self._last_flush = time.monotonic()
         self.closed = False
-        self._error: Exception | None = None
-        self.busy_s = 0.0  # the writer thread's working time, for the benchmark
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._thread: threading.Thread | None = None
-        if threaded:
-            self._thread = threading.Thread(target=self._run, name="telemetry", daemon=True)
-            self._thread.start()
 
     # -- the caller's side: cheap copies onto the queue ------------------------------------
     def cycle(self, t_s: float, demand: np.ndarray, actual: np.ndarray,
@@ -181,34 +168,12 @@ class Recorder:
                   np.array(pixels, float), np.array(sigma_px, float), int(frame))
 
     def _put(self, fn, *args) -> None:
-        if self._error is not None:
-            raise RuntimeError(f"telemetry writer failed: {self._error}") from self._error
         if self.closed:
             raise RuntimeError(f"{self.path}: the recording is closed")
-        if self._thread is None:
-            fn(*args)
-            self.maybe_flush()
-        else:
-            self._queue.put((fn, args))
+        fn(*args)
+        self.maybe_flush()
 
     # -- the writer's side -----------------------------------------------------------------
-    def _run(self) -> None:
-        while True:
-            try:
-                item = self._queue.get(timeout=self.flush_period_s)
-            except queue.Empty:
-                item = ()
-            if item is None:
-                return
-            try:
-                t0 = time.perf_counter()
-                if item:
-                    item[0](*item[1])
-                self.maybe_flush()
-                self.busy_s += time.perf_counter() - t0
-            except Exception as exc:  # kept, and raised on the caller's next call
-                self._error = exc
-                return
 
     def _write_cycle(self, t_s, demand, actual, targets, true_tips) -> None:
         ns = self._ns(t_s)
@@ -279,12 +244,7 @@ class Recorder:
         if self.closed:
             return
         self.closed = True
-        if self._thread is not None:
-            self._queue.put(None)
-            self._thread.join()
         try:
-            if self._error is not None:
-                raise RuntimeError(f"telemetry writer failed: {self._error}") from self._error
             self._writer.finish()
         finally:
             self._file.close()
