@@ -155,15 +155,14 @@ def track_tip(model: InstrumentModel, target: tuple[float, float, float],
 
 def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarray,
               tol_mm: float = 1e-4, max_iterations: int = 60,
-              same_branch: bool = False, cache: dict | None = None) -> IKResult:
+              same_branch: bool = False) -> IKResult:
     """q with the tip at ``p_cam_target`` (3,) mm in C0, on the branch nearest ``q_seed``.
 
     Of the solution found and its mirror ``(q1, q2 +/- pi, -q3)`` (same shape), the one
     nearer the seed in range-normalised joint distance is returned. ``same_branch``: only the
     Newton iteration from the seed, never the other starts: a servo calling this every cycle
     gets the closest reachable pose on its own branch, never a jump to the other one.
-    ``cache``: a dict the caller keeps between calls, holding the kinematics at the last
-    answer, for a caller whose seed is usually its last answer (the servo).
+    A caller tracking a moving target every cycle wants `track_tip`.
     """
     target = np.asarray(p_cam_target, dtype=float)
     seed = np.asarray(q_seed, dtype=float)
@@ -171,7 +170,7 @@ def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarr
         return IKResult(model.limits.clip(np.nan_to_num(seed)), False, math.inf, 0,
                         f"target {target.tolist()} is not a finite 3-vector")
     total = 0
-    q, err, it = _newton(model, target, seed, tol_mm, max_iterations, cache)
+    q, err, it = _newton(model, target, seed, tol_mm, max_iterations)
     q = np.array(q)
     total += it
     if err >= tol_mm and not same_branch:
