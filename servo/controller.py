@@ -113,8 +113,8 @@ class InstrumentController:
     def step(self, t: float, tip_target: np.ndarray, teleop_time_s: float, deadman: bool,
              q_motor: np.ndarray) -> np.ndarray:
         """The setpoint (3,) for this cycle."""
-        engaged = self.law.advance_floats(q_motor)
-        self.history.push(t, q_motor, self.law._out, engaged)
+        engaged, output = self.law.advance_floats(q_motor)
+        self.history.push(t, q_motor, output, engaged)
         sup = self.supervisor
         estimate_time = self.estimate_time_s if self.law.settings.feedback else t
         state = sup.update(t, estimate_time, teleop_time_s, deadman) \
@@ -152,7 +152,7 @@ class InstrumentController:
                 sup.settings.singular_high, self.model.geometry.bending_length_mm)
             if scale < 1.0:
                 self.roll_scaled += 1
-                previous, held = self._reference[1], self.crossing._p[1]
+                previous, held = self._reference[1], self.crossing.setpoint[1]
                 reference[1] = previous + scale * (reference[1] - previous)
                 crossing[1] = held + scale * (crossing[1] - held)
             # feed-forward: the target's own motion; the camera's corrections of the offset
@@ -161,13 +161,13 @@ class InstrumentController:
             self._servoing = True
             return self._sum(self.smoother.step_floats(reference, velocity),
                              self.crossing.step_floats(crossing) if self._any_split
-                             else self.crossing._p)
+                             else self.crossing.setpoint)
         # HOLD and the rest: brake to rest within the limits, no reversal, and stay there
         self._servoing = False
         setpoint = self.smoother.brake_floats()
         self._reference = list(setpoint)
         return self._sum(setpoint, self.crossing.brake_floats() if self._any_split
-                         else self.crossing._p)
+                         else self.crossing.setpoint)
 
     @property
     def reference(self) -> np.ndarray:
@@ -182,5 +182,5 @@ class InstrumentController:
         """After enabling or a reset: everything starts from rest at the motors."""
         self.smoother.reset(q)
         self.crossing.reset(np.zeros(3))
-        self._reference = self.smoother.position.tolist()
+        self._reference = list(self.smoother.setpoint)
         self.law.reset_at(q)

@@ -116,22 +116,19 @@ class ServoLaw:
         self._band = np.asarray(q0, float).tolist()
         self._out = list(self._band)
         self._motor_f = list(self._band)
+        # per joint, as floats for the per-cycle path (numpy's call overhead on 3-vectors
+        # would dominate it): the tendon's lag, its per-cycle smoothing, its friction
         lag = np.asarray(settings.lag_s, float) * settings.feedback
-        self._alpha = np.where(lag > 0.0, -np.expm1(-period_s / np.maximum(lag, 1e-12)), 1.0)
-        self._lag = lag
-        self._friction = np.asarray(settings.friction, float) * settings.feedback
-        # the same as floats, for the per-cycle path (numpy's call overhead on 3-vectors
-        # would dominate it)
-        self._alpha_t = tuple(self._alpha.tolist())
-        self._lag_t = tuple(lag.tolist())
-        self._friction_t = tuple(self._friction.tolist())
-        self._hyst_t = tuple(float(x) for x in settings.hysteresis)
+        alpha = np.where(lag > 0.0, -np.expm1(-period_s / np.maximum(lag, 1e-12)), 1.0)
+        self._lag, self._alpha = tuple(lag.tolist()), tuple(alpha.tolist())
+        self._friction = tuple((np.asarray(settings.friction, float)
+                                * settings.feedback).tolist())
+        self._hyst = tuple(float(x) for x in settings.hysteresis)
         self._ik_cache: dict = {}  # the tip's kinematics at the last q*, for the next IK
         self.q_star = np.asarray(q0, float).copy()
         self.unreachable = 0
         self._max = np.asarray(settings.max_offset)
         self._max_b = np.asarray(settings.max_backlash)
-        self._hyst = np.asarray(settings.hysteresis)
         self._aim = [0.0, 0.0, 0.0]  # -1 / +1: the side the motor was last aimed past
         self._P = np.diag(np.square(self._max))  # the offset's covariance: unknown at first
         self._Q = np.diag(np.square(np.asarray(settings.offset_drift, float)))
@@ -166,14 +163,15 @@ class ServoLaw:
     def advance(self, q_motor: np.ndarray) -> np.ndarray:
         """The play operator driven by the motors this cycle; returns the band's state
         (whether each joint is pushed from below, -1, from above, +1, or free, 0)."""
-        return np.array(self.advance_floats(q_motor))
+        return np.array(self.advance_floats(q_motor)[0])
 
-    def advance_floats(self, q_motor) -> list[int]:
-        """`advance` in plain floats (a list or an array in, a list out)."""
+    def advance_floats(self, q_motor) -> tuple[list[int], list[float]]:
+        """`advance` in plain floats (a list or an array in): the engagement and the
+        modelled output (the law's own list: read it, do not keep it)."""
         qm = q_motor.tolist() if isinstance(q_motor, np.ndarray) else [float(x)
                                                                        for x in q_motor]
         width, band, out = self.width.tolist(), self._band, self._out
-        friction, alpha = self._friction_t, self._alpha_t
+        friction, alpha = self._friction, self._alpha
         engaged = [0, 0, 0]
         for j in range(3):
             half = 0.5 * width[j]
@@ -190,7 +188,7 @@ class ServoLaw:
             if abs(gap) > friction[j]:
                 out[j] += alpha[j] * (gap - math.copysign(friction[j], gap))
         self._motor_f = qm
-        return engaged
+        return engaged, out
 
     def target_joints(self, p_target: np.ndarray) -> np.ndarray:
         """q* for a tip target, on the branch of the last one; the closest reachable pose
@@ -224,7 +222,7 @@ class ServoLaw:
         """`reference_parts` as lists of floats, for the per-cycle path."""
         q_star, d0, out = self.q_star.tolist(), self.d0.tolist(), self._out
         width, aim = self.width.tolist(), self._aim
-        lag, hyst, friction = self._lag_t, self._hyst_t, self._friction_t
+        lag, hyst, friction = self._lag, self._hyst, self._friction
         vel = None if velocity is None else [float(v) for v in velocity]
         lead, crossing = [0.0] * 3, [0.0] * 3
         for j in range(3):
@@ -243,7 +241,7 @@ class ServoLaw:
     @property
     def crossing_reach(self) -> np.ndarray:
         """How far the crossing part can ever go: half the largest band, and the friction."""
-        return 0.5 * self._max_b + self._friction
+        return 0.5 * self._max_b + np.array(self._friction)
 
     def confirms(self, pixels: np.ndarray, output_at_capture: np.ndarray,
                  sigma_px: np.ndarray | None = None, gate: float = CONFIRM_GATE) -> bool:

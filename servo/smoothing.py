@@ -100,7 +100,12 @@ class JointSmoother:
         self._in.current_velocity = [0.0, 0.0, 0.0]
         self._in.current_acceleration = [0.0, 0.0, 0.0]
         self._p, self._v = q.tolist(), [0.0, 0.0, 0.0]  # the setpoint and its velocity
-        self._rest: list[float] | None = None  # at rest at this position (a position target)
+        self._at_rest = False  # standing still there after a position target
+
+    @property
+    def setpoint(self) -> list[float]:
+        """The last setpoint as floats (the smoother's own list: read it, do not keep it)."""
+        return self._p
 
     @property
     def position(self) -> np.ndarray:
@@ -121,11 +126,11 @@ class JointSmoother:
 
     def step_floats(self, reference, reference_velocity=None) -> list[float]:
         """`step` in plain floats (lists or arrays in, a list out): once per cycle."""
-        (lo0, lo1, lo2), (hi0, hi1, hi2) = self._lo_t, self._hi_t
-        r0, r1, r2 = reference.tolist() if isinstance(reference, np.ndarray) else reference
-        if not (math.isfinite(r0) and math.isfinite(r1) and math.isfinite(r2)):
-            r0, r1, r2 = self._p  # a broken reference holds position
-        target = [min(max(r0, lo0), hi0), min(max(r1, lo1), hi1), min(max(r2, lo2), hi2)]
+        lo, hi = self._lo_t, self._hi_t
+        ref = reference.tolist() if isinstance(reference, np.ndarray) else reference
+        if not all(math.isfinite(x) for x in ref):
+            ref = self._p  # a broken reference holds position
+        target = [min(max(ref[j], lo[j]), hi[j]) for j in range(3)]
         if reference_velocity is None:
             vel = [0.0, 0.0, 0.0]
         else:
@@ -133,10 +138,10 @@ class JointSmoother:
                    else [float(x) for x in reference_velocity])
             if not all(math.isfinite(x) for x in vel):
                 vel = [0.0, 0.0, 0.0]
-            lo, hi, vmax = self._lo_t, self._hi_t, self.limits.max_velocity
+            vmax = self.limits.max_velocity
             vel = [0.0 if target[j] <= lo[j] or target[j] >= hi[j]
                    else min(max(vel[j], -vmax[j]), vmax[j]) for j in range(3)]
-        if self._rest == target and vel == [0.0, 0.0, 0.0]:
+        if self._at_rest and target == self._p and vel == [0.0, 0.0, 0.0]:
             return self._p  # standing at the target: what ruckig would return
         self._in.control_interface = ControlInterface.Position
         self._in.target_position = target
@@ -175,8 +180,7 @@ class JointSmoother:
             out.pass_to_input(self._in)  # the new state becomes the next cycle's current
             a = out.new_acceleration
         # at rest there: the next cycle with the same target needs no ruckig
-        self._rest = list(p) if (v == [0.0, 0.0, 0.0] and a == [0.0, 0.0, 0.0]
-                                 and self._in.control_interface is ControlInterface.Position
-                                 ) else None
+        self._at_rest = (v == [0.0, 0.0, 0.0] and a == [0.0, 0.0, 0.0]
+                         and self._in.control_interface is ControlInterface.Position)
         self._p, self._v = list(p), list(v)
         return self._p

@@ -16,19 +16,31 @@ import threading
 
 import can
 
-__all__ = ["DirectBus", "monitor", "unmonitor"]
+__all__ = ["DirectBus", "copy_frame", "monitor", "unmonitor"]
 
 _channels: dict[str, list[DirectBus]] = collections.defaultdict(list)
 _monitors: dict[str, list] = collections.defaultdict(list)
 _lock = threading.RLock()
 
 
-def monitor(channel: str, callback) -> None:
-    """Call ``callback(msg, channel)`` with every frame sent on ``channel``, in the sender's
-    thread, before its peers get it: a passive listener (a CAN log) that needs no copy of
-    its own. ``msg`` is the sender's: read it, never keep or change it."""
+def copy_frame(msg: can.Message, channel: str) -> can.Message:
+    """A receiver's own copy of a frame sent on ``channel``."""
+    return can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
+                       is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+                       is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytes(msg.data),
+                       channel=channel)
+
+
+def monitor(channel: str, listener: can.Listener):
+    """Give ``listener`` every frame sent on ``channel``, in the sender's thread, before its
+    peers get it: a passive listener (a CAN log). One with a ``frame(msg, channel)`` method
+    gets the sender's frame itself (to read, never to keep or change); any other gets its
+    own copy. Returns what `unmonitor` takes."""
+    callback = getattr(listener, "frame", None) or (
+        lambda msg, ch: listener.on_message_received(copy_frame(msg, ch)))
     with _lock:
         _monitors[channel].append(callback)
+    return callback
 
 
 def unmonitor(channel: str, callback) -> None:
@@ -61,11 +73,7 @@ class DirectBus(can.BusABC):
             for bus in tuple(_channels[self._channel]):  # a callback may shut a bus down
                 if bus is self:
                     continue
-                bus._receive(can.Message(
-                    timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
-                    is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                    is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytes(msg.data),
-                    channel=self._channel))
+                bus._receive(copy_frame(msg, self._channel))
 
     def _receive(self, msg: can.Message) -> None:
         self._pending.append(msg)

@@ -79,7 +79,7 @@ class SimulatedDrive:
         self.drop_tpdo_probability = drop_tpdo_probability
         self.refused_modes: set[int] = set()
         self.sync_count = 0
-        self.on_stepped = None  # called after each SYNC's motor step, before the TPDO
+        self.on_stepped = None  # called each SYNC after the motor's step, before the TPDO
         self._rpdo_data: bytes | None = None
         self._rpdo_layout = self._tpdo_layout = None
         self._layouts_dirty = True
@@ -209,7 +209,9 @@ class SimulatedDrive:
 
     # -- one SYNC: latch, move, report --------------------------------------------------
     def _on_sync(self, can_id, data, timestamp) -> None:
-        if self.silent:
+        if self.silent:  # a dead node: its motor stands, the plant behind it goes on
+            if self.on_stepped is not None:
+                self.on_stepped()
             return
         self.sync_count += 1
         operational = self.node.nmt.state == "OPERATIONAL"

@@ -70,10 +70,8 @@ class DriveBank:
             self.joints.append(TransmissionState(settings.transmissions[spec.joint.index], q0))
         # each transmission follows its motor as soon as the motor has stepped, before the
         # drive reports: whoever has a cycle's feedback sees the plant of that cycle too
-        self._stepped = [False] * len(self.drives)
         for k, drive in enumerate(self.drives):
             drive.on_stepped = functools.partial(self._follow, k)
-        # after the drives' own SYNC handlers: a silent drive's transmission still relaxes
         network.subscribe(0x80, self._on_sync)
         self.sync_count = 0
         self._joints_of: dict[str, list] = {}
@@ -81,14 +79,9 @@ class DriveBank:
     def _follow(self, k: int) -> None:
         self.joints[k].update(self.drives[k].motor.position / self.specs[k].counts_per_unit,
                               self.period_s)
-        self._stepped[k] = True
 
     def _on_sync(self, can_id, data, timestamp) -> None:
         self.sync_count += 1
-        for k, stepped in enumerate(self._stepped):
-            if not stepped:  # its drive is silent: no step, no report, the tendon goes on
-                self._follow(k)
-            self._stepped[k] = False
 
     def true_q(self, instrument: str) -> np.ndarray:
         """The instrument's true joint values after the transmission, (3,)."""

@@ -65,18 +65,8 @@ class InProcessRig:
         passive peer on the channel, called in the sender's thread on the direct bus, from
         a notifier thread on the virtual one."""
         if self.direct:
-            # no bus of its own: the frames as sent, each received frame's copy spared
-            frame = getattr(listener, "frame", None)
-            if frame is None:
-                def frame(msg, channel, listener=listener):
-                    listener.on_message_received(can.Message(
-                        timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
-                        is_extended_id=msg.is_extended_id,
-                        is_remote_frame=msg.is_remote_frame,
-                        is_error_frame=msg.is_error_frame, dlc=msg.dlc,
-                        data=bytes(msg.data), channel=channel))
-            monitor(self.channel, frame)
-            self._monitors.append(frame)
+            # no bus of its own: a monitor of the channel, the frames as sent
+            self._monitors.append(monitor(self.channel, listener))
         else:
             bus = self.tap()
             self._notifiers.append(can.Notifier(bus, [listener], timeout=0.05))

@@ -109,15 +109,29 @@ class TrueShape:
         if self.mismatch.curvature_variation != 0.0:
             return self.centreline(q, self.marker_arc_lengths(q), frames=False)[0]
         g = self.geometry
-        q1, q2, q3 = (float(v) for v in q)
+        L = g.bending_length_mm
+        return np.array(self._on_arc(q, (0.5 * L, L + g.b_offset_mm, L + g.tip_offset_mm)))
+
+    def tip(self, q: np.ndarray) -> np.ndarray:
+        """C, the tip, in C0 (3,), as `points` (the simulation logs it every cycle)."""
+        g = self.geometry
+        if self.mismatch.curvature_variation != 0.0:
+            return self.centreline(q, self.marker_arc_lengths(q)[2:], frames=False)[0][0]
+        return np.array(self._on_arc(q, (g.bending_length_mm + g.tip_offset_mm,))[0])
+
+    def _on_arc(self, q, along: tuple[float, ...]) -> list[tuple[float, float, float]]:
+        """`centreline` positions in plain floats for the model's constant-curvature arc,
+        at these arc lengths past the end of the straight shaft (q1)."""
+        g = self.geometry
+        q1, q2, q3 = q.tolist() if isinstance(q, np.ndarray) else (float(v) for v in q)
         L = g.bending_length_mm
         end = L + g.distal_length_mm
         c2, s2 = math.cos(q2), math.sin(q2)
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self.T_cam_exit[:3, :3].tolist()
-        px, py, pz = self.T_cam_exit[:3, 3].tolist()
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R_t
+        px, py, pz = self._p_t
         ox, oy, oz = px + q1 * r02, py + q1 * r12, pz + q1 * r22
         out = []
-        for rel in (0.5 * L, L + g.b_offset_mm, L + g.tip_offset_mm):
+        for rel in along:
             rel = min(max(rel, -q1), end)  # the centreline's own clip to [0, total]
             u = min(max(rel, 0.0), L)
             theta = q3 * u / L
@@ -128,29 +142,7 @@ class TrueShape:
             beyond, before = max(rel - L, 0.0), min(rel, 0.0)
             lx = x + beyond * math.sin(theta)
             lz = before + z + beyond * math.cos(theta)
-            vx, vy = c2 * lx, s2 * lx  # Rz(q2) (lx, 0, lz)
+            vx, vy = c2 * lx, s2 * lx  # R02 = R Rz(q2); R02 (lx, 0, lz)
             out.append((ox + r00 * vx + r01 * vy + r02 * lz, oy + r10 * vx + r11 * vy + r12 * lz,
                         oz + r20 * vx + r21 * vy + r22 * lz))
-        return np.array(out)
-
-    def tip(self, q: np.ndarray) -> np.ndarray:
-        """C, the tip, in C0 (3,): `centreline` at the tip's arc length, in scalars when
-        the bend is the model's arc (the simulation logs it every cycle)."""
-        g = self.geometry
-        if self.mismatch.curvature_variation != 0.0 or g.tip_offset_mm < 0.0:
-            return self.centreline(q, self.marker_arc_lengths(q)[2:], frames=False)[0][0]
-        q1, q2, q3 = q.tolist() if isinstance(q, np.ndarray) else (float(v) for v in q)
-        L, beyond = g.bending_length_mm, g.tip_offset_mm
-        if abs(q3) < 1e-9:
-            x, z = 0.5 * q3 * L, L
-        else:
-            x, z = L * (1 - math.cos(q3)) / q3, L * math.sin(q3) / q3
-        lx, lz = x + beyond * math.sin(q3), z + beyond * math.cos(q3)
-        c2, s2 = math.cos(q2), math.sin(q2)
-        # R02 = R Rz(q2); R02 @ (lx, 0, lz), in floats
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R_t
-        px, py, pz = self._p_t
-        vx, vy = c2 * lx, s2 * lx
-        return np.array((px + q1 * r02 + (r00 * vx + r01 * vy + r02 * lz),
-                         py + q1 * r12 + (r10 * vx + r11 * vy + r12 * lz),
-                         pz + q1 * r22 + (r20 * vx + r21 * vy + r22 * lz)))
+        return out

@@ -107,8 +107,9 @@ class _CanLog(can.Listener):
 
 
 class RunRecording:
-    """Everything a simulation run writes as it goes, in ``out_dir``: ``telemetry.mcap``,
-    ``can.log`` and, with camera frames, ``annotated.mp4`` (mp4v) of the annotated view.
+    """Everything a run writes as it goes, in ``out_dir``: ``telemetry.mcap`` and, when
+    given CAN frames (``can``, the simulation's), ``can.log``, and with annotated frames,
+    ``annotated.mp4`` (mp4v).
     ``mcap`` takes the telemetry calls, ``can`` is the bus listener, ``time_s`` the run's
     clock for the CAN stamps."""
 
@@ -153,9 +154,7 @@ class RunRecording:
     def _add(self, item: tuple) -> None:
         if self.closed:
             raise RuntimeError(f"{self.out_dir}: the recording is closed")
-        if self._frames:  # the frames before this record keep their place
-            self._batch.append(("can", bytes(self._frames)))
-            self._frames.clear()
+        self._take_frames()  # the frames before this record keep their place
         self._batch.append(item)
         self._count += 1
         if self._count >= BATCH_ITEMS or time.monotonic() - self._sent_at >= BATCH_PERIOD_S:
@@ -163,12 +162,16 @@ class RunRecording:
 
     def _send(self) -> None:
         self._check()
-        if self._frames:
-            self._batch.append(("can", bytes(self._frames)))
-            self._frames.clear()
+        self._take_frames()
         batch, self._batch, self._count = self._batch, [], 0
         self._sent_at = time.monotonic()
         self._outbox.put(batch)  # the records are the sender's from here
+
+    def _take_frames(self) -> None:
+        """The packed CAN frames so far, as one record of the batch."""
+        if self._frames:
+            self._batch.append(("can", bytes(self._frames)))
+            self._frames.clear()
 
     def _send_loop(self) -> None:
         while (batch := self._outbox.get()) is not None:
@@ -200,8 +203,7 @@ class RunRecording:
         if self.closed:
             return
         self.closed = True
-        if self._frames:
-            self._batch.append(("can", bytes(self._frames)))
+        self._take_frames()
         self._outbox.put(self._batch + [("close",)])
         self._outbox.put(None)
         self._batch = []

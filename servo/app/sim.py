@@ -26,7 +26,6 @@ import can
 import numpy as np
 
 from drivers.sim.rig import InProcessRig
-from drivers.sim.shape import TrueShape
 from drivers.teleop.base import TeleopSource
 from drivers.teleop.scripted import CsvScript, ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
@@ -129,13 +128,11 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     q0 = {g.name: start_pose(m) for g, m in zip(config.instruments, models, strict=True)}
     rng = np.random.default_rng(opts.seed)
     rendered = feedback and opts.camera == "render"
-    shapes = true_shapes(config, opts.seed) if rendered else [
-        TrueShape(g, config.shape, np.random.default_rng(opts.seed + 7919))
-        for g in config.instruments]
+    shapes = true_shapes(config, opts.seed)  # the renderer's too
     # started first: the worker's start-up overlaps the drives'
     sim_camera = (CameraProcess if opts.camera_process else LocalCamera)(
         config, opts.seed, recording is not None) if rendered else contextlib.nullcontext()
-    trackers = [Tracker(m, camera, config.tracker) for m in models]
+    trackers = [] if rendered else [Tracker(m, camera, config.tracker) for m in models]
     if teleop is None:
         teleop = ScriptedTeleop(make_scripts(opts.script, start_homes(config)), period)
     duration = opts.duration_s or getattr(teleop, "duration_s", UDP_DEFAULT_S)
