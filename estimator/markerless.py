@@ -35,6 +35,9 @@ from .model import InstrumentModel
 __all__ = ["MarkerlessDetection", "MarkerlessDetector", "MarkerlessSettings"]
 
 
+END_MARGIN_PX = 2.0
+
+
 @dataclass(frozen=True)
 class MarkerlessSettings:
     saturation_max: int = 70  # metal: below this saturation (OpenCV 0-255)
@@ -129,7 +132,7 @@ class MarkerlessDetector:
             point = uv[m] + across * n[m]
             along_sigma = st.sigma_along_px
             if m == 2:
-                shift = self._tip_shift(mask, model, q, t[m], half[m])
+                shift = self._tip_shift(mask, model, q, t[m], half[m], blocked)
                 if shift is not None:
                     point = point + shift * t[m]
                     along_sigma = st.sigma_tip_px
@@ -138,9 +141,9 @@ class MarkerlessDetector:
                 np.outer(t[m], t[m])
         return MarkerlessDetection(pixels, cov)
 
-    def _under(self, point: np.ndarray, blocked) -> bool:
+    def _under(self, point: np.ndarray, blocked, margin_px: float = 4.0) -> bool:
         for line, half in blocked:
-            if len(line) and np.min(np.hypot(*(line - point).T) - half) < 4.0:
+            if len(line) and np.min(np.hypot(*(line - point).T) - half) < margin_px:
                 return True
         return False
 
@@ -189,8 +192,12 @@ class MarkerlessDetector:
             return hi - half_px, one_sided
         return None
 
-    def _tip_shift(self, mask, model: InstrumentModel, q, t_img, half_px) -> float | None:
-        """How far along ``t_img`` the silhouette's distal end lies from the predicted one."""
+    def _tip_shift(self, mask, model: InstrumentModel, q, t_img, half_px,
+                   blocked=()) -> float | None:
+        """How far along ``t_img`` the silhouette's distal end lies from the predicted one;
+        None when it is not seen, or when the end found or predicted touches another
+        instrument's predicted silhouette: there the silhouette may end where the other
+        instrument hides it, or run on into it."""
         st = self.settings
         g = model.geometry
         end = model.total_length_mm(q)
@@ -219,7 +226,11 @@ class MarkerlessDetector:
                 t = _crossing(ts[k - 1], v[k - 1], ts[k], v[k])
                 if best is None or abs(t - predicted) < abs(best - predicted):
                     best = t
-        return None if best is None else best - predicted
+        if best is None:
+            return None
+        if self._under(uv_end[0] + best * t_img, blocked, END_MARGIN_PX):
+            return None
+        return best - predicted
 
 
 def _crossing(t0: float, v0: float, t1: float, v1: float) -> float:

@@ -16,8 +16,11 @@ Per colour (a palette entry; both instruments may carry it):
 - hue is circular (OpenCV's 0-179): its range is the ``coverage`` central interval of the
   samples' hue around their circular mean, widened by ``hue_margin``, and may wrap through
   red (low > high), as `MarkerSpec` allows;
-- saturation and value: from the ``1 - coverage`` quantile of the samples, less a margin,
-  to 255 (a band is never "too colourful"; glare is excluded by the value range);
+- saturation: from where the band's own population starts (the valley of its samples'
+  saturation histogram above the bare metal's) to 255; below it lie the pixels the band
+  shares with metal, tissue or glare, which would drag the band's outline and centroid;
+- hue and value from the samples at or above that saturation; value from the
+  ``1 - coverage`` quantile less a margin, to 255 (a band is never "too colourful");
 - its rates: the fraction of its band samples selected (true positives), of tissue and of
   bare metal selected (false positives), and of other colours' bands selected.
 
@@ -162,6 +165,9 @@ def _fit_range(name: str, hsv: np.ndarray, bgr: np.ndarray, o: ColourOptions,
                metal_saturation: float) -> MarkerSpec:
     keep = _main_hue_mode(hsv[:, 0])
     hsv, bgr = hsv[keep], bgr[keep]
+    s_lo = _saturation_valley(hsv[:, 1], metal_saturation)
+    core = hsv[:, 1] >= s_lo
+    hsv, bgr = hsv[core], bgr[core]
     hue = hsv[:, 0].astype(float) * (2 * np.pi / 180.0)
     mean = np.arctan2(np.sin(hue).mean(), np.cos(hue).mean())
     dev = np.angle(np.exp(1j * (hue - mean))) * (180.0 / (2 * np.pi))  # OpenCV hue units
@@ -172,11 +178,27 @@ def _fit_range(name: str, hsv: np.ndarray, bgr: np.ndarray, o: ColourOptions,
     h_hi = int(np.ceil(centre + hi_dev + o.hue_margin)) % 180
     if hi_dev - lo_dev + 2 * o.hue_margin >= 179:
         h_lo, h_hi = 0, 179
-    s_lo = int(max(metal_saturation,
-                   np.percentile(hsv[:, 1], 100.0 * (1 - o.coverage)) - o.sv_margin))
     v_lo = int(max(0, np.percentile(hsv[:, 2], 100.0 * (1 - o.coverage)) - o.sv_margin))
     colour = tuple(int(v) for v in np.median(bgr, axis=0))
     return MarkerSpec(name, colour, (h_lo, s_lo, v_lo), (h_hi, 255, 255))
+
+
+def _saturation_valley(saturation: np.ndarray, floor: float) -> int:
+    """The band's lowest saturation: the deepest point of the samples' saturation histogram
+    (smoothed over +/-4) between the bare metal's ``floor`` and the histogram's main peak
+    above it, the middle of a flat bottom. Below the band's own colour the window holds
+    pixels that are part band, part metal, tissue or glare; where the band's population
+    starts is where a pixel is more band than anything else, so the segmented band keeps its
+    true outline and centroid. A histogram that only rises from the floor gives the floor."""
+    start = int(np.ceil(floor))
+    if start >= 255:
+        return 255
+    counts = np.bincount(saturation.astype(int), minlength=256)[:256].astype(float)
+    kernel = np.exp(-0.5 * (np.arange(-12, 13) / 4.0) ** 2)
+    smooth = np.convolve(np.pad(counts, 12, mode="edge"), kernel, "valid")[start:]
+    peak = int(np.argmax(smooth))
+    bottom = np.flatnonzero(smooth[:peak + 1] <= smooth[:peak + 1].min() * (1 + 1e-9))
+    return start + int(bottom[len(bottom) // 2])
 
 
 def _main_hue_mode(hue: np.ndarray, floor: float = 0.01) -> np.ndarray:

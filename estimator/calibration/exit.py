@@ -55,7 +55,7 @@ __all__ = ["ExitCalibration", "ExitOptions", "calibrate_exits", "calibration_pos
 class ExitOptions:
     """What to fit beyond the exit pose, and when to refuse a result."""
 
-    fit_bending_length: bool = False
+    fit_bending_length: bool = True
     fit_marker_offsets: bool = False
     fit_bending_offset: bool = True
     min_frames: int = 8
