@@ -189,7 +189,8 @@ def _saturation_valley(saturation: np.ndarray, floor: float) -> int:
     above it, the middle of a flat bottom. Below the band's own colour the window holds
     pixels that are part band, part metal, tissue or glare; where the band's population
     starts is where a pixel is more band than anything else, so the segmented band keeps its
-    true outline and centroid. A histogram that only rises from the floor gives the floor."""
+    true outline and centroid. A histogram that only rises from the floor gives the floor; an
+    empty stretch between the floor and the band, its middle."""
     start = int(np.ceil(floor))
     if start >= 255:
         return 255

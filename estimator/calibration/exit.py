@@ -25,7 +25,15 @@ What the images can and cannot tell:
   backlash (0.5 mm and 3 deg with the default transmission);
 - a constant bending offset is not such a motion (the bend turns with the roll), so ``d3`` is
   fitted either way, and reported with the rest;
-- roll is unseen when the instrument is straight, so bent frames at several rolls are needed.
+- roll is unseen when the instrument is straight, so bent frames at several rolls are needed;
+- the bending length: a real section's curvature is not uniform, and the constant-curvature
+  arc that best matches it is shorter or longer than the section (about 5 % shorter for
+  curvature varying +/-15 % along it). Fitting the exit with the configured length then
+  moves the exit along its axis to make up for it (1.6 mm for that section), and the model
+  misses the tip at other bends. By default ("auto") the fit is tried with the length free
+  on the final detections, and the length is fitted only when the configured one is
+  rejected (more than ``bending_length_z`` standard deviations away): where the configured
+  length is right, freeing it only lets the detector's biases move it.
 
 Standard deviations: the larger of the Gauss-Newton covariance at the solution (scaled by
 the residual variance) and the cluster-robust one with each frame a cluster. A fit whose
@@ -55,7 +63,7 @@ __all__ = ["ExitCalibration", "ExitOptions", "calibrate_exits", "calibration_pos
 class ExitOptions:
     """What to fit beyond the exit pose, and when to refuse a result."""
 
-    fit_bending_length: bool = True
+    fit_bending_length: bool | str = "auto"
     fit_marker_offsets: bool = False
     fit_bending_offset: bool = True
     min_frames: int = 8
@@ -68,6 +76,16 @@ class ExitOptions:
     # (the detector's biased markers at strong bends pull least)
     loss_scale: float = 1.0
     rounds: int = 2
+    # "auto": the configured bending length is kept unless the images reject it, its fitted
+    # value this many standard deviations away. Over seeds 0-3 of `bench calibration`, a
+    # section of uniform curvature gave at most 4.8 (the detector's biases); curvature
+    # varying +/-15 % along it, at least 8.8
+    bending_length_z: float = 6.5
+
+    def __post_init__(self) -> None:
+        if self.fit_bending_length not in (True, False, "auto"):
+            raise ValueError(f"fit_bending_length must be True, False or 'auto', not "
+                             f"{self.fit_bending_length!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,7 +95,9 @@ class ExitCalibration:
     rad, rad; NaN when every pose came from one side), 1-sigma of the exit position (mm,
     camera axes) and rotation (deg, about the exit's axes), of the other fitted parameters by
     name, the RMS reprojection error and per-frame RMS (px, NaN where nothing was seen), and
-    the frames and markers used."""
+    the frames and markers used; ``bending_length_fitted`` whether the bending length was
+    fitted (``"auto"`` decides by ``bending_length_z``, how many standard deviations the
+    fitted length lay from the configured one, NaN when not tested)."""
 
     geometry: InstrumentGeometry
     bending_offset_rad: float
@@ -89,6 +109,8 @@ class ExitCalibration:
     frame_rms_px: np.ndarray
     frames_used: int
     markers_used: int
+    bending_length_fitted: bool = False
+    bending_length_z: float = math.nan
 
 
 def calibration_poses(limits: JointLimits, insertion_mm=(8.0, 11.0, 14.0),
@@ -127,18 +149,55 @@ def calibrate_exits(camera: CameraModel, geometries: list[InstrumentGeometry],
                                "one per image")
     for i, g in enumerate(geometries):
         _check_spread(g.name, q[:, i], options)
-    current = list(geometries)
-    shifts = np.zeros((len(geometries), len(images), 3))  # model q = reading + shift
-    results: list[ExitCalibration] = []
-    for _ in range(max(1, options.rounds)):
+    auto = options.fit_bending_length == "auto"
+    fixed = replace(options, fit_bending_length=False) if auto else options
+    results = _rounds(camera, geometries, markers, images, q, side, [fixed] * len(geometries),
+                      list(geometries), [None] * len(geometries), max(1, options.rounds))
+    if not auto:
+        return results
+    # does the configured bending length fit? Fit it on the last round's detections
+    uv, sigma = _detect(camera, [r.geometry for r in results], markers, images,
+                        q + _shifts(results, side).transpose(1, 0, 2))
+    free = replace(options, fit_bending_length=True)
+    z, refit = [], []
+    for i, r in enumerate(results):
+        trial = fit_exit(camera, geometries[i], r.geometry, r, q[:, i], side, uv[:, i],
+                         sigma[:, i], free, refuse=False)
+        std = trial.other_std["bending_length_mm"]
+        z.append(abs(trial.geometry.bending_length_mm - geometries[i].bending_length_mm)
+                 / std if std > 0 else math.inf)
+        refit.append(trial if z[i] > options.bending_length_z else None)
+    if any(t is not None for t in refit):
+        per = [free if t is not None else fixed for t in refit]
+        start = [t.geometry if t is not None else r.geometry for t, r in zip(refit, results,
+                                                                             strict=True)]
+        previous = [t if t is not None else r for t, r in zip(refit, results, strict=True)]
+        results = _rounds(camera, geometries, markers, images, q, side, per, start, previous,
+                          max(1, options.rounds))
+    return [replace(r, bending_length_z=float(zi)) for r, zi in zip(results, z, strict=True)]
+
+
+def _shifts(results: list[ExitCalibration], side: np.ndarray) -> np.ndarray:
+    """Per instrument, the shift (K, 3) from each reading to the model's joints."""
+    return np.stack([-side[:, None] * np.nan_to_num(0.5 * r.backlash)
+                     + np.array([0.0, 0.0, r.bending_offset_rad]) for r in results])
+
+
+def _rounds(camera, geometries, markers, images, q, side, options: list[ExitOptions],
+            current: list[InstrumentGeometry], previous: list, rounds: int
+            ) -> list[ExitCalibration]:
+    """Detect and fit ``rounds`` times, each detection predicting the markers from the last
+    fit (``current`` and ``previous`` the start)."""
+    results = previous
+    shifts = (np.zeros((len(geometries), len(images), 3)) if previous[0] is None
+              else _shifts(previous, side))
+    for _ in range(rounds):
         uv, sigma = _detect(camera, current, markers, images, q + shifts.transpose(1, 0, 2))
-        results = [fit_exit(camera, geometries[i], current[i], results[i] if results else None,
-                        q[:, i], side, uv[:, i], sigma[:, i], options)
+        results = [fit_exit(camera, geometries[i], current[i], results[i], q[:, i], side,
+                            uv[:, i], sigma[:, i], options[i])
                    for i in range(len(geometries))]
         current = [r.geometry for r in results]
-        for i, r in enumerate(results):
-            h = np.nan_to_num(0.5 * r.backlash)
-            shifts[i] = -side[:, None] * h + np.array([0.0, 0.0, r.bending_offset_rad])
+        shifts = _shifts(results, side)
     return results
 
 
@@ -173,10 +232,13 @@ def _detect(camera, geometries, markers, images, q):
 
 def fit_exit(camera: CameraModel, nominal: InstrumentGeometry, start: InstrumentGeometry,
              previous: ExitCalibration | None, q: np.ndarray, side: np.ndarray,
-             uv: np.ndarray, sigma: np.ndarray, o: ExitOptions) -> ExitCalibration:
+             uv: np.ndarray, sigma: np.ndarray, o: ExitOptions,
+             refuse: bool = True) -> ExitCalibration:
     """One instrument's fit to given observations: readings ``q`` (K, 3), approach sides
     (K,), marker pixels ``uv`` (K, 3, 2) NaN where unseen, their ``sigma`` (K, 3); started
-    from ``start`` (and ``previous``' backlash and offset), parametrised from ``nominal``."""
+    from ``start`` (and ``previous``' backlash and offset), parametrised from ``nominal``.
+    ``o.fit_bending_length`` "auto" is False here; ``refuse`` False returns a fit
+    that would be refused as degenerate (for a trial)."""
     seen = np.isfinite(uv[..., 0]) & np.isfinite(sigma) & (sigma > 0)
     frames = int(np.sum(seen.any(axis=1)))
     if frames < o.min_frames:
@@ -189,7 +251,7 @@ def fit_exit(camera: CameraModel, nominal: InstrumentGeometry, start: Instrument
                   "half_backlash_bending_rad"]
     if o.fit_bending_offset:
         names.append("bending_offset_rad")
-    if o.fit_bending_length:
+    if o.fit_bending_length is True:
         names.append("bending_length_mm")
     if o.fit_marker_offsets:
         names += ["b_offset_mm", "tip_offset_mm"]
@@ -265,9 +327,10 @@ def fit_exit(camera: CameraModel, nominal: InstrumentGeometry, start: Instrument
     rotation_std = np.degrees(std[:3])
     result = ExitCalibration(geometry, d3, backlash, position_std, rotation_std,
                              {n: float(s) for n, s in zip(names[6:], std[6:], strict=True)},
-                             math.sqrt(float(np.mean(err2))), frame_rms, frames, len(k_idx))
+                             math.sqrt(float(np.mean(err2))), frame_rms, frames, len(k_idx),
+                             "bending_length_mm" in names)
     worst_p, worst_r = float(position_std.max()), float(rotation_std.max())
-    if not (worst_p <= o.max_position_std_mm and worst_r <= o.max_angle_std_deg):
+    if refuse and not (worst_p <= o.max_position_std_mm and worst_r <= o.max_angle_std_deg):
         raise CalibrationError(
             f"{nominal.name}: the poses do not determine the exit (position std "
             f"{worst_p:.2f} mm, angle std {worst_r:.2f} deg; bounds {o.max_position_std_mm} "

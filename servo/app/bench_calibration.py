@@ -16,7 +16,10 @@
   with the estimator given the true configs (the exact camera, the true exits with their
   play, the configured colours), then the configs calibrated as a user would: camera from
   the ChArUco views, exits and colours from images rendered in the same world. The ratio of
-  tip RMS per axis, calibrated over true.
+  tip RMS per axis, calibrated over true, over the estimates both arms report valid (the
+  target's figure: the same frames), beside each arm's RMS over its own valid estimates and
+  how many estimates only one arm gave. Over their own frames, an arm that is valid more
+  often is charged for the harder frames the other declined.
 """
 
 from __future__ import annotations
@@ -133,6 +136,17 @@ def exit_case(truth: Config, start: Config, seed: int, mismatch: ShapeMismatch |
             "readings": readings, "truth": physical}
 
 
+def paired_rms(a: np.ndarray, b: np.ndarray) -> tuple[dict, dict]:
+    """Per-axis tip RMS of two arms' errors (frames, instruments, 3), NaN where an arm gave
+    no valid estimate, over the estimates both gave."""
+    both = np.isfinite(a[..., 0]) & np.isfinite(b[..., 0])
+    if not both.any():
+        nan = dict.fromkeys(AXES, math.nan)
+        return nan, dict(nan)
+    return tuple(dict(zip(AXES, np.sqrt(np.mean(e[both] ** 2, axis=0)).tolist(), strict=True))
+                 for e in (a, b))
+
+
 def _angle_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
@@ -180,9 +194,17 @@ def run(config: Config, seed: int = 0, frames: int = 300, log=print) -> dict:
         for method in ("marker", "markerless"):
             t = arms["true"]["methods"][method]
             c = arms["calibrated"]["methods"][method]
+            et, ec = t["errors_by_frame_mm"], c["errors_by_frame_mm"]
+            both = np.isfinite(et[..., 0]) & np.isfinite(ec[..., 0])
+            paired = dict(zip(("true", "cal"), paired_rms(et, ec), strict=True))
             out["end_to_end"][f"{world_name}, {method}"] = {
                 "true_rms_mm": t["rms_mm"], "calibrated_rms_mm": c["rms_mm"],
-                "ratio": {a: c["rms_mm"][a] / t["rms_mm"][a] for a in AXES},
+                "ratio_own_frames": {a: c["rms_mm"][a] / t["rms_mm"][a] for a in AXES},
+                "paired_estimates": int(both.sum()),
+                "only_true_valid": int(np.sum(np.isfinite(et[..., 0]) & ~both)),
+                "only_calibrated_valid": int(np.sum(np.isfinite(ec[..., 0]) & ~both)),
+                "true_paired_rms_mm": paired["true"], "calibrated_paired_rms_mm": paired["cal"],
+                "ratio": {a: paired["cal"][a] / paired["true"][a] for a in AXES},
                 "true_valid": t["valid_fraction"], "calibrated_valid": c["valid_fraction"],
                 "exit_error_mm": [e["position_mm"] for e in world["instruments"]],
                 "exit_error_deg": [e["angle_deg"] for e in world["instruments"]],
@@ -228,12 +250,20 @@ def print_table(r: dict) -> None:
                 if arm == "calibrated" else "")
             print(f"{key + ', ' + arm:<40}" + "".join(f"{v[a]:8.3f}" for a in AXES)
                   + f"{100 * e[f'{arm}_valid']:7.1f}%" + extra)
-        print(f"{'  ratio calibrated / true':<40}" + "".join(f"{e['ratio'][a]:8.3f}"
-                                                          for a in AXES)
+        print(f"{'  ratio, each over its own valid frames':<40}"
+              + "".join(f"{e['ratio_own_frames'][a]:8.3f}" for a in AXES)
               + "   exits fitted to the true pixels: " + ", ".join(
                   f"{a:.2f} mm {b:.2f} deg" for a, b in zip(
                       e["true_pixels_exit_error_mm"], e["true_pixels_exit_error_deg"],
                       strict=True)))
+        for arm, name in (("true", "true"), ("calibrated", "calibrated")):
+            v = e[f"{arm}_paired_rms_mm"]
+            print(f"{'  ' + name + ', frames valid in both':<40}"
+                  + "".join(f"{v[a]:8.3f}" for a in AXES))
+        print(f"{'  ratio, frames valid in both':<40}"
+              + "".join(f"{e['ratio'][a]:8.3f}" for a in AXES)
+              + f"   {e['paired_estimates']} estimates; valid in one arm only: true "
+                f"{e['only_true_valid']}, calibrated {e['only_calibrated_valid']}")
     print(f"\n{'target':<58}{'measured':>10}  status")
     focal = max(max(abs(c["fx_pct"]), abs(c["fy_pct"])) for c in r["camera"])
     pp = max(max(abs(c["cx_px"]), abs(c["cy_px"])) for c in r["camera"])

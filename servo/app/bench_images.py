@@ -89,24 +89,27 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     for method in methods:
         pipeline = ImagePipeline(estimator_config or config, method, spec["estimator_camera"])
         errors, latency, valid_all, wrong = [], [], [], 0
+        by_frame = np.full((frames, len(models), 3), np.nan)
         frames_in = rendered if method == "marker" else [
             (p[0], r[1]) for p, r in zip(plain, rendered, strict=True)]
         for k, (image, truths) in enumerate(frames_in):
             t0 = time.perf_counter()
             estimates = pipeline.step(image, [q[k] for q in seq.q_encoder], k / 30.0)
             latency.append((time.perf_counter() - t0) * 1e3)
-            for e, tr in zip(estimates, truths, strict=True):
+            for i, (e, tr) in enumerate(zip(estimates, truths, strict=True)):
                 err = e.p_cam_tip - tr.p_cam_points[2]
                 if tr.visible.all():
                     valid_all.append(e.valid)
                 if e.valid:
                     errors.append(err)
+                    by_frame[k, i] = err
                     wrong += int(np.linalg.norm(err) > 5.0)
         errors = np.array(errors).reshape(-1, 3)
         out["methods"][method] = {
             "rms_mm": dict(zip(AXES, np.sqrt(np.mean(errors ** 2, axis=0)).tolist(),
                                strict=True)),
             "errors_mm": np.linalg.norm(errors, axis=1),
+            "errors_by_frame_mm": by_frame,  # (frames, instruments, 3), NaN where invalid
             "valid_fraction": float(np.mean(valid_all)) if valid_all else float("nan"),
             "all_visible_frames": len(valid_all),
             "wrong_frames": wrong,

@@ -196,6 +196,7 @@ def _print_exit(r: ExitCalibration, config: Config, log) -> None:
     log(f"  moved {np.linalg.norm(moved[:3, 3]):.3f} mm and {angle:.3f} deg from the config")
     log(f"  bending reading offset {math.degrees(r.bending_offset_rad):+.3f} deg"
         + "".join(f"; {k} +/- {v:.4f}" for k, v in r.other_std.items()))
+    log(f"  {_bending_length_note(r, nominal)}")
     if np.all(np.isfinite(r.backlash)):
         b = r.backlash
         log(f"  backlash insertion {b[0]:.3f} mm, roll {math.degrees(b[1]):.2f} deg, bending "
@@ -206,6 +207,14 @@ def _print_exit(r: ExitCalibration, config: Config, log) -> None:
     worst = np.nanargmax(r.frame_rms_px) if np.isfinite(r.frame_rms_px).any() else None
     if worst is not None:
         log(f"  worst frame {worst}: RMS {r.frame_rms_px[worst]:.3f} px")
+
+
+def _bending_length_note(r: ExitCalibration, nominal) -> str:
+    tested = (f" (the config's {nominal.bending_length_mm:.3f} mm lay {r.bending_length_z:.1f} "
+              "standard deviations off)" if math.isfinite(r.bending_length_z) else "")
+    if r.bending_length_fitted:
+        return f"bending length fitted: {r.geometry.bending_length_mm:.3f} mm{tested}"
+    return f"bending length kept at {r.geometry.bending_length_mm:.3f} mm{tested}"
 
 
 def exit_toml(config: Config, results: list[ExitCalibration], images: int) -> str:
@@ -228,6 +237,7 @@ def exit_toml(config: Config, results: list[ExitCalibration], images: int) -> st
                   f"# RMS {r.rms_px:.4f} px over {r.markers_used} markers in "
                   f"{r.frames_used} images; bending reading offset "
                   f"{math.degrees(r.bending_offset_rad):+.3f} deg",
+                  f"# {_bending_length_note(r, g0)}",
                   *([f"# backlash measured: insertion {r.backlash[0]:.3f} mm, roll "
                      f"{math.degrees(r.backlash[1]):.2f} deg, bending "
                      f"{math.degrees(r.backlash[2]):.2f} deg"]

@@ -167,7 +167,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="CSV: frame,time_s,instrument,q1_mm,q2_rad,q3_rad (frame = index of "
                           "the image in sorted order)")
     ext.add_argument("--out", required=True, help="TOML file for the [[instruments]] blocks")
-    ext.add_argument("--fit-bending-length", action="store_true")
+    ext.add_argument("--bending-length", choices=("auto", "fit", "fixed"), default="auto",
+                     help="fit the bending length (fit), keep the config's (fixed), or fit it "
+                          "only when the images reject the config's (auto, the default)")
     ext.add_argument("--fit-marker-offsets", action="store_true",
                      help="also fit b_offset_mm and tip_offset_mm")
     mk = csub.add_parser("markers", help="marker colour ranges from sample images")
@@ -360,7 +362,8 @@ def _calibrate(args) -> int:
     if args.what == "exit":
         from estimator.calibration.exit import ExitOptions
 
-        options = ExitOptions(fit_bending_length=args.fit_bending_length,
+        options = ExitOptions(fit_bending_length={"auto": "auto", "fit": True,
+                                                  "fixed": False}[args.bending_length],
                               fit_marker_offsets=args.fit_marker_offsets)
         return calibrate.exit_command(config, Path(args.images), Path(args.joints),
                                       Path(args.out), options)

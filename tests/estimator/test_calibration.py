@@ -163,6 +163,46 @@ def test_exits_and_backlash_are_recovered(config, exit_views):
         assert abs(math.degrees(r.backlash[2] - band[2])) < 0.3
         assert abs(math.degrees(r.bending_offset_rad)) < 0.3
         assert r.position_std_mm.max() < 0.1 and r.rotation_std_deg.max() < 0.2
+        # the configured bending length is right here: tested, not rejected, kept
+        assert 0.0 <= r.bending_length_z < ExitOptions().bending_length_z
+        assert not r.bending_length_fitted and r.geometry.bending_length_mm == \
+            g.bending_length_mm
+
+
+def test_a_section_of_varying_curvature_gets_its_effective_bending_length(config):
+    """Curvature +/-15 % along the section: the configured length is rejected and the
+    constant-curvature arc that matches the section is fitted; its tip follows the true one
+    at bends other than the calibration's, where the exit fitted with the configured length
+    misses it."""
+    from drivers.sim.shape import ShapeMismatch
+    from servo.app.images import make_renderer
+
+    mismatch = ShapeMismatch(curvature_variation=0.15)
+    images, readings, true, sides = render_exit_views(config, seed=1, mismatch=mismatch)
+    cam = make_camera(config.camera)
+    args = (cam, list(perturbed(config).instruments), list(config.markers), images,
+            list(readings), sides)
+    auto = calibrate_exits(*args)
+    fixed = calibrate_exits(*args, options=ExitOptions(fit_bending_length=False))
+    shapes = make_renderer(config, 1, mismatch=mismatch).shapes
+    rng = np.random.default_rng(8)
+    for i, (a, f, shape) in enumerate(zip(auto, fixed, shapes, strict=True)):
+        assert a.bending_length_fitted and a.bending_length_z > ExitOptions().bending_length_z
+        assert not f.bending_length_fitted
+        assert 18.6 < a.geometry.bending_length_mm < 19.6  # about 5 % short of 20 mm
+        lo, hi = np.array(config.instruments[i].limits.lower), np.array(
+            config.instruments[i].limits.upper)
+        q = rng.uniform([6.0, lo[1], -1.4], [14.0, hi[1], 1.4], size=(200, 3))
+        truth = np.array([shape.points(qk)[2] for qk in q])
+        errors = {}
+        for name, r in (("auto", a), ("fixed", f)):
+            model = InstrumentModel(r.geometry)
+            tip = np.array([model.points(qk + [0, 0, r.bending_offset_rad])[2] for qk in q])
+            errors[name] = float(np.sqrt(np.mean(np.sum((tip - truth) ** 2, axis=1))))
+        print(f"{a.geometry.name}: bending length {a.geometry.bending_length_mm:.3f} mm "
+              f"(z {a.bending_length_z:.1f}); tip RMS at other poses {errors['auto']:.3f} mm, "
+              f"with the configured length {errors['fixed']:.3f} mm")
+        assert errors["auto"] < 0.5 * errors["fixed"]
 
 
 def test_from_one_side_the_exit_is_the_encoders_view(config, exit_views):
@@ -237,7 +277,11 @@ def test_colours_are_learnt_from_the_bands(config, exit_views):
         print(f"{r.spec.name}: {r.spec.hsv_low}..{r.spec.hsv_high} bands "
               f"{100 * r.true_positive:.1f} % tissue {100 * r.tissue_false_positive:.3f} % "
               f"metal {100 * r.metal_false_positive:.3f} %")
-        assert r.true_positive > 0.9
+        # the window's coloured pixels include the band's mixed edge (part band, part metal,
+        # tissue or glare), some 15-20 %, which the range leaves out by design
+        assert r.true_positive > 0.75
+        # and the range starts above it: the configured ranges start at saturation 60-90
+        assert r.spec.hsv_low[1] >= 60
         assert r.tissue_false_positive < 1e-3 and r.metal_false_positive < 1e-3
         assert r.other_bands_false_positive < 0.02
         # the learnt hue range lies within the configured one widened by 10 units
@@ -258,3 +302,23 @@ def test_colours_refuse_images_without_instruments(config):
     masks = [({}, np.zeros((576, 720), bool), np.ones((576, 720), bool))] * 2
     with pytest.raises(CalibrationError, match="pixels of bare instrument found"):
         learn_colours(blank, masks, ["green"])
+
+
+def test_saturation_starts_where_the_band_population_does():
+    from estimator.calibration.colours import _saturation_valley
+
+    rng = np.random.default_rng(4)
+    band = rng.normal(170, 20, 8000)
+    mixed = rng.normal(45, 10, 1500)  # pixels the band shares with metal or glare
+    both = np.clip(np.concatenate([band, mixed]), 0, 255).astype(np.uint8)
+    valley = _saturation_valley(both, 20.0)
+    assert 75 <= valley <= 115
+    # with nothing between the metal's floor and the band, the range starts between them,
+    # below all but the band's faintest pixels
+    alone = np.clip(rng.normal(200, 25, 5000), 0, 255).astype(np.uint8)
+    start = _saturation_valley(alone, 20.0)
+    assert 20 <= start <= np.percentile(alone, 0.1)
+    # a population that rises from the floor itself starts there
+    rising = np.clip(rng.uniform(0, 255, 5000) ** 1.5 / 255 ** 0.5, 0, 255).astype(np.uint8)
+    assert _saturation_valley(rising, 20.0) <= 25
+    assert _saturation_valley(both, 255.0) == 255

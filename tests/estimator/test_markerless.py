@@ -1,0 +1,64 @@
+import cv2
+import numpy as np
+
+from estimator import InstrumentModel, make_camera
+from estimator.markerless import MarkerlessDetector
+
+Q = np.array([10.0, 0.4, 0.6])
+
+
+def _silhouette(config, length_cut_mm: float):
+    """A red image with instrument 0 drawn grey at Q, its distal end cut short, and the
+    detector: the silhouette's end lies ``length_cut_mm`` before the model's."""
+    camera = make_camera(config.camera)
+    model = InstrumentModel(config.instruments[0])
+    detector = MarkerlessDetector(camera, [model])
+    end = model.total_length_mm(Q) - length_cut_mm
+    s = np.linspace(0.0, end, 200)
+    uv, ok = camera.project(model.centreline(Q, s)[0])
+    half = detector._radius_px(model.centreline(Q, np.array([end]))[0],
+                               0.5 * model.geometry.diameter_mm)[0]
+    image = np.zeros((camera.height_px, camera.width_px, 3), np.uint8)
+    image[:] = (40, 40, 200)  # saturated red tissue
+    pts = np.round(uv[ok] * 16).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(image, [pts], False, (170, 170, 170), int(round(2 * half)), cv2.LINE_AA, 4)
+    return detector, model, image, uv[ok][-1], half
+
+
+def _tip_measured(detection, detector) -> bool:
+    """Whether C was measured along the instrument (its along-variance the tip's)."""
+    cov = detection.pixel_cov[2]
+    along = np.sqrt(np.max(np.linalg.eigvalsh(cov)))
+    assert np.all(np.isfinite(detection.pixels[2]))  # measured across either way
+    return abs(along - detector.settings.sigma_tip_px) < 1e-6
+
+
+def test_the_tip_end_is_measured_along_the_instrument(config):
+    detector, model, image, end_uv, _ = _silhouette(config, 1.0)
+    mask = detector.segment(image)
+    found = detector._instrument(mask, model, Q, [])
+    assert _tip_measured(found, detector)
+    # the silhouette ends 1 mm short: C moves back toward the exit, by a few pixels
+    predicted = detector.camera.project(model.points(Q)[2:3])[0][0]
+    exit_uv = detector.camera.project(model.centreline(Q, np.array([0.0]))[0])[0][0]
+    assert np.linalg.norm(found.pixels[2] - exit_uv) < np.linalg.norm(predicted - exit_uv) - 2
+
+
+def test_a_tip_end_against_the_other_instrument_is_not_taken_as_the_end(config):
+    """Where the silhouette ends at another instrument's predicted silhouette, that one may
+    hide the tip (or merge with it): C is then pinned across the instrument only."""
+    detector, model, image, end_uv, half = _silhouette(config, 1.0)
+    mask = detector.segment(image)
+    t = end_uv - detector.camera.project(model.centreline(Q, np.array([
+        model.total_length_mm(Q) - 3.0]))[0])[0][0]
+    t /= np.linalg.norm(t)
+    normal = np.array([-t[1], t[0]])
+    # the other instrument's predicted centre line crossing just beyond the end
+    centre = end_uv + (half + 3.0) * t
+    line = centre + np.linspace(-60, 60, 40)[:, None] * normal
+    across = [(line, np.full(len(line), half))]
+    found = detector._instrument(mask, model, Q, across)
+    assert not _tip_measured(found, detector)
+    # the same instrument far away changes nothing
+    far = [(line + 200 * t, np.full(len(line), half))]
+    assert _tip_measured(detector._instrument(mask, model, Q, far), detector)
