@@ -18,8 +18,10 @@ the whole frame):
    pose (the tube's camera-facing facets of every instrument, drawn far to near into one
    coarse label image, so the other instrument's tube covers a band as it does), takes
    the expected centroid of each band's visible facets, and subtracts its offset from the
-   axis projection; a band predicted hidden is not searched for. The result estimates the
-   projection of the axis point the model uses.
+   axis projection; a band predicted hidden is not searched for. A band largely under
+   another instrument is cut by that instrument's predicted edge: it is dropped when that
+   instrument's own bands lie off their predictions, since its edge is then off too. The
+   result estimates the projection of the axis point the model uses.
 
 The pixel noise reported with each point grows when the blob is smaller than the band would
 be (partly occluded, at the image edge) and with the size of the visible-side correction.
@@ -58,6 +60,17 @@ class DetectorSettings:
     min_fill: float = 0.12  # blob area over its bounding box (a diagonal band fills ~0.2)
     synthesis_scale: float = 0.5  # resolution of the predicted view, relative to the image
     sigma_px: float = 0.5
+    # a band predicted more than ``max_covered_by_other`` under another instrument is cut
+    # by that instrument's edge as predicted from its pose; it is dropped when that
+    # instrument's own bands miss their predictions by more than ``cut_band_miss_px`` in
+    # the frame (its edge is then off too, and so the band's centroid and its correction).
+    # Over `bench images` seeds 0-3 this took the realistic scene's worst axis from 0.57 mm
+    # (seed 1 depth) to 0.50 mm, and cost frames only where the other bands left the tip
+    # uncertain (seed 2 ideal: 100 -> 97.0 % valid). Always dropping such bands did as
+    # well there but hurt the closed loop, where predictions are close (right instrument's
+    # estimation 0.15 -> 0.21 mm); weighting them down hurt everywhere
+    max_covered_by_other: float = 0.4
+    cut_band_miss_px: float = 2.0
     # the visible-side correction comes from a coarse model of the view: this fraction of
     # its size is taken as its 1-sigma error (measured on rendered views: 0.9 px RMS for
     # 10-15 px corrections, 2.2 px beyond 25 px)
@@ -110,18 +123,20 @@ class MarkerDetector:
     def detect(self, image: np.ndarray, q_predicted: list[np.ndarray]) -> list[MarkerDetection]:
         """Markers of each instrument, given each one's predicted joints (3,)."""
         h, w = image.shape[:2]
-        predictions, partial = [], []
+        predictions, partial, covering = [], [], []
         for pred in self._predict(q_predicted):
             predictions.append(pred[:3])
             # the less of a band is in view, the less its centroid can be trusted: the
             # occlusion is predicted from a coarse model, never exactly
-            visible_fraction, band_size = pred[3:]
+            visible_fraction, band_size = pred[3:5]
             partial.append(0.5 * (1.0 - visible_fraction) * band_size)
+            covering.append(pred[5])
         full = [self._missing[i] >= self.settings.lost_after_frames
                 for i in range(len(self.models))]
         windows = [self._window(p[0], w, h, f) for p, f in zip(predictions, full, strict=True)]
         blobs = self._blobs(image, windows)
         claims = self._associate(predictions, blobs, full)
+        self._drop_cut_bands(predictions, claims, covering)
         out = []
         for i, (_, bias, expected) in enumerate(predictions):
             pixels = np.full((3, 2), np.nan)
@@ -144,13 +159,36 @@ class MarkerDetector:
             out.append(MarkerDetection(pixels, sigma, area, full[i]))
         return out
 
+    def _drop_cut_bands(self, predictions, claims: dict, covering) -> None:
+        """Drop the bands largely under another instrument whose own bands lie off their
+        predictions in this frame (their largest miss above ``cut_band_miss_px``, or none
+        of them found): the edge that cuts such a band is where that instrument was
+        predicted, not where it is, and so would be the band's centroid and its correction.
+        Where the instrument covering it is where it was predicted, the cut band is kept."""
+        miss = []
+        for j, (uv_axis, bias, _) in enumerate(predictions):
+            worst = math.nan
+            for m in range(3):
+                hit = claims.get((j, m))
+                if hit is not None and not covering[j][m]:
+                    d = float(np.hypot(*(hit[0] - uv_axis[m] - bias[m])))
+                    worst = d if math.isnan(worst) else max(worst, d)
+            miss.append(worst)
+        limit = self.settings.cut_band_miss_px
+        for i in range(len(predictions)):
+            for m in range(3):
+                if covering[i][m] and (i, m) in claims and not all(
+                        miss[j] <= limit for j in covering[i][m]):
+                    del claims[(i, m)]
+
     # -- steps ---------------------------------------------------------------------------
     def _predict(self, q_predicted: list[np.ndarray]) -> list[tuple]:
         """Per instrument: predicted axis pixels (3, 2) (NaN for a band predicted hidden),
         the offset of each band's expected visible centroid from them (3, 2) px, the
-        expected visible area of each band in pixels (3,), its visible fraction (3,) and
-        its size (square root of its whole area, px) (3,). All instruments are drawn into
-        one view, so a band that the other instrument's tube covers is seen as covered."""
+        expected visible area of each band in pixels (3,), its visible fraction (3,), its
+        size (square root of its whole area, px) (3,), and the instruments that cover more
+        than ``max_covered_by_other`` of it (3 lists). All instruments are drawn into one
+        view, so a band that the other instrument's tube covers is seen as covered."""
         parts = []
         for i, (model, q, markers) in enumerate(zip(self.models, q_predicted, self.markers,
                                                     strict=True)):
@@ -179,11 +217,15 @@ class MarkerDetector:
             areas = quad_areas(f.corners)
             px = np.clip(np.round(np.nan_to_num(centre_uv) * scale).astype(int), 0,
                          [w - 1, h - 1])
-            seen = cok & (label[px[:, 1], px[:, 0]] == code)
+            at = label[px[:, 1], px[:, 0]].astype(np.int32)
+            seen = cok & (at == code)
+            # covered by another instrument's tube (codes 1 + 4 j ... 4 + 4 j)
+            by_other = cok & (at > 0) & ((at - 1) // 4 != i)
             bias = np.zeros((3, 2))
             expected = np.zeros(3)
             visible_fraction = np.zeros(3)
             band_size = np.zeros(3)
+            covering: list[list[int]] = [[], [], []]
             uv = uv.copy()
             for m in range(3):
                 band = code == 4 * i + m + 2
@@ -193,12 +235,15 @@ class MarkerDetector:
                 if not ok[m] or total <= 0 or a < 0.25 * total:
                     uv[m] = np.nan  # predicted hidden: not searched for
                     continue
+                under = band & by_other
+                if areas[under].sum() > self.settings.max_covered_by_other * total:
+                    covering[m] = sorted({int(c - 1) // 4 for c in np.unique(at[under])})
                 centroid = (centre_uv[visible] * areas[visible, None]).sum(axis=0) / a
                 bias[m] = centroid - uv[m]
                 expected[m] = a
                 visible_fraction[m] = a / total
                 band_size[m] = float(np.sqrt(total))
-            out.append((uv, bias, expected, visible_fraction, band_size))
+            out.append((uv, bias, expected, visible_fraction, band_size, covering))
         return out
 
     def _window(self, uv: np.ndarray, w: int, h: int, full: bool):

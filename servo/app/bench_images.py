@@ -119,17 +119,18 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     return out
 
 
-def run(config: Config, seed: int = 0, log=print) -> dict:
-    result = {"frames": FRAMES, "instruments": [g.name for g in config.instruments],
+def run(config: Config, seed: int = 0, log=print, frames: int = FRAMES) -> dict:
+    result = {"frames": frames, "instruments": [g.name for g in config.instruments],
               "sequences": {}}
     render_ms = []
     for name, spec in _sequences(config).items():
-        log(f"  {name}: rendering and estimating {FRAMES} frames ...")
-        r = run_sequence(config, spec, seed)
+        log(f"  {name}: rendering and estimating {frames} frames ...")
+        r = run_sequence(config, spec, seed, frames)
         render_ms += r["render_ms"]
         seq = {"crlb_mm": r["crlb_mm"]}
         for method, m in r["methods"].items():
-            seq[method] = {k: v for k, v in m.items() if k != "errors_mm"}
+            seq[method] = {k: v for k, v in m.items()
+                           if k not in ("errors_mm", "errors_by_frame_mm")}
         a, b = r["methods"]["marker"]["errors_mm"], r["methods"]["markerless"]["errors_mm"]
         test = mannwhitneyu(a, b, alternative="two-sided")
         seq["mann_whitney"] = {"u": float(test.statistic), "p_value": float(test.pvalue),

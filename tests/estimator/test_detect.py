@@ -108,6 +108,41 @@ def test_a_band_behind_the_other_instrument_is_predicted_hidden(config):
     assert np.all(np.isfinite(alone[0][0]))
 
 
+def test_a_band_half_under_the_other_instrument_is_flagged_with_its_coverer(config):
+    """The left instrument's tip band half out from under the right one's tube (the truth
+    has it hidden, less than half in view): the prediction names the right instrument as
+    what cuts it; its middle band, in the clear, is cut by nothing."""
+    models = [InstrumentModel(g) for g in config.instruments]
+    qs = [np.array([5.0, 0.5207, 0.9437]), np.array([5.0, 2.4974, 0.9182])]
+    _, truths = make_renderer(config, seed=0).render(qs, 0)
+    assert not truths[0].visible[2]
+    pred = _detector(config, models)._predict(qs)
+    assert np.all(np.isfinite(pred[0][0][2])) and pred[0][3][2] > 0.25  # still searched
+    assert pred[0][5][2] == [1] and pred[0][5][0] == []
+
+
+def test_a_cut_band_is_dropped_when_the_instrument_cutting_it_is_off_its_prediction(config):
+    det = _detector(config, [InstrumentModel(g) for g in config.instruments])
+    uv = np.array([[100.0, 100.0], [150.0, 120.0], [200.0, 140.0]])
+    predictions = [(uv, np.zeros((3, 2)), np.ones(3)), (uv + 300, np.zeros((3, 2)),
+                                                        np.ones(3))]
+    covering = [[[], [], [1]], [[], [], []]]
+    limit = det.settings.cut_band_miss_px
+
+    def claims(miss_px):
+        c = {(0, 0): (uv[0], 50.0), (0, 2): (uv[2] + 4.0, 20.0)}
+        if miss_px is not None:
+            c[(1, 0)] = (uv[0] + 300 + (miss_px, 0.0), 50.0)
+            c[(1, 1)] = (uv[1] + 300, 50.0)
+        return c
+
+    for miss, kept in ((0.5 * limit, True), (2.0 * limit, False), (None, False)):
+        c = claims(miss)
+        det._drop_cut_bands(predictions, c, covering)
+        assert ((0, 2) in c) is kept, miss
+        assert (0, 0) in c and (miss is None or (1, 0) in c)  # nothing else is touched
+
+
 def test_the_reported_noise_grows_with_the_visible_side_correction(config, scene):
     _, frames, models = scene
     det = _detector(config, models)

@@ -81,6 +81,22 @@ def test_image_benchmark_figures(config):
     assert len(r["render_ms"]) == 40
 
 
+def test_image_benchmark_json_has_the_promised_keys(config):
+    import json
+
+    from servo.app.bench_images import run
+
+    r = json.loads(json.dumps(run(config, seed=1, log=lambda *a: None, frames=8)))
+    assert r["render_ms"]["median"] > 0
+    for name in ("ideal", "realistic"):
+        for method in ("marker", "markerless"):
+            m = r["sequences"][name][method]
+            assert set(m["rms_mm"]) == {"x", "y", "z"}
+            assert {"valid_fraction", "wrong_frames"} <= set(m)
+            assert set(m["latency_ms"]) == {"median", "p99"}
+        assert "p_value" in r["sequences"][name]["mann_whitney"]
+
+
 def test_markerless_estimate_on_frames_without_bands(tmp_path):
     out = tmp_path / "plain"
     assert main(["render", "--out", str(out), "--frames", "8", "--seed", "1",
