@@ -13,8 +13,11 @@ maximum a posteriori estimate of q from
 Solved by damped Gauss-Newton (Levenberg-Marquardt, projected on the joint limits), warm
 started from the last estimate moved by the encoders since. Points are gated against their
 predicted projections (Mahalanobis distance with the prior's spread) before the fit and
-against their whitened residual after it. The covariance is the inverse of the information at
-the solution; the tip covariance is carried through the tip Jacobian.
+against their whitened residual after it: when one fails, of three marker points the one
+whose removal leaves the most consistent fit goes (a biased point can leave the largest
+residual on another), otherwise the one with the largest residual. The covariance is the
+inverse of the information at the solution; the tip covariance is carried through the tip
+Jacobian.
 """
 
 from __future__ import annotations
@@ -182,13 +185,35 @@ class Tracker:
                 # encoders within their stated spread, not the widened one
                 obs = self._gate(self._clip(prior), obs, status, self._prior_var_t, lone=True)
         q, iterations, converged = self._solve(q, prior, obs, status)
-        if len(obs) > 1 and (prior is not None or len(obs) > 2):
-            e2 = self._eval[3]
-            k = max(range(len(obs)), key=e2.__getitem__)
-            if e2[k] > self._gate_threshold:
+        testable = len(obs) > 1 and (prior is not None or len(obs) > 2)
+        if testable and max(self._eval[3]) > self._gate_threshold and \
+                (len(obs) < 3 or pixel_cov is not None):
+            k = max(range(len(obs)), key=self._eval[3].__getitem__)
+            status[obs[k][0]] = PointStatus.RESIDUAL
+            obs = obs[:k] + obs[k + 1:]
+            q, more, converged = self._solve(q, prior, obs, status)
+            iterations += more
+        elif testable and max(self._eval[3]) > self._gate_threshold:
+            # One of three points disagrees with the fit, but it need not be the one left
+            # with the largest residual: a biased point pulls the fit and can leave the
+            # residual on another. The outlier is the point whose removal leaves the other
+            # two (and the prior) most consistent: each is tried. Not with two points, where
+            # either one alone fits the prior about as well; nor with points measured in one
+            # direction only (``pixel_cov``), which constrain unequally, so that their costs
+            # do not compare. There the largest residual goes.
+            start, best = q, None
+            for k in range(len(obs)):
+                rest = obs[:k] + obs[k + 1:]
+                q_k, more, converged_k = self._solve(start, prior, rest, status)
+                iterations += more
+                if self._eval is not None and (best is None or self._eval[0] < best[0]):
+                    best = (self._eval[0], k, q_k, converged_k, self._eval, rest)
+            if best is not None:
+                _, k, q, converged, self._eval, rest = best
                 status[obs[k][0]] = PointStatus.RESIDUAL
-                obs = obs[:k] + obs[k + 1:]
-                q, more, converged = self._solve(q, prior, obs, status)
+                obs = rest
+            else:
+                q, more, converged = self._solve(start, prior, obs, status)
                 iterations += more
         return self._finish(q, prior, obs, sigma, status, iterations, converged, time_s)
 

@@ -143,6 +143,25 @@ def test_moderate_outlier_is_caught_after_the_fit(model, fisheye):
     assert np.linalg.norm(est.p_cam_tip - model.tip(q)) < 0.5
 
 
+def test_of_three_points_the_one_whose_removal_fits_best_is_the_outlier(config):
+    """A recorded frame (`bench images`, realistic scene, seed 1, frame 298, left
+    instrument): B is off, and pulls the fit so that C is left with the largest residual.
+    Rejecting C gave a valid tip 3.1 mm from the truth; trying each point finds B."""
+    from estimator import make_camera
+    from estimator.camera import CameraIntrinsics
+
+    cam = make_camera(CameraIntrinsics("fisheye", 720, 576, 404.0, 404.0, 361.5, 285.5,
+                                       (-0.02, 0.003, 0.0, 0.0)))
+    model = InstrumentModel(config.instruments[0])
+    pixels = np.array([[271.66013, 352.06607], [365.02799, 371.66698], [415.24955, 427.99193]])
+    sigma = np.array([1.90207, 1.60507, 2.41242])
+    encoders = np.array([5.08575, 0.87930, 0.80651])
+    truth = np.array([4.11346, 9.99915, 27.20799])
+    est = Tracker(model, cam, config.tracker).update(pixels, sigma, encoders)
+    assert [s.name for s in est.point_status] == ["USED", "RESIDUAL", "USED"]
+    assert est.valid and np.linalg.norm(est.p_cam_tip - truth) < 1.0
+
+
 # A, mid-bend, carries most of the bend's information; B is nearly redundant with C
 @pytest.mark.parametrize("hidden, growth", [(0, 1.5), (1, 1.01), (2, 1.15)])
 def test_one_marker_hidden_for_30_frames(model, fisheye, hidden, growth):
