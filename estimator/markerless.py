@@ -10,15 +10,18 @@ really pins down:
   instrument only, so the covariance is tight across and loose along it. Where one edge
   merges into the other instrument, the other edge and the predicted radius still give the
   centre line, with a wider sigma;
-- at C: the same across the instrument, and *along* it the distal end of the silhouette,
+- at C: the same across the instrument (its search starting where B's centre line was
+  found: the distal part runs on from B in the same image direction, and a prediction off
+  across at B is further off at C), and *along* it the distal end of the silhouette,
   found by walking the predicted centre line past the tip; its shift from the end the model
   predicts (the end ring's projected extreme, so the cap's perspective cancels) moves C.
 
 A profile whose width disagrees with the predicted diameter (the other instrument crossing,
-a glint, the image edge) is dropped, and so is every sample under the other instrument's
-predicted silhouette. The points feed the same tracker through its ``pixel_cov`` input. This
-follows the reference's marker-less idea (three feature points, the same model-based update)
-with points defined by the model itself; the reference does not spell out its extraction.
+a glint, the image edge) is dropped, and so is a tip end that touches the other
+instrument's predicted silhouette. The points feed the same tracker through its
+``pixel_cov`` input. This follows the reference's marker-less idea (three feature points,
+the same model-based update) with points defined by the model itself; the reference does
+not spell out its extraction.
 """
 
 from __future__ import annotations
@@ -121,15 +124,21 @@ class MarkerlessDetector:
         half = self._radius_px(P, 0.5 * g.diameter_mm)
         pixels = np.full((3, 2), np.nan)
         cov = np.full((3, 2, 2), np.nan)
+        lead = 0.0  # how far across B's centre line lay from its prediction
         for m in range(3):
             if not ok[m] or not np.isfinite(half[m]) or (self.block_overlaps and
                                                           self._under(uv[m], blocked)):
                 continue
-            found = self._centre_offset(mask, uv[m], n[m], half[m])
+            # C lies on the distal part beside B, with the same direction in the image: its
+            # search starts where B's centre line was found
+            origin = uv[m] + lead * n[m] if m == 2 else uv[m]
+            found = self._centre_offset(mask, origin, n[m], half[m])
             if found is None:
                 continue
             across, across_sigma = found
-            point = uv[m] + across * n[m]
+            if m == 1:
+                lead = across
+            point = origin + across * n[m]
             along_sigma = st.sigma_along_px
             if m == 2:
                 shift = self._tip_shift(mask, model, q, t[m], half[m], blocked)
@@ -195,9 +204,9 @@ class MarkerlessDetector:
     def _tip_shift(self, mask, model: InstrumentModel, q, t_img, half_px,
                    blocked=()) -> float | None:
         """How far along ``t_img`` the silhouette's distal end lies from the predicted one;
-        None when it is not seen, or when the end found or predicted touches another
-        instrument's predicted silhouette: there the silhouette may end where the other
-        instrument hides it, or run on into it."""
+        None when it is not seen, or when the end found touches another instrument's
+        predicted silhouette: there the silhouette may end where the other instrument hides
+        it, or run on into it."""
         st = self.settings
         g = model.geometry
         end = model.total_length_mm(q)

@@ -62,3 +62,29 @@ def test_a_tip_end_against_the_other_instrument_is_not_taken_as_the_end(config):
     # the same instrument far away changes nothing
     far = [(line + 200 * t, np.full(len(line), half))]
     assert _tip_measured(detector._instrument(mask, model, Q, far), detector)
+
+
+def test_the_tip_is_sought_where_the_centre_line_was_found_at_b(config):
+    """The instrument rolled 0.15 rad from the prediction: its distal part lies 11 px
+    across from where it was predicted at B and 15 px at C, beyond C's own search. C is
+    sought from B's centre line, found, and placed on the drawn one."""
+    camera = make_camera(config.camera)
+    model = InstrumentModel(config.instruments[0])
+    detector = MarkerlessDetector(camera, [model])
+    drawn = Q + np.array([0.0, 0.15, 0.0])
+    s = np.linspace(0.0, model.total_length_mm(drawn), 300)
+    uv, ok = camera.project(model.centreline(drawn, s)[0])
+    half = detector._radius_px(model.points(drawn), 0.5 * model.geometry.diameter_mm)
+    image = np.zeros((camera.height_px, camera.width_px, 3), np.uint8)
+    image[:] = (40, 40, 200)
+    pts = np.round(uv[ok] * 16).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(image, [pts], False, (170, 170, 170), int(round(2 * half[2])), cv2.LINE_AA,
+                  4)
+    found = detector._instrument(detector.segment(image), model, Q, [])
+    predicted = camera.project(model.points(Q))[0]
+    truth = camera.project(model.points(drawn))[0]
+    t = predicted[2] - predicted[1]
+    n = np.array([-t[1], t[0]]) / np.linalg.norm(t)
+    assert (truth[2] - predicted[2]) @ n > detector.settings.search_px  # beyond its search
+    assert np.all(np.isfinite(found.pixels))
+    assert abs((found.pixels[2] - truth[2]) @ n) < 1.5
