@@ -106,14 +106,15 @@ def exit_case(truth: Config, start: Config, seed: int, mismatch: ShapeMismatch |
                               images, list(readings), sides)
     shapes = make_renderer(truth, seed, mismatch=mismatch).shapes
     physical = true_exits(truth, shapes)
-    # the same fit on the true projections of A, B, C: what the model alone can do
+    # the same fit on the true projections of A, B, C, with the configured bending length:
+    # what the model alone can do with it
     cam = make_camera(camera)
     ideal_fit = []
     for i, shape in enumerate(shapes):
         uv = np.array([cam.project(shape.points(q))[0] for q in true[:, i]])
         ideal_fit.append(fit_exit(cam, start.instruments[i], start.instruments[i], None,
                                   readings[:, i], sides, uv, np.full(uv.shape[:2], 0.5),
-                                  ExitOptions()))
+                                  ExitOptions(fit_bending_length=False)))
     # the backlash the transmission leaves, from both sides: half a band each way
     band = np.array([2 * (t.backlash / 2 + t.friction) for t in truth.sim.transmissions])
     rows = []
@@ -252,7 +253,8 @@ def print_table(r: dict) -> None:
                   + f"{100 * e[f'{arm}_valid']:7.1f}%" + extra)
         print(f"{'  ratio, each over its own valid frames':<40}"
               + "".join(f"{e['ratio_own_frames'][a]:8.3f}" for a in AXES)
-              + "   exits fitted to the true pixels: " + ", ".join(
+              + "   exits fitted to the true pixels, configured bending length: "
+              + ", ".join(
                   f"{a:.2f} mm {b:.2f} deg" for a, b in zip(
                       e["true_pixels_exit_error_mm"], e["true_pixels_exit_error_deg"],
                       strict=True)))
