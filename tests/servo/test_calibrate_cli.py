@@ -79,12 +79,24 @@ def test_exit_calibration_writes_usable_instruments(exit_dir, tmp_path, capsys, 
     text = capsys.readouterr().out
     assert code == 0, text
     assert "backlash insertion" in text
+    # the configured bending length was tested against the images and kept, in the output
+    # and in the file
+    assert text.count("bending length kept at 20.000 mm (the config's") == 2
+    assert out.read_text().count("# bending length kept at") == 2
     calibrated = merged(out, "instruments")
     for g, truth in zip(calibrated.instruments, config.instruments, strict=True):
         err = np.linalg.solve(truth.T_cam_exit, g.T_cam_exit)
         angle = math.degrees(math.acos(float(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1))))
         assert np.linalg.norm(err[:3, 3]) < 0.2 and angle < 0.2
         assert g.limits == truth.limits and g.bending_length_mm == truth.bending_length_mm
+
+
+def test_exit_calibration_bending_length_choice_is_checked(exit_dir, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["calibrate", "exit", "--images", str(exit_dir), "--joints",
+              str(exit_dir / "joints.csv"), "--out", str(tmp_path / "x.toml"),
+              "--bending-length", "sometimes"])
+    assert e.value.code == 2 and "invalid choice: 'sometimes'" in capsys.readouterr().err
 
 
 def test_exit_calibration_refuses_mismatched_joints(exit_dir, tmp_path, capsys):
