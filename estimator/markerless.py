@@ -38,9 +38,6 @@ from .model import InstrumentModel
 __all__ = ["MarkerlessDetection", "MarkerlessDetector", "MarkerlessSettings"]
 
 
-END_MARGIN_PX = 2.0
-
-
 @dataclass(frozen=True)
 class MarkerlessSettings:
     saturation_max: int = 70  # metal: below this saturation (OpenCV 0-255)
@@ -51,6 +48,9 @@ class MarkerlessSettings:
     sigma_along_px: float = 80.0  # "not measured" along the instrument at A and B
     sigma_tip_px: float = 1.5
     step_px: float = 0.5
+    # a tip end this close to another instrument's predicted silhouette is not taken as the
+    # tip's end (that instrument may hide it, or the silhouettes run on into each other)
+    end_margin_px: float = 2.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,7 +69,6 @@ class MarkerlessDetector:
         self.camera = camera
         self.models = models
         self.settings = settings
-        self.block_overlaps = False
 
     def segment(self, image: np.ndarray) -> np.ndarray:
         """Instrument likelihood in [0, 1] (H, W) float32: low saturation, not dark."""
@@ -89,8 +88,8 @@ class MarkerlessDetector:
 
     # -- geometry of the prediction -------------------------------------------------------
     def _footprint(self, model: InstrumentModel, q: np.ndarray):
-        """The predicted centre line in pixels and its half-width, to keep one instrument's
-        profiles off the other."""
+        """The predicted centre line in pixels and its half-width: where this instrument may
+        hide or meet another's tip end."""
         s = np.linspace(0.0, model.total_length_mm(q), 40)
         P = model.centreline(q, s)[0]
         uv, ok = self.camera.project(P)
@@ -126,8 +125,7 @@ class MarkerlessDetector:
         cov = np.full((3, 2, 2), np.nan)
         lead = 0.0  # how far across B's centre line lay from its prediction
         for m in range(3):
-            if not ok[m] or not np.isfinite(half[m]) or (self.block_overlaps and
-                                                          self._under(uv[m], blocked)):
+            if not ok[m] or not np.isfinite(half[m]):
                 continue
             # C lies on the distal part beside B, with the same direction in the image: its
             # search starts where B's centre line was found
@@ -150,7 +148,9 @@ class MarkerlessDetector:
                 np.outer(t[m], t[m])
         return MarkerlessDetection(pixels, cov)
 
-    def _under(self, point: np.ndarray, blocked, margin_px: float = 4.0) -> bool:
+    def _under(self, point: np.ndarray, blocked, margin_px: float) -> bool:
+        """Whether ``point`` lies within ``margin_px`` of any of the ``blocked`` predicted
+        silhouettes (centre line pixels and half-widths)."""
         for line, half in blocked:
             if len(line) and np.min(np.hypot(*(line - point).T) - half) < margin_px:
                 return True
@@ -237,7 +237,7 @@ class MarkerlessDetector:
                     best = t
         if best is None:
             return None
-        if self._under(uv_end[0] + best * t_img, blocked, END_MARGIN_PX):
+        if self._under(uv_end[0] + best * t_img, blocked, st.end_margin_px):
             return None
         return best - predicted
 

@@ -185,39 +185,43 @@ class Tracker:
                 # encoders within their stated spread, not the widened one
                 obs = self._gate(self._clip(prior), obs, status, self._prior_var_t, lone=True)
         q, iterations, converged = self._solve(q, prior, obs, status)
-        testable = len(obs) > 1 and (prior is not None or len(obs) > 2)
-        if testable and max(self._eval[3]) > self._gate_threshold and \
-                (len(obs) < 3 or pixel_cov is not None):
-            k = max(range(len(obs)), key=self._eval[3].__getitem__)
-            status[obs[k][0]] = PointStatus.RESIDUAL
-            obs = obs[:k] + obs[k + 1:]
-            q, more, converged = self._solve(q, prior, obs, status)
+        if len(obs) > 1 and (prior is not None or len(obs) > 2) and \
+                max(self._eval[3]) > self._gate_threshold:
+            q, obs, more, converged = self._drop_outlier(
+                q, prior, obs, status, try_each=len(obs) == 3 and pixel_cov is None)
             iterations += more
-        elif testable and max(self._eval[3]) > self._gate_threshold:
-            # One of three points disagrees with the fit, but it need not be the one left
-            # with the largest residual: a biased point pulls the fit and can leave the
-            # residual on another. The outlier is the point whose removal leaves the other
-            # two (and the prior) most consistent: each is tried. Not with two points, where
-            # either one alone fits the prior about as well; nor with points measured in one
-            # direction only (``pixel_cov``), which constrain unequally, so that their costs
-            # do not compare. There the largest residual goes.
-            start, best = q, None
-            for k in range(len(obs)):
-                rest = obs[:k] + obs[k + 1:]
-                q_k, more, converged_k = self._solve(start, prior, rest, status)
-                iterations += more
-                if self._eval is not None and (best is None or self._eval[0] < best[0]):
-                    best = (self._eval[0], k, q_k, converged_k, self._eval, rest)
-            if best is not None:
-                _, k, q, converged, self._eval, rest = best
-                status[obs[k][0]] = PointStatus.RESIDUAL
-                obs = rest
-            else:
-                q, more, converged = self._solve(start, prior, obs, status)
-                iterations += more
         return self._finish(q, prior, obs, sigma, status, iterations, converged, time_s)
 
     # -- steps -------------------------------------------------------------------------
+    def _drop_outlier(self, q, prior, obs, status, try_each: bool):
+        """One point failed the residual test after the fit: drop one and refit. Returns
+        (q, the points kept, iterations, converged).
+
+        The outlier need not be the point left with the largest residual: a biased point
+        pulls the fit and can leave the residual on another. With ``try_each`` (three
+        marker points), each is left out in turn and the one whose removal leaves the other
+        two (and the prior) most consistent goes. Not with two points, where either one
+        alone fits the prior about as well; nor with points measured in one direction only
+        (``pixel_cov``), which constrain unequally, so that their costs do not compare.
+        There the largest residual goes."""
+        e2, iterations, best = self._eval[3], 0, None
+        if try_each:
+            for k in range(len(obs)):
+                rest = obs[:k] + obs[k + 1:]
+                q_k, more, converged_k = self._solve(q, prior, rest, status)
+                iterations += more
+                if self._eval is not None and (best is None or self._eval[0] < best[0]):
+                    best = (self._eval[0], k, q_k, converged_k, self._eval, rest)
+        if best is not None:
+            _, k, q, converged, self._eval, rest = best
+        else:
+            k = max(range(len(obs)), key=e2.__getitem__)
+            rest = obs[:k] + obs[k + 1:]
+            q, more, converged = self._solve(q, prior, rest, status)
+            iterations += more
+        status[obs[k][0]] = PointStatus.RESIDUAL
+        return q, rest, iterations, converged
+
     def _observations(self, uv, sigma, status, cov=None) -> list[tuple]:
         """Usable points as ``(index, nx, ny, w00, w01, w10, w11)``: normalised coordinates
         and the whitening ``W = D / sigma`` (D = d uv / d n there), or ``W = L^-1 D`` with

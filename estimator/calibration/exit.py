@@ -152,7 +152,7 @@ def calibrate_exits(camera: CameraModel, geometries: list[InstrumentGeometry],
     auto = options.fit_bending_length == "auto"
     fixed = replace(options, fit_bending_length=False) if auto else options
     results = _rounds(camera, geometries, markers, images, q, side, [fixed] * len(geometries),
-                      list(geometries), [None] * len(geometries), max(1, options.rounds))
+                      None, max(1, options.rounds))
     if not auto:
         return results
     # does the configured bending length fit? Fit it on the last round's detections
@@ -169,10 +169,8 @@ def calibrate_exits(camera: CameraModel, geometries: list[InstrumentGeometry],
         refit.append(trial if z[i] > options.bending_length_z else None)
     if any(t is not None for t in refit):
         per = [free if t is not None else fixed for t in refit]
-        start = [t.geometry if t is not None else r.geometry for t, r in zip(refit, results,
-                                                                             strict=True)]
         previous = [t if t is not None else r for t, r in zip(refit, results, strict=True)]
-        results = _rounds(camera, geometries, markers, images, q, side, per, start, previous,
+        results = _rounds(camera, geometries, markers, images, q, side, per, previous,
                           max(1, options.rounds))
     return [replace(r, bending_length_z=float(zi)) for r, zi in zip(results, z, strict=True)]
 
@@ -184,13 +182,16 @@ def _shifts(results: list[ExitCalibration], side: np.ndarray) -> np.ndarray:
 
 
 def _rounds(camera, geometries, markers, images, q, side, options: list[ExitOptions],
-            current: list[InstrumentGeometry], previous: list, rounds: int
-            ) -> list[ExitCalibration]:
+            previous: list[ExitCalibration] | None, rounds: int) -> list[ExitCalibration]:
     """Detect and fit ``rounds`` times, each detection predicting the markers from the last
-    fit (``current`` and ``previous`` the start)."""
-    results = previous
-    shifts = (np.zeros((len(geometries), len(images), 3)) if previous[0] is None
-              else _shifts(previous, side))
+    fit; the first from ``previous`` (None: the nominal ``geometries``, no shifts)."""
+    if previous is None:
+        results: list = [None] * len(geometries)
+        current = list(geometries)
+        shifts = np.zeros((len(geometries), len(images), 3))
+    else:
+        results, current = previous, [r.geometry for r in previous]
+        shifts = _shifts(previous, side)
     for _ in range(rounds):
         uv, sigma = _detect(camera, current, markers, images, q + shifts.transpose(1, 0, 2))
         results = [fit_exit(camera, geometries[i], current[i], results[i], q[:, i], side,
