@@ -94,6 +94,8 @@ def test_image_benchmark_json_has_the_promised_keys(config):
             assert set(m["rms_mm"]) == {"x", "y", "z"}
             assert {"valid_fraction", "wrong_frames"} <= set(m)
             assert set(m["latency_ms"]) == {"median", "p99"}
+            assert set(m["consistency"]) == {"nees_mean", "nees_median", "beyond_95_percent",
+                                             "error_over_spread"}
         assert "p_value" in r["sequences"][name]["mann_whitney"]
 
 
@@ -113,3 +115,19 @@ def test_markerless_estimate_on_frames_without_bands(tmp_path):
     errors = [np.linalg.norm([float(r[f"tip_{a}_mm"]) - float(t[f"C_{a}_mm"]) for a in "xyz"])
               for r, t in zip(rows, truth, strict=True) if r["valid"] == "1"]
     assert np.median(errors) < 1.0
+
+
+def test_consistency_of_a_covariance_that_matches_its_errors():
+    from servo.app.bench_images import consistency, normalised_error
+
+    rng = np.random.default_rng(3)
+    cov = np.diag([0.04, 0.09, 0.25])
+    errors = rng.multivariate_normal(np.zeros(3), cov, 4000)
+    nees = np.array([normalised_error(e, cov) for e in errors])
+    c = consistency(errors, nees, np.full(len(errors), np.trace(cov)))
+    assert abs(c["nees_mean"] - 3.0) < 0.2 and abs(c["beyond_95_percent"] - 0.05) < 0.015
+    assert abs(c["error_over_spread"] - 1.0) < 0.05
+    # a covariance claiming half the spread it has is caught
+    half = consistency(errors, 4.0 * nees, np.full(len(errors), np.trace(cov) / 4.0))
+    assert half["nees_mean"] > 10.0 and half["error_over_spread"] > 1.9
+    assert normalised_error(np.ones(3), np.zeros((3, 3))) == float("inf")
