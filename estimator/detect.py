@@ -65,12 +65,15 @@ class DetectorSettings:
     # instrument's own bands miss their predictions by more than ``cut_band_miss_px`` in
     # the frame (its edge is then off too, and so the band's centroid and its correction).
     # Over `bench images` seeds 0-3 this took the realistic scene's worst axis from 0.57 mm
-    # (seed 1 depth) to 0.50 mm, and cost frames only where the other bands left the tip
-    # uncertain (seed 2 ideal: 100 -> 97.0 % valid). Always dropping such bands did as
-    # well there but hurt the closed loop, where predictions are close (right instrument's
-    # estimation 0.15 -> 0.21 mm); weighting them down hurt everywhere
+    # (seed 1 depth) to 0.50 mm. Always dropping such bands did as well there but hurt the
+    # closed loop, where predictions are close (right instrument's estimation 0.15 -> 0.21
+    # mm); weighting them down hurt everywhere. At 2 px the rule also dropped bands beside
+    # a coverer that missed by 3-5 px, leaving the tip to one band: seed 2's ideal scene
+    # fell to 97.0 % valid. At 5 px, seeds 0-5 keep >= 98.0 % valid in both scenes, and the
+    # realistic scene's worst axis stays within 0.50 mm (0.402, 0.443, 0.390, 0.495, 0.419,
+    # 0.322 mm).
     max_covered_by_other: float = 0.4
-    cut_band_miss_px: float = 2.0
+    cut_band_miss_px: float = 5.0
     # the visible-side correction comes from a coarse model of the view: this fraction of
     # its size is taken as its 1-sigma error (measured on rendered views: 0.9 px RMS for
     # 10-15 px corrections, 2.2 px beyond 25 px)
