@@ -126,21 +126,31 @@ class JointSmoother:
 
     def step_floats(self, reference, reference_velocity=None) -> list[float]:
         """`step` in plain floats (lists or arrays in, a list out): once per cycle."""
-        lo, hi = self._lo_t, self._hi_t
-        ref = reference.tolist() if isinstance(reference, np.ndarray) else reference
-        if not all(math.isfinite(x) for x in ref):
-            ref = self._p  # a broken reference holds position
-        target = [min(max(ref[j], lo[j]), hi[j]) for j in range(3)]
+        (lo0, lo1, lo2), (hi0, hi1, hi2) = self._lo_t, self._hi_t
+        r0, r1, r2 = reference.tolist() if isinstance(reference, np.ndarray) else reference
+        isfinite = math.isfinite
+        if not (isfinite(r0) and isfinite(r1) and isfinite(r2)):
+            r0, r1, r2 = self._p  # a broken reference holds position
+        t0 = lo0 if r0 < lo0 else hi0 if r0 > hi0 else r0
+        t1 = lo1 if r1 < lo1 else hi1 if r1 > hi1 else r1
+        t2 = lo2 if r2 < lo2 else hi2 if r2 > hi2 else r2
+        target = [t0, t1, t2]
         if reference_velocity is None:
             vel = [0.0, 0.0, 0.0]
         else:
-            vel = (reference_velocity.tolist() if isinstance(reference_velocity, np.ndarray)
-                   else [float(x) for x in reference_velocity])
-            if not all(math.isfinite(x) for x in vel):
-                vel = [0.0, 0.0, 0.0]
-            vmax = self.limits.max_velocity
-            vel = [0.0 if target[j] <= lo[j] or target[j] >= hi[j]
-                   else min(max(vel[j], -vmax[j]), vmax[j]) for j in range(3)]
+            v0, v1, v2 = (reference_velocity.tolist()
+                          if isinstance(reference_velocity, np.ndarray)
+                          else [float(x) for x in reference_velocity])
+            if not (isfinite(v0) and isfinite(v1) and isfinite(v2)):
+                v0 = v1 = v2 = 0.0
+            m0, m1, m2 = self.limits.max_velocity
+            # clamped to the limits, and zero where the target sits at a range limit
+            vel = [0.0 if t0 <= lo0 or t0 >= hi0 else -m0 if v0 < -m0 else m0 if v0 > m0
+                   else v0,
+                   0.0 if t1 <= lo1 or t1 >= hi1 else -m1 if v1 < -m1 else m1 if v1 > m1
+                   else v1,
+                   0.0 if t2 <= lo2 or t2 >= hi2 else -m2 if v2 < -m2 else m2 if v2 > m2
+                   else v2]
         if self._at_rest and target == self._p and vel == [0.0, 0.0, 0.0]:
             return self._p  # standing at the target: what ruckig would return
         self._in.control_interface = ControlInterface.Position
@@ -166,8 +176,9 @@ class JointSmoother:
             raise RuntimeError(f"ruckig: {result} for target {target}")
         out, lo, hi = self._out, self._lo_t, self._hi_t
         p, v = out.new_position, out.new_velocity
-        outside = [p[j] < lo[j] or p[j] > hi[j] for j in range(3)]
-        if any(outside):  # ours: ruckig does not know the range
+        if not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]):
+            # ours: ruckig does not know the range
+            outside = [p[j] < lo[j] or p[j] > hi[j] for j in range(3)]
             self.clamped += 1
             a = out.new_acceleration
             p = [min(max(p[j], lo[j]), hi[j]) for j in range(3)]

@@ -137,6 +137,7 @@ class DriveGroup:
             node.emcy.add_callback(lambda err, d=drive: self._on_emcy(d, err))
             node.nmt.add_heartbeat_callback(lambda state, d=drive: self._on_heartbeat(d))
             self.drives.append(drive)
+        self._ranges = [(d.spec.lower, d.spec.upper) for d in self.drives]
 
     # -- start-up ------------------------------------------------------------------------
     def start(self) -> Feedback:
@@ -278,6 +279,11 @@ class DriveGroup:
         """Raise `SetpointRefused` for a target outside its joint range or not finite."""
         if len(targets) != len(self.drives):
             raise SetpointRefused(f"{len(targets)} setpoints for {len(self.drives)} drives")
+        for (lower, upper), value in zip(self._ranges, targets, strict=True):
+            if not lower <= value <= upper:  # NaN fails too; an infinite one lies outside
+                self._refuse(targets)
+
+    def _refuse(self, targets: Sequence[float]) -> None:
         for d, value in zip(self.drives, targets, strict=True):
             s = d.spec
             if not (math.isfinite(value) and s.lower <= value <= s.upper):
@@ -293,7 +299,7 @@ class DriveGroup:
         self.check_setpoints(targets)
         if not self.faulted:
             for d, value in zip(self.drives, targets, strict=True):
-                d.target = d.spec.to_counts(value)
+                d.target = int(round(value * d.counts_per_unit))  # spec.to_counts
         return self._exchange(hold=False)
 
     def _exchange(self, hold: bool) -> Feedback:
