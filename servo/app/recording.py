@@ -32,6 +32,7 @@ import numpy as np
 __all__ = ["RunRecording"]
 
 BATCH_ITEMS = 256  # a batch is sent when it holds this many records ...
+BATCH_FRAMES = 4096  # ... or this many CAN frames (128 kB) ...
 BATCH_PERIOD_S = 0.1  # ... or is this old
 CLOSE_TIMEOUT_S = 120.0  # to write out what is queued and finish the files
 OUTBOX_BATCHES = 4096  # batches waiting for the writer (it starts up while the run goes on)
@@ -49,8 +50,9 @@ class _Telemetry:
               targets: list, true_tips: list | None = None) -> None:
         self._add(("cycle", t_s, np.asarray(demand, float).tolist(),
                    np.asarray(actual, float).tolist(),
-                   [None if p is None else tuple(float(v) for v in p) for p in targets],
-                   None if true_tips is None else [tuple(float(v) for v in p)
+                   [None if p is None else tuple(np.asarray(p, float).tolist())
+                    for p in targets],
+                   None if true_tips is None else [tuple(np.asarray(p, float).tolist())
                                                    for p in true_tips]))
 
     def supervisors(self, t_s: float, supervisors) -> None:
@@ -94,16 +96,19 @@ class _CanLog(can.Listener):
         self.frame(msg, msg.channel)
 
     def frame(self, msg: can.Message, channel: str | None) -> None:
-        """A frame as sent on ``channel`` (the in-process bus's monitor calls this)."""
+        """A frame as sent on ``channel`` (the in-process bus's monitor calls this, in the
+        sender's thread; a notifier calls `on_message_received` in its own)."""
         r = self._recording
-        if channel != self.channel:
-            self.channel = channel
-            r._add(("channel", channel))
         flags = (msg.is_extended_id * _EXTENDED | msg.is_remote_frame * _REMOTE
                  | msg.is_error_frame * _ERROR | msg.is_rx * _RX)
-        r._frames += _FRAME.pack(self._start_s + r.time_s, msg.arbitration_id, flags,
-                                 msg.dlc, bytes(msg.data))
-        r._count += 1
+        packed = _FRAME.pack(self._start_s + r.time_s, msg.arbitration_id, flags, msg.dlc,
+                             bytes(msg.data))
+        with r._frames_lock:
+            if channel != self.channel or not r._frames:
+                self.channel = channel
+                r._frames.append((channel, bytearray()))
+            r._frames[-1][1].extend(packed)
+            r._frame_count += 1
 
 
 class RunRecording:
@@ -141,8 +146,12 @@ class RunRecording:
         self.mcap = _Telemetry(self._add, len(names))
         self.can = _CanLog(self)
         self._batch: list[tuple] = []
-        self._frames = bytearray()  # CAN frames since the last record of the batch
-        self._count = 0  # records and frames in the batch
+        # the CAN frames since the last batch, packed, per run of one channel; they go to
+        # their own file in their own order, so they join the batch only when it is sent
+        self._frames: list[tuple[str | None, bytearray]] = []
+        self._frame_count = 0
+        self._frames_lock = threading.Lock()  # the frames may come from a notifier thread
+        self._count = 0  # records in the batch
         self._sent_at = time.monotonic()
         self.closed = False
 
@@ -154,10 +163,10 @@ class RunRecording:
     def _add(self, item: tuple) -> None:
         if self.closed:
             raise RuntimeError(f"{self.out_dir}: the recording is closed")
-        self._take_frames()  # the frames before this record keep their place
         self._batch.append(item)
         self._count += 1
-        if self._count >= BATCH_ITEMS or time.monotonic() - self._sent_at >= BATCH_PERIOD_S:
+        if self._count >= BATCH_ITEMS or self._frame_count >= BATCH_FRAMES or \
+                time.monotonic() - self._sent_at >= BATCH_PERIOD_S:
             self._send()
 
     def _send(self) -> None:
@@ -168,10 +177,13 @@ class RunRecording:
         self._outbox.put(batch)  # the records are the sender's from here
 
     def _take_frames(self) -> None:
-        """The packed CAN frames so far, as one record of the batch."""
-        if self._frames:
-            self._batch.append(("can", bytes(self._frames)))
-            self._frames.clear()
+        """The packed CAN frames so far into the batch: each run of one channel as the
+        channel's record, then its frames."""
+        with self._frames_lock:
+            runs, self._frames, self._frame_count = self._frames, [], 0
+        for channel, data in runs:
+            self._batch.append(("channel", channel))
+            self._batch.append(("can", bytes(data)))
 
     def _send_loop(self) -> None:
         while (batch := self._outbox.get()) is not None:

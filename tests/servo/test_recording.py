@@ -83,3 +83,28 @@ def test_a_writer_that_died_is_reported_with_its_exit_code(tmp_path):
         for k in range(100000):
             rec.mcap.cycle(k * 0.004, np.zeros((1, 3)), np.zeros((1, 3)), [None])
         rec.close()
+
+
+def test_frames_from_a_notifier_thread_are_all_logged_with_their_channel(tmp_path):
+    import threading
+
+    rec = RunRecording(tmp_path, ["left"], "", {}, 30.0)
+    count = 6000
+
+    def notifier():  # a bus's receive thread, as python-can's Notifier calls the listener
+        for k in range(count):
+            rec.can.on_message_received(can.Message(
+                arbitration_id=0x181 + (k % 6), data=k.to_bytes(4, "little"),
+                is_extended_id=False, channel="vcan0" if k < count // 2 else "vcan1"))
+
+    thread = threading.Thread(target=notifier)
+    thread.start()
+    k = 0
+    while thread.is_alive():  # the run's own records meanwhile, batches going out
+        rec.mcap.cycle(k * 0.004, np.zeros((1, 3)), np.zeros((1, 3)), [None])
+        k += 1
+    thread.join()
+    rec.close()
+    frames = list(can.LogReader(str(tmp_path / "can.log")))
+    assert [int.from_bytes(bytes(f.data), "little") for f in frames] == list(range(count))
+    assert [f.channel for f in frames] == ["vcan0"] * (count // 2) + ["vcan1"] * (count // 2)
