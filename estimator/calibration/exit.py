@@ -75,11 +75,16 @@ class ExitOptions:
     # Huber knee in pixel sigmas: of 1, 1.5, 2 and 3, 1 fitted the exits best over four seeds
     # (the detector's biased markers at strong bends pull least)
     loss_scale: float = 1.0
-    rounds: int = 2
+    # detect and fit this many times, each detection predicting the bands (where they lie,
+    # how much of each shows, the visible-side correction) from the last fit. From the
+    # 0.8 mm / 1.5 deg guess of `bench calibration`, seeds 0-5, the worst exit was
+    # 0.194 mm / 0.246 deg after 2 rounds, 0.075 / 0.093 after 3, 0.056 / 0.079 after 4,
+    # 0.067 / 0.075 after 6 (the detections' own scatter from there on)
+    rounds: int = 4
     # "auto": the configured bending length is kept unless the images reject it, its fitted
-    # value this many standard deviations away. Over seeds 0-3 of `bench calibration`, a
-    # section of uniform curvature gave at most 4.8 (the detector's biases); curvature
-    # varying +/-15 % along it, at least 8.8
+    # value this many standard deviations away. Over seeds 0-5 of `bench calibration` (4
+    # rounds), a section of uniform curvature gave at most 1.3 (the detector's biases);
+    # curvature varying +/-15 % along it, at least 9.8
     bending_length_z: float = 6.5
 
     def __post_init__(self) -> None:
