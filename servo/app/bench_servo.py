@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tempfile
 import time
 from pathlib import Path
@@ -113,6 +114,28 @@ def _session(config: Config, cycles: int, record: bool, paced: bool) -> dict:
     return {k: np.array(v) * 1e6 for k, v in out.items()}
 
 
+def reference_us(repeats: int = 300) -> float:
+    """This machine's speed now: the median time of a fixed piece of interpreter work of
+    the cycle's kind (scalar arithmetic, small lists, a few tiny numpy calls), none of it
+    this project's code. Taken at the start and the end of the run, it tells a slow stretch
+    of a shared machine from a slow cycle: the cycle over it is a ratio that stays put."""
+    times = []
+    a = np.zeros(3)
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        acc = 0.0
+        values = [0.1, 0.2, 0.3]
+        for k in range(300):
+            x, y, z = values
+            c, s = math.cos(x + k), math.sin(y - k)
+            values = [c * y - s * z, s * x + c * z, min(max(z + 1e-3, -1.0), 1.0)]
+            acc += values[0] * values[1]
+        for _ in range(10):
+            a = np.array(values) + a
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)) * 1e6
+
+
 def _stats(v: np.ndarray) -> dict:
     return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
             "mean": float(np.mean(v))}
@@ -124,11 +147,17 @@ def run(config: Config, cycles: int = 2500, paced_cycles: int = 1000) -> dict:
     late the cycle starts (the writer thread works between cycles, under the same
     interpreter lock)."""
     period = config.can.period_s
+    before = reference_us()
     fast = _session(config, cycles, record=False, paced=False)
+    after = reference_us()
     plain = _session(config, paced_cycles, record=False, paced=True)
     recorded = _session(config, paced_cycles, record=True, paced=True)
+    reference = 0.5 * (before + after)
+    compute = fast["control"] + fast["can"]
     return {"instruments": len(config.instruments), "cycles": cycles, "rate_hz": 1.0 / period,
-            "cycle_compute_us": _stats(fast["control"] + fast["can"]),
+            "reference_us": {"before": before, "after": after},
+            "cycle_over_reference": float(np.median(compute)) / reference,
+            "cycle_compute_us": _stats(compute),
             "control_us": _stats(fast["control"]), "can_client_us": _stats(fast["can"]),
             "can_round_trip_us": _stats(fast["trip"]),
             "paced_cycles": paced_cycles,
@@ -170,6 +199,10 @@ def main(config: Config, as_json: bool) -> int:
         print(f"{label:<46}{v['median']:10.1f}{v['p99']:10.1f}{v['mean']:10.1f}")
     print(f"{'writer process, CPU time per cycle':<46}"
           f"{r['recording_writer_us_per_cycle']:>30.1f}")
+    ref = r["reference_us"]
+    print(f"\nthis machine now: the reference work took {ref['before']:.1f} us before the cycles "
+          f"and {ref['after']:.1f} us after;\nthe cycle's median compute is "
+          f"{r['cycle_over_reference']:.2f} times it")
     med = r["cycle_compute_us"]["median"]
     print(f"\n{'target':<46}{'measured':>10}  status")
     print(f"{'cycle compute <= 250 us median':<46}{med:>8.1f}us  "

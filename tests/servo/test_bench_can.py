@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from servo.app.bench_can import bus_load_percent, frame_bits
@@ -46,5 +47,8 @@ def test_bench_servo_reports_the_cycle_cost(config):
         assert 0 < r[key]["median"] <= r[key]["p99"]
     assert r["instruments"] == 2 and r["rate_hz"] == 250.0
     assert r["recording_writer_us_per_cycle"] > 0
+    assert all(v > 0 for v in r["reference_us"].values())
+    assert r["cycle_over_reference"] == pytest.approx(
+        r["cycle_compute_us"]["median"] / np.mean(list(r["reference_us"].values())))
     assert r["recording_share_of_budget"] == pytest.approx(
         r["recording_in_cycle_us"]["mean"] / 250.0)
