@@ -299,7 +299,7 @@ class DriveGroup:
         self.check_setpoints(targets)
         if not self.faulted:
             for d, value in zip(self.drives, targets, strict=True):
-                d.target = int(round(value * d.counts_per_unit))  # spec.to_counts
+                d.target = d.spec.to_counts(value)
         return self._exchange(hold=False)
 
     def _exchange(self, hold: bool) -> Feedback:
