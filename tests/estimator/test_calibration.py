@@ -12,7 +12,12 @@ from estimator import make_camera
 from estimator.calibration import CalibrationError
 from estimator.calibration.board import Board, detect_board
 from estimator.calibration.colours import hsv_mask, learn_colours, sample_masks
-from estimator.calibration.exit import ExitOptions, calibrate_exits, calibration_poses
+from estimator.calibration.exit import (
+    ExitOptions,
+    _rounds,
+    calibrate_exits,
+    calibration_poses,
+)
 from estimator.calibration.intrinsics import calibrate_camera
 from estimator.camera import CameraIntrinsics
 from estimator.model import InstrumentModel
@@ -167,6 +172,16 @@ def test_exits_and_backlash_are_recovered(config, exit_views):
         assert 0.0 <= r.bending_length_z < ExitOptions().bending_length_z
         assert not r.bending_length_fitted and r.geometry.bending_length_mm == \
             g.bending_length_mm
+    # converged: detecting once more from the result (where each band shows and how much
+    # of it, predicted from the fit) and fitting again hardly moves the exits (after two
+    # rounds instead of the default four, the next one moved them 0.088 mm / 0.077 deg)
+    q = np.array([[np.asarray(r, float) for r in row] for row in readings])
+    fixed = dataclasses.replace(ExitOptions(), fit_bending_length=False)
+    again = _rounds(make_camera(config.camera), list(start.instruments), list(config.markers),
+                    images, q, np.asarray(sides, float), [fixed] * len(results), results, 1)
+    for r, a in zip(results, again, strict=True):
+        moved = np.linalg.solve(r.geometry.T_cam_exit, a.geometry.T_cam_exit)
+        assert np.linalg.norm(moved[:3, 3]) < 0.04 and angle_deg(moved[:3, :3]) < 0.06
 
 
 def test_a_section_of_varying_curvature_gets_its_effective_bending_length(config):
