@@ -68,7 +68,7 @@ class InstrumentTruth:
     q: np.ndarray  # (3,)
     p_cam_points: np.ndarray  # A, B, C in C0, (3, 3) mm
     pixels: np.ndarray  # (3, 2), NaN where not in front of the camera
-    visible: np.ndarray  # (3,) bool
+    visible: np.ndarray | None  # (3,) bool; None when the render was asked not to test it
 
 
 class EndoscopeRenderer:
@@ -193,16 +193,19 @@ class EndoscopeRenderer:
         specular = (ks * irradiance * ndv ** shininess)[..., None]
         return 255.0 * (1.0 - np.exp(-s.tone * (diffuse + specular))) ** (1.0 / s.gamma)
 
-    def render(self, qs: list[np.ndarray], index: int, at_rest: bool = False
-               ) -> tuple[np.ndarray, list[InstrumentTruth]]:
+    def render(self, qs: list[np.ndarray], index: int, at_rest: bool = False,
+               visibility: bool = True) -> tuple[np.ndarray, list[InstrumentTruth]]:
         """The frame (H, W, 3) uint8 BGR and the truth of each instrument at joints ``qs``.
         Motion blur follows each tip's motion since the previous frame, unless the frame is
-        a still taken ``at_rest`` (as a calibration's are)."""
+        a still taken ``at_rest`` (as a calibration's are). ``visibility`` False skips the
+        markers' visibility test (a second drawing of every facet, into a label image):
+        ``visible`` is None then, the frame itself the same."""
         if at_rest:
             self._previous_tips = [None] * len(self.shapes)
         frame = self.background.copy()
         label = self._label
-        label[:] = 0
+        if visibility:
+            label[:] = 0
         parts = [self._facets(shape, q, k) for k, (shape, q) in enumerate(zip(
             self.shapes, qs, strict=True))]
         depth = np.concatenate([p[0] for p in parts])
@@ -210,19 +213,23 @@ class EndoscopeRenderer:
         colours = np.concatenate([p[2] for p in parts]).tolist()
         labels = np.concatenate([p[3] for p in parts]).tolist()
         order = np.argsort(-depth, kind="stable").tolist()  # far to near: painter's algorithm
-        for i in order:
-            cv2.fillConvexPoly(frame, corners[i], colours[i], cv2.LINE_8, 4)
-            cv2.fillConvexPoly(label, corners[i], labels[i], cv2.LINE_8, 4)
-        truths = [self._truth(shape, q, k, part, label) for k, (shape, q, part) in enumerate(
-            zip(self.shapes, qs, parts, strict=True))]
+        if visibility:
+            for i in order:
+                cv2.fillConvexPoly(frame, corners[i], colours[i], cv2.LINE_8, 4)
+                cv2.fillConvexPoly(label, corners[i], labels[i], cv2.LINE_8, 4)
+        else:
+            for i in order:
+                cv2.fillConvexPoly(frame, corners[i], colours[i], cv2.LINE_8, 4)
+        truths = [self._truth(shape, q, k, part, label if visibility else None)
+                  for k, (shape, q, part) in enumerate(zip(self.shapes, qs, parts, strict=True))]
         self._post(frame, parts, truths, index)
         return frame, truths
 
     def _truth(self, shape, q, k, part, label) -> InstrumentTruth:
         points = shape.points(q)
         pixels, valid = self.camera.project(points)
-        visible = np.zeros(3, bool)
-        if self.settings.markers:
+        visible = None if label is None else np.zeros(3, bool)
+        if self.settings.markers and label is not None:
             _, _, _, _, material, centre, _ = part
             h, w = self.size
             for m in range(3):

@@ -66,7 +66,7 @@ class SimCamera:
                 continue
             capture = time.monotonic()
             qs = [self.bank.true_q(n) for n in self.names]
-            image, truths = self.renderer.render(qs, k)
+            image, truths = self.renderer.render(qs, k, visibility=False)
             ok, jpeg = self._cv2.imencode(".jpg", image, [self._cv2.IMWRITE_JPEG_QUALITY, 90])
             if ok:
                 self.server.send(k, capture, jpeg.tobytes())

@@ -70,7 +70,7 @@ class _Estimator:
 
         from .images import annotate
 
-        image, truths = self.renderer.render(c.true_q, c.frame)
+        image, truths = self.renderer.render(c.true_q, c.frame, visibility=False)
         t0 = time.perf_counter()
         estimates = self.pipeline.step(image, c.prior, c.time_s)
         latency = time.perf_counter() - t0

@@ -71,6 +71,20 @@ def test_frames_are_deterministic_per_seed_and_carry_their_truth(config):
         np.testing.assert_allclose(tr.pixels, uv)
 
 
+def test_a_frame_without_the_visibility_test_is_the_same_frame(config):
+    seq = make_sequence(config, 12, seed=2)
+    a, b = make_renderer(config, seed=2), make_renderer(config, seed=2)
+    for k in range(12):  # a run of frames: the motion blur follows the tips between them
+        qs = [q[k] for q in seq.q_true]
+        image_a, truth_a = a.render(qs, k)
+        image_b, truth_b = b.render(qs, k, visibility=False)
+        np.testing.assert_array_equal(image_a, image_b)
+        for ta, tb in zip(truth_a, truth_b, strict=True):
+            assert ta.visible is not None and tb.visible is None
+            np.testing.assert_array_equal(ta.p_cam_points, tb.p_cam_points)
+            np.testing.assert_array_equal(ta.pixels, tb.pixels)
+
+
 def test_a_marker_hidden_behind_the_other_instrument_is_not_visible(config):
     seq = make_sequence(config, 300, seed=0)
     renderer = make_renderer(config, seed=0)
