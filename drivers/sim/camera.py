@@ -213,13 +213,10 @@ class EndoscopeRenderer:
         colours = np.concatenate([p[2] for p in parts]).tolist()
         labels = np.concatenate([p[3] for p in parts]).tolist()
         order = np.argsort(-depth, kind="stable").tolist()  # far to near: painter's algorithm
-        if visibility:
-            for i in order:
-                cv2.fillConvexPoly(frame, corners[i], colours[i], cv2.LINE_8, 4)
+        for i in order:
+            cv2.fillConvexPoly(frame, corners[i], colours[i], cv2.LINE_8, 4)
+            if visibility:
                 cv2.fillConvexPoly(label, corners[i], labels[i], cv2.LINE_8, 4)
-        else:
-            for i in order:
-                cv2.fillConvexPoly(frame, corners[i], colours[i], cv2.LINE_8, 4)
         truths = [self._truth(shape, q, k, part, label if visibility else None)
                   for k, (shape, q, part) in enumerate(zip(self.shapes, qs, parts, strict=True))]
         self._post(frame, parts, truths, index)
