@@ -216,8 +216,10 @@ class MarkerDetector:
         for i, (model, q) in enumerate(zip(self.models, q_predicted, strict=True)):
             f, code = parts[i]
             uv, ok = self.camera.project(model.points(q))
-            centre_uv, cok = self.camera.project(f.centre)
-            areas = quad_areas(f.corners)
+            on_band = code != 4 * i + 1  # only the bands' facets are looked at from here
+            code = code[on_band]
+            centre_uv, cok = self.camera.project(f.centre[on_band])
+            areas = quad_areas(f.corners[on_band])
             px = np.clip(np.round(np.nan_to_num(centre_uv) * scale).astype(int), 0,
                          [w - 1, h - 1])
             at = label[px[:, 1], px[:, 0]].astype(np.int32)
