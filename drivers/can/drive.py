@@ -137,6 +137,7 @@ class DriveGroup:
             node.emcy.add_callback(lambda err, d=drive: self._on_emcy(d, err))
             node.nmt.add_heartbeat_callback(lambda state, d=drive: self._on_heartbeat(d))
             self.drives.append(drive)
+        # the joint ranges as plain pairs, for the per-cycle setpoint check
         self._ranges = [(d.spec.lower, d.spec.upper) for d in self.drives]
 
     # -- start-up ------------------------------------------------------------------------

@@ -11,6 +11,10 @@ cycles paced by the wall clock, as the real loop runs them: what the cycle itsel
 the true tips every fourth cycle, supervisor states, the estimates; and each batch handed to
 the sender thread), the writer process's CPU time per cycle, and how much later the cycles
 start with the recording on than without it.
+
+A fixed reference work (`reference_us`, none of this project's code) is timed before and
+after the back-to-back cycles: on a shared machine whose speed drifts, the cycle's compute
+over it is the figure to compare between runs.
 """
 
 from __future__ import annotations
@@ -123,13 +127,11 @@ def reference_us(repeats: int = 300) -> float:
     a = np.zeros(3)
     for _ in range(repeats):
         t0 = time.perf_counter()
-        acc = 0.0
         values = [0.1, 0.2, 0.3]
         for k in range(300):
             x, y, z = values
             c, s = math.cos(x + k), math.sin(y - k)
             values = [c * y - s * z, s * x + c * z, min(max(z + 1e-3, -1.0), 1.0)]
-            acc += values[0] * values[1]
         for _ in range(10):
             a = np.array(values) + a
         times.append(time.perf_counter() - t0)

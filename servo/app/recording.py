@@ -4,11 +4,12 @@
 Encoding a cycle's telemetry (CDR, MCAP records, zstd) and a candump line for each of its
 thirteen CAN frames costs more interpreter time than the cycle itself; on a writer thread it
 would still hold the interpreter lock against the loop. So `RunRecording` only batches what
-it is given, as plain values (a CAN frame as a tuple, a camera frame as its JPEG), and sends
-each batch to a spawned process that owns the files and writes them with `Recorder` and
-python-can's candump writer. Batches go at least every `BATCH_PERIOD_S` of wall time; the
-process flushes the MCAP file every 0.5 s, so a crash loses little, and a run that dies
-leaves the writer to finish the files from what it received.
+it is given, as plain values (CAN frames packed, one run per channel, joining the batch when
+it is sent; a camera frame as its JPEG), and sends each batch to a spawned process that owns
+the files and writes them with `Recorder` and python-can's candump writer. Batches go at
+least every `BATCH_PERIOD_S` of wall time; the process flushes the MCAP file every 0.5 s, so
+a crash loses little, and a run that dies leaves the writer to finish the files from what it
+received.
 
 A failure on the writer's side (a full disk, a video that cannot be opened) is raised on
 the run's next batch; a writer that died is reported with its exit code.
