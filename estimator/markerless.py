@@ -157,25 +157,31 @@ class MarkerlessDetector:
         return False
 
     def _profile(self, mask, origin, direction, t_values) -> np.ndarray:
+        """The likelihood sampled along ``origin + t * direction``; NaN where a sample is
+        not within the image (no crossing is found there: the image's border is never
+        taken for the silhouette's)."""
         pts = origin[None, :] + t_values[:, None] * direction[None, :]
         map_x = pts[:, 0].astype(np.float32).reshape(1, -1)
         map_y = pts[:, 1].astype(np.float32).reshape(1, -1)
-        return cv2.remap(mask, map_x, map_y, cv2.INTER_LINEAR, borderValue=-1.0)[0]
+        v = cv2.remap(mask, map_x, map_y, cv2.INTER_LINEAR, borderValue=0.0)[0]
+        h, w = mask.shape
+        within = (pts[:, 0] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] >= 0) & \
+            (pts[:, 1] <= h - 1)
+        return np.where(within, v, np.nan)
 
     def _centre_offset(self, mask, origin, normal, half_px) -> tuple[float, float] | None:
         """(offset of the centre line along the normal from ``origin``, its sigma in px).
 
         Each silhouette edge is sought near where the prediction puts it (+/- the search);
         with both, the centre is their midpoint, if the width fits the predicted diameter;
-        with one (the other merged into the other instrument or a glint), the centre is that
-        edge moved inward by the predicted radius, with a wider sigma.
+        with one (the other merged into the other instrument or a glint, or outside the
+        image), the centre is that edge moved inward by the predicted radius, with a wider
+        sigma.
         """
         st = self.settings
         reach = half_px + st.search_px
         ts = np.arange(-reach, reach + st.step_px, st.step_px)
-        v = self._profile(mask, origin, normal, ts)
-        if np.any(v < 0):  # the profile leaves the image
-            return None
+        v = self._profile(mask, origin, normal, ts)  # an edge outside the image is not found
         edges = []
         for side in (-1.0, 1.0):
             target = side * half_px
@@ -224,14 +230,13 @@ class MarkerlessDetector:
         reach = st.search_px + half_px
         ts = np.arange(predicted - reach, predicted + reach + st.step_px, st.step_px)
         v = self._profile(mask, uv_end[0], t_img, ts)
-        if np.any(v < 0):
-            return None
-        inside = v > 0.5
+        inside, outside = v > 0.5, v <= 0.5  # both False outside the image
         # the inside-to-outside transition nearest the predicted end, with tube behind it
+        # (a silhouette that runs out of the image has no end in it)
         run = int(math.ceil(3.0 / st.step_px))
         best = None
         for k in range(run, len(ts)):
-            if inside[k - 1] and not inside[k] and inside[k - run:k].all():
+            if outside[k] and inside[k - run:k].all():
                 t = _crossing(ts[k - 1], v[k - 1], ts[k], v[k])
                 if best is None or abs(t - predicted) < abs(best - predicted):
                     best = t

@@ -44,6 +44,25 @@ def test_the_tip_end_is_measured_along_the_instrument(config):
     assert np.linalg.norm(found.pixels[2] - exit_uv) < np.linalg.norm(predicted - exit_uv) - 2
 
 
+def test_a_tip_end_near_the_image_border_is_measured_and_the_border_is_not_an_end(config):
+    """The search past the end runs out of the image: the end inside is still found, where
+    the whole image finds it; a silhouette cut by the border has no end."""
+    detector, model, image, end_uv, half = _silhouette(config, 1.0)
+    mask = detector.segment(image)
+    whole = detector._instrument(mask, model, Q, [])
+    t = end_uv - detector.camera.project(model.centreline(Q, np.array([
+        model.total_length_mm(Q) - 3.0]))[0])[0][0]
+    assert t[0] > 3 * abs(t[1])  # the distal part points right: crop the right side
+    # the border 6 px past the silhouette's end (its round cap), within the search's reach
+    width = int(end_uv[0] + half + 6)
+    assert width + 6 < end_uv[0] + half + detector.settings.search_px < mask.shape[1]
+    near = detector._instrument(mask[:, :width], model, Q, [])
+    assert _tip_measured(whole, detector) and _tip_measured(near, detector)
+    np.testing.assert_allclose(near.pixels, whole.pixels, atol=1e-9)
+    cut = detector._instrument(mask[:, :int(end_uv[0])], model, Q, [])
+    assert not _tip_measured(cut, detector)
+
+
 def test_a_tip_end_against_the_other_instrument_is_not_taken_as_the_end(config):
     """Where the silhouette ends at another instrument's predicted silhouette, that one may
     hide the tip (or merge with it): C is then pinned across the instrument only."""
