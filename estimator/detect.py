@@ -24,7 +24,9 @@ the whole frame):
    result estimates the projection of the axis point the model uses.
 
 The pixel noise reported with each point grows when the blob is smaller than the band would
-be (partly occluded, at the image edge) and with the size of the visible-side correction.
+be (partly occluded, at the image edge), when it is larger than the band's predicted visible
+part (something else of its colour joined it) and with the size of the visible-side
+correction.
 Nothing is an exception: a marker not found is NaN.
 """
 
@@ -78,6 +80,15 @@ class DetectorSettings:
     # its size is taken as its 1-sigma error (measured on rendered views: 0.9 px RMS for
     # 10-15 px corrections, 2.2 px beyond 25 px)
     bias_uncertainty: float = 0.06
+    # a blob up to this much larger than the band's predicted visible area is the band
+    # (the prediction is coarse); beyond, the excess is taken as not the band (`_excess`).
+    # Predicted at the true joints (`bench images` ideal scenes, seeds 1 and 3), bands found
+    # within 2 px of the expected centroid are 1.19-1.27 times the predicted area at the
+    # 95th percentile, 1.28-1.38 at the 99th; three in four of those more than 4 px off are
+    # above 1.42. Over seeds 0-5 this took the worst axis of the ideal scene from 0.437 to
+    # 0.260 mm and of the realistic one from 0.495 to 0.463 mm; at 1.15 the ideal one fell
+    # further (0.238) but the realistic seed 1 rose to 0.593 mm (its blur grows the blobs).
+    area_tolerance: float = 1.3
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,9 +137,10 @@ class MarkerDetector:
     def detect(self, image: np.ndarray, q_predicted: list[np.ndarray]) -> list[MarkerDetection]:
         """Markers of each instrument, given each one's predicted joints (3,)."""
         h, w = image.shape[:2]
-        predictions, partial, covering = [], [], []
+        predictions, partial, covering, sizes = [], [], [], []
         for pred in self._predict(q_predicted):
             predictions.append(pred[:3])
+            sizes.append(pred[4])
             # the less of a band is in view, the less its centroid can be trusted: the
             # occlusion is predicted from a coarse model, never exactly
             visible_fraction, band_size = pred[3:5]
@@ -156,11 +168,22 @@ class MarkerDetector:
                 base = self.settings.sigma_px * float(np.clip(math.sqrt(max(ratio, 1.0)),
                                                               1.0, 5.0))
                 sigma[m] = math.hypot(base, float(partial[i][m]),
-                                      self.settings.bias_uncertainty * math.hypot(*bias[m]))
+                                      self.settings.bias_uncertainty * math.hypot(*bias[m]),
+                                      self._excess(a, expected[m], float(sizes[i][m])))
             found = np.isfinite(pixels[:, 0]).any()
             self._missing[i] = 0 if found else self._missing[i] + 1
             out.append(MarkerDetection(pixels, sigma, area, full[i]))
         return out
+
+    def _excess(self, area: float, expected: float, band_size: float) -> float:
+        """The centroid's error when the blob is larger than the band's predicted visible
+        part: something else of its colour joined it (another instrument's band of the same
+        colour where they cross, a part of it the prediction hid). A share ``f`` of the blob
+        that is not the band moves the centroid by up to ``f`` times the band's size."""
+        limit = self.settings.area_tolerance * expected
+        if area <= limit or area <= 0:
+            return 0.0
+        return (area - limit) / area * band_size
 
     def _drop_cut_bands(self, predictions, claims: dict, covering) -> None:
         """Drop the bands largely under another instrument whose own bands lie off their

@@ -1,3 +1,5 @@
+import math
+
 import cv2
 import numpy as np
 import pytest
@@ -156,3 +158,28 @@ def test_the_reported_noise_grows_with_the_visible_side_correction(config, scene
     assert np.all(pairs[:, 1] >= floor - 1e-9)
     big = pairs[:, 0] > np.median(pairs[:, 0])
     assert np.median(pairs[big, 1]) > np.median(pairs[~big, 1])
+
+
+def test_a_blob_larger_than_the_band_can_show_is_reported_less_certain(config, scene):
+    """Something of the band's colour joined to its blob (another instrument's band where
+    they cross): the centroid moves, and the reported noise grows to cover the move."""
+    _, frames, models = scene
+    det = _detector(config, models)
+    assert det._excess(100.0, 100.0, 10.0) == 0.0
+    assert det._excess(det.settings.area_tolerance * 100.0, 100.0, 10.0) == 0.0
+    assert det._excess(260.0, 100.0, 10.0) == pytest.approx((260 - 130) / 260 * 10)
+    image, truth = frames[5]
+    reference = det.detect(image, [tr.q for tr in truth])[0]
+    m = next(m for m in range(3) if truth[0].visible[m] and np.isfinite(reference.sigma_px[m]))
+    size = math.sqrt(reference.area_px[m])
+    spec = config.markers[0].markers[m]
+    blob = reference.pixels[m] + det._predict([tr.q for tr in truth])[0][1][m]
+    patched = image.copy()
+    centre = np.round(blob + (0.75 * size, 0.0)).astype(int)
+    cv2.circle(patched, (int(centre[0]), int(centre[1])), int(0.4 * size),
+               tuple(int(v) for v in spec.color_bgr), -1)
+    found = _detector(config, models).detect(patched, [tr.q for tr in truth])[0]
+    assert found.area_px[m] > det.settings.area_tolerance * reference.area_px[m]
+    moved = float(np.hypot(*(found.pixels[m] - reference.pixels[m])))
+    assert moved > 2.0 * reference.sigma_px[m]  # the join moved it well beyond its noise
+    assert found.sigma_px[m] > moved / 2.0  # and the noise now reported covers the move
