@@ -182,18 +182,13 @@ class MarkerlessDetector:
         reach = half_px + st.search_px
         ts = np.arange(-reach, reach + st.step_px, st.step_px)
         v = self._profile(mask, origin, normal, ts)  # an edge outside the image is not found
+        a, b = v[:-1], v[1:]
         edges = []
         for side in (-1.0, 1.0):
-            target = side * half_px
-            best = None
-            for k in range(len(ts) - 1):
-                inner, outer = (k + 1, k) if side < 0 else (k, k + 1)
-                if v[inner] > 0.5 >= v[outer]:
-                    t = _crossing(ts[k], v[k], ts[k + 1], v[k + 1])
-                    if abs(t - target) <= st.search_px and (best is None or
-                                                            abs(t - target) < abs(best - target)):
-                        best = t
-            edges.append(best)
+            # inside to outside, walking outward: toward -t on the low side, +t on the high
+            inward = (b > 0.5) & (a <= 0.5) if side < 0 else (a > 0.5) & (b <= 0.5)
+            edges.append(_nearest_crossing(ts, v, np.flatnonzero(inward), side * half_px,
+                                           st.search_px))
         lo, hi = edges
         if lo is not None and hi is not None:
             width = hi - lo
@@ -234,12 +229,10 @@ class MarkerlessDetector:
         # the inside-to-outside transition nearest the predicted end, with tube behind it
         # (a silhouette that runs out of the image has no end in it)
         run = int(math.ceil(3.0 / st.step_px))
-        best = None
-        for k in range(run, len(ts)):
-            if outside[k] and inside[k - run:k].all():
-                t = _crossing(ts[k - 1], v[k - 1], ts[k], v[k])
-                if best is None or abs(t - predicted) < abs(best - predicted):
-                    best = t
+        behind = np.concatenate([[0], np.cumsum(inside)])  # inside samples before each
+        k = np.arange(run, len(ts))
+        ends = k[outside[run:] & (behind[k] - behind[k - run] == run)]
+        best = _nearest_crossing(ts, v, ends - 1, predicted, math.inf)
         if best is None:
             return None
         if self._under(uv_end[0] + best * t_img, blocked, st.end_margin_px):
@@ -247,8 +240,15 @@ class MarkerlessDetector:
         return best - predicted
 
 
-def _crossing(t0: float, v0: float, t1: float, v1: float) -> float:
-    """Where the profile crosses 0.5 between two samples (linear)."""
-    if v1 == v0:
-        return 0.5 * (t0 + t1)
-    return t0 + (0.5 - v0) * (t1 - t0) / (v1 - v0)
+def _nearest_crossing(ts: np.ndarray, v: np.ndarray, k: np.ndarray, target: float,
+                      within: float) -> float | None:
+    """Of the 0.5 crossings between samples ``k`` and ``k + 1`` (each a change of side, so
+    the values differ), the one nearest ``target`` and no further than ``within``; the
+    first of equals. None without one."""
+    if not k.size:
+        return None
+    t0, v0, v1 = ts[k], v[k], v[k + 1]
+    t = t0 + (0.5 - v0) * (ts[k + 1] - t0) / (v1 - v0)
+    d = np.abs(t - target)
+    best = int(np.argmin(d))
+    return float(t[best]) if d[best] <= within else None
