@@ -78,7 +78,7 @@ class MarkerlessDetector:
         return cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (3, 3), 0.8)
 
     def detect(self, image: np.ndarray, q_predicted: list[np.ndarray]) -> list[MarkerlessDetection]:
-        mask = self.segment(image)
+        mask = _Segmented(self, image)  # the likelihood where the profiles look, no more
         others = [self._footprint(m, q) for m, q in zip(self.models, q_predicted, strict=True)]
         out = []
         for i, (model, q) in enumerate(zip(self.models, q_predicted, strict=True)):
@@ -163,7 +163,10 @@ class MarkerlessDetector:
         pts = origin[None, :] + t_values[:, None] * direction[None, :]
         map_x = pts[:, 0].astype(np.float32).reshape(1, -1)
         map_y = pts[:, 1].astype(np.float32).reshape(1, -1)
-        v = cv2.remap(mask, map_x, map_y, cv2.INTER_LINEAR, borderValue=0.0)[0]
+        if isinstance(mask, _Segmented):
+            v = mask.sample(map_x, map_y)
+        else:
+            v = cv2.remap(mask, map_x, map_y, cv2.INTER_LINEAR, borderValue=0.0)[0]
         h, w = mask.shape
         within = (pts[:, 0] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] >= 0) & \
             (pts[:, 1] <= h - 1)
@@ -238,6 +241,35 @@ class MarkerlessDetector:
         if self._under(uv_end[0] + best * t_img, blocked, st.end_margin_px):
             return None
         return best - predicted
+
+
+class _Segmented:
+    """``MarkerlessDetector.segment`` of an image, computed only around the samples a
+    profile asks for: the few profiles of a frame look at a small part of it. Each patch
+    reaches 2 px beyond its samples (the bilinear step needs 1, the 3x3 blur 1 more), so
+    what is sampled is what the whole image's segmentation gives, bit for bit."""
+
+    MARGIN_PX = 2
+
+    def __init__(self, detector: MarkerlessDetector, image: np.ndarray) -> None:
+        self.detector = detector
+        self.image = image
+        self.shape = image.shape[:2]
+
+    def sample(self, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
+        """Bilinear samples at (map_x, map_y) (1, N) float32; 0 outside the image."""
+        h, w = self.shape
+        m = self.MARGIN_PX
+        x0 = max(int(math.floor(float(map_x.min()))) - m, 0)
+        y0 = max(int(math.floor(float(map_y.min()))) - m, 0)
+        x1 = min(int(math.ceil(float(map_x.max()))) + m, w - 1)
+        y1 = min(int(math.ceil(float(map_y.max()))) + m, h - 1)
+        if x1 < x0 or y1 < y0:  # every sample outside the image
+            return np.zeros(map_x.shape[1], np.float32)
+        patch = self.detector.segment(self.image[y0:y1 + 1, x0:x1 + 1])
+        # whole pixels off float32 coordinates: exact, so the interpolation is the same
+        return cv2.remap(patch, map_x - np.float32(x0), map_y - np.float32(y0),
+                         cv2.INTER_LINEAR, borderValue=0.0)[0]
 
 
 def _nearest_crossing(ts: np.ndarray, v: np.ndarray, k: np.ndarray, target: float,

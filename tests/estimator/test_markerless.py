@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 
 from estimator import InstrumentModel, make_camera
-from estimator.markerless import MarkerlessDetector
+from estimator.markerless import MarkerlessDetector, _Segmented
 
 Q = np.array([10.0, 0.4, 0.6])
 
@@ -107,3 +107,22 @@ def test_the_tip_is_sought_where_the_centre_line_was_found_at_b(config):
     assert (truth[2] - predicted[2]) @ n > detector.settings.search_px  # beyond its search
     assert np.all(np.isfinite(found.pixels))
     assert abs((found.pixels[2] - truth[2]) @ n) < 1.5
+
+
+def test_the_segmentation_around_a_profile_is_the_whole_images(config):
+    """`detect` segments only the patches its profiles look at: sampled there, the
+    likelihood is the whole image's, bit for bit, to the image's border and beyond it."""
+    detector, model, image, _, _ = _silhouette(config, 1.0)
+    rng = np.random.default_rng(3)
+    image = np.clip(image.astype(int) + rng.integers(-40, 40, image.shape), 0, 255).astype(
+        np.uint8)  # grain, so every pixel matters
+    whole = detector.segment(image)
+    patches = _Segmented(detector, image)
+    h, w = whole.shape
+    ts = np.arange(-30.0, 30.5, 0.5)
+    for _ in range(200):
+        origin = rng.uniform([-20.0, -20.0], [w + 20.0, h + 20.0])
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        direction = np.array([np.cos(angle), np.sin(angle)])
+        np.testing.assert_array_equal(detector._profile(patches, origin, direction, ts),
+                                      detector._profile(whole, origin, direction, ts))
