@@ -55,10 +55,12 @@ class MarkerlessSettings:
 
 @dataclass(frozen=True, eq=False)
 class MarkerlessDetection:
-    """``pixels`` (3, 2) NaN where not measured; ``pixel_cov`` (3, 2, 2) px^2."""
+    """``pixels`` (3, 2) NaN where not measured; ``pixel_cov`` (3, 2, 2) px^2;
+    ``tip_end``: whether C was measured along the instrument too (by the tip's end)."""
 
     pixels: np.ndarray
     pixel_cov: np.ndarray
+    tip_end: bool = False
 
 
 class MarkerlessDetector:
@@ -124,6 +126,7 @@ class MarkerlessDetector:
         pixels = np.full((3, 2), np.nan)
         cov = np.full((3, 2, 2), np.nan)
         lead = 0.0  # how far across B's centre line lay from its prediction
+        tip_end = False
         for m in range(3):
             if not ok[m] or not np.isfinite(half[m]):
                 continue
@@ -143,10 +146,11 @@ class MarkerlessDetector:
                 if shift is not None:
                     point = point + shift * t[m]
                     along_sigma = st.sigma_tip_px
+                    tip_end = True
             pixels[m] = point
             cov[m] = across_sigma ** 2 * np.outer(n[m], n[m]) + along_sigma ** 2 * \
                 np.outer(t[m], t[m])
-        return MarkerlessDetection(pixels, cov)
+        return MarkerlessDetection(pixels, cov, tip_end)
 
     def _under(self, point: np.ndarray, blocked, margin_px: float) -> bool:
         """Whether ``point`` lies within ``margin_px`` of any of the ``blocked`` predicted

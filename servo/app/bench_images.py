@@ -113,6 +113,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     for method in methods:
         pipeline = ImagePipeline(estimator_config or config, method, spec["estimator_camera"])
         errors, latency, valid_all, wrong, nees, spread = [], [], [], 0, [], []
+        unseen_end = 0  # marker-less: invalid where all markers show, the tip's end unseen
         by_frame = np.full((frames, len(models), 3), np.nan)
         frames_in = rendered if method == "marker" else [
             (p[0], r[1]) for p, r in zip(plain, rendered, strict=True)]
@@ -124,6 +125,9 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                 err = e.p_cam_tip - tr.p_cam_points[2]
                 if tr.visible.all():
                     valid_all.append(e.valid)
+                    if method == "markerless" and not e.valid and \
+                            not pipeline.last_detections[i].tip_end:
+                        unseen_end += 1
                 if e.valid:
                     errors.append(err)
                     by_frame[k, i] = err
@@ -138,6 +142,8 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
             "errors_by_frame_mm": by_frame,  # (frames, instruments, 3), NaN where invalid
             "valid_fraction": float(np.mean(valid_all)) if valid_all else float("nan"),
             "all_visible_frames": len(valid_all),
+            "invalid_all_visible": int(len(valid_all) - sum(valid_all)),
+            "invalid_tip_end_unseen": unseen_end if method == "markerless" else None,
             "wrong_frames": wrong,
             "consistency": consistency(errors, np.array(nees), np.array(spread)),
             "latency_ms": {"median": float(np.median(latency)),
@@ -198,6 +204,14 @@ def print_table(r: dict) -> None:
         verdict = "differ" if mw["significant_at_0.05"] else "do not differ"
         print(f"{name}: marker vs marker-less 3D errors {verdict} significantly "
               f"(Mann-Whitney U = {mw['u']:.0f}, p = {mw['p_value']:.3g})")
+    for name, seq in r["sequences"].items():
+        m = seq["markerless"]
+        invalid = m["invalid_all_visible"]
+        if invalid:
+            print(f"{name}, marker-less: {invalid} of {m['all_visible_frames']} estimates "
+                  f"invalid where all markers show, {m['invalid_tip_end_unseen']} of them "
+                  "with the tip's end not seen (behind the other instrument, out of the "
+                  "image)")
     print(f"\n{'target':<52}{'measured':>10}  status")
     for method, label in (("marker", "marker-based"), ("markerless", "marker-less")):
         worst = max(r["sequences"]["realistic"][method]["rms_mm"].values())

@@ -30,7 +30,9 @@ def _tip_measured(detection, detector) -> bool:
     cov = detection.pixel_cov[2]
     along = np.sqrt(np.max(np.linalg.eigvalsh(cov)))
     assert np.all(np.isfinite(detection.pixels[2]))  # measured across either way
-    return abs(along - detector.settings.sigma_tip_px) < 1e-6
+    measured = abs(along - detector.settings.sigma_tip_px) < 1e-6
+    assert detection.tip_end == measured  # and the detection says so
+    return measured
 
 
 def test_the_tip_end_is_measured_along_the_instrument(config):

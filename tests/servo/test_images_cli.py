@@ -96,6 +96,11 @@ def test_image_benchmark_json_has_the_promised_keys(config):
             assert set(m["latency_ms"]) == {"median", "p99"}
             assert set(m["consistency"]) == {"nees_mean", "nees_median", "beyond_95_percent",
                                              "error_over_spread"}
+            assert 0 <= m["invalid_all_visible"] <= m["all_visible_frames"]
+            if method == "markerless":  # why they were invalid: the tip's end unseen or not
+                assert 0 <= m["invalid_tip_end_unseen"] <= m["invalid_all_visible"]
+            else:
+                assert m["invalid_tip_end_unseen"] is None
         assert "p_value" in r["sequences"][name]["mann_whitney"]
 
 
