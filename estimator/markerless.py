@@ -264,10 +264,14 @@ class _Segmented:
         """Bilinear samples at (map_x, map_y) (1, N) float32; 0 outside the image."""
         h, w = self.shape
         m = self.MARGIN_PX
-        x0 = max(int(math.floor(float(map_x.min()))) - m, 0)
-        y0 = max(int(math.floor(float(map_y.min()))) - m, 0)
-        x1 = min(int(math.ceil(float(map_x.max()))) + m, w - 1)
-        y1 = min(int(math.ceil(float(map_y.max()))) + m, h - 1)
+        finite = np.isfinite(map_x) & np.isfinite(map_y)  # a NaN sample gives 0, as remap's
+        if not finite.any():
+            return np.zeros(map_x.shape[1], np.float32)
+        xs, ys = map_x[finite], map_y[finite]
+        x0 = max(int(math.floor(float(xs.min()))) - m, 0)
+        y0 = max(int(math.floor(float(ys.min()))) - m, 0)
+        x1 = min(int(math.ceil(float(xs.max()))) + m, w - 1)
+        y1 = min(int(math.ceil(float(ys.max()))) + m, h - 1)
         if x1 < x0 or y1 < y0:  # every sample outside the image
             return np.zeros(map_x.shape[1], np.float32)
         patch = self.detector.segment(self.image[y0:y1 + 1, x0:x1 + 1])

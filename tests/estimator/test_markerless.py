@@ -128,3 +128,9 @@ def test_the_segmentation_around_a_profile_is_the_whole_images(config):
         direction = np.array([np.cos(angle), np.sin(angle)])
         np.testing.assert_array_equal(detector._profile(patches, origin, direction, ts),
                                       detector._profile(whole, origin, direction, ts))
+    # a degenerate direction (the tube seen end-on) samples nothing, in both
+    for direction in (np.array([np.nan, np.nan]), np.array([np.nan, 1.0])):
+        got = detector._profile(patches, np.array([300.0, 200.0]), direction, ts)
+        np.testing.assert_array_equal(got, detector._profile(whole, np.array([300.0, 200.0]),
+                                                             direction, ts))
+        assert np.isnan(got).all()
