@@ -296,11 +296,17 @@ class MarkerDetector:
         if x1 <= x0 or y1 <= y0:
             return found
         hsv = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV)
+        # 16-bit labels halve the labelling's time; 8-connected components of an h x w image
+        # are at most ceil(h / 2) ceil(w / 2) (one pixel in every 2 x 2 block), so the
+        # labels (and the background's) fit in 16 bits below that
+        h_win, w_win = hsv.shape[:2]
+        labels = cv2.CV_16U if ((h_win + 1) // 2) * ((w_win + 1) // 2) < 65535 else cv2.CV_32S
         for m, ranges in enumerate(self._ranges):
             mask = cv2.inRange(hsv, *ranges[0])
             for lo, hi in ranges[1:]:
                 mask |= cv2.inRange(hsv, lo, hi)
-            n, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
+            n, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8,
+                                                                      ltype=labels)
             for k in range(1, n):
                 area = float(stats[k, cv2.CC_STAT_AREA])
                 box = stats[k, cv2.CC_STAT_WIDTH] * stats[k, cv2.CC_STAT_HEIGHT]

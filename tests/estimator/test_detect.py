@@ -183,3 +183,18 @@ def test_a_blob_larger_than_the_band_can_show_is_reported_less_certain(config, s
     moved = float(np.hypot(*(found.pixels[m] - reference.pixels[m])))
     assert moved > 2.0 * reference.sigma_px[m]  # the join moved it well beyond its noise
     assert found.sigma_px[m] > moved / 2.0  # and the noise now reported covers the move
+
+
+def test_sixteen_bit_labels_hold_the_most_components_a_window_can_have():
+    """The blob labelling uses 16-bit labels where ceil(h / 2) ceil(w / 2) < 65535: one
+    pixel in every 2 x 2 block, the most 8-connected components there can be, still fits."""
+    h, w = 509, 511
+    assert ((h + 1) // 2) * ((w + 1) // 2) < 65535
+    mask = np.zeros((h, w), np.uint8)
+    mask[::2, ::2] = 255
+    n16, _, stats16, _ = cv2.connectedComponentsWithStats(mask, connectivity=8,
+                                                          ltype=cv2.CV_16U)
+    n32, _, stats32, _ = cv2.connectedComponentsWithStats(mask, connectivity=8,
+                                                          ltype=cv2.CV_32S)
+    assert n16 == n32 == 1 + ((h + 1) // 2) * ((w + 1) // 2)
+    np.testing.assert_array_equal(stats16, stats32)
