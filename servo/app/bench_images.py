@@ -10,10 +10,12 @@ Two sequences of 300 frames, both instruments, at teleoperation speeds:
 
 Per sequence and method: tip RMS per axis (x horizontal, y vertical, z depth) over the
 frames the estimator calls valid, beside the reference paper's phantom results and the
-Cramer-Rao bound of the visible markers at 0.5 px; the valid fraction over frames where all
-three markers are visible; frames valid with an error above 5 mm; detection + tracking time
-per frame for both instruments. The estimator gets the config a user would have and the
-encoder readings, never the truth or the renderer's mismatch.
+Cramer-Rao bound at 0.5 px with the encoder prior over the frames with all three markers in
+view (where fewer show, the detector still measures bands the truth calls hidden, less than
+half in view, so a bound from the truth's visible set would not bound it there); the valid
+fraction over frames where all three markers are visible; frames valid with an error above 5
+mm; detection + tracking time per frame for both instruments. The estimator gets the config
+a user would have and the encoder readings, never the truth or the renderer's mismatch.
 """
 
 from __future__ import annotations
@@ -88,6 +90,13 @@ def consistency(errors: np.ndarray, nees: np.ndarray, spread: np.ndarray) -> dic
                                                / np.mean(spread)))}
 
 
+def _bound_rms(bound: np.ndarray, where: np.ndarray) -> dict:
+    """Per-axis RMS of the bound (frames, instruments, 3 variances) over ``where``."""
+    if not where.any():
+        return dict.fromkeys(AXES, float("nan"))
+    return dict(zip(AXES, np.sqrt(np.mean(bound[where], axis=0)).tolist(), strict=True))
+
+
 def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                  methods=("marker", "markerless"), estimator_config: Config | None = None
                  ) -> dict:
@@ -102,14 +111,17 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     plain = _render(config, spec, seed, frames, seq, False)[0] if "markerless" in methods \
         else None
     out = {"render_ms": render_ms, "methods": {}}
-    bound = []
-    for _, truths in rendered:
-        for model, tr in zip(models, truths, strict=True):
+    # the bound's variances per frame and instrument, from the bands in view (NaN: none);
+    # reported over the frames with all three in view
+    bound = np.full((frames, len(models), 3), np.nan)
+    prior = np.diag(1.0 / np.square(config.tracker.prior_std))
+    for k, (_, truths) in enumerate(rendered):
+        for i, (model, tr) in enumerate(zip(models, truths, strict=True)):
             if tr.visible.any():
-                bound.append(np.diag(tip_covariance_bound(
-                    model, truth_camera, tr.q, np.full(3, 0.5), tr.visible,
-                    np.diag(1.0 / np.square(config.tracker.prior_std)))))
-    out["crlb_mm"] = dict(zip(AXES, np.sqrt(np.mean(bound, axis=0)).tolist(), strict=True))
+                bound[k, i] = np.diag(tip_covariance_bound(
+                    model, truth_camera, tr.q, np.full(3, 0.5), tr.visible, prior))
+    all_in_view = np.array([[tr.visible.all() for tr in truths] for _, truths in rendered])
+    out["crlb_mm"] = _bound_rms(bound, all_in_view)
     for method in methods:
         pipeline = ImagePipeline(estimator_config or config, method, spec["estimator_camera"])
         errors, latency, valid_all, wrong, nees, spread = [], [], [], 0, [], []
@@ -188,7 +200,7 @@ def print_table(r: dict) -> None:
                   + f"  {100 * m['valid_fraction']:5.1f}%  {m['wrong_frames']:5d}"
                   f"   {m['latency_ms']['median']:.2f} ms")
         c = seq["crlb_mm"]
-        print(f"{'  Cramer-Rao bound (0.5 px)':<36}" + "".join(f"{c[a]:8.3f}" for a in AXES))
+        print(f"{'  Cramer-Rao bound, all in view':<36}" + "".join(f"{c[a]:8.3f}" for a in AXES))
     for method, v in PAPER_MM.items():
         print(f"{'paper (phantom), ' + method:<36}" + "".join(f"{v[a]:8.1f}" for a in AXES))
     print(f"\n{'reported tip covariance, valid estimates':<44}{'NEES mean':>10}{'median':>8}"

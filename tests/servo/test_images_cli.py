@@ -79,6 +79,9 @@ def test_image_benchmark_figures(config):
     assert m["latency_ms"]["median"] > 0 and m["all_visible_frames"] > 0
     assert all(v < 3.0 for v in m["rms_mm"].values())
     assert len(r["render_ms"]) == 40
+    # the bound with all three markers in view: at 0.5 px, tens of micrometres, below the
+    # estimator's error on every axis
+    assert all(0.0 < r["crlb_mm"][a] < min(0.15, m["rms_mm"][a]) for a in "xyz")
 
 
 def test_image_benchmark_json_has_the_promised_keys(config):
