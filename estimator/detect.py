@@ -140,10 +140,10 @@ class MarkerDetector:
         predictions, partial, covering, sizes = [], [], [], []
         for pred in self._predict(q_predicted):
             predictions.append(pred[:3])
-            sizes.append(pred[4])
             # the less of a band is in view, the less its centroid can be trusted: the
             # occlusion is predicted from a coarse model, never exactly
             visible_fraction, band_size = pred[3:5]
+            sizes.append(band_size)
             partial.append(0.5 * (1.0 - visible_fraction) * band_size)
             covering.append(pred[5])
         full = [self._missing[i] >= self.settings.lost_after_frames

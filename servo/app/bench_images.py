@@ -90,13 +90,6 @@ def consistency(errors: np.ndarray, nees: np.ndarray, spread: np.ndarray) -> dic
                                                / np.mean(spread)))}
 
 
-def _bound_rms(bound: np.ndarray, where: np.ndarray) -> dict:
-    """Per-axis RMS of the bound (frames, instruments, 3 variances) over ``where``."""
-    if not where.any():
-        return dict.fromkeys(AXES, float("nan"))
-    return dict(zip(AXES, np.sqrt(np.mean(bound[where], axis=0)).tolist(), strict=True))
-
-
 def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                  methods=("marker", "markerless"), estimator_config: Config | None = None
                  ) -> dict:
@@ -111,17 +104,15 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     plain = _render(config, spec, seed, frames, seq, False)[0] if "markerless" in methods \
         else None
     out = {"render_ms": render_ms, "methods": {}}
-    # the bound's variances per frame and instrument, from the bands in view (NaN: none);
-    # reported over the frames with all three in view
-    bound = np.full((frames, len(models), 3), np.nan)
+    bound = []  # over the frames with all three markers in view (see the module's note)
     prior = np.diag(1.0 / np.square(config.tracker.prior_std))
-    for k, (_, truths) in enumerate(rendered):
-        for i, (model, tr) in enumerate(zip(models, truths, strict=True)):
-            if tr.visible.any():
-                bound[k, i] = np.diag(tip_covariance_bound(
-                    model, truth_camera, tr.q, np.full(3, 0.5), tr.visible, prior))
-    all_in_view = np.array([[tr.visible.all() for tr in truths] for _, truths in rendered])
-    out["crlb_mm"] = _bound_rms(bound, all_in_view)
+    for _, truths in rendered:
+        for model, tr in zip(models, truths, strict=True):
+            if tr.visible.all():
+                bound.append(np.diag(tip_covariance_bound(
+                    model, truth_camera, tr.q, np.full(3, 0.5), tr.visible, prior)))
+    out["crlb_mm"] = (dict(zip(AXES, np.sqrt(np.mean(bound, axis=0)).tolist(), strict=True))
+                      if bound else dict.fromkeys(AXES, float("nan")))
     for method in methods:
         pipeline = ImagePipeline(estimator_config or config, method, spec["estimator_camera"])
         errors, latency, valid_all, wrong, nees, spread = [], [], [], 0, [], []
