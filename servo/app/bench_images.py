@@ -237,10 +237,10 @@ def print_table(r: dict) -> None:
           f"{ok(r['render_ms']['median'] <= 8.0)}")
 
 
-def main(config: Config, as_json: bool, seed: int = 0) -> int:
+def main(config: Config, as_json: bool, seed: int = 0, frames: int = FRAMES) -> int:
     log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
     log(f"endoservo bench images: config {config.source}, seed {seed}")
-    result = run(config, seed, log)
+    result = run(config, seed, log, frames)
     if as_json:
         print(json.dumps(result, indent=2))
     else:

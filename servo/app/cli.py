@@ -91,8 +91,9 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--config", default=None,
                        help="TOML config (default: the embedded configs/sim.toml)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
-    bench.add_argument("--frames", type=int, default=2000,
-                       help="frames per instrument (default 2000)")
+    bench.add_argument("--frames", type=int, default=None,
+                       help="estimator: frames per instrument (default 2000, at least 100); "
+                            "images: frames per sequence (default 300, at least 300)")
     bench.add_argument("--seed", type=int, default=0)
     sim = sub.add_parser("sim", help="the closed loop in simulation (the main job)")
     sim.add_argument("--config", default=None)
@@ -264,6 +265,10 @@ def _main(args) -> int:
             return EXIT_OK
         if args.command == "calibrate" or args.command == "render" and args.what != "sequence":
             return _calibrate(args)
+        if args.command == "bench" and args.frames is not None and \
+                args.what not in ("estimator", "images"):
+            return _fail(f"--frames applies to bench estimator and bench images, not to "
+                         f"bench {args.what}")
         config = load_config(args.config)
         if args.command in ("render", "estimate"):
             return _images(args, config)
@@ -293,7 +298,11 @@ def _main(args) -> int:
         if args.command == "bench" and args.what == "images":
             from . import bench_images
 
-            return bench_images.main(config, args.json, args.seed)
+            frames = bench_images.FRAMES if args.frames is None else args.frames
+            if frames < bench_images.FRAMES:
+                return _fail(f"--frames must be >= {bench_images.FRAMES}: the benchmark's "
+                             "sequences are at least that long")
+            return bench_images.main(config, args.json, args.seed, frames)
         if args.command == "run":
             from . import run
 
@@ -314,9 +323,10 @@ def _main(args) -> int:
         if args.command == "bench":
             from . import bench_estimator
 
-            if args.frames < 100:
+            frames = 2000 if args.frames is None else args.frames
+            if frames < 100:
                 return _fail("--frames must be >= 100")
-            return bench_estimator.main(config, args.json, args.frames, args.seed)
+            return bench_estimator.main(config, args.json, frames, args.seed)
     except ConfigError as exc:
         for line in exc.errors:
             log.error("%s", line, extra={"plain": True})  # each line names its file

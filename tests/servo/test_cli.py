@@ -56,6 +56,15 @@ def test_bench_refuses_a_bad_config(tmp_path):
     assert main(["bench", "estimator", "--config", str(bad)]) == 2
 
 
+def test_bench_frames_is_refused_where_it_means_nothing_or_too_few(capsys):
+    assert main(["bench", "servo", "--frames", "500"]) == 2
+    assert "--frames applies to bench estimator and bench images" in capsys.readouterr().err
+    assert main(["bench", "images", "--frames", "100"]) == 2  # the sequences are >= 300
+    assert "--frames must be >= 300" in capsys.readouterr().err
+    assert main(["bench", "estimator", "--frames", "50"]) == 2
+    assert "--frames must be >= 100" in capsys.readouterr().err
+
+
 def test_quiet_and_verbose_and_internal_errors(tmp_path, capsys, monkeypatch):
     import logging
 
