@@ -70,8 +70,10 @@ def visible_labels(facets: TubeFacets, codes: np.ndarray, shape: tuple[int, int]
     label = np.zeros((h, w), np.uint8) if out is None else out
     label[:] = 0
     pts = np.round(facets.corners * (16.0 * scale)).astype(np.int32)
-    for i in np.argsort(-facets.dist, kind="stable").tolist():
-        cv2.fillConvexPoly(label, pts[i], int(codes[i]), cv2.LINE_8, 4)
+    order = np.argsort(-facets.dist, kind="stable")
+    fill = cv2.fillConvexPoly
+    for quad, code in zip(list(pts[order]), np.asarray(codes)[order].tolist(), strict=True):
+        fill(label, quad, code, cv2.LINE_8, 4)  # no numpy indexing per facet
     return label
 
 
