@@ -91,7 +91,6 @@ class _CanLog(can.Listener):
     def __init__(self, recording: RunRecording) -> None:
         self._recording = recording
         self._start_s = recording.start_ns / 1e9
-        self.channel: str | None = None  # the bus's, as the log names it
 
     def on_message_received(self, msg: can.Message) -> None:
         self.frame(msg, msg.channel)
@@ -105,8 +104,7 @@ class _CanLog(can.Listener):
         packed = _FRAME.pack(self._start_s + r.time_s, msg.arbitration_id, flags, msg.dlc,
                              bytes(msg.data))
         with r._frames_lock:
-            if channel != self.channel or not r._frames:
-                self.channel = channel
+            if not r._frames or r._frames[-1][0] != channel:  # a new run of one channel
                 r._frames.append((channel, bytearray()))
             r._frames[-1][1].extend(packed)
             r._frame_count += 1
