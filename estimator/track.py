@@ -9,6 +9,16 @@ maximum a posteriori estimate of q from
 - a Gaussian prior from the encoder-predicted q with the backlash uncertainty, which bounds
   the estimate with one or two points, holds roll where it is unobservable (straight
   instrument) and keeps the branch (q2, q3) of the encoders, never its mirror (q2 + pi, -q3).
+  With ``offset_correlation_s`` set, a frame whose fit leaves the tip too uncertain (a
+  direction it cannot see: depth, with the tip's end hidden) is fitted again with the offset
+  from the encoders that the last valid plain fit measured, carried as a first-order
+  Gauss-Markov process of that correlation time and the stationary spread ``prior_std``
+  (``a = exp(-dt / tau)``: mean ``q_enc + a offset``, covariance
+  ``a^2 P + (1 - a^2) diag(prior_std^2)``), fading to the plain prior. Only where the frame
+  uses the same points as that fit (the offset also absorbs the model's mismatch, which
+  other points see differently) and its own fit agrees with the carried prior (99 %
+  chi-square). Only plain fits are carried, never a carried one, so no run of frames
+  reinforces itself; the frames the plain prior already decides are left as they are.
 
 Solved by damped Gauss-Newton (Levenberg-Marquardt, projected on the joint limits), warm
 started from the last estimate moved by the encoders since. Points are gated against their
@@ -33,6 +43,9 @@ from .model import POINT_NAMES, InstrumentModel
 
 __all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "Tracker", "TrackerSettings",
            "chi2_2dof_threshold"]
+
+
+_CHI2_3_99 = 11.345  # chi-square, 3 degrees of freedom, 99 %
 
 
 def chi2_2dof_threshold(probability: float) -> float:
@@ -64,13 +77,16 @@ class TrackerSettings:
     """Tuning of the tracker; units in the names.
 
     ``prior_std`` is the 1-sigma backlash uncertainty of the encoder-predicted q,
-    (insertion mm, roll rad, bending rad). The gate tests each point against the prediction
+    (insertion mm, roll rad, bending rad); ``offset_correlation_s`` how long that error stays
+    correlated (see the module's note; 0 takes every frame's prior from the encoders
+    alone). The gate tests each point against the prediction
     with that spread widened by ``gate_prior_scale``: backlash is a dead band with heavy
     tails, not a Gaussian, and the projection is far from linear over a few sigmas of roll,
     while the outliers the gate is for (a wrong blob) lie tens of pixels away.
     """
 
     prior_std: tuple[float, float, float] = (0.5, 0.1, 0.08)
+    offset_correlation_s: float = 0.0  # 0: no frame is refitted with a carried offset
     max_iterations: int = 20
     gate_probability: float = 0.9999
     gate_prior_scale: float = 3.0
@@ -134,6 +150,13 @@ class Tracker:
         self._obs_in_front: list[tuple] = []
         self._last_q: tuple[float, float, float] | None = None
         self._last_q_encoder: tuple[float, float, float] | None = None
+        # the last valid plain fit's offset from the encoders:
+        # (time_s, offset (3,), its covariance (3, 3), the points it used)
+        self._offset: tuple[float, np.ndarray, np.ndarray, str] | None = None
+        self._prior_cov0 = np.diag(self._prior_var_t)
+        p0, p1, p2 = self._prior_info_t
+        self._diag_info = (p0, 0.0, 0.0, p1, 0.0, p2)  # upper entries, as ``_pinfo``
+        self._pinfo = self._diag_info  # the prior information of the frame being fitted
 
     def predict(self, q_encoder: np.ndarray | None = None) -> np.ndarray:
         """The joints expected in the next frame: the last estimate moved by the encoders
@@ -147,6 +170,7 @@ class Tracker:
         """Forget the last estimate (after a lost track or a re-homing)."""
         self._last_q = None
         self._last_q_encoder = None
+        self._offset = None
 
     # -- the per-frame entry point -------------------------------------------------------
     def update(self, pixels: np.ndarray, sigma_px, q_encoder: np.ndarray | None = None,
@@ -179,18 +203,58 @@ class Tracker:
         obs = self._observations(uv, sigma, status, None if pixel_cov is None else cov)
         q = self._initial_q(prior)
         if prior is not None and obs:
+            # the gate stays on the encoders and the plain spread: a carried offset is no
+            # ground to reject a point on (a direction reversal changes it)
             obs = self._gate(self._clip(prior), obs, status, self._gate_var_t)
             if len(obs) == 1:
                 # a lone point has no other to be checked against: it must agree with the
                 # encoders within their stated spread, not the widened one
                 obs = self._gate(self._clip(prior), obs, status, self._prior_var_t, lone=True)
+        self._pinfo = self._diag_info
         q, iterations, converged = self._solve(q, prior, obs, status)
         if len(obs) > 1 and (prior is not None or len(obs) > 2) and \
                 max(self._eval[3]) > self._gate_threshold:
             q, obs, more, converged = self._drop_outlier(
                 q, prior, obs, status, try_each=len(obs) == 3 and pixel_cov is None)
             iterations += more
-        return self._finish(q, prior, obs, sigma, status, iterations, converged, time_s)
+        estimate = self._finish(q, prior, prior, obs, sigma, status, iterations, converged,
+                                time_s)
+        if estimate.reason is EstimateReason.UNCERTAIN and obs:
+            mean = self._carried_prior(prior, time_s)
+            if mean is not None and estimate.points_used == self._offset[3] and \
+                    self._agrees(estimate, mean):
+                q, more, converged = self._solve(q, mean, obs, status)
+                estimate = self._finish(q, mean, prior, obs, sigma, status, iterations + more,
+                                        converged, time_s)
+        return estimate
+
+    def _agrees(self, estimate, mean) -> bool:
+        """Whether this frame's plain fit is consistent with the carried prior (``mean``,
+        information ``self._pinfo``): ``d^T (cov + C)^-1 d`` within the 99 % chi-square bound
+        of 3 degrees of freedom. A frame whose points moved its fit away from what the
+        frames before measured (a point taken on the other instrument) is left uncertain."""
+        p00, p01, p02, p11, p12, p22 = self._pinfo
+        C = np.linalg.inv(np.array([[p00, p01, p02], [p01, p11, p12], [p02, p12, p22]]))
+        d = estimate.q - np.array(mean)
+        try:
+            return float(d @ np.linalg.solve(estimate.cov_q + C, d)) <= _CHI2_3_99
+        except np.linalg.LinAlgError:
+            return False
+
+    def _carried_prior(self, q_enc, time_s):
+        """The carried prior's mean for this frame, setting its information ``self._pinfo``
+        (module's note); None when there is none."""
+        tau, carried = self.settings.offset_correlation_s, self._offset
+        if q_enc is None or carried is None or not tau > 0:
+            return None
+        t0, offset, P, _ = carried
+        dt = time_s - t0
+        if not (math.isfinite(dt) and dt >= 0.0):
+            return None
+        a = math.exp(-dt / tau)
+        info = np.linalg.inv((a * a) * P + (1.0 - a * a) * self._prior_cov0)
+        self._pinfo = (info[0, 0], info[0, 1], info[0, 2], info[1, 1], info[1, 2], info[2, 2])
+        return tuple(e + a * o for e, o in zip(q_enc, offset.tolist(), strict=True))
 
     # -- steps -------------------------------------------------------------------------
     def _drop_outlier(self, q, prior, obs, status, try_each: bool):
@@ -308,11 +372,15 @@ class Tracker:
             Hs.append(((h01, h02, h03), (h11, h12, h13)))
             rs.append((r0, r1))
         if prior is not None:
-            p0, p1, p2 = self._prior_info_t
+            p00, p01, p02, p11, p12, p22 = self._pinfo
             d0, d1, d2 = q[0] - prior[0], q[1] - prior[1], q[2] - prior[2]
-            cost += p0 * d0 * d0 + p1 * d1 * d1 + p2 * d2 * d2
-            a00, a11, a22 = a00 + p0, a11 + p1, a22 + p2
-            g0, g1, g2 = g0 - p0 * d0, g1 - p1 * d1, g2 - p2 * d2
+            f0 = p00 * d0 + p01 * d1 + p02 * d2
+            f1 = p01 * d0 + p11 * d1 + p12 * d2
+            f2 = p02 * d0 + p12 * d1 + p22 * d2
+            cost += d0 * f0 + d1 * f1 + d2 * f2
+            a00, a01, a02 = a00 + p00, a01 + p01, a02 + p02
+            a11, a12, a22 = a11 + p11, a12 + p12, a22 + p22
+            g0, g1, g2 = g0 - f0, g1 - f1, g2 - f2
         return cost, (a00, a01, a02, a11, a12, a22), (g0, g1, g2), e2, Hs, rs, columns
 
     def _solve(self, q, prior, obs, status):
@@ -416,11 +484,16 @@ class Tracker:
             return front
         return kept
 
-    def _finish(self, q, prior, obs, sigma, status, iterations, converged, time_s):
+    def _finish(self, q, prior, q_enc, obs, sigma, status, iterations, converged, time_s):
+        """``prior``: the fit's prior mean (None without encoders); ``q_enc`` the encoders."""
         for o in obs:
             status[o[0]] = PointStatus.USED
         ev = self._eval if obs else None
-        A = np.zeros((3, 3)) if prior is None else np.diag(self._prior_info_t)
+        if prior is None:
+            A = np.zeros((3, 3))
+        else:
+            p00, p01, p02, p11, p12, p22 = self._pinfo
+            A = np.array([[p00, p01, p02], [p01, p11, p12], [p02, p12, p22]])
         residual = math.nan
         if ev is not None:
             a00, a01, a02, a11, a12, a22 = ev[1]
@@ -450,7 +523,13 @@ class Tracker:
             # an uncertain fit still predicts the next frame better than the encoders alone
             # (which stay the prior either way)
             self._last_q = tuple(q)
-            self._last_q_encoder = prior
+            self._last_q_encoder = q_enc
+        if valid and prior is q_enc and math.isfinite(time_s):
+            # a valid plain fit (its prior is the encoders themselves): what a later
+            # uncertain frame is refitted with
+            self._offset = (time_s, q_arr - np.array(q_enc), cov_q,
+                            "".join(n for n, s in zip(POINT_NAMES, status, strict=True)
+                                    if s is PointStatus.USED))
         return PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=P[2].copy(), cov_tip=cov_tip,
                             residual_px=residual, point_status=tuple(status), valid=valid,
                             reason=reason, iterations=iterations, time_s=time_s)

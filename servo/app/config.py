@@ -296,16 +296,18 @@ def _tracker(t: _Table) -> tuple[TrackerSettings, float] | None:
     s1 = t.number("prior_insertion_std_mm", "mm", 0, 100, lo_open=True, default=d.prior_std[0])
     s2 = t.number("prior_roll_std_rad", "rad", 0, 10, lo_open=True, default=d.prior_std[1])
     s3 = t.number("prior_bending_std_rad", "rad", 0, 10, lo_open=True, default=d.prior_std[2])
+    tau = t.number("offset_correlation_s", "s", 0, 3600, default=d.offset_correlation_s)
     iters = t.number("max_iterations", "", 1, 1000, integer=True, default=d.max_iterations)
     gate = t.number("gate_probability", "", 0.5, 1.0 - 1e-12, default=d.gate_probability)
     gate_scale = t.number("gate_prior_scale", "", 1, 100, default=d.gate_prior_scale)
     max_std = t.number("max_tip_std_mm", "mm", 0, 1000, lo_open=True,
                        default=d.max_tip_std_mm)
     t.finish()
-    parts = (sigma, s1, s2, s3, iters, gate, gate_scale, max_std)
+    parts = (sigma, s1, s2, s3, tau, iters, gate, gate_scale, max_std)
     if any(p is None for p in parts):
         return None
-    settings = TrackerSettings(prior_std=(s1, s2, s3), max_iterations=iters,
+    settings = TrackerSettings(prior_std=(s1, s2, s3), offset_correlation_s=tau,
+                               max_iterations=iters,
                                gate_probability=gate, gate_prior_scale=gate_scale,
                                max_tip_std_mm=max_std)
     return settings, sigma
@@ -631,6 +633,7 @@ def format_config(config: Config) -> str:
              f"prior_insertion_std_mm = {t.prior_std[0]!r}",
              f"prior_roll_std_rad = {t.prior_std[1]!r}",
              f"prior_bending_std_rad = {t.prior_std[2]!r}",
+             f"offset_correlation_s = {t.offset_correlation_s!r}",
              f"max_iterations = {t.max_iterations}",
              f"gate_probability = {t.gate_probability!r}",
              f"gate_prior_scale = {t.gate_prior_scale!r}",

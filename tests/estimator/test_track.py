@@ -294,3 +294,76 @@ def test_an_estimate_on_a_joint_limit_converges(model, fisheye):
         est = tracker.update(_frame(model, fisheye, q, rng), 0.5, q + [-0.6, 0.02, -0.03])
         assert est.valid, est.reason
         assert est.q[0] >= lo and abs(est.q[0] - lo) < 0.3
+
+
+def _across_only(uv: np.ndarray, along_sigma: float = 80.0, across_sigma: float = 0.7):
+    """Pixel covariances that pin each point across the instrument's image only (as the
+    marker-less detector gives them with the tip's end hidden): along A->B at A, B->C else."""
+    cov = np.empty((3, 2, 2))
+    for i, (a, b) in enumerate(((0, 1), (1, 2), (1, 2))):
+        t = (uv[b] - uv[a]) / np.linalg.norm(uv[b] - uv[a])
+        n = np.array([-t[1], t[0]])
+        cov[i] = across_sigma**2 * np.outer(n, n) + along_sigma**2 * np.outer(t, t)
+    return cov
+
+
+def _carry_run(model, camera, settings, last_frame_s=0.5, hidden="", shifted=None):
+    """Full views of a slowly moving instrument whose encoders are off by a fixed offset,
+    then one frame at ``last_frame_s`` that pins the points across the instrument only
+    (``hidden``: points not seen there either; ``shifted``: q the pixels of that frame show
+    instead of the truth). Returns (the last estimate, the truth's tip)."""
+    offset = np.array([0.45, 0.08, -0.07])  # encoders minus truth, within the prior
+    tracker = Tracker(model, camera, settings)
+    q_of = lambda t: np.array([20.0 + 2.0 * t, 0.7 + 0.1 * t, 0.8 - 0.1 * t])  # noqa: E731
+    for k in range(15):
+        t = k / 30.0
+        est = tracker.update(_frame(model, camera, q_of(t)), 0.5, q_of(t) + offset, t)
+        assert est.valid
+    q = q_of(last_frame_s)
+    uv = _frame(model, camera, q if shifted is None else shifted(q))
+    cov = _across_only(uv)
+    for name in hidden:
+        uv["ABC".index(name)] = np.nan
+    return tracker.update(uv, 0.5, q + offset, last_frame_s, pixel_cov=cov), model.tip(q)
+
+
+def test_a_frame_without_depth_keeps_the_offset_the_frames_before_measured(model, fisheye):
+    plain, tip = _carry_run(model, fisheye, TrackerSettings())
+    spread = math.sqrt(plain.cov_tip.trace())
+    # with the plain prior this frame's depth is the encoders': too uncertain at 0.8 x
+    limit = 0.8 * spread
+    est, _ = _carry_run(model, fisheye, TrackerSettings(max_tip_std_mm=limit))
+    assert est.reason is EstimateReason.UNCERTAIN
+    carried, _ = _carry_run(model, fisheye, TrackerSettings(max_tip_std_mm=limit,
+                                                            offset_correlation_s=1.0))
+    assert carried.valid, carried.reason
+    carried_spread = math.sqrt(carried.cov_tip.trace())
+    assert carried_spread < 0.6 * spread
+    # the encoders' offset, measured before, is taken out: the tip error shrinks with it
+    error = np.linalg.norm(carried.p_cam_tip - tip)
+    assert error < 0.5 * np.linalg.norm(plain.p_cam_tip - tip)
+    assert error < 3.0 * carried_spread
+
+
+def test_a_carried_offset_fades_to_the_plain_prior(model, fisheye):
+    plain, _ = _carry_run(model, fisheye, TrackerSettings(), last_frame_s=6.0)
+    limit = 0.8 * math.sqrt(plain.cov_tip.trace())
+    settings = TrackerSettings(max_tip_std_mm=limit, offset_correlation_s=1.0)
+    late, _ = _carry_run(model, fisheye, settings, last_frame_s=6.0)  # 5.5 correlation times
+    assert late.reason is EstimateReason.UNCERTAIN
+    assert math.sqrt(late.cov_tip.trace()) > 0.95 * math.sqrt(plain.cov_tip.trace())
+
+
+@pytest.mark.parametrize("hidden, shifted", [
+    ("B", None),  # other points than the offset was measured with: it does not carry over
+    ("", lambda q: q + [0.0, 0.25, 0.0]),  # the points disagree with what came before
+])
+def test_a_carried_offset_is_not_used_where_it_does_not_apply(model, fisheye, hidden,
+                                                               shifted):
+    plain, _ = _carry_run(model, fisheye, TrackerSettings(), hidden=hidden, shifted=shifted)
+    limit = 0.8 * math.sqrt(plain.cov_tip.trace())
+    est, _ = _carry_run(model, fisheye, TrackerSettings(max_tip_std_mm=limit,
+                                                        offset_correlation_s=1.0),
+                        hidden=hidden, shifted=shifted)
+    assert est.reason is EstimateReason.UNCERTAIN
+    np.testing.assert_allclose(est.q, plain.q, atol=1e-9)  # left as the plain fit

@@ -76,6 +76,8 @@ def _mutate(path, value):
     (("camera", "distortion"), [0.1, 0.0], "camera.distortion = [0.1, 0.0]: expected a list of 4"),
     (("tracker", "max_tip_std_mm"), -1.0, "tracker.max_tip_std_mm = -1.0: expected a number"),
     (("tracker", "gate_probability"), True, "tracker.gate_probability = True"),
+    (("tracker", "offset_correlation_s"), -0.5,
+     "tracker.offset_correlation_s = -0.5: expected a number in s in [0, 3600]"),
     (("tracker", "gate_probabilty"), 0.9, "tracker.gate_probabilty: unknown key"),
     (("instruments", 0, "limits", "bending_rad"), [1.6, -1.6],
      "instruments[0].limits.bending_rad = [1.6, -1.6]: expected [min, max] in rad with min < max"),
