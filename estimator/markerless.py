@@ -56,11 +56,14 @@ class MarkerlessSettings:
 @dataclass(frozen=True, eq=False)
 class MarkerlessDetection:
     """``pixels`` (3, 2) NaN where not measured; ``pixel_cov`` (3, 2, 2) px^2;
-    ``tip_end``: whether C was measured along the instrument too (by the tip's end)."""
+    ``tip_end``: whether C was measured along the instrument too (by the tip's end);
+    ``behind``: per point, whether it is predicted behind another instrument (measured all
+    the same: the prediction may be off, and the point in view)."""
 
     pixels: np.ndarray
     pixel_cov: np.ndarray
     tip_end: bool = False
+    behind: tuple[bool, bool, bool] = (False, False, False)
 
 
 class MarkerlessDetector:
@@ -90,13 +93,13 @@ class MarkerlessDetector:
 
     # -- geometry of the prediction -------------------------------------------------------
     def _footprint(self, model: InstrumentModel, q: np.ndarray):
-        """The predicted centre line in pixels and its half-width: where this instrument may
-        hide or meet another's tip end."""
+        """The predicted centre line in pixels, its half-width and its distance from the
+        camera (mm): where this instrument may hide or meet another's points."""
         s = np.linspace(0.0, model.total_length_mm(q), 40)
         P = model.centreline(q, s)[0]
         uv, ok = self.camera.project(P)
         half = self._radius_px(P, 0.5 * model.geometry.diameter_mm)
-        return uv[ok], half[ok]
+        return uv[ok], half[ok], np.linalg.norm(P[ok], axis=1)
 
     def _radius_px(self, P: np.ndarray, radius_mm: float) -> np.ndarray:
         _, J, ok = self.camera.project_jacobian(P)
@@ -127,9 +130,11 @@ class MarkerlessDetector:
         cov = np.full((3, 2, 2), np.nan)
         lead = 0.0  # how far across B's centre line lay from its prediction
         tip_end = False
+        behind = [False, False, False]
         for m in range(3):
             if not ok[m] or not np.isfinite(half[m]):
                 continue
+            behind[m] = self._behind(uv[m], float(np.linalg.norm(P[m])), blocked)
             # C lies on the distal part beside B, with the same direction in the image: its
             # search starts where B's centre line was found
             origin = uv[m] + lead * n[m] if m == 2 else uv[m]
@@ -150,14 +155,24 @@ class MarkerlessDetector:
             pixels[m] = point
             cov[m] = across_sigma ** 2 * np.outer(n[m], n[m]) + along_sigma ** 2 * \
                 np.outer(t[m], t[m])
-        return MarkerlessDetection(pixels, cov, tip_end)
+        return MarkerlessDetection(pixels, cov, tip_end, tuple(behind))
 
     def _under(self, point: np.ndarray, blocked, margin_px: float) -> bool:
         """Whether ``point`` lies within ``margin_px`` of any of the ``blocked`` predicted
-        silhouettes (centre line pixels and half-widths)."""
-        for line, half in blocked:
+        silhouettes (centre line pixels, half-widths, distances)."""
+        for line, half, _ in blocked:
             if len(line) and np.min(np.hypot(*(line - point).T) - half) < margin_px:
                 return True
+        return False
+
+    def _behind(self, point: np.ndarray, distance_mm: float, blocked) -> bool:
+        """Whether ``point``, ``distance_mm`` from the camera, lies inside one of the
+        ``blocked`` predicted silhouettes where that instrument is nearer."""
+        for line, half, distance in blocked:
+            if len(line):
+                over = np.hypot(*(line - point).T) < half
+                if np.any(over & (distance < distance_mm)):
+                    return True
         return False
 
     def _profile(self, mask, origin, direction, t_values) -> np.ndarray:

@@ -174,7 +174,8 @@ class Tracker:
 
     # -- the per-frame entry point -------------------------------------------------------
     def update(self, pixels: np.ndarray, sigma_px, q_encoder: np.ndarray | None = None,
-               time_s: float = math.nan, pixel_cov: np.ndarray | None = None) -> PoseEstimate:
+               time_s: float = math.nan, pixel_cov: np.ndarray | None = None,
+               carry: bool = True) -> PoseEstimate:
         """Estimate from one frame.
 
         ``pixels`` : array (3, 2) -- A, B, C in pixels, NaN rows for points not seen.
@@ -184,6 +185,9 @@ class Tracker:
         ``pixel_cov`` : array (3, 2, 2) or None -- full pixel covariances instead of
         ``sigma_px``, for measurements that pin a point in one image direction only (an
         edge, a silhouette's centre line).
+        ``carry`` : False keeps this frame from being refitted with a carried offset (the
+        module's note): the detector has reason to doubt its points (one predicted behind
+        another instrument, where what it measured may be that instrument's silhouette).
         """
         uv = np.asarray(pixels, dtype=float).tolist()
         if pixel_cov is not None:
@@ -219,7 +223,7 @@ class Tracker:
             iterations += more
         estimate = self._finish(q, prior, prior, obs, sigma, status, iterations, converged,
                                 time_s)
-        if estimate.reason is EstimateReason.UNCERTAIN and obs:
+        if carry and estimate.reason is EstimateReason.UNCERTAIN and obs:
             mean = self._carried_prior(prior, time_s)
             if mean is not None and estimate.points_used == self._offset[3] and \
                     self._agrees(estimate, mean):

@@ -238,8 +238,12 @@ class ImagePipeline:
                 sigma = np.where(np.isfinite(det.sigma_px), det.sigma_px, 1.0)
                 estimates.append(tracker.update(det.pixels, sigma, q, time_s))
             else:
+                # with C predicted behind the other instrument, what was measured there may
+                # be that one's silhouette: a carried offset would make such a fit look
+                # certain (over seeds 0-5, tip errors up to 3 mm at a spread below 1 mm)
                 estimates.append(tracker.update(det.pixels, 1.0, q, time_s,
-                                                pixel_cov=det.pixel_cov))
+                                                pixel_cov=det.pixel_cov,
+                                                carry=not det.behind[2]))
         return estimates
 
 

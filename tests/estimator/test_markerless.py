@@ -77,12 +77,34 @@ def test_a_tip_end_against_the_other_instrument_is_not_taken_as_the_end(config):
     # the other instrument's predicted centre line crossing just beyond the end
     centre = end_uv + (half + 3.0) * t
     line = centre + np.linspace(-60, 60, 40)[:, None] * normal
-    across = [(line, np.full(len(line), half))]
+    nearer = np.full(len(line), 1.0)  # mm from the camera: in front of this one
+    across = [(line, np.full(len(line), half), nearer)]
     found = detector._instrument(mask, model, Q, across)
     assert not _tip_measured(found, detector)
     # the same instrument far away changes nothing
-    far = [(line + 200 * t, np.full(len(line), half))]
+    far = [(line + 200 * t, np.full(len(line), half), nearer)]
     assert _tip_measured(detector._instrument(mask, model, Q, far), detector)
+
+
+def test_a_point_under_a_nearer_instrument_is_flagged_behind_it(config):
+    """Another instrument's predicted silhouette over C: C is flagged as predicted behind it
+    when that instrument is nearer the camera, not when it is farther (it is then hidden by
+    this one). It is measured all the same."""
+    detector, model, image, end_uv, half = _silhouette(config, 0.0)
+    mask = detector.segment(image)
+    P = model.points(Q)
+    c_uv = detector.camera.project(P[2:3])[0][0]
+    t = c_uv - detector.camera.project(P[1:2])[0][0]
+    t /= np.linalg.norm(t)
+    line = c_uv + np.linspace(-60, 60, 40)[:, None] * np.array([-t[1], t[0]])
+    distance = float(np.linalg.norm(P[2]))
+    for factor, behind in ((0.5, True), (2.0, False)):
+        other = [(line, np.full(len(line), half), np.full(len(line), factor * distance))]
+        found = detector._instrument(mask, model, Q, other)
+        assert found.behind == (False, False, behind)
+        assert np.all(np.isfinite(found.pixels[2]))
+    alone = detector._instrument(mask, model, Q, [])
+    assert alone.behind == (False, False, False)
 
 
 def test_the_tip_is_sought_where_the_centre_line_was_found_at_b(config):

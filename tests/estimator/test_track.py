@@ -307,11 +307,13 @@ def _across_only(uv: np.ndarray, along_sigma: float = 80.0, across_sigma: float 
     return cov
 
 
-def _carry_run(model, camera, settings, last_frame_s=0.5, hidden="", shifted=None):
+def _carry_run(model, camera, settings, last_frame_s=0.5, hidden="", shifted=None,
+               carry=True):
     """Full views of a slowly moving instrument whose encoders are off by a fixed offset,
     then one frame at ``last_frame_s`` that pins the points across the instrument only
     (``hidden``: points not seen there either; ``shifted``: q the pixels of that frame show
-    instead of the truth). Returns (the last estimate, the truth's tip)."""
+    instead of the truth; ``carry`` as `Tracker.update` takes it). Returns (the last
+    estimate, the truth's tip)."""
     offset = np.array([0.45, 0.08, -0.07])  # encoders minus truth, within the prior
     tracker = Tracker(model, camera, settings)
     q_of = lambda t: np.array([20.0 + 2.0 * t, 0.7 + 0.1 * t, 0.8 - 0.1 * t])  # noqa: E731
@@ -324,7 +326,8 @@ def _carry_run(model, camera, settings, last_frame_s=0.5, hidden="", shifted=Non
     cov = _across_only(uv)
     for name in hidden:
         uv["ABC".index(name)] = np.nan
-    return tracker.update(uv, 0.5, q + offset, last_frame_s, pixel_cov=cov), model.tip(q)
+    return (tracker.update(uv, 0.5, q + offset, last_frame_s, pixel_cov=cov, carry=carry),
+            model.tip(q))
 
 
 def test_a_frame_without_depth_keeps_the_offset_the_frames_before_measured(model, fisheye):
@@ -354,16 +357,17 @@ def test_a_carried_offset_fades_to_the_plain_prior(model, fisheye):
     assert math.sqrt(late.cov_tip.trace()) > 0.95 * math.sqrt(plain.cov_tip.trace())
 
 
-@pytest.mark.parametrize("hidden, shifted", [
-    ("B", None),  # other points than the offset was measured with: it does not carry over
-    ("", lambda q: q + [0.0, 0.25, 0.0]),  # the points disagree with what came before
+@pytest.mark.parametrize("hidden, shifted, carry", [
+    ("B", None, True),  # other points than the offset was measured with: no carrying over
+    ("", lambda q: q + [0.0, 0.25, 0.0], True),  # the points disagree with what came before
+    ("", None, False),  # the caller says no (a point predicted behind another instrument)
 ])
 def test_a_carried_offset_is_not_used_where_it_does_not_apply(model, fisheye, hidden,
-                                                               shifted):
+                                                               shifted, carry):
     plain, _ = _carry_run(model, fisheye, TrackerSettings(), hidden=hidden, shifted=shifted)
     limit = 0.8 * math.sqrt(plain.cov_tip.trace())
     est, _ = _carry_run(model, fisheye, TrackerSettings(max_tip_std_mm=limit,
                                                         offset_correlation_s=1.0),
-                        hidden=hidden, shifted=shifted)
+                        hidden=hidden, shifted=shifted, carry=carry)
     assert est.reason is EstimateReason.UNCERTAIN
     np.testing.assert_allclose(est.q, plain.q, atol=1e-9)  # left as the plain fit
