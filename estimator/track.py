@@ -157,6 +157,7 @@ class Tracker:
         p0, p1, p2 = self._prior_info_t
         self._diag_info = (p0, 0.0, 0.0, p1, 0.0, p2)  # upper entries, as ``_pinfo``
         self._pinfo = self._diag_info  # the prior information of the frame being fitted
+        self._carried_cov = self._prior_cov0  # the carried prior's covariance, when refitting
 
     def predict(self, q_encoder: np.ndarray | None = None) -> np.ndarray:
         """The joints expected in the next frame: the last estimate moved by the encoders
@@ -222,32 +223,31 @@ class Tracker:
                 q, prior, obs, status, try_each=len(obs) == 3 and pixel_cov is None)
             iterations += more
         estimate = self._finish(q, prior, prior, obs, sigma, status, iterations, converged,
-                                time_s)
+                                time_s, plain=True)
         if carry and estimate.reason is EstimateReason.UNCERTAIN and obs:
             mean = self._carried_prior(prior, time_s)
             if mean is not None and estimate.points_used == self._offset[3] and \
                     self._agrees(estimate, mean):
                 q, more, converged = self._solve(q, mean, obs, status)
                 estimate = self._finish(q, mean, prior, obs, sigma, status, iterations + more,
-                                        converged, time_s)
+                                        converged, time_s, plain=False)
         return estimate
 
     def _agrees(self, estimate, mean) -> bool:
-        """Whether this frame's plain fit is consistent with the carried prior (``mean``,
-        information ``self._pinfo``): ``d^T (cov + C)^-1 d`` within the 99 % chi-square bound
-        of 3 degrees of freedom. A frame whose points moved its fit away from what the
-        frames before measured (a point taken on the other instrument) is left uncertain."""
-        p00, p01, p02, p11, p12, p22 = self._pinfo
-        C = np.linalg.inv(np.array([[p00, p01, p02], [p01, p11, p12], [p02, p12, p22]]))
+        """Whether this frame's plain fit is consistent with the carried prior (``mean``, its
+        covariance ``C``): ``d^T (cov + C)^-1 d`` within the 99 % chi-square bound of 3
+        degrees of freedom. A frame whose points moved its fit away from what the frames
+        before measured (a point taken on the other instrument) is left uncertain."""
         d = estimate.q - np.array(mean)
         try:
-            return float(d @ np.linalg.solve(estimate.cov_q + C, d)) <= _CHI2_3_99
+            return float(d @ np.linalg.solve(estimate.cov_q + self._carried_cov, d)) \
+                <= _CHI2_3_99
         except np.linalg.LinAlgError:
             return False
 
     def _carried_prior(self, q_enc, time_s):
-        """The carried prior's mean for this frame, setting its information ``self._pinfo``
-        (module's note); None when there is none."""
+        """The carried prior's mean for this frame, setting its covariance and information
+        (``self._carried_cov``, ``self._pinfo``; module's note); None when there is none."""
         tau, carried = self.settings.offset_correlation_s, self._offset
         if q_enc is None or carried is None or not tau > 0:
             return None
@@ -256,7 +256,8 @@ class Tracker:
         if not (math.isfinite(dt) and dt >= 0.0):
             return None
         a = math.exp(-dt / tau)
-        info = np.linalg.inv((a * a) * P + (1.0 - a * a) * self._prior_cov0)
+        self._carried_cov = (a * a) * P + (1.0 - a * a) * self._prior_cov0
+        info = np.linalg.inv(self._carried_cov)
         self._pinfo = (info[0, 0], info[0, 1], info[0, 2], info[1, 1], info[1, 2], info[2, 2])
         return tuple(e + a * o for e, o in zip(q_enc, offset.tolist(), strict=True))
 
@@ -488,8 +489,10 @@ class Tracker:
             return front
         return kept
 
-    def _finish(self, q, prior, q_enc, obs, sigma, status, iterations, converged, time_s):
-        """``prior``: the fit's prior mean (None without encoders); ``q_enc`` the encoders."""
+    def _finish(self, q, prior, q_enc, obs, sigma, status, iterations, converged, time_s,
+                plain: bool):
+        """``prior``: the fit's prior mean (None without encoders); ``q_enc`` the encoders;
+        ``plain``: the prior is the encoders' own, not a carried offset."""
         for o in obs:
             status[o[0]] = PointStatus.USED
         ev = self._eval if obs else None
@@ -528,15 +531,14 @@ class Tracker:
             # (which stay the prior either way)
             self._last_q = tuple(q)
             self._last_q_encoder = q_enc
-        if valid and prior is q_enc and math.isfinite(time_s):
-            # a valid plain fit (its prior is the encoders themselves): what a later
-            # uncertain frame is refitted with
-            self._offset = (time_s, q_arr - np.array(q_enc), cov_q,
-                            "".join(n for n, s in zip(POINT_NAMES, status, strict=True)
-                                    if s is PointStatus.USED))
-        return PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=P[2].copy(), cov_tip=cov_tip,
-                            residual_px=residual, point_status=tuple(status), valid=valid,
-                            reason=reason, iterations=iterations, time_s=time_s)
+        estimate = PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=P[2].copy(), cov_tip=cov_tip,
+                                residual_px=residual, point_status=tuple(status),
+                                valid=valid, reason=reason, iterations=iterations,
+                                time_s=time_s)
+        if valid and plain and q_enc is not None and math.isfinite(time_s):
+            # what a later uncertain frame of the same points is refitted with
+            self._offset = (time_s, q_arr - np.array(q_enc), cov_q, estimate.points_used)
+        return estimate
 
 
 def _solve_damped(A, g, mu):
