@@ -43,6 +43,11 @@ class MarkerlessSettings:
     saturation_max: int = 70  # metal: below this saturation (OpenCV 0-255)
     value_min: int = 30  # and brighter than this
     search_px: float = 12.0  # beyond the predicted edges, each way
+    # where that finds no edge, a second look this far: kept only with both edges at the
+    # predicted width (a lone edge so far off may be the other instrument's). Over `bench
+    # images` seeds 0-5 the marker-less valid fraction goes from 97.7-99.4 % to 98.3-100 %
+    # on every sequence but seed 4's realistic one, with the same errors and covariances.
+    wide_search_px: float = 24.0
     width_tolerance: float = 0.35  # relative to the predicted diameter in pixels
     sigma_across_px: float = 0.7
     sigma_along_px: float = 80.0  # "not measured" along the instrument at A and B
@@ -138,7 +143,9 @@ class MarkerlessDetector:
             # C lies on the distal part beside B, with the same direction in the image: its
             # search starts where B's centre line was found
             origin = uv[m] + lead * n[m] if m == 2 else uv[m]
-            found = self._centre_offset(mask, origin, n[m], half[m])
+            found = self._centre_offset(mask, origin, n[m], half[m], st.search_px) or \
+                self._centre_offset(mask, origin, n[m], half[m], st.wide_search_px,
+                                    lone_edge=False)
             if found is None:
                 continue
             across, across_sigma = found
@@ -191,17 +198,18 @@ class MarkerlessDetector:
             (pts[:, 1] <= h - 1)
         return np.where(within, v, np.nan)
 
-    def _centre_offset(self, mask, origin, normal, half_px) -> tuple[float, float] | None:
+    def _centre_offset(self, mask, origin, normal, half_px, search_px: float,
+                       lone_edge: bool = True) -> tuple[float, float] | None:
         """(offset of the centre line along the normal from ``origin``, its sigma in px).
 
-        Each silhouette edge is sought near where the prediction puts it (+/- the search);
+        Each silhouette edge is sought near where the prediction puts it (+/- ``search_px``);
         with both, the centre is their midpoint, if the width fits the predicted diameter;
         with one (the other merged into the other instrument or a glint, or outside the
-        image), the centre is that edge moved inward by the predicted radius, with a wider
-        sigma.
+        image), and ``lone_edge``, the centre is that edge moved inward by the predicted
+        radius, with a wider sigma.
         """
         st = self.settings
-        reach = half_px + st.search_px
+        reach = half_px + search_px
         ts = np.arange(-reach, reach + st.step_px, st.step_px)
         v = self._profile(mask, origin, normal, ts)  # an edge outside the image is not found
         a, b = v[:-1], v[1:]
@@ -210,12 +218,14 @@ class MarkerlessDetector:
             # inside to outside, walking outward: toward -t on the low side, +t on the high
             inward = (b > 0.5) & (a <= 0.5) if side < 0 else (a > 0.5) & (b <= 0.5)
             edges.append(_nearest_crossing(ts, v, np.flatnonzero(inward), side * half_px,
-                                           st.search_px))
+                                           search_px))
         lo, hi = edges
         if lo is not None and hi is not None:
             width = hi - lo
             if abs(width - 2 * half_px) <= st.width_tolerance * 2 * half_px:
                 return 0.5 * (lo + hi), st.sigma_across_px
+            return None
+        if not lone_edge:
             return None
         one_sided = 2.5 * st.sigma_across_px + 0.1 * half_px  # the radius is a prediction
         if lo is not None:

@@ -156,3 +156,29 @@ def test_the_segmentation_around_a_profile_is_the_whole_images(config):
         np.testing.assert_array_equal(got, detector._profile(whole, np.array([300.0, 200.0]),
                                                              direction, ts))
         assert np.isnan(got).all()
+
+
+def test_an_instrument_beyond_the_search_is_found_by_the_wider_look_with_both_edges(config):
+    """A silhouette 18 px across from the prediction, beyond the first search (12 px past
+    each predicted edge): the second, wider look finds it by both its edges. A lone edge
+    that far off (the other edge merged into something) is not taken from it."""
+    detector = MarkerlessDetector(make_camera(config.camera), [])
+    st = detector.settings
+    half, shift = 20.0, 18.0
+    assert st.search_px < shift < st.wide_search_px
+    mask = np.zeros((200, 300), np.float32)
+    origin = np.array([150.0, 100.0])
+    x = np.arange(300)
+    band = np.abs(x - (origin[0] + shift)) <= half
+    mask[:, band] = 1.0
+    normal = np.array([1.0, 0.0])
+    assert detector._centre_offset(mask, origin, normal, half, st.search_px) is None
+    centre, sigma = detector._centre_offset(mask, origin, normal, half, st.wide_search_px,
+                                            lone_edge=False)
+    assert abs(centre - shift) < 1.0 and sigma == st.sigma_across_px
+    merged = mask.copy()
+    merged[:, x > origin[0] + shift] = 1.0  # the far edge runs on into something else
+    assert detector._centre_offset(merged, origin, normal, half, st.wide_search_px,
+                                   lone_edge=False) is None
+    found = detector._centre_offset(merged, origin, normal, half, st.wide_search_px)
+    assert found is not None  # where a lone edge is allowed, it would have been taken
