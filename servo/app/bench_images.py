@@ -14,8 +14,11 @@ Cramer-Rao bound at 0.5 px with the encoder prior over the frames with all three
 view (where fewer show, the detector still measures bands the truth calls hidden, less than
 half in view, so a bound from the truth's visible set would not bound it there); the valid
 fraction over frames where all three markers are visible; frames valid with an error above 5
-mm; detection + tracking time per frame for both instruments. The estimator gets the config
-a user would have and the encoder readings, never the truth or the renderer's mismatch.
+mm; detection + tracking time per frame for both instruments, also over a fixed reference
+work timed before and after the sequences (`bench_servo.reference_us`: on a shared machine
+whose speed drifts, that ratio is the figure to compare between runs). The estimator gets
+the config a user would have and the encoder readings, never the truth or the renderer's
+mismatch.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from estimator import InstrumentModel, make_camera
 from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraIntrinsics
 
+from .bench_servo import reference_us
 from .config import Config
 from .images import ImagePipeline, make_renderer, make_sequence
 from .images import ShapeMismatch as _ShapeMismatch
@@ -159,6 +163,7 @@ def run(config: Config, seed: int = 0, log=print, frames: int = FRAMES) -> dict:
     result = {"frames": frames, "instruments": [g.name for g in config.instruments],
               "sequences": {}}
     render_ms = []
+    before = reference_us()
     for name, spec in _sequences(config).items():
         log(f"  {name}: rendering and estimating {frames} frames ...")
         r = run_sequence(config, spec, seed, frames)
@@ -174,6 +179,13 @@ def run(config: Config, seed: int = 0, log=print, frames: int = FRAMES) -> dict:
         result["sequences"][name] = seq
     result["render_ms"] = {"median": float(np.median(render_ms)),
                            "p99": float(np.percentile(render_ms, 99))}
+    after = reference_us()
+    reference_ms = 0.5e-3 * (before + after)
+    result["reference_us"] = {"before": before, "after": after}
+    for seq in result["sequences"].values():
+        for method in ("marker", "markerless"):
+            m = seq[method]
+            m["latency_over_reference"] = m["latency_ms"]["median"] / reference_ms
     return result
 
 
@@ -229,6 +241,12 @@ def print_table(r: dict) -> None:
                   f"{ok(m['valid_fraction'] >= TARGET_VALID)}")
             print(f"{f'{name}, {method}: no frame valid with error > 5 mm':<52}"
                   f"{m['wrong_frames']:>10d}  {ok(m['wrong_frames'] == 0)}")
+    ref = r["reference_us"]
+    ratios = [s[m]["latency_over_reference"] for s in r["sequences"].values()
+              for m in ("marker", "markerless")]
+    print(f"\nthis machine now: the reference work took {ref['before']:.1f} us before the "
+          f"sequences and {ref['after']:.1f} us after;\ndetection + tracking took "
+          f"{min(ratios):.1f}-{max(ratios):.1f} times it (median per sequence and method)")
     lat = max(s[m]["latency_ms"]["median"] for s in r["sequences"].values()
               for m in ("marker", "markerless"))
     print(f"{'detection + tracking <= 4 ms median, two instruments':<52}{lat:>8.2f}ms  "

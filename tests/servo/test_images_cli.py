@@ -2,6 +2,7 @@ import csv
 
 import cv2
 import numpy as np
+import pytest
 
 from servo.app.bench_images import _sequences, run_sequence
 from servo.app.cli import main
@@ -97,6 +98,8 @@ def test_image_benchmark_json_has_the_promised_keys(config):
             assert set(m["rms_mm"]) == {"x", "y", "z"}
             assert {"valid_fraction", "wrong_frames"} <= set(m)
             assert set(m["latency_ms"]) == {"median", "p99"}
+            ref = 0.5e-3 * (r["reference_us"]["before"] + r["reference_us"]["after"])
+            assert m["latency_over_reference"] == pytest.approx(m["latency_ms"]["median"] / ref)
             assert set(m["consistency"]) == {"nees_mean", "nees_median", "beyond_95_percent",
                                              "error_over_spread"}
             assert 0 <= m["invalid_all_visible"] <= m["all_visible_frames"]
