@@ -45,8 +45,9 @@ class MarkerlessSettings:
     search_px: float = 12.0  # beyond the predicted edges, each way
     # where that finds no edge, a second look this far: kept only with both edges at the
     # predicted width (a lone edge so far off may be the other instrument's). Over `bench
-    # images` seeds 0-5 the marker-less valid fraction goes from 97.7-99.4 % to 98.3-100 %
-    # on every sequence but seed 4's realistic one, with the same errors and covariances.
+    # images` seeds 0-5 this took seed 0's ideal scene from 97.7 to 99.4 % valid, and every
+    # sequence but seed 4's realistic one to 98.3-100 %, with the same errors and
+    # covariances; taking a lone edge there too gave seed 3's ideal scene a NEES of 31.
     wide_search_px: float = 24.0
     width_tolerance: float = 0.35  # relative to the predicted diameter in pixels
     sigma_across_px: float = 0.7
