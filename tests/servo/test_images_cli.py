@@ -142,3 +142,22 @@ def test_consistency_of_a_covariance_that_matches_its_errors():
     half = consistency(errors, 4.0 * nees, np.full(len(errors), np.trace(cov) / 4.0))
     assert half["nees_mean"] > 10.0 and half["error_over_spread"] > 1.9
     assert normalised_error(np.ones(3), np.zeros((3, 3))) == float("inf")
+
+
+def test_markerless_frames_with_c_behind_the_other_instrument_carry_no_offset(config):
+    """The pipeline tells the tracker not to refit with a carried offset when the detector
+    predicts C behind another instrument, and lets it otherwise."""
+    from estimator.markerless import MarkerlessDetection
+    from servo.app.images import ImagePipeline
+
+    pipeline = ImagePipeline(config, "markerless")
+    cov = np.tile(np.eye(2), (3, 1, 1))
+    flags = [(False, False, True), (False, True, False)]
+    pipeline.detector.detect = lambda image, q: [
+        MarkerlessDetection(np.full((3, 2), 100.0), cov, False, f) for f in flags]
+    calls = []
+    for tracker in pipeline.trackers:
+        tracker.update = lambda *a, **k: calls.append(k["carry"])
+    image = np.zeros((config.camera.height_px, config.camera.width_px, 3), np.uint8)
+    pipeline.step(image, [np.array([10.0, 0.4, 0.6])] * 2, 0.0)
+    assert calls == [False, True]
