@@ -140,13 +140,14 @@ class MarkerlessDetector:
         for m in range(3):
             if not ok[m] or not np.isfinite(half[m]):
                 continue
-            behind[m] = self._behind(uv[m], float(np.linalg.norm(P[m])), blocked)
+            behind[m] = _over(uv[m], blocked, 0.0, float(np.linalg.norm(P[m])))
             # C lies on the distal part beside B, with the same direction in the image: its
             # search starts where B's centre line was found
             origin = uv[m] + lead * n[m] if m == 2 else uv[m]
-            found = self._centre_offset(mask, origin, n[m], half[m], st.search_px) or \
-                self._centre_offset(mask, origin, n[m], half[m], st.wide_search_px,
-                                    lone_edge=False)
+            found = self._centre_offset(mask, origin, n[m], half[m], st.search_px)
+            if found is None:  # a second, wider look: both edges, or nothing
+                found = self._centre_offset(mask, origin, n[m], half[m], st.wide_search_px,
+                                            lone_edge=False)
             if found is None:
                 continue
             across, across_sigma = found
@@ -164,24 +165,6 @@ class MarkerlessDetector:
             cov[m] = across_sigma ** 2 * np.outer(n[m], n[m]) + along_sigma ** 2 * \
                 np.outer(t[m], t[m])
         return MarkerlessDetection(pixels, cov, tip_end, tuple(behind))
-
-    def _under(self, point: np.ndarray, blocked, margin_px: float) -> bool:
-        """Whether ``point`` lies within ``margin_px`` of any of the ``blocked`` predicted
-        silhouettes (centre line pixels, half-widths, distances)."""
-        for line, half, _ in blocked:
-            if len(line) and np.min(np.hypot(*(line - point).T) - half) < margin_px:
-                return True
-        return False
-
-    def _behind(self, point: np.ndarray, distance_mm: float, blocked) -> bool:
-        """Whether ``point``, ``distance_mm`` from the camera, lies inside one of the
-        ``blocked`` predicted silhouettes where that instrument is nearer."""
-        for line, half, distance in blocked:
-            if len(line):
-                over = np.hypot(*(line - point).T) < half
-                if np.any(over & (distance < distance_mm)):
-                    return True
-        return False
 
     def _profile(self, mask, origin, direction, t_values) -> np.ndarray:
         """The likelihood sampled along ``origin + t * direction``; NaN where a sample is
@@ -268,7 +251,7 @@ class MarkerlessDetector:
         best = _nearest_crossing(ts, v, ends - 1, predicted, math.inf)
         if best is None:
             return None
-        if self._under(uv_end[0] + best * t_img, blocked, st.end_margin_px):
+        if _over(uv_end[0] + best * t_img, blocked, st.end_margin_px):
             return None
         return best - predicted
 
@@ -304,6 +287,17 @@ class _Segmented:
         # whole pixels off float32 coordinates: exact, so the interpolation is the same
         return cv2.remap(patch, map_x - np.float32(x0), map_y - np.float32(y0),
                          cv2.INTER_LINEAR, borderValue=0.0)[0]
+
+
+def _over(point: np.ndarray, blocked, margin_px: float, beyond_mm: float = math.inf) -> bool:
+    """Whether ``point`` lies within ``margin_px`` of one of the ``blocked`` predicted
+    silhouettes (centre line pixels, half-widths, distances from the camera in mm) where that
+    instrument is nearer than ``beyond_mm`` (by default anywhere)."""
+    for line, half, distance in blocked:
+        if len(line) and np.any((np.hypot(*(line - point).T) - half < margin_px)
+                                & (distance < beyond_mm)):
+            return True
+    return False
 
 
 def _nearest_crossing(ts: np.ndarray, v: np.ndarray, k: np.ndarray, target: float,

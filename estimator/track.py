@@ -35,6 +35,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -70,6 +71,15 @@ class EstimateReason(enum.Enum):
     TOO_FEW_POINTS = "too few points without an encoder prior"
     NOT_CONVERGED = "not converged"
     UNCERTAIN = "tip uncertainty above limit"
+
+
+class _Offset(NamedTuple):
+    """A valid plain fit's offset from the encoders, as a later frame is refitted with it."""
+
+    time_s: float
+    offset: np.ndarray  # (3,) the fit's joints minus the encoders'
+    cov: np.ndarray  # (3, 3) its covariance
+    points: str  # the points the fit used, e.g. "ABC"
 
 
 @dataclass(frozen=True)
@@ -150,14 +160,11 @@ class Tracker:
         self._obs_in_front: list[tuple] = []
         self._last_q: tuple[float, float, float] | None = None
         self._last_q_encoder: tuple[float, float, float] | None = None
-        # the last valid plain fit's offset from the encoders:
-        # (time_s, offset (3,), its covariance (3, 3), the points it used)
-        self._offset: tuple[float, np.ndarray, np.ndarray, str] | None = None
+        self._offset: _Offset | None = None  # the last valid plain fit's
         self._prior_cov0 = np.diag(self._prior_var_t)
         p0, p1, p2 = self._prior_info_t
         self._diag_info = (p0, 0.0, 0.0, p1, 0.0, p2)  # upper entries, as ``_pinfo``
         self._pinfo = self._diag_info  # the prior information of the frame being fitted
-        self._carried_cov = self._prior_cov0  # the carried prior's covariance, when refitting
 
     def predict(self, q_encoder: np.ndarray | None = None) -> np.ndarray:
         """The joints expected in the next frame: the last estimate moved by the encoders
@@ -225,41 +232,29 @@ class Tracker:
         estimate = self._finish(q, prior, prior, obs, sigma, status, iterations, converged,
                                 time_s, plain=True)
         if carry and estimate.reason is EstimateReason.UNCERTAIN and obs:
-            mean = self._carried_prior(prior, time_s)
-            if mean is not None and estimate.points_used == self._offset[3] and \
-                    self._agrees(estimate, mean):
+            carried = self._carried_prior(prior, time_s, estimate.points_used)
+            if carried is not None and _agrees(estimate, *carried):
+                mean, C = carried
+                info = np.linalg.inv(C)
+                self._pinfo = (info[0, 0], info[0, 1], info[0, 2], info[1, 1], info[1, 2],
+                               info[2, 2])
                 q, more, converged = self._solve(q, mean, obs, status)
                 estimate = self._finish(q, mean, prior, obs, sigma, status, iterations + more,
                                         converged, time_s, plain=False)
         return estimate
 
-    def _agrees(self, estimate, mean) -> bool:
-        """Whether this frame's plain fit is consistent with the carried prior (``mean``, its
-        covariance ``C``): ``d^T (cov + C)^-1 d`` within the 99 % chi-square bound of 3
-        degrees of freedom. A frame whose points moved its fit away from what the frames
-        before measured (a point taken on the other instrument) is left uncertain."""
-        d = estimate.q - np.array(mean)
-        try:
-            return float(d @ np.linalg.solve(estimate.cov_q + self._carried_cov, d)) \
-                <= _CHI2_3_99
-        except np.linalg.LinAlgError:
-            return False
-
-    def _carried_prior(self, q_enc, time_s):
-        """The carried prior's mean for this frame, setting its covariance and information
-        (``self._carried_cov``, ``self._pinfo``; module's note); None when there is none."""
+    def _carried_prior(self, q_enc, time_s: float, points: str):
+        """The carried prior for this frame, ``(mean, covariance)`` (module's note), or None
+        when there is none for a frame of these ``points``."""
         tau, carried = self.settings.offset_correlation_s, self._offset
-        if q_enc is None or carried is None or not tau > 0:
+        if q_enc is None or carried is None or not tau > 0 or carried.points != points:
             return None
-        t0, offset, P, _ = carried
-        dt = time_s - t0
+        dt = time_s - carried.time_s
         if not (math.isfinite(dt) and dt >= 0.0):
             return None
         a = math.exp(-dt / tau)
-        self._carried_cov = (a * a) * P + (1.0 - a * a) * self._prior_cov0
-        info = np.linalg.inv(self._carried_cov)
-        self._pinfo = (info[0, 0], info[0, 1], info[0, 2], info[1, 1], info[1, 2], info[2, 2])
-        return tuple(e + a * o for e, o in zip(q_enc, offset.tolist(), strict=True))
+        mean = tuple(e + a * o for e, o in zip(q_enc, carried.offset.tolist(), strict=True))
+        return mean, (a * a) * carried.cov + (1.0 - a * a) * self._prior_cov0
 
     # -- steps -------------------------------------------------------------------------
     def _drop_outlier(self, q, prior, obs, status, try_each: bool):
@@ -537,8 +532,21 @@ class Tracker:
                                 time_s=time_s)
         if valid and plain and q_enc is not None and math.isfinite(time_s):
             # what a later uncertain frame of the same points is refitted with
-            self._offset = (time_s, q_arr - np.array(q_enc), cov_q, estimate.points_used)
+            self._offset = _Offset(time_s, q_arr - np.array(q_enc), cov_q,
+                                   estimate.points_used)
         return estimate
+
+
+def _agrees(estimate: PoseEstimate, mean, C: np.ndarray) -> bool:
+    """Whether a frame's plain fit is consistent with a carried prior (``mean``, covariance
+    ``C``): ``d^T (cov + C)^-1 d`` within the 99 % chi-square bound of 3 degrees of freedom.
+    A frame whose points moved its fit away from what the frames before measured (a point
+    taken on the other instrument) is left uncertain."""
+    d = estimate.q - np.array(mean)
+    try:
+        return float(d @ np.linalg.solve(estimate.cov_q + C, d)) <= _CHI2_3_99
+    except np.linalg.LinAlgError:
+        return False
 
 
 def _solve_damped(A, g, mu):
