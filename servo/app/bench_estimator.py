@@ -27,6 +27,7 @@ from estimator.camera import CameraModel
 from .config import Config
 
 FPS = 30.0
+FRAMES = 2000  # per instrument, by default
 TARGET_CRLB_RATIO = 1.15
 TARGET_SPEEDUP = 5.0
 TARGET_MEDIAN_US = 200.0
@@ -123,7 +124,7 @@ def _rms(errors: np.ndarray) -> np.ndarray:
     return np.sqrt(np.nanmean(errors**2, axis=0))
 
 
-def run(config: Config, frames: int = 2000, seed: int = 0, sigma_px: float = 0.5,
+def run(config: Config, frames: int = FRAMES, seed: int = 0, sigma_px: float = 0.5,
         log=print) -> dict:
     camera = make_camera(config.camera)
     prior_std = np.asarray(config.tracker.prior_std)

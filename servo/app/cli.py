@@ -323,7 +323,7 @@ def _main(args) -> int:
         if args.command == "bench":
             from . import bench_estimator
 
-            frames = 2000 if args.frames is None else args.frames
+            frames = bench_estimator.FRAMES if args.frames is None else args.frames
             if frames < 100:
                 return _fail("--frames must be >= 100")
             return bench_estimator.main(config, args.json, frames, args.seed)
