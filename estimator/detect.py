@@ -61,6 +61,10 @@ class DetectorSettings:
     lost_after_frames: int = 3  # frames without any marker before the full-frame search
     min_fill: float = 0.12  # blob area over its bounding box (a diagonal band fills ~0.2)
     synthesis_scale: float = 0.5  # resolution of the predicted view, relative to the image
+    # the predicted view's tube: facets around each ring, and rings this far apart along
+    # the bending section and beyond (the straight shaft is drawn coarser)
+    ring_facets: int = 12
+    ring_spacing_mm: float = 0.8
     sigma_px: float = 0.5
     # a band predicted more than ``max_covered_by_other`` under another instrument is cut
     # by that instrument's edge as predicted from its pose; it is dropped when that
@@ -121,7 +125,7 @@ class MarkerDetector:
                     colours.append(spec)
         self._colour_of = [[colours.index(spec) for spec in ms.markers] for ms in markers]
         self._min_area = min(ms.min_area_px for ms in markers)
-        self._basis = ring_basis(12)
+        self._basis = ring_basis(settings.ring_facets)
         self._label = np.zeros((int(np.ceil(camera.height_px * settings.synthesis_scale)),
                                 int(np.ceil(camera.width_px * settings.synthesis_scale))),
                                np.uint8)
@@ -223,7 +227,7 @@ class MarkerDetector:
             q1 = float(q[0])
             centres = q1 + np.array([0.5 * L, L + g.b_offset_mm, L + g.tip_offset_mm])
             arc, material = arc_samples(q1, L, g.distal_length_mm, centres, markers.width_mm,
-                                        0.8)
+                                        self.settings.ring_spacing_mm)
             Pc, Rc = model.centreline(q, arc)
             f = tube_facets(self.camera, Pc, Rc, 0.5 * g.diameter_mm, self._basis)
             parts.append((f, material[f.segment] + 1 + 4 * i))

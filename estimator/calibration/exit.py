@@ -49,7 +49,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..camera import CameraModel
-from ..detect import MarkerDetector
+from ..detect import DetectorSettings, MarkerDetector
 from ..markers import MarkerSet
 from ..model import InstrumentGeometry, InstrumentModel, JointLimits
 from ..se3 import exp_twist
@@ -86,6 +86,13 @@ class ExitOptions:
     # rounds), a section of uniform curvature gave at most 1.3 (the detector's biases);
     # curvature varying +/-15 % along it, at least 9.8
     bending_length_z: float = 6.5
+    # the detector predicts each band's visible part from a finer view than in tracking
+    # (36 facets a ring, rings 0.25 mm apart, full resolution: 7.7 ms a frame against
+    # 2.5 ms): stills can afford it, and the fit cannot average out what the coarse view
+    # gets wrong at a pose. On `bench calibration`'s stills (seed 1, at the true joints) the
+    # detected axis points lie 0.91 px RMS from the true ones, against 1.56 px coarse
+    detector: DetectorSettings = DetectorSettings(synthesis_scale=1.0, ring_facets=36,
+                                                  ring_spacing_mm=0.25)
 
     def __post_init__(self) -> None:
         if self.fit_bending_length not in (True, False, "auto"):
@@ -162,7 +169,7 @@ def calibrate_exits(camera: CameraModel, geometries: list[InstrumentGeometry],
         return results
     # does the configured bending length fit? Fit it on the last round's detections
     uv, sigma = _detect(camera, [r.geometry for r in results], markers, images,
-                        q + _shifts(results, side).transpose(1, 0, 2))
+                        q + _shifts(results, side).transpose(1, 0, 2), options.detector)
     free = replace(options, fit_bending_length=True)
     z, refit = [], []
     for i, r in enumerate(results):
@@ -198,7 +205,8 @@ def _rounds(camera, geometries, markers, images, q, side, options: list[ExitOpti
         results, current = previous, [r.geometry for r in previous]
         shifts = _shifts(previous, side)
     for _ in range(rounds):
-        uv, sigma = _detect(camera, current, markers, images, q + shifts.transpose(1, 0, 2))
+        uv, sigma = _detect(camera, current, markers, images, q + shifts.transpose(1, 0, 2),
+                            options[0].detector)
         results = [fit_exit(camera, geometries[i], current[i], results[i], q[:, i], side,
                             uv[:, i], sigma[:, i], options[i])
                    for i in range(len(geometries))]
@@ -223,14 +231,14 @@ def _check_spread(name: str, q: np.ndarray, o: ExitOptions) -> None:
         raise CalibrationError(f"degenerate poses for {name}: " + "; ".join(problems))
 
 
-def _detect(camera, geometries, markers, images, q):
+def _detect(camera, geometries, markers, images, q, settings: DetectorSettings):
     """Markers in every image, predicted from the current geometry at joints ``q``."""
     models = [InstrumentModel(g) for g in geometries]
     uv = np.full((len(images), len(geometries), 3, 2), np.nan)
     sigma = np.full((len(images), len(geometries), 3), np.nan)
     for k, image in enumerate(images):
         # a fresh detector per frame: the frames are not a sequence, each is searched whole
-        detector = MarkerDetector(camera, models, list(markers))
+        detector = MarkerDetector(camera, models, list(markers), settings)
         for i, det in enumerate(detector.detect(image, list(q[k]))):
             uv[k, i], sigma[k, i] = det.pixels, det.sigma_px
     return uv, sigma
