@@ -16,9 +16,11 @@ Per colour (a palette entry; both instruments may carry it):
 - hue is circular (OpenCV's 0-179): its range is the ``coverage`` central interval of the
   samples' hue around their circular mean, widened by ``hue_margin``, and may wrap through
   red (low > high), as `MarkerSpec` allows;
-- saturation: from where the band's own population starts (the valley of its samples'
-  saturation histogram above the bare metal's) to 255; below it lie the pixels the band
-  shares with metal, tissue or glare, which would drag the band's outline and centroid;
+- saturation: from just above the bare metal's to 255. The detector predicts each band's
+  whole visible part, so the range must take the band's dim and pale pixels too (where the
+  band turns away from the light, or mixes with the metal at its edges): a range that
+  starts where the band's own saturation peaks leaves 16-26 % of the band out, and the
+  missing pixels lie to one side of it;
 - hue and value from the samples at or above that saturation; value from the
   ``1 - coverage`` quantile less a margin, to 255 (a band is never "too colourful");
 - its rates: the fraction of its band samples selected (true positives), of tissue and of
@@ -165,7 +167,7 @@ def _fit_range(name: str, hsv: np.ndarray, bgr: np.ndarray, o: ColourOptions,
                metal_saturation: float) -> MarkerSpec:
     keep = _main_hue_mode(hsv[:, 0])
     hsv, bgr = hsv[keep], bgr[keep]
-    s_lo = _saturation_valley(hsv[:, 1], metal_saturation)
+    s_lo = min(255, int(np.ceil(metal_saturation)))
     core = hsv[:, 1] >= s_lo
     hsv, bgr = hsv[core], bgr[core]
     hue = hsv[:, 0].astype(float) * (2 * np.pi / 180.0)
@@ -181,25 +183,6 @@ def _fit_range(name: str, hsv: np.ndarray, bgr: np.ndarray, o: ColourOptions,
     v_lo = int(max(0, np.percentile(hsv[:, 2], 100.0 * (1 - o.coverage)) - o.sv_margin))
     colour = tuple(int(v) for v in np.median(bgr, axis=0))
     return MarkerSpec(name, colour, (h_lo, s_lo, v_lo), (h_hi, 255, 255))
-
-
-def _saturation_valley(saturation: np.ndarray, floor: float) -> int:
-    """The band's lowest saturation: the deepest point of the samples' saturation histogram
-    (smoothed over +/-4) between the bare metal's ``floor`` and the histogram's main peak
-    above it, the middle of a flat bottom. Below the band's own colour the window holds
-    pixels that are part band, part metal, tissue or glare; where the band's population
-    starts is where a pixel is more band than anything else, so the segmented band keeps its
-    true outline and centroid. A histogram that only rises from the floor gives the floor; an
-    empty stretch between the floor and the band, its middle."""
-    start = int(np.ceil(floor))
-    if start >= 255:
-        return 255
-    counts = np.bincount(saturation.astype(int), minlength=256)[:256].astype(float)
-    kernel = np.exp(-0.5 * (np.arange(-12, 13) / 4.0) ** 2)
-    smooth = np.convolve(np.pad(counts, 12, mode="edge"), kernel, "valid")[start:]
-    peak = int(np.argmax(smooth))
-    bottom = np.flatnonzero(smooth[:peak + 1] <= smooth[:peak + 1].min() * (1 + 1e-9))
-    return start + int(bottom[len(bottom) // 2])
 
 
 def _main_hue_mode(hue: np.ndarray, floor: float = 0.01) -> np.ndarray:

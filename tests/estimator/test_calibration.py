@@ -3,6 +3,7 @@
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -184,6 +185,34 @@ def test_exits_and_backlash_are_recovered(config, exit_views):
         assert np.linalg.norm(moved[:3, 3]) < 0.04 and angle_deg(moved[:3, :3]) < 0.06
 
 
+def test_exit_calibration_predicts_the_bands_from_a_finer_view(config, exit_views):
+    """On the calibration stills, at the true joints, the finer predicted view the exit
+    calibration uses puts the detected axis points closer to the true ones than tracking's
+    coarse view (seed 1: 1.56 px RMS coarse, 0.91 px fine)."""
+    from estimator.detect import DetectorSettings, MarkerDetector
+    from servo.app.images import make_renderer
+
+    images, _, true, _ = exit_views
+    cam = make_camera(config.camera)
+    shapes = make_renderer(config, 1).shapes
+    models = [InstrumentModel(dataclasses.replace(g, T_cam_exit=s.T_cam_exit))
+              for g, s in zip(config.instruments, shapes, strict=True)]
+    rms = {}
+    for name, settings in (("coarse", DetectorSettings()), ("fine", ExitOptions().detector)):
+        errors = []
+        for k in range(0, len(images), 2):
+            detector = MarkerDetector(cam, models, list(config.markers), settings)
+            for i, det in enumerate(detector.detect(images[k], list(true[k]))):
+                uv, _ = cam.project(shapes[i].points(true[k, i]))
+                found = np.isfinite(det.pixels[:, 0])
+                errors += list(np.hypot(*(det.pixels[found] - uv[found]).T))
+        assert len(errors) > 200
+        rms[name] = float(np.sqrt(np.mean(np.square(errors))))
+    print(rms)
+    assert rms["fine"] < 0.75 * rms["coarse"]
+    assert rms["fine"] < 1.1
+
+
 def test_a_section_of_varying_curvature_gets_its_effective_bending_length(config):
     """Curvature +/-15 % along the section: the configured length is rejected and the
     constant-curvature arc that matches the section is fitted; its tip follows the true one
@@ -292,11 +321,9 @@ def test_colours_are_learnt_from_the_bands(config, exit_views):
         print(f"{r.spec.name}: {r.spec.hsv_low}..{r.spec.hsv_high} bands "
               f"{100 * r.true_positive:.1f} % tissue {100 * r.tissue_false_positive:.3f} % "
               f"metal {100 * r.metal_false_positive:.3f} %")
-        # the window's coloured pixels include the band's mixed edge (part band, part metal,
-        # tissue or glare), some 15-20 %, which the range leaves out by design
-        assert r.true_positive > 0.75
-        # and the range starts above it: the configured ranges start at saturation 60-90
-        assert r.spec.hsv_low[1] >= 60
+        # the range takes the band's pale and dim pixels too, as the detector's prediction
+        # of each band's visible part assumes
+        assert r.true_positive > 0.85
         assert r.tissue_false_positive < 1e-3 and r.metal_false_positive < 1e-3
         assert r.other_bands_false_positive < 0.02
         # the learnt hue range lies within the configured one widened by 10 units
@@ -319,21 +346,28 @@ def test_colours_refuse_images_without_instruments(config):
         learn_colours(blank, masks, ["green"])
 
 
-def test_saturation_starts_where_the_band_population_does():
-    from estimator.calibration.colours import _saturation_valley
-
+def test_saturation_range_takes_the_bands_pale_pixels_and_not_the_metal():
+    # a green band whose part turned from the light is pale (saturation 55-85), beside bare
+    # metal (saturation up to ~25) and tissue; the range must take the whole band
     rng = np.random.default_rng(4)
-    band = rng.normal(170, 20, 8000)
-    mixed = rng.normal(45, 10, 1500)  # pixels the band shares with metal or glare
-    both = np.clip(np.concatenate([band, mixed]), 0, 255).astype(np.uint8)
-    valley = _saturation_valley(both, 20.0)
-    assert 75 <= valley <= 115
-    # with nothing between the metal's floor and the band, the range starts between them,
-    # below all but the band's faintest pixels
-    alone = np.clip(rng.normal(200, 25, 5000), 0, 255).astype(np.uint8)
-    start = _saturation_valley(alone, 20.0)
-    assert 20 <= start <= np.percentile(alone, 0.1)
-    # a population that rises from the floor itself starts there
-    rising = np.clip(rng.uniform(0, 255, 5000) ** 1.5 / 255 ** 0.5, 0, 255).astype(np.uint8)
-    assert _saturation_valley(rising, 20.0) <= 25
-    assert _saturation_valley(both, 255.0) == 255
+    h, w = 60, 90
+    hsv = np.zeros((h, w, 3), np.uint8)
+    hsv[:, :30] = np.stack([rng.integers(0, 180, (h, 30)), rng.integers(0, 20, (h, 30)),
+                            rng.integers(90, 200, (h, 30))], axis=-1)  # metal
+    hsv[:, 30:48] = np.stack([rng.integers(58, 66, (h, 18)), rng.integers(180, 210, (h, 18)),
+                              rng.integers(120, 220, (h, 18))], axis=-1)  # band, lit
+    hsv[:, 48:60] = np.stack([rng.integers(58, 66, (h, 12)), rng.integers(55, 85, (h, 12)),
+                              rng.integers(60, 110, (h, 12))], axis=-1)  # band, pale and dim
+    hsv[:, 60:] = np.stack([rng.integers(170, 180, (h, 30)), rng.integers(120, 200, (h, 30)),
+                            rng.integers(80, 200, (h, 30))], axis=-1)  # tissue
+    image = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+    seen = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)  # what the range is learnt from
+    cols = np.arange(w)[None, :].repeat(h, axis=0)
+    band = (cols >= 30) & (cols < 60)
+    masks = [({"green": band}, cols < 30, cols >= 60)]
+    (r,) = learn_colours([image], masks, ["green"])
+    metal_top = int(seen[:, :30, 1].max())
+    assert metal_top < r.spec.hsv_low[1] <= int(seen[:, 48:60, 1].min())
+    assert r.true_positive > 0.98
+    assert r.metal_false_positive == 0.0 and r.tissue_false_positive == 0.0
+    assert r.spec.hsv_low[0] <= 58 and r.spec.hsv_high[0] >= 65
