@@ -57,6 +57,9 @@ class MarkerlessSettings:
     # a tip end this close to another instrument's predicted silhouette is not taken as the
     # tip's end (that instrument may hide it, or the silhouettes run on into each other)
     end_margin_px: float = 2.0
+    # C not found where predicted, B found: the walk from B looks for the silhouette's end
+    # up to this far past the predicted end
+    tip_walk_px: float = 48.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,6 +151,15 @@ class MarkerlessDetector:
             if found is None:  # a second, wider look: both edges, or nothing
                 found = self._centre_offset(mask, origin, n[m], half[m], st.wide_search_px,
                                             lone_edge=False)
+            if found is None and m == 2 and np.isfinite(pixels[1, 0]) and not behind[2]:
+                # C is not where it was predicted, but B was found: its distal part runs
+                # on from B, so walk from B to the silhouette's end
+                walked = self._tip_from_b(mask, model, q, pixels[1], uv, t[1], n[1],
+                                          half[2], blocked)
+                if walked is not None:
+                    pixels[2], cov[2] = walked
+                    tip_end = True
+                continue
             if found is None:
                 continue
             across, across_sigma = found
@@ -217,6 +229,59 @@ class MarkerlessDetector:
         if hi is not None:
             return hi - half_px, one_sided
         return None
+
+    def _tip_from_b(self, mask, model: InstrumentModel, q, b_px, uv, t_img, n_img, half_px,
+                    blocked):
+        """C from B's measured centre: walk ``t_img`` (B's image direction, the distal
+        part's) from B to where the silhouette ends, slide the predicted distal part along
+        its own axis until its end ring's extreme lies there, take C on it, and find the
+        centre line across at C. (pixel, covariance), or None when the walk finds no end,
+        passes over another instrument's predicted silhouette, the end would put C behind
+        B, or no centre line is found at C."""
+        st = self.settings
+        g = model.geometry
+        frames = model.frames(q)
+        axis = frames["T_cam_c4"][:3, 2]  # the distal part's direction (a straight part)
+        P_end, R_end = model.centreline(q, np.array([model.total_length_mm(q)]))
+        P_c = model.points(q)[2]
+        # the slides: from C back on B, to as far past the end as the walk looks (mm)
+        mm_per_px = g.diameter_mm / max(2.0 * half_px, 1e-6)
+        slides = np.linspace(-(g.tip_offset_mm - g.b_offset_mm), st.tip_walk_px * mm_per_px,
+                             49)
+        phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+        ring = 0.5 * g.diameter_mm * (np.cos(phi)[:, None] * R_end[0][:, 0]
+                                      + np.sin(phi)[:, None] * R_end[0][:, 1])
+        pts = P_end[0] + slides[:, None, None] * axis + ring[None, :, :]  # (slides, 24, 3)
+        ring_uv, ok = self.camera.project(pts.reshape(-1, 3))
+        if not ok.all():
+            return None
+        extreme = np.max((ring_uv.reshape(len(slides), -1, 2) - b_px) @ t_img, axis=1)
+        if not np.all(np.diff(extreme) > 0):  # the end must move along the walk
+            return None
+        ts = np.arange(0.0, extreme[-1] + st.step_px, st.step_px)
+        v = self._profile(mask, b_px, t_img, ts)
+        off = np.flatnonzero(~(v > 0.5))  # NaN (outside the image) is not inside either
+        if not off.size or off[0] == 0 or not np.isfinite(v[off[0]]):
+            return None
+        k = int(off[0])  # the first sample off the silhouette: its end, seen from B
+        t_end = ts[k - 1] + (0.5 - v[k - 1]) * (ts[k] - ts[k - 1]) / (v[k] - v[k - 1])
+        if not extreme[0] < t_end < extreme[-1]:  # C behind B, or past the walk
+            return None
+        path = b_px[None, :] + ts[:k + 1, None] * t_img[None, :]
+        if any(_over(p, blocked, st.end_margin_px) for p in path[::4]):
+            return None
+        slide = float(np.interp(t_end, extreme, slides))
+        origin, ok = self.camera.project((P_c + slide * axis)[None, :])
+        if not ok[0]:
+            return None
+        found = self._centre_offset(mask, origin[0], n_img, half_px, st.search_px)
+        if found is None:
+            return None
+        across, across_sigma = found
+        point = origin[0] + across * n_img
+        cov = across_sigma ** 2 * np.outer(n_img, n_img) + st.sigma_tip_px ** 2 * \
+            np.outer(t_img, t_img)
+        return point, cov
 
     def _tip_shift(self, mask, model: InstrumentModel, q, t_img, half_px,
                    blocked=()) -> float | None:

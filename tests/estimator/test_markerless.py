@@ -182,3 +182,38 @@ def test_an_instrument_beyond_the_search_is_found_by_the_wider_look_with_both_ed
                                    lone_edge=False) is None
     found = detector._centre_offset(merged, origin, normal, half, st.wide_search_px)
     assert found is not None  # where a lone edge is allowed, it would have been taken
+
+
+def test_a_tip_predicted_past_the_silhouettes_end_is_found_by_walking_from_b(config):
+    """The silhouette ends 5 mm short of the prediction: C, predicted 2 mm before the
+    model's end, lies past it (and its round cap), and neither look across finds it. B was
+    found: the walk from B along the distal part finds the end, and C is placed and
+    measured the predicted 2 mm before it, on the drawn centre line (the predicted distal
+    part slid back along its axis). With another instrument predicted across that walk,
+    nothing is taken."""
+    detector, model, image, end_uv, half = _silhouette(config, 5.0)
+    mask = detector.segment(image)
+    camera = detector.camera
+    predicted = camera.project(model.points(Q))[0]
+    origin = predicted[2]
+    t = predicted[2] - predicted[1]
+    t /= np.linalg.norm(t)
+    n = np.array([-t[1], t[0]])
+    assert detector._centre_offset(mask, origin, n, half, detector.settings.wide_search_px,
+                                   lone_edge=False) is None  # not found where predicted
+    found = detector._instrument(mask, model, Q, [])
+    assert _tip_measured(found, detector)
+    end = model.total_length_mm(Q)
+    g = model.geometry
+    drawn_c = camera.project(model.centreline(
+        Q, np.array([end - 5.0 - (g.distal_length_mm - g.tip_offset_mm)]))[0])[0][0]
+    # (the drawn line's round cap reaches a whole radius past its end, a tube's end ring
+    # seen at this angle less: the walk's end lies some 3 px further than the model's)
+    assert np.linalg.norm(found.pixels[2] - drawn_c) < 4.0
+    assert np.linalg.norm(found.pixels[2] - predicted[2]) > 20.0
+    # another instrument predicted across the distal part, between B and the end
+    middle = 0.5 * (predicted[1] + end_uv)
+    line = middle[None, :] + np.linspace(-20.0, 20.0, 9)[:, None] * n[None, :]
+    blocked = [(line, np.full(9, 3.0), np.full(9, 10.0))]
+    crossed = detector._instrument(mask, model, Q, blocked)
+    assert not crossed.tip_end and not np.isfinite(crossed.pixels[2, 0])
