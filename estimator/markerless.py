@@ -15,6 +15,11 @@ really pins down:
   across at B is further off at C), and *along* it the distal end of the silhouette,
   found by walking the predicted centre line past the tip; its shift from the end the model
   predicts (the end ring's projected extreme, so the cap's perspective cancels) moves C.
+  Where C is not found where predicted at all (the prediction off along the instrument by
+  more than the tube is long past C) but B was, the distal part is followed from B's
+  centre line to the silhouette's end, and C taken on the predicted distal part slid along
+  its own axis to that end; not when that walk crosses another instrument's predicted
+  silhouette (the end may be where that one hides it).
 
 A profile whose width disagrees with the predicted diameter (the other instrument crossing,
 a glint, the image edge) is dropped, and so is a tip end that touches the other
@@ -58,7 +63,10 @@ class MarkerlessSettings:
     # tip's end (that instrument may hide it, or the silhouettes run on into each other)
     end_margin_px: float = 2.0
     # C not found where predicted, B found: the walk from B looks for the silhouette's end
-    # up to this far past the predicted end
+    # up to this far past the predicted end. Over `bench images` seeds 0-5 it changes only
+    # seed 4's realistic scene, where the right instrument's fit ran 2-5 mm off along the
+    # tube after its tip had been behind the other instrument: 87.9 -> 100 % valid, worst
+    # axis 0.337 -> 0.422 mm (the frames it recovers are the hard ones), NEES 8.1 -> 12.4
     tip_walk_px: float = 48.0
 
 
