@@ -156,11 +156,13 @@ def test_heartbeat_lost_faults_within_three_periods(rig, config):
 
 
 @pytest.mark.parametrize("probability, cycles", [(0.01, 1000), (0.10, 400)])
-def test_dropped_tpdos_are_counted(config, make_rig, probability, cycles):
+@pytest.mark.parametrize("direct", [True, False], ids=["direct bus", "virtual bus"])
+def test_dropped_tpdos_are_counted(config, make_rig, probability, cycles, direct):
     # a missing TPDO costs the feedback timeout: keep it short so the test stays quick
     can_settings = dataclasses.replace(config.can, feedback_timeout_ms=4.0,
                                        max_missed_feedback=1000)
-    rig = make_rig(can=can_settings, drop_tpdo_probability=probability, seed=3)
+    rig = make_rig(can=can_settings, drop_tpdo_probability=probability, seed=3,
+                   direct=direct)
     fb = rig.group.start()
     dropped_at_start = sum(d.dropped_tpdos for d in rig.bank.drives)
     missed_at_start = rig.group.missed_feedback
@@ -169,8 +171,13 @@ def test_dropped_tpdos_are_counted(config, make_rig, probability, cycles):
     dropped = sum(d.dropped_tpdos for d in rig.bank.drives) - dropped_at_start
     missed = rig.group.missed_feedback - missed_at_start
     assert dropped > 0.5 * probability * 6 * cycles
-    # every lost TPDO counted; a late one (the timeout is short here) may count as well
-    assert dropped <= missed <= dropped + 0.02 * 6 * cycles
+    if direct:
+        # the drives answer inside the send: every lost TPDO counted, and nothing else
+        assert missed == dropped
+    else:
+        # on the threaded bus a TPDO later than the (short) timeout counts as well: at
+        # most 2 % of them on a quiet machine, more when other processes load both cores
+        assert dropped <= missed <= dropped + 0.02 * 6 * cycles
     assert not fb.faulted  # no run of 1000 misses: nothing to fault on
 
 

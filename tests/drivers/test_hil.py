@@ -134,9 +134,11 @@ def test_enable_2000_csp_cycles_at_250_hz_disable(hil, host_stalls):
     assert errors[:, [0, 3]].max() < 0.02  # mm
     assert errors[:, [1, 2, 4, 5]].max() < 0.005  # rad
     # timing: the rate held, and the round trip over two processes fits in the period
+    # (1.6 ms of the 4 here, median; 3.3 ms with two other processes loading both cores,
+    # where half the period would fail a sound loop)
     periods = np.diff(starts)
     assert abs(np.median(periods) - period) < 0.05 * period
-    assert np.median(durations) < 0.5 * period
+    assert np.median(durations) < period
     print(f"HIL: cycle round trip median {np.median(durations) * 1e6:.0f} us, "
           f"p99 {np.percentile(durations, 99) * 1e6:.0f} us; period median "
           f"{np.median(periods) * 1e3:.3f} ms")
