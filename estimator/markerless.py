@@ -162,8 +162,8 @@ class MarkerlessDetector:
             if found is None and m == 2 and np.isfinite(pixels[1, 0]) and not behind[2]:
                 # C is not where it was predicted, but B was found: its distal part runs
                 # on from B, so walk from B to the silhouette's end
-                walked = self._tip_from_b(mask, model, q, pixels[1], uv, t[1], n[1],
-                                          half[2], blocked)
+                walked = self._tip_from_b(mask, model, q, pixels[1], t[1], n[1], half[2],
+                                          blocked)
                 if walked is not None:
                     pixels[2], cov[2] = walked
                     tip_end = True
@@ -238,7 +238,7 @@ class MarkerlessDetector:
             return hi - half_px, one_sided
         return None
 
-    def _tip_from_b(self, mask, model: InstrumentModel, q, b_px, uv, t_img, n_img, half_px,
+    def _tip_from_b(self, mask, model: InstrumentModel, q, b_px, t_img, n_img, half_px,
                     blocked):
         """C from B's measured centre: walk ``t_img`` (B's image direction, the distal
         part's) from B to where the silhouette ends, slide the predicted distal part along
@@ -256,9 +256,7 @@ class MarkerlessDetector:
         mm_per_px = g.diameter_mm / max(2.0 * half_px, 1e-6)
         slides = np.linspace(-(g.tip_offset_mm - g.b_offset_mm), st.tip_walk_px * mm_per_px,
                              49)
-        phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
-        ring = 0.5 * g.diameter_mm * (np.cos(phi)[:, None] * R_end[0][:, 0]
-                                      + np.sin(phi)[:, None] * R_end[0][:, 1])
+        ring = _end_ring(model, R_end[0])
         pts = P_end[0] + slides[:, None, None] * axis + ring[None, :, :]  # (slides, 24, 3)
         ring_uv, ok = self.camera.project(pts.reshape(-1, 3))
         if not ok.all():
@@ -298,16 +296,12 @@ class MarkerlessDetector:
         predicted silhouette: there the silhouette may end where the other instrument hides
         it, or run on into it."""
         st = self.settings
-        g = model.geometry
         end = model.total_length_mm(q)
         P_end, R_end = model.centreline(q, np.array([end]))
         uv_end, ok = self.camera.project(P_end)
         if not ok[0]:
             return None
-        phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
-        ring = P_end[0] + 0.5 * g.diameter_mm * (np.cos(phi)[:, None] * R_end[0][:, 0]
-                                                 + np.sin(phi)[:, None] * R_end[0][:, 1])
-        ring_uv, rok = self.camera.project(ring)
+        ring_uv, rok = self.camera.project(P_end[0] + _end_ring(model, R_end[0]))
         if not rok.all():
             return None
         predicted = float(np.max((ring_uv - uv_end[0]) @ t_img))  # the end ring's extreme
@@ -360,6 +354,14 @@ class _Segmented:
         # whole pixels off float32 coordinates: exact, so the interpolation is the same
         return cv2.remap(patch, map_x - np.float32(x0), map_y - np.float32(y0),
                          cv2.INTER_LINEAR, borderValue=0.0)[0]
+
+
+def _end_ring(model: InstrumentModel, R_end: np.ndarray) -> np.ndarray:
+    """Points (24, 3) of the tube's end ring about its centre, in the frame ``R_end``
+    (columns 0 and 1 across the tube)."""
+    phi = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    return 0.5 * model.geometry.diameter_mm * (np.cos(phi)[:, None] * R_end[:, 0]
+                                               + np.sin(phi)[:, None] * R_end[:, 1])
 
 
 def _over(point: np.ndarray, blocked, margin_px: float, beyond_mm: float = math.inf) -> bool:
