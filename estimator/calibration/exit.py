@@ -79,7 +79,8 @@ class ExitOptions:
     # how much of each shows, the visible-side correction) from the last fit. From the
     # 0.8 mm / 1.5 deg guess of `bench calibration`, seeds 0-5, the worst exit was
     # 0.194 mm / 0.246 deg after 2 rounds, 0.075 / 0.093 after 3, 0.056 / 0.079 after 4,
-    # 0.067 / 0.075 after 6 (the detections' own scatter from there on)
+    # 0.067 / 0.075 after 6 (the detections' own scatter from there on), with tracking's
+    # coarse view of the bands; with `detector`'s finer one, 0.053 / 0.070 after 4
     rounds: int = 4
     # "auto": the configured bending length is kept unless the images reject it, its fitted
     # value this many standard deviations away. Over seeds 0-5 of `bench calibration` (4
