@@ -162,8 +162,8 @@ class MarkerlessDetector:
             if found is None and m == 2 and np.isfinite(pixels[1, 0]) and not behind[2]:
                 # C is not where it was predicted, but B was found: its distal part runs
                 # on from B, so walk from B to the silhouette's end
-                walked = self._tip_from_b(mask, model, q, pixels[1], t[1], n[1], half[2],
-                                          blocked)
+                walked = self._tip_from_b(mask, model, q, P[2], tangents[2], pixels[1], t[1],
+                                          n[1], half[2], blocked)
                 if walked is not None:
                     pixels[2], cov[2] = walked
                     tip_end = True
@@ -238,20 +238,18 @@ class MarkerlessDetector:
             return hi - half_px, one_sided
         return None
 
-    def _tip_from_b(self, mask, model: InstrumentModel, q, b_px, t_img, n_img, half_px,
-                    blocked):
+    def _tip_from_b(self, mask, model: InstrumentModel, q, P_c, axis, b_px, t_img, n_img,
+                    half_px, blocked):
         """C from B's measured centre: walk ``t_img`` (B's image direction, the distal
         part's) from B to where the silhouette ends, slide the predicted distal part along
         its own axis until its end ring's extreme lies there, take C on it, and find the
         centre line across at C. (pixel, covariance), or None when the walk finds no end,
         passes over another instrument's predicted silhouette, the end would put C behind
-        B, or no centre line is found at C."""
+        B, or no centre line is found at C. ``P_c``: C predicted (camera frame, mm);
+        ``axis``: the distal part's direction there (a straight part)."""
         st = self.settings
         g = model.geometry
-        frames = model.frames(q)
-        axis = frames["T_cam_c4"][:3, 2]  # the distal part's direction (a straight part)
         P_end, R_end = model.centreline(q, np.array([model.total_length_mm(q)]))
-        P_c = model.points(q)[2]
         # the slides: from C back on B, to as far past the end as the walk looks (mm)
         mm_per_px = g.diameter_mm / max(2.0 * half_px, 1e-6)
         slides = np.linspace(-(g.tip_offset_mm - g.b_offset_mm), st.tip_walk_px * mm_per_px,
