@@ -73,6 +73,14 @@ class EstimateReason(enum.Enum):
     UNCERTAIN = "tip uncertainty above limit"
 
 
+class _Prior(NamedTuple):
+    """A fit's prior: its mean (3,) and its information, the 6 upper entries (00, 01, 02,
+    11, 12, 22) of the inverse covariance."""
+
+    mean: tuple[float, float, float]
+    info: tuple[float, float, float, float, float, float]
+
+
 class _Offset(NamedTuple):
     """A valid plain fit's offset from the encoders, as a later frame is refitted with it."""
 
@@ -163,16 +171,15 @@ class Tracker:
         self._offset: _Offset | None = None  # the last valid plain fit's
         self._prior_cov0 = np.diag(self._prior_var_t)
         p0, p1, p2 = self._prior_info_t
-        self._diag_info = (p0, 0.0, 0.0, p1, 0.0, p2)  # upper entries, as ``_pinfo``
-        self._pinfo = self._diag_info  # the prior information of the frame being fitted
+        self._diag_info = (p0, 0.0, 0.0, p1, 0.0, p2)  # the plain prior's, as ``_Prior``
 
     def predict(self, q_encoder: np.ndarray | None = None) -> np.ndarray:
         """The joints expected in the next frame: the last estimate moved by the encoders
         since, else the encoders (what a detector centres its search on), (3,)."""
-        prior = None
+        q_enc = None
         if q_encoder is not None and np.all(np.isfinite(q_encoder)):
-            prior = tuple(float(x) for x in q_encoder)
-        return np.array(self._initial_q(prior))
+            q_enc = tuple(float(x) for x in q_encoder)
+        return np.array(self._initial_q(q_enc))
 
     def reset(self) -> None:
         """Forget the last estimate (after a lost track or a re-homing)."""
@@ -206,40 +213,40 @@ class Tracker:
             sigma = (float(sigma_px),) * 3
         else:
             sigma = tuple(float(s) for s in np.asarray(sigma_px, dtype=float).reshape(3))
-        prior = None
+        q_enc = None
         if q_encoder is not None:
             q_enc = tuple(float(x) for x in q_encoder)
             # a broken encoder reading must not steer the estimate: no prior then
-            prior = q_enc if all(map(math.isfinite, q_enc)) else None
+            q_enc = q_enc if all(map(math.isfinite, q_enc)) else None
+        prior = None if q_enc is None else _Prior(q_enc, self._diag_info)
         status = [PointStatus.USED] * 3
         obs = self._observations(uv, sigma, status, None if pixel_cov is None else cov)
-        q = self._initial_q(prior)
+        q = self._initial_q(q_enc)
         if prior is not None and obs:
             # the gate stays on the encoders and the plain spread: a carried offset is no
             # ground to reject a point on (a direction reversal changes it)
-            obs = self._gate(self._clip(prior), obs, status, self._gate_var_t)
+            obs = self._gate(self._clip(q_enc), obs, status, self._gate_var_t)
             if len(obs) == 1:
                 # a lone point has no other to be checked against: it must agree with the
                 # encoders within their stated spread, not the widened one
-                obs = self._gate(self._clip(prior), obs, status, self._prior_var_t, lone=True)
-        self._pinfo = self._diag_info
+                obs = self._gate(self._clip(q_enc), obs, status, self._prior_var_t, lone=True)
         q, iterations, converged = self._solve(q, prior, obs, status)
         if len(obs) > 1 and (prior is not None or len(obs) > 2) and \
                 max(self._eval[3]) > self._gate_threshold:
             q, obs, more, converged = self._drop_outlier(
                 q, prior, obs, status, try_each=len(obs) == 3 and pixel_cov is None)
             iterations += more
-        estimate = self._finish(q, prior, prior, obs, sigma, status, iterations, converged,
+        estimate = self._finish(q, prior, q_enc, obs, sigma, status, iterations, converged,
                                 time_s, plain=True)
         if carry and estimate.reason is EstimateReason.UNCERTAIN and obs:
-            carried = self._carried_prior(prior, time_s, estimate.points_used)
+            carried = self._carried_prior(q_enc, time_s, estimate.points_used)
             if carried is not None and _agrees(estimate, *carried):
                 mean, C = carried
                 info = np.linalg.inv(C)
-                self._pinfo = (info[0, 0], info[0, 1], info[0, 2], info[1, 1], info[1, 2],
-                               info[2, 2])
-                q, more, converged = self._solve(q, mean, obs, status)
-                estimate = self._finish(q, mean, prior, obs, sigma, status, iterations + more,
+                refit = _Prior(mean, (info[0, 0], info[0, 1], info[0, 2], info[1, 1],
+                                      info[1, 2], info[2, 2]))
+                q, more, converged = self._solve(q, refit, obs, status)
+                estimate = self._finish(q, refit, q_enc, obs, sigma, status, iterations + more,
                                         converged, time_s, plain=False)
         return estimate
 
@@ -313,15 +320,15 @@ class Tracker:
                         i10 * d01 + i11 * d11))
         return obs
 
-    def _initial_q(self, prior) -> tuple[float, float, float]:
+    def _initial_q(self, q_enc) -> tuple[float, float, float]:
         last, last_enc = self._last_q, self._last_q_encoder
         if last is not None:
-            if prior is not None and last_enc is not None:  # the motors moved since
-                return self._clip(tuple(a + p - e for a, p, e in zip(last, prior, last_enc,
+            if q_enc is not None and last_enc is not None:  # the motors moved since
+                return self._clip(tuple(a + p - e for a, p, e in zip(last, q_enc, last_enc,
                                                                        strict=True)))
             return last
-        if prior is not None:
-            return self._clip(prior)
+        if q_enc is not None:
+            return self._clip(q_enc)
         # cold start without encoders: mid-range, slightly bent so roll is observable
         lo, hi = self._lo_t, self._hi_t
         return (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.25 * hi[2])
@@ -372,8 +379,8 @@ class Tracker:
             Hs.append(((h01, h02, h03), (h11, h12, h13)))
             rs.append((r0, r1))
         if prior is not None:
-            p00, p01, p02, p11, p12, p22 = self._pinfo
-            d0, d1, d2 = q[0] - prior[0], q[1] - prior[1], q[2] - prior[2]
+            (m0, m1, m2), (p00, p01, p02, p11, p12, p22) = prior
+            d0, d1, d2 = q[0] - m0, q[1] - m1, q[2] - m2
             f0 = p00 * d0 + p01 * d1 + p02 * d2
             f1 = p01 * d0 + p11 * d1 + p12 * d2
             f2 = p02 * d0 + p12 * d1 + p22 * d2
@@ -387,7 +394,7 @@ class Tracker:
         """Projected Levenberg-Marquardt from q; returns (q, iterations, converged)."""
         if not obs:
             self._eval = None
-            return (q if prior is None else self._clip(prior)), 0, prior is not None
+            return (q if prior is None else self._clip(prior.mean)), 0, prior is not None
         ev = self._evaluate(q, prior, obs)
         if ev is None:  # the start itself puts a point behind the camera
             ev = self._retry_without_behind(q, prior, obs, status)
@@ -486,7 +493,7 @@ class Tracker:
 
     def _finish(self, q, prior, q_enc, obs, sigma, status, iterations, converged, time_s,
                 plain: bool):
-        """``prior``: the fit's prior mean (None without encoders); ``q_enc`` the encoders;
+        """``prior``: the fit's `_Prior` (None without encoders); ``q_enc`` the encoders;
         ``plain``: the prior is the encoders' own, not a carried offset."""
         for o in obs:
             status[o[0]] = PointStatus.USED
@@ -494,7 +501,7 @@ class Tracker:
         if prior is None:
             A = np.zeros((3, 3))
         else:
-            p00, p01, p02, p11, p12, p22 = self._pinfo
+            p00, p01, p02, p11, p12, p22 = prior.info
             A = np.array([[p00, p01, p02], [p01, p11, p12], [p02, p12, p22]])
         residual = math.nan
         if ev is not None:
