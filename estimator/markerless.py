@@ -159,16 +159,15 @@ class MarkerlessDetector:
             if found is None:  # a second, wider look: both edges, or nothing
                 found = self._centre_offset(mask, origin, n[m], half[m], st.wide_search_px,
                                             lone_edge=False)
-            if found is None and m == 2 and np.isfinite(pixels[1, 0]) and not behind[2]:
-                # C is not where it was predicted, but B was found: its distal part runs
-                # on from B, so walk from B to the silhouette's end
-                walked = self._tip_from_b(mask, model, q, P[2], tangents[2], pixels[1], t[1],
-                                          n[1], half[2], blocked)
-                if walked is not None:
-                    pixels[2], cov[2] = walked
-                    tip_end = True
-                continue
             if found is None:
+                if m == 2 and np.isfinite(pixels[1, 0]) and not behind[2]:
+                    # C is not where it was predicted, but B was found: its distal part
+                    # runs on from B, so walk from B to the silhouette's end
+                    walked = self._tip_from_b(mask, model, q, P[2], tangents[2], pixels[1],
+                                              t[1], n[1], half[2], blocked)
+                    if walked is not None:
+                        pixels[2], cov[2] = walked
+                        tip_end = True
                 continue
             across, across_sigma = found
             if m == 1:

@@ -165,7 +165,7 @@ def calibrate_exits(camera: CameraModel, geometries: list[InstrumentGeometry],
     auto = options.fit_bending_length == "auto"
     fixed = replace(options, fit_bending_length=False) if auto else options
     results = _rounds(camera, geometries, markers, images, q, side, [fixed] * len(geometries),
-                      None, max(1, options.rounds))
+                      None, max(1, options.rounds), options.detector)
     if not auto:
         return results
     # does the configured bending length fit? Fit it on the last round's detections
@@ -184,7 +184,7 @@ def calibrate_exits(camera: CameraModel, geometries: list[InstrumentGeometry],
         per = [free if t is not None else fixed for t in refit]
         previous = [t if t is not None else r for t, r in zip(refit, results, strict=True)]
         results = _rounds(camera, geometries, markers, images, q, side, per, previous,
-                          max(1, options.rounds))
+                          max(1, options.rounds), options.detector)
     return [replace(r, bending_length_z=float(zi)) for r, zi in zip(results, z, strict=True)]
 
 
@@ -195,9 +195,11 @@ def _shifts(results: list[ExitCalibration], side: np.ndarray) -> np.ndarray:
 
 
 def _rounds(camera, geometries, markers, images, q, side, options: list[ExitOptions],
-            previous: list[ExitCalibration] | None, rounds: int) -> list[ExitCalibration]:
+            previous: list[ExitCalibration] | None, rounds: int,
+            detector: DetectorSettings = ExitOptions().detector) -> list[ExitCalibration]:
     """Detect and fit ``rounds`` times, each detection predicting the markers from the last
-    fit; the first from ``previous`` (None: the nominal ``geometries``, no shifts)."""
+    fit; the first from ``previous`` (None: the nominal ``geometries``, no shifts).
+    ``options`` per instrument; one ``detector`` for all, which are detected together."""
     if previous is None:
         results: list = [None] * len(geometries)
         current = list(geometries)
@@ -207,7 +209,7 @@ def _rounds(camera, geometries, markers, images, q, side, options: list[ExitOpti
         shifts = _shifts(previous, side)
     for _ in range(rounds):
         uv, sigma = _detect(camera, current, markers, images, q + shifts.transpose(1, 0, 2),
-                            options[0].detector)
+                            detector)
         results = [fit_exit(camera, geometries[i], current[i], results[i], q[:, i], side,
                             uv[:, i], sigma[:, i], options[i])
                    for i in range(len(geometries))]
