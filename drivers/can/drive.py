@@ -313,10 +313,14 @@ class DriveGroup:
             self._waiting = len(self.drives)
             self._all_in.clear()
             self._decode_s = 0.0
+        peer_s = 0.0
         try:
             bus = self.network.bus
             if bus is None:
                 raise RuntimeError("not connected to a CAN bus")
+            # a bus that runs its peers inside send (the simulation's direct bus) says how
+            # long they took: their work, not this client's
+            peer0 = getattr(bus, "peer_s", None)
             # one message object per PDO, refilled each cycle: the bus copies what it sends
             with self.network.send_lock:
                 for d in self.drives:
@@ -333,6 +337,8 @@ class DriveGroup:
                     msg.data = d.rpdo[1].pack(d.controlword, d.target)
                     bus.send(msg)
                 bus.send(self._sync)
+            if peer0 is not None:
+                peer_s = bus.peer_s - peer0
         except (can.CanError, OSError, RuntimeError) as exc:
             faults.append(DriveFault(FaultKind.BUS_FAILED, 0, self._clock(),
                                      f"send failed: {exc}"))
@@ -343,7 +349,10 @@ class DriveGroup:
         now = self._clock()
         faults += self._supervise(now)
         fb = self._feedback(now, faults)
-        self.last_cost_s = (t_sent - t_start) + (time.perf_counter() - t_back) + self._decode_s
+        # the feedback's decoding happened in the peers' time on a direct bus, in the wait
+        # on a threaded one: added either way
+        self.last_cost_s = (t_sent - t_start - peer_s) + (time.perf_counter() - t_back) \
+            + self._decode_s
         return fb
 
     def _on_tpdo(self, d: _Drive, data: bytes) -> None:

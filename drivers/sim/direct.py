@@ -7,12 +7,17 @@ a simulated drive answers a SYNC before ``send`` returns, an SDO answer is queue
 client waits for it. Same frames, same order, no threads: deterministic and several times
 faster. A frame sent while its receiver is still handling one is queued and delivered right
 after, so callbacks never nest on one bus.
+
+Each bus adds the time its ``send`` spends in the peers' hands (their listeners, and what
+they send back meanwhile) to ``peer_s``: on a real interface that work is another node's,
+so a sender timing its own share of a cycle takes it out (`DriveGroup.last_cost_s`).
 """
 
 from __future__ import annotations
 
 import collections
 import threading
+import time
 
 import can
 
@@ -59,6 +64,7 @@ class DirectBus(can.BusABC):
         self.listeners: list = []
         self._pending: collections.deque = collections.deque()
         self._delivering = False
+        self.peer_s = 0.0  # time spent in the peers' hands during this bus's sends
         with _lock:
             _channels[channel].append(self)
 
@@ -70,10 +76,12 @@ class DirectBus(can.BusABC):
         with _lock:
             for callback in _monitors[self._channel]:
                 callback(msg, self._channel)
+            t0 = time.perf_counter()
             for bus in tuple(_channels[self._channel]):  # a callback may shut a bus down
                 if bus is self:
                     continue
                 bus._receive(copy_frame(msg, self._channel))
+            self.peer_s += time.perf_counter() - t0
 
     def _receive(self, msg: can.Message) -> None:
         self._pending.append(msg)

@@ -2,8 +2,16 @@
 
 Per cycle: both controllers (tip IK, law, supervisor, ruckig) and the drive group's own work
 on the CAN bus (encode, transmit, SYNC, decode, supervision: the wait for the drives'
-answer excluded), on the in-process virtual bus, following the default teleop script with
-estimates arriving at 30 fps. The round trip, drives included, is printed beside it.
+answer excluded), following the default teleop script with estimates arriving at 30 fps.
+The round trip, drives included, is printed beside it.
+
+The budget's figure is taken on the simulation's direct bus, which says how long the
+simulated drives took inside each send (`DirectBus.peer_s`), so the client's own share is
+what is left. The same cycles on python-can's threaded ``virtual`` bus are printed beside
+it, as this benchmark took them before: there the client's sends also pay for the mock
+(a deep copy of every frame, about 9 us, seven a cycle) and wait on the interpreter lock
+while the receiving threads run the simulated drives, costs a real interface (a packed
+frame written to a socket, the drives on other devices) does not have.
 
 The telemetry recording (`RunRecording`, as ``run`` and ``sim`` write it) is timed on
 cycles paced by the wall clock, as the real loop runs them: what the cycle itself pays
@@ -41,10 +49,12 @@ TARGET_US = 250.0
 RECORDING_SHARE = 0.10  # of the cycle budget
 
 
-def _session(config: Config, cycles: int, record: bool, paced: bool) -> dict:
+def _session(config: Config, cycles: int, record: bool, paced: bool,
+             direct: bool = False) -> dict:
     """``cycles`` servo cycles; with ``record`` into a telemetry recorder, ``paced`` on the
     wall clock's deadlines (sleeping between them, as the real loop does) instead of back to
-    back. Times in microseconds."""
+    back; ``direct``: on the direct bus instead of the threaded virtual one. Times in
+    microseconds."""
     period = config.can.period_s
     names = [g.name for g in config.instruments]
     models = [InstrumentModel(g) for g in config.instruments]
@@ -61,7 +71,7 @@ def _session(config: Config, cycles: int, record: bool, paced: bool) -> dict:
     order = [[index[(n, j)] for j in range(3)] for n in names]
     out = {k: [] for k in ("control", "can", "trip", "record", "late")}
     with tempfile.TemporaryDirectory() as tmp, InProcessRig(
-            list(config.drives), config.can, config.sim, initial_q=q0) as rig:
+            list(config.drives), config.can, config.sim, initial_q=q0, direct=direct) as rig:
         recording = RunRecording(Path(tmp), names, "", {}, 0.0) if record else None
         recorder = recording.mcap if recording is not None else None
         fb = rig.group.start()
@@ -150,7 +160,8 @@ def run(config: Config, cycles: int = 2500, paced_cycles: int = 1000) -> dict:
     interpreter lock)."""
     period = config.can.period_s
     before = reference_us()
-    fast = _session(config, cycles, record=False, paced=False)
+    fast = _session(config, cycles, record=False, paced=False, direct=True)
+    virtual = _session(config, cycles, record=False, paced=False)
     after = reference_us()
     plain = _session(config, paced_cycles, record=False, paced=True)
     recorded = _session(config, paced_cycles, record=True, paced=True)
@@ -162,6 +173,9 @@ def run(config: Config, cycles: int = 2500, paced_cycles: int = 1000) -> dict:
             "cycle_compute_us": _stats(compute),
             "control_us": _stats(fast["control"]), "can_client_us": _stats(fast["can"]),
             "can_round_trip_us": _stats(fast["trip"]),
+            "virtual_bus": {"cycle_compute_us": _stats(virtual["control"] + virtual["can"]),
+                            "can_client_us": _stats(virtual["can"]),
+                            "can_round_trip_us": _stats(virtual["trip"])},
             "paced_cycles": paced_cycles,
             "recording_in_cycle_us": _stats(recorded["record"]),
             "recording_writer_us_per_cycle": float(recorded["writer"][0]),
@@ -184,11 +198,15 @@ def main(config: Config, as_json: bool) -> int:
         return 0
     print(f"\nservo cycle, {r['instruments']} instruments, {r['cycles']} cycles at "
           f"{r['rate_hz']:.0f} Hz [us]{'median':>12}{'p99':>10}")
-    for key, label in (("control_us", "controllers (IK, law, ruckig)"),
-                       ("can_client_us", "CAN, controller side"),
-                       ("cycle_compute_us", "cycle compute (the two)"),
-                       ("can_round_trip_us", "CAN round trip, drives included")):
-        print(f"{label:<46}{r[key]['median']:10.1f}{r[key]['p99']:10.1f}")
+    v = r["virtual_bus"]
+    for label, value in (("controllers (IK, law, ruckig)", r["control_us"]),
+                         ("CAN, controller side", r["can_client_us"]),
+                         ("cycle compute (the two)", r["cycle_compute_us"]),
+                         ("CAN round trip, drives included", r["can_round_trip_us"]),
+                         ("on the virtual bus: CAN, controller side", v["can_client_us"]),
+                         ("  cycle compute", v["cycle_compute_us"]),
+                         ("  CAN round trip, drives included", v["can_round_trip_us"])):
+        print(f"{label:<46}{value['median']:10.1f}{value['p99']:10.1f}")
     print(f"\npaced on the wall clock, {r['paced_cycles']} cycles [us]{'median':>23}"
           f"{'p99':>10}{'mean':>10}")
     rows = (("recording, in the cycle (copy, enqueue)", r["recording_in_cycle_us"]),

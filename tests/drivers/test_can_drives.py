@@ -395,6 +395,25 @@ def test_emcy_over_the_direct_bus_quick_stops(config, make_rig):
     assert fb.faulted and fb.states[1] is State.FAULT
 
 
+def test_the_client_cost_leaves_out_what_the_drives_do_inside_a_direct_send(config,
+                                                                           make_rig):
+    """On the direct bus the drives answer within the client's SYNC; their time is theirs:
+    each drive here takes 5 ms a step, and the cycle's cost stays below the 30 ms they took
+    (and at or above the feedback's decoding, which happens meanwhile)."""
+    rig = make_rig(direct=True)
+    fb = rig.group.start()
+    for d in rig.bank.drives:
+        d.on_stepped = lambda follow=d.on_stepped: (time.sleep(0.005), follow())
+    peer0 = rig.network.bus.peer_s
+    t0 = time.perf_counter()
+    fb = rig.group.cycle(fb.positions)
+    wall = time.perf_counter() - t0
+    assert fb.fresh.all()
+    assert rig.network.bus.peer_s - peer0 >= 0.030 and wall >= 0.030
+    assert 0.0 < rig.group.last_cost_s < 0.030
+    assert rig.group.last_cost_s >= rig.group._decode_s > 0.0
+
+
 def test_a_node_that_is_not_a_402_drive(config, make_rig, tmp_path):
     eds = tmp_path / "io_module.eds"
     eds.write_text(config.can.eds_path.read_text().replace(

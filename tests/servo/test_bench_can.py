@@ -45,6 +45,8 @@ def test_bench_servo_reports_the_cycle_cost(config):
     for key in ("cycle_compute_us", "control_us", "can_client_us", "can_round_trip_us",
                 "recording_in_cycle_us"):
         assert 0 < r[key]["median"] <= r[key]["p99"]
+    for key in ("cycle_compute_us", "can_client_us", "can_round_trip_us"):
+        assert 0 < r["virtual_bus"][key]["median"] <= r["virtual_bus"][key]["p99"]
     assert r["instruments"] == 2 and r["rate_hz"] == 250.0
     assert r["recording_writer_us_per_cycle"] > 0
     assert all(v > 0 for v in r["reference_us"].values())
