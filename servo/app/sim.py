@@ -29,7 +29,7 @@ from drivers.sim.rig import InProcessRig
 from drivers.teleop.base import TeleopSource
 from drivers.teleop.scripted import CsvScript, ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
-from estimator import InstrumentModel, Tracker, make_camera
+from estimator import InstrumentModel, make_camera
 from servo.clock import RealClock, SimulatedClock
 from servo.controller import InstrumentController
 from servo.law import LawKind
@@ -126,13 +126,12 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     models = [InstrumentModel(g) for g in config.instruments]
     camera = make_camera(config.camera)
     q0 = {g.name: start_pose(m) for g, m in zip(config.instruments, models, strict=True)}
-    rng = np.random.default_rng(opts.seed)
-    rendered = feedback and opts.camera == "render"
-    shapes = true_shapes(config, opts.seed)  # the renderer's too
+    rng = np.random.default_rng(opts.seed)  # the frames' latencies
+    shapes = true_shapes(config, opts.seed)  # the camera's too
     # started first: the worker's start-up overlaps the drives'
     sim_camera = (CameraProcess if opts.camera_process else LocalCamera)(
-        config, opts.seed, recording is not None) if rendered else contextlib.nullcontext()
-    trackers = [] if rendered else [Tracker(m, camera, config.tracker) for m in models]
+        config, opts.seed, recording is not None, opts.camera) if feedback \
+        else contextlib.nullcontext()
     if teleop is None:
         teleop = ScriptedTeleop(make_scripts(opts.script, start_homes(config)), period)
     duration = opts.duration_s or getattr(teleop, "duration_s", UDP_DEFAULT_S)
@@ -152,7 +151,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
            "motor": np.zeros((cycles, len(names), 3)), "state": np.zeros((cycles, len(names)), int),
            "true_q": np.zeros((cycles, len(names), 3)), "offset": np.zeros((cycles, len(names), 3))}
     estimates, est_latency = [], []
-    queue: list[tuple[float, float, list]] = []  # (release, capture time, frame data)
+    queue: list[tuple[float, float, list]] = []  # (release, capture time, encoders)
     faults: list = []
     state_codes = {s: i for i, s in enumerate(ServoState)}
     # direct: the simulated drives answer each SYNC inside the send, no bus threads
@@ -167,7 +166,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             c.hold_here(q_m)
             c.supervisor.enable(0.0)
             c.supervisor.drives_enabled(0.0)
-        if rendered:  # its start-up, like the drives', is not the simulation's time
+        if feedback:  # its start-up, like the drives', is not the simulation's time
             sim_camera.wait_ready()
         next_frame = [0.0]
         frame_no = [0]
@@ -176,40 +175,17 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
         def camera_frame(t: float, motor_q: list[np.ndarray]) -> None:
             true_q = [rig.bank.true_q(n) for n in names]
             latency = rng.uniform(1.0, 2.0) / FPS
-            if rendered:
-                sim_camera.capture(Capture(frame_no[0], t, true_q, motor_q, list(last_targets)))
-                queue.append((t + latency, t, ["render", motor_q]))
-            else:
-                pts = []
-                for shape, q in zip(shapes, true_q, strict=True):
-                    P = shape.points(q)
-                    uv, ok = camera.project(P)
-                    uv = uv + rng.normal(0.0, config.pixel_sigma_px, uv.shape)
-                    ok &= camera.in_image(uv)
-                    uv[~ok] = np.nan
-                    pts.append((uv, P))
-                queue.append((t + latency, t, ["points", pts, motor_q]))
+            sim_camera.capture(Capture(frame_no[0], t, true_q, motor_q, list(last_targets)))
+            queue.append((t + latency, t, motor_q))
             frame_no[0] += 1
 
-        def process(capture: float, data: list, now: float) -> None:
-            view = None
-            if data[0] == "render":
-                _, motor_q = data
-                frame = sim_camera.result()
-                ests, pixels, sigmas = frame.estimates, frame.pixels, frame.sigmas
-                true_tips, view = frame.true_tips, frame.view_jpeg
-                est_latency.append(frame.latency_s)
-                if recording is not None:
-                    recording.mcap.image_jpeg(capture, frame.image_jpeg)
-            else:
-                t0 = time.perf_counter()
-                _, pts, motor_q = data
-                ests = [tr.update(uv, config.pixel_sigma_px, q, capture)
-                        for tr, (uv, _), q in zip(trackers, pts, motor_q, strict=True)]
-                pixels = [uv for uv, _ in pts]
-                sigmas = [np.full(3, config.pixel_sigma_px)] * len(pts)
-                true_tips = [P[2] for _, P in pts]
-                est_latency.append(time.perf_counter() - t0)
+        def process(capture: float, motor_q: list, now: float) -> None:
+            frame = sim_camera.result()
+            ests, pixels, sigmas = frame.estimates, frame.pixels, frame.sigmas
+            true_tips, view = frame.true_tips, frame.view_jpeg
+            est_latency.append(frame.latency_s)
+            if recording is not None and frame.image_jpeg is not None:
+                recording.mcap.image_jpeg(capture, frame.image_jpeg)
             for i, (c, e, px, sg) in enumerate(zip(controllers, ests, pixels, sigmas,
                                                    strict=True)):
                 c.on_estimate(e, px, sg)

@@ -10,6 +10,13 @@ due, waiting only if the worker is behind. Frames are processed in capture order
 same renderer, detector and tracker as `LocalCamera` runs in the loop's process, so either
 gives the same estimates, bit for bit: a run stays deterministic per seed.
 
+The points camera (``--camera points``) goes the same way: the true projections of A, B
+and C plus pixel noise (drawn by the worker, a stream of the run's seed of its own) and the
+tracker on them. That is a tenth of a rendered frame's work, but still about a sixth of a
+lockstep run when the loop does it (measured: the run 10-15 % shorter in its own process).
+The captures go down a pipe, sent by the loop itself: a queue's feeder thread would wait
+for the interpreter lock the loop holds, and the frame would reach the worker late.
+
 When the run is recorded the frame and its annotated view come back JPEG-encoded (a pipe
 moves 2.4 MB of raw pixels a frame slowly, and holds the sender while the receiver is busy).
 
@@ -19,14 +26,19 @@ that dies without a word is noticed within `POLL_S` and reported with its exit c
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import queue
 import time
 import traceback
 from dataclasses import dataclass
 
+import numpy as np
+
 __all__ = ["CameraProcess", "Capture", "FrameResult", "LocalCamera"]
 
+KINDS = ("render", "points")
+POINTS_STREAM = 1  # the points camera's noise: a stream of the run's seed of its own
 POLL_S = 0.5  # how often a waiting loop checks that the worker is alive
 MAX_IN_FLIGHT = 6  # frames captured and not taken; the latency keeps it at 3 or fewer
 JPEG_QUALITY = 90
@@ -51,11 +63,54 @@ class FrameResult:
     sigmas: list  # (3,) their pixel noise
     true_tips: list  # (3,) true tip in C0 per instrument
     latency_s: float  # detection and tracking, wall clock
-    image_jpeg: bytes | None  # the frame, JPEG (when recording)
-    view_jpeg: bytes | None  # the annotated view, JPEG (when recording)
+    image_jpeg: bytes | None  # the frame, JPEG (when recording a rendered camera)
+    view_jpeg: bytes | None  # the annotated view, JPEG (when recording a rendered camera)
 
 
-class _Estimator:
+def _estimator(config, seed: int, record: bool, kind: str):
+    if kind == "render":
+        return _Rendered(config, seed, record)
+    if kind == "points":
+        return _Points(config, seed)
+    raise ValueError(f"sim camera: unknown kind {kind!r}, expected one of {', '.join(KINDS)}")
+
+
+class _Points:
+    """The true projections of A, B, C plus pixel noise, and the tracker on them."""
+
+    def __init__(self, config, seed: int) -> None:
+        from estimator import InstrumentModel, Tracker, make_camera
+
+        from .images import true_shapes
+
+        self.camera = make_camera(config.camera)
+        self.shapes = true_shapes(config, seed)  # the renderer's too
+        self.trackers = [Tracker(InstrumentModel(g), self.camera, config.tracker)
+                         for g in config.instruments]
+        self.sigma = config.pixel_sigma_px
+        self.rng = np.random.default_rng([seed, POINTS_STREAM])
+
+    def frame(self, c: Capture) -> FrameResult:
+        camera, sigma = self.camera, self.sigma
+        estimates, pixels, tips = [], [], []
+        latency = 0.0
+        for shape, tracker, q, prior in zip(self.shapes, self.trackers, c.true_q, c.prior,
+                                            strict=True):
+            P = shape.points(q)
+            uv, ok = camera.project(P)
+            uv = uv + self.rng.normal(0.0, sigma, uv.shape)
+            ok &= camera.in_image(uv)
+            uv[~ok] = np.nan
+            t0 = time.perf_counter()
+            estimates.append(tracker.update(uv, sigma, prior, c.time_s))
+            latency += time.perf_counter() - t0
+            pixels.append(uv)
+            tips.append(P[2])
+        return FrameResult(c.frame, c.time_s, estimates, pixels,
+                           [np.full(3, sigma)] * len(pixels), tips, latency, None, None)
+
+
+class _Rendered:
     """Renderer, detector and tracker: the work of one frame, wherever it runs."""
 
     def __init__(self, config, seed: int, record: bool) -> None:
@@ -87,10 +142,11 @@ class _Estimator:
 
 
 class LocalCamera:
-    """The frame's work in the loop's process, when it is captured."""
+    """The frame's work in the loop's process, when it is captured. ``kind``: "render"
+    (renderer, marker detector, tracker) or "points" (true projections, tracker)."""
 
-    def __init__(self, config, seed: int, record: bool) -> None:
-        self._estimator = _Estimator(config, seed, record)
+    def __init__(self, config, seed: int, record: bool, kind: str = "render") -> None:
+        self._estimator = _estimator(config, seed, record, kind)
         self._done: list[FrameResult] = []
 
     def capture(self, c: Capture) -> None:
@@ -113,12 +169,12 @@ class LocalCamera:
         self.close()
 
 
-def _work(config, seed: int, record: bool, requests, results) -> None:
+def _work(config, seed: int, record: bool, kind: str, requests, results) -> None:
     """The worker process: captures in, results out, until None."""
     try:
-        estimator = _Estimator(config, seed, record)
+        estimator = _estimator(config, seed, record, kind)
         results.put(("ready",))
-        while (c := requests.get()) is not None:
+        while (c := requests.recv()) is not None:
             results.put(("frame", estimator.frame(c)))
     except BaseException:  # noqa: BLE001 - every failure goes back to the loop
         results.put(("error", traceback.format_exc(limit=6)))
@@ -126,16 +182,21 @@ def _work(config, seed: int, record: bool, requests, results) -> None:
 
 class CameraProcess:
     """The frame's work in a spawned process (the loop's process has threads: no fork
-    under them). ``capture`` never waits; ``result`` waits for the oldest frame."""
+    under them). ``capture`` never waits; ``result`` waits for the oldest frame. ``kind`` as
+    for `LocalCamera`."""
 
-    def __init__(self, config, seed: int, record: bool) -> None:
+    def __init__(self, config, seed: int, record: bool, kind: str = "render") -> None:
+        if kind not in KINDS:
+            raise ValueError(f"sim camera: unknown kind {kind!r}, expected one of "
+                             f"{', '.join(KINDS)}")
         ctx = mp.get_context("spawn")
-        self._requests = ctx.Queue()
+        requests, self._requests = ctx.Pipe(duplex=False)
         self._results = ctx.Queue()
         self._process = ctx.Process(
             target=_work, name="endoservo-sim-camera", daemon=True,
-            args=(config, seed, record, self._requests, self._results))
+            args=(config, seed, record, kind, requests, self._results))
         self._process.start()
+        requests.close()  # the worker's end
         self._pending = 0
         self._ready = False
 
@@ -155,7 +216,12 @@ class CameraProcess:
         if self._pending >= MAX_IN_FLIGHT:  # the loop has stopped taking them
             raise RuntimeError(f"sim camera: {self._pending} frames in flight, more than "
                                f"the {MAX_IN_FLIGHT} a frame's latency allows")
-        self._requests.put(c)
+        try:  # a capture is a few hundred bytes: six of them never fill the pipe
+            self._requests.send(c)
+        except OSError:
+            self._process.join(POLL_S)
+            raise RuntimeError(f"sim camera: the worker process died (exit code "
+                               f"{self._process.exitcode})") from None
         self._pending += 1
 
     def result(self) -> FrameResult:
@@ -189,14 +255,15 @@ class CameraProcess:
 
     def close(self, timeout_s: float = 5.0) -> None:
         if self._process.is_alive():
-            self._requests.put(None)
+            with contextlib.suppress(OSError):  # a worker gone meanwhile
+                self._requests.send(None)
             self._process.join(timeout_s)
         if self._process.is_alive():
             self._process.terminate()
             self._process.join(1.0)
-        for q in (self._requests, self._results):
-            q.close()
-            q.cancel_join_thread()
+        self._requests.close()
+        self._results.close()
+        self._results.cancel_join_thread()
 
     def __enter__(self) -> CameraProcess:
         return self

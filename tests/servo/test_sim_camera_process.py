@@ -1,3 +1,6 @@
+import os
+import signal
+
 import cv2
 import numpy as np
 import pytest
@@ -48,8 +51,37 @@ def test_the_worker_process_gives_what_the_local_camera_gives_bit_for_bit(config
     assert any(e.valid for r in worker for e in r.estimates)
 
 
-def test_a_run_is_the_same_with_the_camera_in_its_own_process(config):
-    runs = [sim.run_once(config, sim.SimOptions(duration_s=1.5, seed=2, camera_process=p),
+def test_the_points_camera_in_its_worker_gives_what_it_gives_locally(config):
+    """True projections plus noise, and the tracker: the same in either process, and the
+    noise its own stream of the seed (another seed, other pixels)."""
+    captures = _captures(config, 3)
+    results = {}
+    for kind, seed in ((LocalCamera, 3), (CameraProcess, 3), (LocalCamera, 4)):
+        with kind(config, seed, record=True, kind="points") as cam:
+            got = []
+            for c in captures:
+                cam.capture(c)
+                got.append(cam.result())
+        results[kind, seed] = got
+    local, worker = results[LocalCamera, 3], results[CameraProcess, 3]
+    for a, b, other in zip(local, worker, results[LocalCamera, 4], strict=True):
+        assert a.image_jpeg is None and a.view_jpeg is None
+        for ea, eb in zip(a.estimates, b.estimates, strict=True):
+            assert ea.valid and eb.valid
+            np.testing.assert_array_equal(ea.q, eb.q)
+        for pa, pb, po in zip(a.pixels, b.pixels, other.pixels, strict=True):
+            np.testing.assert_array_equal(pa, pb)
+            assert np.all(np.isfinite(pa)) and not np.array_equal(pa, po)
+            assert np.abs(pa - po).max() < 6 * config.pixel_sigma_px  # noise, not a shift
+        assert a.true_tips[0].shape == (3,)
+    with pytest.raises(ValueError, match="unknown kind 'video'"):
+        CameraProcess(config, 0, record=False, kind="video")
+
+
+@pytest.mark.parametrize("camera", ["render", "points"])
+def test_a_run_is_the_same_with_the_camera_in_its_own_process(config, camera):
+    runs = [sim.run_once(config, sim.SimOptions(duration_s=1.5, seed=2, camera_process=p,
+                                                camera=camera),
                          feedback=True) for p in (True, False)]
     for key in ("setpoint", "motor", "true", "offset"):
         np.testing.assert_array_equal(runs[0]["log"][key], runs[1]["log"][key])
@@ -83,9 +115,18 @@ def test_a_failing_worker_is_reported_with_its_error(config):
 
 def test_a_worker_that_dies_is_reported_with_its_exit_code(config):
     with CameraProcess(config, 0, record=False) as cam:
+        cam.capture(_captures(config, 1)[0])
+        cam.result()
         cam._process.kill()
         cam._process.join()
-        cam.capture(_captures(config, 1)[0])
+        with pytest.raises(RuntimeError, match=r"died \(exit code -9\)"):
+            cam.capture(_captures(config, 1)[0])  # the pipe to it is broken
+    with CameraProcess(config, 0, record=False) as cam:
+        cam.wait_ready()  # then idle, waiting for a capture: stopped there, it takes none
+        os.kill(cam._process.pid, signal.SIGSTOP)
+        cam.capture(_captures(config, 1)[0])  # sent, and the worker dies before taking it
+        cam._process.kill()
+        cam._process.join()
         with pytest.raises(RuntimeError, match=r"died \(exit code -9\)"):
             cam.result()
 
