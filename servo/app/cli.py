@@ -66,6 +66,21 @@ def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
         logging.getLogger(name).setLevel(logging.DEBUG if verbose else logging.WARNING)
 
 
+OUT_FOLDER_COMMANDS = ("sim", "run", "render", "estimate")  # their --out is a folder
+
+
+def _out_folder_problem(path: Path) -> str | None:
+    """Why ``path`` cannot be an output folder (it is made here when missing), or None;
+    checked before a run, so a run's results are never lost to it at the end."""
+    if path.exists() and not path.is_dir():
+        return f"--out {path}: exists and is not a folder"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return f"--out {path}: cannot make the folder: {exc.strerror or exc}"
+    return None
+
+
 def _fail(message: str) -> int:
     log.error("%s", message)
     return EXIT_BAD_INPUT
@@ -263,6 +278,10 @@ def _main(args) -> int:
 
             print(f"report: {write_report(Path(args.folder))}")
             return EXIT_OK
+        if args.command in OUT_FOLDER_COMMANDS and getattr(args, "out", None):
+            problem = _out_folder_problem(Path(args.out))
+            if problem is not None:
+                return _fail(problem)
         if args.command == "calibrate" or args.command == "render" and args.what != "sequence":
             return _calibrate(args)
         if args.command == "bench" and args.frames is not None and \

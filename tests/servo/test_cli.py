@@ -65,6 +65,19 @@ def test_bench_frames_is_refused_where_it_means_nothing_or_too_few(capsys):
     assert "--frames must be >= 100" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("command", [["sim", "--camera", "points", "--duration-s", "0.1"],
+                                     ["run", "--duration-s", "0.1"], ["render"]])
+def test_an_output_folder_that_cannot_be_one_is_refused_before_the_run(tmp_path, capsys,
+                                                                         command):
+    taken = tmp_path / "report.json"
+    taken.write_text("{}")
+    assert main(command + ["--out", str(taken)]) == 2
+    assert f"--out {taken}: exists and is not a folder" in capsys.readouterr().err
+    assert main(command + ["--out", str(taken / "inside")]) == 2
+    assert f"--out {taken / 'inside'}: cannot make the folder" in capsys.readouterr().err
+    assert taken.read_text() == "{}"
+
+
 def test_quiet_and_verbose_and_internal_errors(tmp_path, capsys, monkeypatch):
     import logging
 
