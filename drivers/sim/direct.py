@@ -28,12 +28,27 @@ _monitors: dict[str, list] = collections.defaultdict(list)
 _lock = threading.RLock()
 
 
+_new_message = can.Message.__new__
+
+
 def copy_frame(msg: can.Message, channel: str) -> can.Message:
-    """A receiver's own copy of a frame sent on ``channel``."""
-    return can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
-                       is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                       is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytes(msg.data),
-                       channel=channel)
+    """A receiver's own copy of a frame sent on ``channel`` (received: ``is_rx``). Made
+    field by field: ``can.Message()`` would check again what its sender's constructor
+    checked: 0.75 us more for each of the 13 frames of a cycle."""
+    copy = _new_message(can.Message)
+    copy.timestamp = msg.timestamp
+    copy.arbitration_id = msg.arbitration_id
+    copy.is_extended_id = msg.is_extended_id
+    copy.is_remote_frame = msg.is_remote_frame
+    copy.is_error_frame = msg.is_error_frame
+    copy.channel = channel
+    copy.dlc = msg.dlc
+    copy.data = bytearray(msg.data)
+    copy.is_fd = msg.is_fd
+    copy.is_rx = True
+    copy.bitrate_switch = msg.bitrate_switch
+    copy.error_state_indicator = msg.error_state_indicator
+    return copy
 
 
 def monitor(channel: str, listener: can.Listener):

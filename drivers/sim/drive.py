@@ -22,6 +22,7 @@ from __future__ import annotations
 import random
 import struct
 
+import can
 import canopen
 from canopen.sdo import SdoAbortedError
 
@@ -48,6 +49,10 @@ _SIGNED_TYPES = {canopen.objectdictionary.INTEGER8, canopen.objectdictionary.INT
                  canopen.objectdictionary.INTEGER32}
 _POWERED = {State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED,
             State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE}
+
+
+def _no_value(drive) -> None:
+    return None
 
 
 class SimulatedDrive:
@@ -278,6 +283,12 @@ class SimulatedDrive:
     def _build_layouts(self) -> None:
         self._rpdo_layout = self._layout(0x1400, 0x1600)
         self._tpdo_layout = self._layout(0x1800, 0x1A00)
+        if self._tpdo_layout is not None:  # one frame refilled each SYNC: the bus copies it
+            cob_id, layout, fields = self._tpdo_layout
+            self._tpdo_message = can.Message(arbitration_id=cob_id, is_extended_id=False,
+                                             data=bytes(layout.size))
+            # a mapped object that is not live has no value to send: packing it fails
+            self._tpdo_values = tuple(self._LIVE.get(index, _no_value) for index in fields)
         if self._subscribed_rpdo is not None:
             self.network.unsubscribe(self._subscribed_rpdo, self._on_rpdo)
             self._subscribed_rpdo = None
@@ -306,7 +317,8 @@ class SimulatedDrive:
         if self.drop_tpdo_probability and self._rng.random() < self.drop_tpdo_probability:
             self.dropped_tpdos += 1
             return
-        cob_id, layout, fields = self._tpdo_layout
-        live = self._LIVE
-        values = [live[index](self) if index in live else None for index in fields]
-        self.network.send_message(cob_id, layout.pack(*values))
+        msg = self._tpdo_message
+        msg.data = self._tpdo_layout[1].pack(*[value(self) for value in self._tpdo_values])
+        network = self.network
+        with network.send_lock:
+            network.bus.send(msg)

@@ -39,12 +39,20 @@ class Motor:
         wn, zeta = self._wn, p.damping
         a_max, v_max = p.max_accel_counts_s2, p.max_speed_counts_s
         x, v = self.position, self.velocity
+        span = end - start
         for k in range(n):  # `_integrate`, inline: six drives, every SYNC
             # the reference where this sub-step begins, like the state the law sees
-            x_ref = start + (end - start) * k / n
+            x_ref = start + span * k / n
             a = wn * wn * (x_ref - x) + 2 * zeta * wn * (v_ref - v)
-            a = max(-a_max, min(a_max, a))
-            v_new = max(-v_max, min(v_max, v + a * dt))
+            if a > a_max:  # the clips as comparisons: min and max calls cost more here
+                a = a_max
+            elif a < -a_max:
+                a = -a_max
+            v_new = v + a * dt
+            if v_new > v_max:
+                v_new = v_max
+            elif v_new < -v_max:
+                v_new = -v_max
             x += 0.5 * (v + v_new) * dt
             v = v_new
         self.position, self.velocity = x, v

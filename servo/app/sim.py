@@ -45,6 +45,7 @@ from .report import write_report
 from .sim_camera import CameraProcess, Capture, LocalCamera
 
 FPS = 30.0
+NAN3 = (math.nan, math.nan, math.nan)
 SETTLE_MM = 0.5
 EXCLUDE_AFTER_STEP_S = 1.0
 
@@ -145,6 +146,11 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                                                 period, q0[g.name]))
     index = {(d.instrument, d.joint.index): k for k, d in enumerate(config.drives)}
     order = [[index[(n, j)] for j in range(3)] for n in names]
+    # the drives' setpoints from the instruments' (3,) each in one step, when every drive
+    # is an instrument's joint (else each instrument's go in by their own indices)
+    flat = [k for o in order for k in o]
+    to_drives = np.argsort(flat) if sorted(flat) == list(range(len(config.drives))) \
+        else None
     frames_rx = _Counter()
     log = {"t": np.zeros(cycles), "target": np.zeros((cycles, len(names), 3)),
            "true": np.zeros((cycles, len(names), 3)), "setpoint": np.zeros((cycles, len(names), 3)),
@@ -220,26 +226,33 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                 _, capture, data = queue.pop(0)
                 process(capture, data, t)
             samples = teleop.poll(t)
-            setpoints = np.array(fb.positions)
+            demand, targets = [], []
             for i, (c, n) in enumerate(zip(controllers, names, strict=True)):
                 s = samples.get(n)
                 if s is None:  # nothing heard yet: the supervisor holds
-                    setpoints[order[i]] = c.step(t, models[i].tip(motor[i]), -1.0, False,
-                                                 motor[i])
-                    log["target"][k, i] = math.nan
+                    demand.append(c.step(t, models[i].tip(motor[i]), -1.0, False, motor[i]))
+                    targets.append(NAN3)
                 else:
-                    setpoints[order[i]] = c.step(t, s.tip_mm, s.time_s, s.enable, motor[i])
-                    log["target"][k, i] = s.tip_mm
+                    demand.append(c.step(t, s.tip_mm, s.time_s, s.enable, motor[i]))
+                    targets.append(s.tip_mm)
                     last_targets[i] = s.tip_mm
-                log["setpoint"][k, i] = setpoints[order[i]]
-                log["motor"][k, i] = motor[i]
-                log["state"][k, i] = state_codes[c.supervisor.state]
-                true_q = rig.bank.true_q(n)
-                log["true_q"][k, i] = true_q
-                log["offset"][k, i] = c.law.offset
-                log["true"][k, i] = shapes[i].tip(true_q)
+            # a cycle's rows at once: one array write each, not one per instrument
+            true_q = [rig.bank.true_q(n) for n in names]
+            log["target"][k] = targets
+            log["setpoint"][k] = demand
+            log["motor"][k] = motor
+            log["state"][k] = [state_codes[c.supervisor.state] for c in controllers]
+            log["true_q"][k] = true_q
+            log["offset"][k] = [c.law.offset for c in controllers]
+            log["true"][k] = [shape.tip(q) for shape, q in zip(shapes, true_q, strict=True)]
             if recording is not None:
                 record_cycle(k, t)
+            if to_drives is None:
+                setpoints = np.array(fb.positions)
+                for o, d in zip(order, demand, strict=True):
+                    setpoints[o] = d
+            else:
+                setpoints = np.concatenate(demand)[to_drives]
             fb = rig.group.cycle(setpoints)
             for f in fb.faults:
                 faults.append(f)
