@@ -146,7 +146,8 @@ class ServoLaw:
     @property
     def offset(self) -> np.ndarray:
         """True joints minus motor joints as the model predicts them now (3,)."""
-        return np.array(self._out) + self.d0 - np.array(self._motor_f)
+        return np.array([o + d - m for o, d, m in zip(self._out, self.d0.tolist(),
+                                                      self._motor_f, strict=True)])
 
     @property
     def backlash(self) -> np.ndarray:

@@ -297,6 +297,8 @@ class DriveGroup:
         Targets are checked against the joint ranges before anything is sent. In fault the
         targets are ignored: every drive is quick-stopped with its target held.
         """
+        # plain floats: numpy scalars make every comparison and conversion below slower
+        targets = targets.tolist() if isinstance(targets, np.ndarray) else list(targets)
         self.check_setpoints(targets)
         if not self.faulted:
             for d, value in zip(self.drives, targets, strict=True):
