@@ -12,8 +12,12 @@ gives the same estimates, bit for bit: a run stays deterministic per seed.
 
 The points camera (``--camera points``) goes the same way: the true projections of A, B
 and C plus pixel noise (drawn by the worker, a stream of the run's seed of its own) and the
-tracker on them. That is a tenth of a rendered frame's work, but still about a sixth of a
-lockstep run when the loop does it (measured: the run 10-15 % shorter in its own process).
+tracker on them. That is a tenth of a rendered frame's work, but a sixth of a lockstep
+run's when the loop does it. On the two-core machine it was measured on, a lockstep run
+takes about as long either way (eight interleaved runs each: 1.99 s against 2.04 s
+median), since the loop's other cycles run slower while another process works beside it;
+what the worker does buy is the tracker out of the loop's cycles (p99 cycle 1.0 against
+1.2 ms), which a run paced by the wall clock needs, and one path for both cameras.
 The captures go down a pipe, sent by the loop itself: a queue's feeder thread would wait
 for the interpreter lock the loop holds, and the frame would reach the worker late.
 
