@@ -33,6 +33,7 @@ that dies leaves its writer process to finish the file: `servo.app.recording`.)
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -182,7 +183,7 @@ class Recorder:
         w.add_message(self._actual, ns, self._joints.encode(ns, actual), ns, self._next())
         point = self._point.encode
         for i, target in enumerate(targets):
-            if target is not None and all(np.isfinite(target)):
+            if target is not None and all(map(math.isfinite, target)):
                 w.add_message(self._target[i], ns, point(ns, target), ns, self._next())
             if true_tips is not None:
                 w.add_message(self._true[i], ns, point(ns, true_tips[i]), ns, self._next())
@@ -264,11 +265,13 @@ class Recorder:
 
 
 def _num(v: float):
-    return float(v) if np.isfinite(v) else None
+    v = float(v)
+    return v if math.isfinite(v) else None
 
 
 def _nums(a) -> list:
-    return [float(v) if np.isfinite(v) else None for v in np.asarray(a, float).ravel()]
+    # floats first: np.isfinite on each numpy scalar costs a microsecond
+    return [v if math.isfinite(v) else None for v in np.asarray(a, float).ravel().tolist()]
 
 
 def read_messages(path: Path, topics: set[str] | None = None):
