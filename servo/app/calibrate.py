@@ -48,7 +48,7 @@ __all__ = ["camera_command", "exit_command", "markers_command", "render_board_di
 def image_files(folder: Path) -> list[Path]:
     """Sorted PNG/JPEG files of ``folder`` (or of its ``frames/``)."""
     if not folder.is_dir():
-        raise InputError(f"{folder}: no such folder")
+        raise InputError(f"{folder}: {'not a folder' if folder.exists() else 'no such folder'}")
     root = folder / "frames" if (folder / "frames").is_dir() else folder
     files = sorted(p for p in root.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:

@@ -84,6 +84,28 @@ def _out_folder_problem(path: Path) -> str | None:
 def _fail(message: str) -> int:
     log.error("%s", message)
     return EXIT_BAD_INPUT
+def _seed(text: str) -> int:
+    """A seed: a whole number >= 0 (numpy's generators take no other)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is negative; a seed is >= 0")
+    return value
+
+
+def _port(text: str) -> int:
+    """A TCP/UDP port on 127.0.0.1: 0 (any free one) to 65535."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{value} is outside 0-65535")
+    return value
+
+
 SCRIPT_HELP = ("teleop script: eight (default: figure-eight and steps), circle, steps, or a CSV "
                "file (time_s, instrument, x_mm/y_mm/z_mm or dx_mm/dy_mm/dz_mm)")
 
@@ -109,7 +131,7 @@ def _parser() -> argparse.ArgumentParser:
     bench.add_argument("--frames", type=int, default=None,
                        help="estimator: frames per instrument (default 2000, at least 100); "
                             "images: frames per sequence (default 300, at least 300)")
-    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--seed", type=_seed, default=0)
     sim = sub.add_parser("sim", help="the closed loop in simulation (the main job)")
     sim.add_argument("--config", default=None)
     sim.add_argument("--duration-s", type=float, default=None,
@@ -120,11 +142,11 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--camera", choices=["render", "points"], default="render")
     sim.add_argument("--no-baseline", action="store_true",
                      help="skip the open-loop run (camera feedback off)")
-    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--seed", type=_seed, default=0)
     sim.add_argument("--script", default="eight", help=SCRIPT_HELP)
     sim.add_argument("--teleop", choices=["script", "udp"], default="script",
                      help="udp: JSON datagrams on 127.0.0.1 (needs --realtime)")
-    sim.add_argument("--udp-port", type=int, default=0, help="0: any free port")
+    sim.add_argument("--udp-port", type=_port, default=0, help="0: any free port")
     sim.add_argument("--no-record", action="store_true",
                      help="skip telemetry.mcap, can.log and annotated.mp4 (the report, CSVs "
                           "and plots are still written): a faster run")
@@ -136,7 +158,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--duration-s", type=float, default=30.0)
     run.add_argument("--out", default="out/run")
     run.add_argument("--teleop", choices=["script", "udp"], default="script")
-    run.add_argument("--udp-port", type=int, default=0, help="0: any free port")
+    run.add_argument("--udp-port", type=_port, default=0, help="0: any free port")
     run.add_argument("--script", default="eight", help=SCRIPT_HELP + " (with --teleop script)")
     run.add_argument("--camera", default="off",
                      help="camera feedback: off (default, encoders only), stream://HOST:PORT "
@@ -154,7 +176,7 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--out", required=True, help="output folder")
     render.add_argument("--frames", type=int, default=None,
                         help="frames (default 300; board views: 20)")
-    render.add_argument("--seed", type=int, default=0)
+    render.add_argument("--seed", type=_seed, default=0)
     render.add_argument("--no-markers", action="store_true", help="instruments without bands")
     render.add_argument("--blurred", type=int, default=0,
                         help="board: render the last N views out of focus")
@@ -211,7 +233,7 @@ def _parser() -> argparse.ArgumentParser:
     drives.add_argument("--start-server", action="store_true",
                         help="also start the python-can-remote server (remote bus only)")
     drives.add_argument("--log", default=None, help="candump .log of all traffic")
-    drives.add_argument("--camera-port", type=int, default=None,
+    drives.add_argument("--camera-port", type=_port, default=None,
                         help="also render the simulated endoscope at 30 fps and stream it on "
                              "127.0.0.1:PORT (0: any free port, printed)")
     drives.add_argument("--truth", default=None,

@@ -65,6 +65,29 @@ def test_bench_frames_is_refused_where_it_means_nothing_or_too_few(capsys):
     assert "--frames must be >= 100" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("argv", "message"), [
+    (["bench", "images", "--seed", "-1"], "argument --seed: -1 is negative; a seed is >= 0"),
+    (["sim", "--seed", "x"], "argument --seed: 'x' is not a whole number"),
+    (["render", "--seed", "-3"], "argument --seed: -3 is negative"),
+    (["sim", "--teleop", "udp", "--realtime", "--udp-port", "99999"],
+     "argument --udp-port: 99999 is outside 0-65535"),
+    (["drives-sim", "--camera-port", "-1"], "argument --camera-port: -1 is outside 0-65535")])
+def test_a_seed_or_port_out_of_range_is_refused_by_the_arguments(capsys, argv, message):
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_an_images_folder_that_is_a_file_is_named_as_such(tmp_path, capsys):
+    (tmp_path / "frames.png").write_bytes(b"")
+    assert main(["calibrate", "camera", "--images", str(tmp_path / "frames.png"), "--board",
+                 "chessboard", "--rows", "6", "--cols", "8", "--square-mm", "5", "--model",
+                 "fisheye", "--out", str(tmp_path / "camera.toml")]) == 2
+    assert f"{tmp_path / 'frames.png'}: not a folder" in capsys.readouterr().err
+    assert not (tmp_path / "camera.toml").exists()
+
+
 @pytest.mark.parametrize("command", [["sim", "--camera", "points", "--duration-s", "0.1"],
                                      ["run", "--duration-s", "0.1"], ["render"]])
 def test_an_output_folder_that_cannot_be_one_is_refused_before_the_run(tmp_path, capsys,
