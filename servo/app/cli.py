@@ -84,6 +84,17 @@ def _out_folder_problem(path: Path) -> str | None:
 def _fail(message: str) -> int:
     log.error("%s", message)
     return EXIT_BAD_INPUT
+MAX_DURATION_S = 3600.0  # a run's per-cycle log is kept in memory: about 0.3 GB an hour
+
+
+def _duration_problem(seconds: float) -> str | None:
+    """Why ``--duration-s`` cannot be run, or None."""
+    if not 0.0 < seconds <= MAX_DURATION_S:  # NaN fails too
+        return (f"--duration-s {seconds:g}: expected more than 0 and at most "
+                f"{MAX_DURATION_S:g} s (each cycle is logged in memory)")
+    return None
+
+
 def _seed(text: str) -> int:
     """A seed: a whole number >= 0 (numpy's generators take no other)."""
     try:
@@ -319,8 +330,8 @@ def _main(args) -> int:
             from . import sim
             from .images import progress_bar
 
-            if args.duration_s is not None and not args.duration_s > 0:
-                return _fail("--duration-s must be > 0")
+            if args.duration_s is not None and (problem := _duration_problem(args.duration_s)):
+                return _fail(problem)
             opts = sim.SimOptions(duration_s=args.duration_s, realtime=args.realtime,
                                   law=LawKind(args.law), camera=args.camera,
                                   baseline=not args.no_baseline, seed=args.seed,
@@ -347,8 +358,8 @@ def _main(args) -> int:
         if args.command == "run":
             from . import run
 
-            if not args.duration_s > 0:
-                return _fail("--duration-s must be > 0")
+            if problem := _duration_problem(args.duration_s):
+                return _fail(problem)
             return run.main(config, args.duration_s, Path(args.out), args.teleop,
                             args.udp_port, args.script, args.camera,
                             args.camera_latency_ms / 1e3)

@@ -79,6 +79,17 @@ def test_a_seed_or_port_out_of_range_is_refused_by_the_arguments(capsys, argv, m
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("argv", "value"), [
+    (["sim", "--camera", "points", "--duration-s", "1e9"], "1e+09"),
+    (["sim", "--duration-s", "inf"], "inf"), (["sim", "--duration-s", "nan"], "nan"),
+    (["sim", "--duration-s", "0"], "0"), (["run", "--duration-s", "7200"], "7200")])
+def test_a_duration_that_cannot_be_run_is_refused_before_anything_starts(capsys, argv,
+                                                                         value):
+    assert main(argv) == 2
+    assert (f"--duration-s {value}: expected more than 0 and at most 3600 s"
+            in capsys.readouterr().err)
+
+
 def test_an_images_folder_that_is_a_file_is_named_as_such(tmp_path, capsys):
     (tmp_path / "frames.png").write_bytes(b"")
     assert main(["calibrate", "camera", "--images", str(tmp_path / "frames.png"), "--board",
