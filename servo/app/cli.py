@@ -66,7 +66,7 @@ def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
         logging.getLogger(name).setLevel(logging.DEBUG if verbose else logging.WARNING)
 
 
-OUT_FOLDER_COMMANDS = ("sim", "run", "render", "estimate")  # their --out is a folder
+OUT_FOLDER_COMMANDS = ("sim", "run", "render")  # their --out is a folder (estimate: a CSV)
 
 
 def _out_folder_problem(path: Path) -> str | None:
