@@ -95,12 +95,16 @@ def _duration_problem(seconds: float) -> str | None:
     return None
 
 
-def _seed(text: str) -> int:
-    """A seed: a whole number >= 0 (numpy's generators take no other)."""
+def _whole_number(text: str) -> int:
     try:
-        value = int(text)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+
+
+def _seed(text: str) -> int:
+    """A seed: a whole number >= 0 (numpy's generators take no other)."""
+    value = _whole_number(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"{value} is negative; a seed is >= 0")
     return value
@@ -108,10 +112,7 @@ def _seed(text: str) -> int:
 
 def _port(text: str) -> int:
     """A TCP/UDP port on 127.0.0.1: 0 (any free one) to 65535."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    value = _whole_number(text)
     if not 0 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"{value} is outside 0-65535")
     return value
