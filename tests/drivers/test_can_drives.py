@@ -471,3 +471,19 @@ def test_a_recording_listener_sees_every_frame_of_either_side_on_either_bus(make
         assert len(rpdo.data) == 6 and rpdo.dlc == 6  # controlword + target: its own bytes
         if direct:
             assert not direct_bus._monitors[rig.channel]  # closing the rig removed it
+
+
+def test_the_direct_bus_copy_of_a_frame_has_every_field_of_a_message():
+    """Made field by field: a field python-can adds to `can.Message` must be copied too."""
+    sent = can.Message(timestamp=2.5, arbitration_id=0x1ABCDE, is_extended_id=True, dlc=3,
+                       data=bytes([1, 2, 3]), is_rx=False, channel="sender")
+    copy = direct_bus.copy_frame(sent, "bus0")
+    fields = [s for s in can.Message.__slots__ if s != "__weakref__"]
+    assert all(hasattr(copy, s) for s in fields)
+    for s in fields:
+        if s not in ("channel", "is_rx", "data"):
+            assert getattr(copy, s) == getattr(sent, s), s
+    assert copy.channel == "bus0" and copy.is_rx and copy.data == sent.data
+    assert copy.data is not sent.data
+    assert copy.equals(can.Message(timestamp=2.5, arbitration_id=0x1ABCDE, dlc=3,
+                                   data=bytes([1, 2, 3]), channel="bus0"))
