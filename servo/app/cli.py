@@ -84,6 +84,8 @@ def _out_folder_problem(path: Path) -> str | None:
 def _fail(message: str) -> int:
     log.error("%s", message)
     return EXIT_BAD_INPUT
+
+
 MAX_DURATION_S = 3600.0  # a run's per-cycle log is kept in memory: about 0.3 GB an hour
 
 
