@@ -161,8 +161,8 @@ def run(config: Config, cycles: int = 2500, paced_cycles: int = 1000) -> dict:
     period = config.can.period_s
     before = reference_us()
     fast = _session(config, cycles, record=False, paced=False, direct=True)
+    after = reference_us()  # the bracket around the budget's figure, as close as it can be
     virtual = _session(config, cycles, record=False, paced=False)
-    after = reference_us()
     plain = _session(config, paced_cycles, record=False, paced=True)
     recorded = _session(config, paced_cycles, record=True, paced=True)
     reference = 0.5 * (before + after)
