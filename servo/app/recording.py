@@ -83,6 +83,52 @@ class _Telemetry:
 # length, 8 data bytes (a record of packed frames pickles in no time; tuples would not)
 _FRAME = struct.Struct("<dIBB8s")
 _EXTENDED, _REMOTE, _ERROR, _RX = 1, 2, 4, 8
+_ERROR_CLASS = 0x20000080  # candump's error frame: CAN_ERR_FLAG | CAN_ERR_BUSERROR
+
+
+def frame_flags(msg: can.Message) -> int:
+    """A frame's kind, as `_FRAME` packs it."""
+    return (msg.is_extended_id * _EXTENDED | msg.is_remote_frame * _REMOTE
+            | msg.is_error_frame * _ERROR | msg.is_rx * _RX)
+
+
+class CandumpLog:
+    """``can.log`` in candump's ``-L`` format, as python-can's ``.log`` writer has it (and
+    its reader reads), written from the packed frames of a batch: a `can.Message` made for
+    each of them and formatted one by one was a third of the writer's time.
+
+    ``(stamp) channel ID#DATA R|T`` (``T`` sent by the recording side, ``R`` received), the
+    identifier in three hex digits, eight when extended; ``ID#R`` for a remote frame; an
+    error frame as candump's error class ``20000080#DATA``, without a direction. As
+    python-can does, a stamp earlier than the first frame's is written as the first's, and
+    a channel that is a number is named ``canN``."""
+
+    def __init__(self, path: Path, default_channel: str = "vcan0") -> None:
+        self._file = open(path, "w", encoding="ascii")  # noqa: SIM115 - kept for the run
+        self._default = default_channel
+        self._first: float | None = None
+
+    def write(self, packed: bytes, channel: str | int | None) -> None:
+        """The frames `_FRAME`-packed in ``packed``, all on ``channel``."""
+        name = self._default if channel is None else channel
+        if isinstance(name, int) or name.isdigit():
+            name = f"can{name}"
+        lines = []
+        for ts, cid, flags, dlc, data in _FRAME.iter_unpack(packed):
+            if self._first is None:
+                self._first = ts
+            stamp = ts if ts >= self._first else self._first
+            if flags & _ERROR:
+                head, end = f"{_ERROR_CLASS:08X}", "\n"
+            else:
+                head = f"{cid:08X}" if flags & _EXTENDED else f"{cid:03X}"
+                end = " R\n" if flags & _RX else " T\n"
+            body = "R" if flags & _REMOTE else data[:min(dlc, 8)].hex().upper()
+            lines.append(f"({stamp:f}) {name} {head}#{body}{end}")
+        self._file.write("".join(lines))
+
+    def close(self) -> None:
+        self._file.close()
 
 
 class _CanLog(can.Listener):
@@ -99,10 +145,8 @@ class _CanLog(can.Listener):
         """A frame as sent on ``channel`` (the in-process bus's monitor calls this, in the
         sender's thread; a notifier calls `on_message_received` in its own)."""
         r = self._recording
-        flags = (msg.is_extended_id * _EXTENDED | msg.is_remote_frame * _REMOTE
-                 | msg.is_error_frame * _ERROR | msg.is_rx * _RX)
-        packed = _FRAME.pack(self._start_s + r.time_s, msg.arbitration_id, flags, msg.dlc,
-                             bytes(msg.data))
+        packed = _FRAME.pack(self._start_s + r.time_s, msg.arbitration_id, frame_flags(msg),
+                             msg.dlc, bytes(msg.data))
         with r._frames_lock:
             if not r._frames or r._frames[-1][0] != channel:  # a new run of one channel
                 r._frames.append((channel, bytearray()))
@@ -267,15 +311,8 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
                 kind = item[0]
                 if kind == "can":
                     if log is None:  # a run that records no frames writes no log
-                        log = can.Logger(str(out / "can.log"))
-                    for ts, cid, flags, dlc, data in _FRAME.iter_unpack(item[1]):
-                        log.on_message_received(can.Message(
-                            timestamp=ts, arbitration_id=cid,
-                            is_extended_id=bool(flags & _EXTENDED),
-                            is_remote_frame=bool(flags & _REMOTE),
-                            is_error_frame=bool(flags & _ERROR), dlc=dlc,
-                            data=data[:min(dlc, 8)], channel=channel,
-                            is_rx=bool(flags & _RX)))
+                        log = CandumpLog(out / "can.log")
+                    log.write(item[1], channel)
                 elif kind == "channel":
                     channel = item[1]
                 elif kind == "cycle":
@@ -304,7 +341,7 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
                 elif kind == "close":
                     mcap.close()
                     if log is not None:
-                        log.stop()
+                        log.close()
                     mcap = log = None
                     if video is not None:
                         video.release()
@@ -318,7 +355,7 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
             status.send(("error", traceback.format_exc(limit=4).strip().splitlines()[-1]))
     finally:
         for closer in (mcap.close if mcap is not None else None,
-                       log.stop if log is not None else None,
+                       log.close if log is not None else None,
                        video.release if video is not None else None):
             if closer is not None:
                 with contextlib.suppress(Exception):  # finishing what can be finished

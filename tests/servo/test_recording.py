@@ -108,3 +108,37 @@ def test_frames_from_a_notifier_thread_are_all_logged_with_their_channel(tmp_pat
     frames = list(can.LogReader(str(tmp_path / "can.log")))
     assert [int.from_bytes(bytes(f.data), "little") for f in frames] == list(range(count))
     assert [f.channel for f in frames] == ["vcan0"] * (count // 2) + ["vcan1"] * (count // 2)
+
+
+def test_the_can_log_is_what_python_can_writes_for_the_same_frames(tmp_path):
+    """Formatted from the packed frames, byte for byte python-can's own candump writer:
+    standard, extended, remote and error frames, sent and received, an empty one, a stamp
+    earlier than the first, and channels named, numbered and absent."""
+    from servo.app.recording import _FRAME, CandumpLog, frame_flags
+
+    frames = [
+        (can.Message(timestamp=10.5, arbitration_id=0x181, data=bytes([1, 2, 0xAB]),
+                     is_extended_id=False, is_rx=True), "bus0"),
+        (can.Message(timestamp=10.25, arbitration_id=0x1ABCDE, data=b"", is_extended_id=True,
+                     is_rx=False), "bus0"),  # earlier than the first: written as the first
+        (can.Message(timestamp=11.0, arbitration_id=0x601, is_remote_frame=True, dlc=4,
+                     is_extended_id=False, is_rx=False), "2"),
+        (can.Message(timestamp=11.5, is_error_frame=True, arbitration_id=0x20000004, dlc=8,
+                     data=bytes(range(8)), is_rx=True), None),
+        (can.Message(timestamp=12.0, arbitration_id=0x80, data=b"", is_extended_id=False,
+                     is_rx=True), 3)]
+    reference = can.Logger(str(tmp_path / "reference.log"))
+    ours = CandumpLog(tmp_path / "ours.log")
+    for msg, channel in frames:
+        reference.on_message_received(can.Message(
+            timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
+            is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
+            is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=msg.data,
+            channel=channel, is_rx=msg.is_rx))
+        ours.write(_FRAME.pack(msg.timestamp, msg.arbitration_id, frame_flags(msg),
+                               msg.dlc, bytes(msg.data)), channel)
+    reference.stop()
+    ours.close()
+    expected = (tmp_path / "reference.log").read_bytes()
+    assert (tmp_path / "ours.log").read_bytes() == expected
+    assert expected.count(b"\n") == len(frames) and b"can2 601#R T" in expected
