@@ -6,7 +6,8 @@ thirteen CAN frames costs more interpreter time than the cycle itself; on a writ
 would still hold the interpreter lock against the loop. So `RunRecording` only batches what
 it is given, as plain values (CAN frames packed, one run per channel, joining the batch when
 it is sent; a camera frame as its JPEG), and sends each batch to a spawned process that owns
-the files and writes them with `Recorder` and python-can's candump writer. Batches go at
+the files and writes them with `Recorder` and `CandumpLog` (candump -L lines, as python-can
+writes and reads them, straight from the packed frames). Batches go at
 least every `BATCH_PERIOD_S` of wall time; the process flushes the MCAP file every 0.5 s, so
 a crash loses little, and a run that dies leaves the writer to finish the files from what it
 received.
