@@ -7,6 +7,11 @@ outside the image dropped. The encoder prediction is the true q plus a slowly va
 backlash error (AR(1), correlation time 1 s) whose spread is exactly the tracker's configured
 prior, so the Bayesian bound ``J_tip (F + P)^-1 J_tip^T`` is the fair reference. Both
 solvers get identical inputs and warm starts (last solution moved by the encoders).
+
+Timing: the tracker is timed in a pass of its own over the frames, as it runs. Each frame
+then goes through a fresh tracker and scipy's solver one after the other, both timed there:
+the speed-up compares them under those same conditions, and the tracker's figure there
+(printed beside) shows what a heavy solver's work between its frames costs it.
 """
 
 from __future__ import annotations
@@ -130,22 +135,32 @@ def run(config: Config, frames: int = FRAMES, seed: int = 0, sigma_px: float = 0
     prior_std = np.asarray(config.tracker.prior_std)
     prior_info = np.diag(1.0 / prior_std**2)
     rng = np.random.default_rng(seed)
-    err_t, err_s, bound, bound_px, t_track, t_scipy = [], [], [], [], [], []
+    err_t, err_s, bound, bound_px = [], [], [], []
+    t_track, t_track_mixed, t_scipy = [], [], []
     for geometry in config.instruments:
         model = InstrumentModel(geometry)
         seq = make_sequence(rng, model, camera, prior_std, sigma_px, frames)
-        tracker = Tracker(model, camera, config.tracker)
-        baseline = ScipyBaseline(model, camera, prior_std)
         log(f"  {geometry.name}: {frames} frames ...")
+        # the tracker on its own, frame after frame, as it runs: the figure the budget is for
+        tracker = Tracker(model, camera, config.tracker)
         for k in range(frames):
             t0 = time.perf_counter()
             est = tracker.update(seq.pixels[k], sigma_px, seq.q_encoder[k])
+            t_track.append(time.perf_counter() - t0)
+            err_t.append(est.p_cam_tip - seq.tip_true[k] if est.valid else np.full(3, np.nan))
+        # then a fresh one with scipy's solver between its frames, each timed there: the
+        # speed-up compares the two under the same conditions (scipy's work between the
+        # tracker's frames leaves it slower: what the interleaved figure shows)
+        tracker = Tracker(model, camera, config.tracker)
+        baseline = ScipyBaseline(model, camera, prior_std)
+        for k in range(frames):
+            t0 = time.perf_counter()
+            tracker.update(seq.pixels[k], sigma_px, seq.q_encoder[k])
             t1 = time.perf_counter()
             q_s = baseline.update(seq.pixels[k], sigma_px, seq.q_encoder[k])
             t2 = time.perf_counter()
-            t_track.append(t1 - t0)
+            t_track_mixed.append(t1 - t0)
             t_scipy.append(t2 - t1)
-            err_t.append(est.p_cam_tip - seq.tip_true[k] if est.valid else np.full(3, np.nan))
             err_s.append(model.tip(q_s) - seq.tip_true[k])
             visible = np.all(np.isfinite(seq.pixels[k]), axis=1)
             sig = np.full(3, sigma_px)
@@ -158,6 +173,7 @@ def run(config: Config, frames: int = FRAMES, seed: int = 0, sigma_px: float = 0
     crlb = np.sqrt(np.mean(bound, axis=0))
     crlb_px = np.sqrt(np.mean(bound_px, axis=0))
     t_track, t_scipy = np.array(t_track) * 1e6, np.array(t_scipy) * 1e6
+    t_track_mixed = np.array(t_track_mixed) * 1e6
     hidden = hidden_marker_check(config, camera, sigma_px, seed)
     axes = ("x", "y", "z")
     return {
@@ -174,7 +190,9 @@ def run(config: Config, frames: int = FRAMES, seed: int = 0, sigma_px: float = 0
                                 "p99": float(np.percentile(t_scipy, 99))}},
         "update_us": {"median": float(np.median(t_track)),
                       "p99": float(np.percentile(t_track, 99))},
-        "speedup_vs_scipy": float(np.median(t_scipy) / np.median(t_track)),
+        "update_us_between_scipy": {"median": float(np.median(t_track_mixed)),
+                                    "p99": float(np.percentile(t_track_mixed, 99))},
+        "speedup_vs_scipy": float(np.median(t_scipy) / np.median(t_track_mixed)),
         "hidden_marker": hidden,
     }
 
@@ -240,9 +258,13 @@ def print_table(r: dict, out=sys.stdout) -> None:
     med, p99 = r["update_us"]["median"], r["update_us"]["p99"]
     p(f"{'tracker median <= 200 us / instrument-frame':<44}{med:>10.1f}us  {ok(med <= 200)}"
       f"   (p99 {p99:.1f} us)")
+    mixed = r["update_us_between_scipy"]
+    p(f"{'  with scipy solving between its frames':<44}{mixed['median']:>10.1f}us"
+      f"   (p99 {mixed['p99']:.1f} us)")
     sp = r["speedup_vs_scipy"]
     p(f"{'tracker >= 5x faster than scipy':<44}{sp:>11.1f}x  {ok(sp >= 5)}"
-      f"   (scipy median {r['scipy']['update_us']['median']:.1f} us)")
+      f"   (scipy median {r['scipy']['update_us']['median']:.1f} us, the tracker's between"
+      f" its)")
     equal = all(abs(r["rms_mm"][a] / r["scipy"]["rms_mm"][a] - 1) < 0.05 for a in axes)
     p(f"{'... at equal accuracy (RMS within 5 %)':<44}{'':>12}  {ok(equal)}")
     h = r["hidden_marker"]

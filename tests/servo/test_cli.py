@@ -39,7 +39,10 @@ def test_bench_estimator_json_has_the_promised_figures():
     assert set(r["scipy"]["rms_mm"]) == {"x", "y", "z"}
     assert r["scipy"]["update_us"]["median"] > 0
     assert r["update_us"]["median"] > 0 and r["update_us"]["p99"] >= r["update_us"]["median"]
-    assert r["speedup_vs_scipy"] > 0
+    mixed = r["update_us_between_scipy"]
+    assert 0 < mixed["median"] <= mixed["p99"]
+    assert r["speedup_vs_scipy"] == pytest.approx(r["scipy"]["update_us"]["median"]
+                                                  / mixed["median"])
     assert r["frames"] == 300 and r["valid_fraction"] > 0.99
     # the tracker is at the bound and agrees with scipy on the same frames
     for axis in "xyz":
