@@ -7,8 +7,14 @@
   transmit, SYNC, TPDO decode, supervision; the wait for the drives excluded) and the round
   trip (the whole `cycle()` call), in process on the virtual bus and across processes over
   python-can-remote on 127.0.0.1 (server and ``drives-sim`` started here).
-- Baseline in the same run: encoding and decoding one cycle's PDOs through canopen's own
-  `PdoMap` variables versus the precompiled `struct` the group uses.
+- The same cycles on the simulation's direct bus, which says how long the simulated drives
+  took inside each send (`DirectBus.peer_s`): the controller's share without the virtual
+  bus's own costs (a deep copy of every frame, and the wake-up of its receiving thread,
+  which runs the drives, at every send). The target is read on the virtual bus.
+- Baselines in the same run: encoding and decoding one cycle's PDOs through canopen's own
+  `PdoMap` variables versus the precompiled `struct` the group uses; a fixed reference work
+  (`reference.reference_us`) timed before and after the virtual bus's cycles, since the
+  machine's speed drifts (the cost over it is the figure to compare between runs).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from drivers.sim.rig import InProcessRig
 
 from .config import Config, format_config
 from .errors import EXIT_FAULT
+from .reference import reference_us
 
 RATES_HZ = (250, 500, 1000)
 TARGET_LOAD_PERCENT = 60.0
@@ -150,11 +157,15 @@ def _remote(config: Config, cycles: int) -> tuple[np.ndarray, np.ndarray]:
 
 def run(config: Config, cycles: int = 2000, log=print) -> dict:
     log(f"  in process, virtual bus: {cycles} cycles ...")
+    before = reference_us()
     with InProcessRig(list(config.drives), config.can, config.sim) as rig:
         cost_v, trip_v = _measure(rig.group, cycles)
         loads = {str(r): bus_load_percent(rig.group, r, config.can.heartbeat_period_ms,
                                           config.bus.bitrate) for r in RATES_HZ}
         codec = _codec_baseline(rig.group)
+    after = reference_us()
+    with InProcessRig(list(config.drives), config.can, config.sim, direct=True) as rig:
+        cost_d, trip_d = _measure(rig.group, cycles)
     log(f"  across processes, python-can-remote on 127.0.0.1: {cycles // 2} cycles ...")
     cost_r, trip_r = _remote(config, cycles // 2)
     return {
@@ -162,8 +173,12 @@ def run(config: Config, cycles: int = 2000, log=print) -> dict:
         "bitrate": config.bus.bitrate,
         "default_rate_hz": config.can.cycle_rate_hz,
         "bus_load_percent": loads,
-        "cycle_us": {"virtual": _stats(cost_v), "remote": _stats(cost_r)},
-        "round_trip_us": {"virtual": _stats(trip_v), "remote": _stats(trip_r)},
+        "cycle_us": {"virtual": _stats(cost_v), "remote": _stats(cost_r),
+                     "direct": _stats(cost_d)},
+        "round_trip_us": {"virtual": _stats(trip_v), "remote": _stats(trip_r),
+                          "direct": _stats(trip_d)},
+        "reference_us": {"before": before, "after": after},
+        "virtual_over_reference": float(np.median(cost_v)) / (0.5 * (before + after)),
         "codec_us": codec,
         "codec_speedup_vs_canopen": codec["canopen_pdo_map"] / codec["struct"],
     }
@@ -176,10 +191,15 @@ def print_table(r: dict) -> None:
         f"{k + ' Hz':>10}" for k in r["bus_load_percent"]))
     print(f"{'':<40}" + "".join(f"{v:9.1f}%" for v in r["bus_load_percent"].values()))
     print(f"\n{'per cycle [us]':<40}{'median':>10}{'p99':>10}")
-    for where in ("virtual", "remote"):
+    for where in ("virtual", "remote", "direct"):
         c, t = r["cycle_us"][where], r["round_trip_us"][where]
         print(f"{'controller cost, ' + where:<40}{c['median']:10.1f}{c['p99']:10.1f}")
         print(f"{'round trip incl. drives, ' + where:<40}{t['median']:10.1f}{t['p99']:10.1f}")
+    ref = r["reference_us"]
+    print(f"(direct: the simulation's synchronous bus, the drives' time inside the sends left "
+          f"out)\nthis machine now: the reference work took {ref['before']:.1f} us before the "
+          f"virtual bus's cycles and {ref['after']:.1f} us after;\ntheir median controller "
+          f"cost is {r['virtual_over_reference']:.2f} times it")
     cd = r["codec_us"]
     print(f"\nencode + decode of one cycle's PDOs: canopen PdoMap {cd['canopen_pdo_map']:.1f} us, "
           f"struct {cd['struct']:.1f} us ({r['codec_speedup_vs_canopen']:.1f}x)")

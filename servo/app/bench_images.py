@@ -15,7 +15,7 @@ view (where fewer show, the detector still measures bands the truth calls hidden
 half in view, so a bound from the truth's visible set would not bound it there); the valid
 fraction over frames where all three markers are visible; frames valid with an error above 5
 mm; detection + tracking time per frame for both instruments, also over a fixed reference
-work timed before and after the sequences (`bench_servo.reference_us`: on a shared machine
+work timed before and after the sequences (`reference.reference_us`: on a shared machine
 whose speed drifts, that ratio is the figure to compare between runs). The estimator gets
 the config a user would have and the encoder readings, never the truth or the renderer's
 mismatch.
@@ -35,10 +35,10 @@ from estimator import InstrumentModel, make_camera
 from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraIntrinsics
 
-from .bench_servo import reference_us
 from .config import Config
 from .images import ImagePipeline, make_renderer, make_sequence
 from .images import ShapeMismatch as _ShapeMismatch
+from .reference import reference_us
 
 FRAMES = 300
 PAPER_MM = {"marker": {"x": 1.1, "y": 1.7, "z": 1.5}, "markerless": {"x": 1.5, "y": 1.6, "z": 1.8}}

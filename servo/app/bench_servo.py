@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import tempfile
 import time
 from pathlib import Path
@@ -43,6 +42,7 @@ from servo.controller import InstrumentController
 
 from .config import Config
 from .recording import RunRecording
+from .reference import reference_us
 from .sim import start_pose
 
 TARGET_US = 250.0
@@ -126,26 +126,6 @@ def _session(config: Config, cycles: int, record: bool, paced: bool,
             recording.close()
             out["writer"] = [recording.writer_cpu_s / cycles]
     return {k: np.array(v) * 1e6 for k, v in out.items()}
-
-
-def reference_us(repeats: int = 300) -> float:
-    """This machine's speed now: the median time of a fixed piece of interpreter work of
-    the cycle's kind (scalar arithmetic, small lists, a few tiny numpy calls), none of it
-    this project's code. Taken at the start and the end of the run, it tells a slow stretch
-    of a shared machine from a slow cycle: the cycle over it is a ratio that stays put."""
-    times = []
-    a = np.zeros(3)
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        values = [0.1, 0.2, 0.3]
-        for k in range(300):
-            x, y, z = values
-            c, s = math.cos(x + k), math.sin(y - k)
-            values = [c * y - s * z, s * x + c * z, min(max(z + 1e-3, -1.0), 1.0)]
-        for _ in range(10):
-            a = np.array(values) + a
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)) * 1e6
 
 
 def _stats(v: np.ndarray) -> dict:

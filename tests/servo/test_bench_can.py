@@ -31,11 +31,14 @@ def test_bench_can_json_has_the_promised_figures():
     r = json.loads(proc.stdout)
     assert r["default_rate_hz"] == 250.0
     assert set(r["bus_load_percent"]) == {"250", "500", "1000"}
-    for where in ("virtual", "remote"):
+    for where in ("virtual", "remote", "direct"):
         c = r["cycle_us"][where]
         assert 0 < c["median"] <= c["p99"]
         assert r["round_trip_us"][where]["median"] >= c["median"]
     assert r["codec_us"]["canopen_pdo_map"] > 0 and r["codec_us"]["struct"] > 0
+    assert all(v > 0 for v in r["reference_us"].values())
+    assert r["virtual_over_reference"] == pytest.approx(
+        r["cycle_us"]["virtual"]["median"] / np.mean(list(r["reference_us"].values())))
 
 
 def test_bench_servo_reports_the_cycle_cost(config):
