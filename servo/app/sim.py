@@ -146,11 +146,9 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                                                 period, q0[g.name]))
     index = {(d.instrument, d.joint.index): k for k, d in enumerate(config.drives)}
     order = [[index[(n, j)] for j in range(3)] for n in names]
-    # the drives' setpoints from the instruments' (3,) each in one step, when every drive
-    # is an instrument's joint (else each instrument's go in by their own indices)
-    flat = [k for o in order for k in o]
-    to_drives = np.argsort(flat) if sorted(flat) == list(range(len(config.drives))) \
-        else None
+    # the drives' setpoints from the instruments' (3,) each in one step: the config makes
+    # one drive per joint of every instrument, so the joints are a permutation of the drives
+    to_drives = np.argsort([k for o in order for k in o])
     frames_rx = _Counter()
     log = {"t": np.zeros(cycles), "target": np.zeros((cycles, len(names), 3)),
            "true": np.zeros((cycles, len(names), 3)), "setpoint": np.zeros((cycles, len(names), 3)),
@@ -247,13 +245,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             log["true"][k] = [shape.tip(q) for shape, q in zip(shapes, true_q, strict=True)]
             if recording is not None:
                 record_cycle(k, t)
-            if to_drives is None:
-                setpoints = np.array(fb.positions)
-                for o, d in zip(order, demand, strict=True):
-                    setpoints[o] = d
-            else:
-                setpoints = np.concatenate(demand)[to_drives]
-            fb = rig.group.cycle(setpoints)
+            fb = rig.group.cycle(np.concatenate(demand)[to_drives])
             for f in fb.faults:
                 faults.append(f)
                 if recording is not None:

@@ -15,9 +15,10 @@ and C plus pixel noise (drawn by the worker, a stream of the run's seed of its o
 tracker on them. That is a tenth of a rendered frame's work, but a sixth of a lockstep
 run's when the loop does it. On the two-core machine it was measured on, a lockstep run
 takes about as long either way (eight interleaved runs each: 1.99 s against 2.04 s
-median), since the loop's other cycles run slower while another process works beside it;
-what the worker does buy is the tracker out of the loop's cycles (p99 cycle 1.0 against
-1.2 ms), which a run paced by the wall clock needs, and one path for both cameras.
+median): the loop's ordinary cycles measured slower with the worker running, for a reason
+not found (a process keeping the other core busy does not slow them). What the worker does
+buy is the tracker out of the loop's cycles (p99 cycle 1.0 against 1.2 ms), which a run
+paced by the wall clock needs, and one path for both cameras.
 The captures go down a pipe, sent by the loop itself: a queue's feeder thread would wait
 for the interpreter lock the loop holds, and the frame would reach the worker late.
 
@@ -71,12 +72,15 @@ class FrameResult:
     view_jpeg: bytes | None  # the annotated view, JPEG (when recording a rendered camera)
 
 
+def _check_kind(kind: str) -> None:
+    if kind not in KINDS:
+        raise ValueError(f"sim camera: unknown kind {kind!r}, expected one of "
+                         f"{', '.join(KINDS)}")
+
+
 def _estimator(config, seed: int, record: bool, kind: str):
-    if kind == "render":
-        return _Rendered(config, seed, record)
-    if kind == "points":
-        return _Points(config, seed)
-    raise ValueError(f"sim camera: unknown kind {kind!r}, expected one of {', '.join(KINDS)}")
+    _check_kind(kind)
+    return _Rendered(config, seed, record) if kind == "render" else _Points(config, seed)
 
 
 class _Points:
@@ -190,9 +194,7 @@ class CameraProcess:
     for `LocalCamera`."""
 
     def __init__(self, config, seed: int, record: bool, kind: str = "render") -> None:
-        if kind not in KINDS:
-            raise ValueError(f"sim camera: unknown kind {kind!r}, expected one of "
-                             f"{', '.join(KINDS)}")
+        _check_kind(kind)  # here, not first in the worker
         ctx = mp.get_context("spawn")
         requests, self._requests = ctx.Pipe(duplex=False)
         self._results = ctx.Queue()
