@@ -167,7 +167,14 @@ def test_drives_sim_killed_mid_run_faults_without_hanging(hil):
     assert killed_at and faults, "no fault after the drives died"
     assert len(feedbacks) - 1 - killed_at[0] <= config.can.max_missed_feedback + 2
     assert {f.kind for f in faults} <= {FaultKind.FEEDBACK_MISSING, FaultKind.HEARTBEAT_LOST}
-    assert "feedback TPDOs missing: 5 cycles in a row without TPDO 0x181" in str(faults[0])
+    # The drives die in the middle of a cycle: some may have sent that cycle's TPDO and so
+    # reach the run of misses one cycle later than the others. Each fault names its own node.
+    missing = [f for f in faults if f.kind is FaultKind.FEEDBACK_MISSING]
+    assert missing, faults
+    for f in missing:
+        runs = config.can.max_missed_feedback
+        assert (f"node {f.node_id}: feedback TPDOs missing: {runs} cycles in a row "
+                f"without TPDO {0x180 + f.node_id:#x}") in str(f)
     t0 = time.monotonic()
     group.close()  # must not hang on drives that are gone
     assert time.monotonic() - t0 < 2.0
