@@ -12,8 +12,18 @@ least every `BATCH_PERIOD_S` of wall time; the process flushes the MCAP file eve
 a crash loses little, and a run that dies leaves the writer to finish the files from what it
 received.
 
+A lockstep simulation's files are read only when it is over, while the writer's work,
+on the other core, still slows the loop: on a two-core machine, any busy process did (one
+spinning beside a points run took it from 1.8 to 2.4 s), and the writer's 0.5 s of work
+cost the run about 0.4 s. With ``hold`` the writer only keeps the batches it
+receives, as they came, until `release` (the loop is done: a simulation's open-loop run
+goes on meanwhile) or close, and then writes them all; past ``hold_max_bytes`` held it
+starts writing as it goes. A run that dies while the writer holds still gets its files:
+the writer writes what it holds when the pipe closes.
+
 A failure on the writer's side (a full disk, a video that cannot be opened) is raised on
-the run's next batch; a writer that died is reported with its exit code.
+the run's next batch, or after `release` when the writer holds; a writer that died is
+reported with its exit code.
 """
 
 from __future__ import annotations
@@ -38,6 +48,8 @@ BATCH_FRAMES = 4096  # ... or this many CAN frames (128 kB) ...
 BATCH_PERIOD_S = 0.1  # ... or is this old
 CLOSE_TIMEOUT_S = 120.0  # to write out what is queued and finish the files
 OUTBOX_BATCHES = 4096  # batches waiting for the writer (it starts up while the run goes on)
+HOLD_MAX_BYTES = 256 << 20  # what a holding writer keeps before it writes as it goes
+_RELEASE = b"release"  # on the pipe: write what is held (a batch is a pickle: b"\x80...")
 _LEVELS = ("info", "warn", "error")
 
 
@@ -160,10 +172,12 @@ class RunRecording:
     given CAN frames (``can``, the simulation's), ``can.log``, and with annotated frames,
     ``annotated.mp4`` (mp4v).
     ``mcap`` takes the telemetry calls, ``can`` is the bus listener, ``time_s`` the run's
-    clock for the CAN stamps."""
+    clock for the CAN stamps. ``hold``: the writer writes nothing until `release` (up to
+    ``hold_max_bytes`` of batches), for a lockstep run (see the module's note)."""
 
     def __init__(self, out_dir: Path, names: list[str], config_text: str, metadata: dict,
-                 fps: float, start_ns: int | None = None) -> None:
+                 fps: float, start_ns: int | None = None, hold: bool = False,
+                 hold_max_bytes: int = HOLD_MAX_BYTES) -> None:
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.start_ns = time.time_ns() if start_ns is None else start_ns
@@ -173,7 +187,7 @@ class RunRecording:
         self._process = ctx.Process(
             target=_serve, name="endoservo-recording", daemon=True,
             args=(data_in, status_out, str(self.out_dir), list(names), config_text,
-                  dict(metadata), fps, self.start_ns))
+                  dict(metadata), fps, self.start_ns, hold, int(hold_max_bytes)))
         self._process.start()
         data_in.close()
         status_out.close()
@@ -197,6 +211,7 @@ class RunRecording:
         self._frames_lock = threading.Lock()  # the frames may come from a notifier thread
         self._count = 0  # records in the batch
         self._sent_at = time.monotonic()
+        self.holding = hold
         self.closed = False
 
     def annotated_jpeg(self, t_s: float, jpeg: bytes) -> None:
@@ -229,10 +244,21 @@ class RunRecording:
             self._batch.append(("channel", channel))
             self._batch.append(("can", bytes(data)))
 
+    def release(self) -> None:
+        """A holding writer writes what it holds, and from now on as it goes."""
+        if self.closed:
+            raise RuntimeError(f"{self.out_dir}: the recording is closed")
+        self._check()
+        if self.holding:
+            self._send()  # what is batched so far goes first
+            self._outbox.put(_RELEASE)
+            self.holding = False
+
     def _send_loop(self) -> None:
         while (batch := self._outbox.get()) is not None:
             try:
-                self._data.send_bytes(pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
+                self._data.send_bytes(batch if batch is _RELEASE else
+                                      pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
             except OSError as exc:
                 self._send_error = exc
                 return
@@ -260,6 +286,8 @@ class RunRecording:
             return
         self.closed = True
         self._take_frames()
+        if self.holding:
+            self._outbox.put(_RELEASE)
         self._outbox.put(self._batch + [("close",)])
         self._outbox.put(None)
         self._batch = []
@@ -290,8 +318,11 @@ class RunRecording:
 
 
 def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metadata: dict,
-           fps: float, start_ns: int) -> None:
-    """The writer process: batches in, files out, until "close" (or the run is gone)."""
+           fps: float, start_ns: int, hold: bool = False,
+           hold_max_bytes: int = HOLD_MAX_BYTES) -> None:
+    """The writer process: batches in, files out, until "close" (or the run is gone). When
+    ``hold``, the batches are kept as they came until the release (or the pipe's end, or
+    ``hold_max_bytes``), then written in order."""
     import cv2
 
     from .telemetry import Recorder
@@ -303,11 +334,31 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
         mcap = Recorder(out / "telemetry.mcap", names, config_text, metadata,
                         start_ns=start_ns)
         cpu0 = time.process_time()  # the writing's own, after the start-up
-        while True:
-            try:
-                batch = pickle.loads(conn.recv_bytes())
-            except EOFError:
-                break  # the run's process went away: finish the files with what came
+        held: list[bytes] = []
+        held_bytes = 0
+
+        def batches():
+            nonlocal hold, held, held_bytes
+            while True:
+                try:
+                    data = conn.recv_bytes()
+                except EOFError:  # the run's process went away: the files from what came
+                    yield from held
+                    return
+                if data == _RELEASE or (hold and held_bytes + len(data) > hold_max_bytes):
+                    hold = False
+                    yield from held
+                    held, held_bytes = [], 0
+                    if data == _RELEASE:
+                        continue
+                if hold:
+                    held.append(data)
+                    held_bytes += len(data)
+                else:
+                    yield data
+
+        for data in batches():
+            batch = pickle.loads(data)
             for item in batch:
                 kind = item[0]
                 if kind == "can":

@@ -435,8 +435,10 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         meta = {"command": "sim", "seed": opts.seed, "script": opts.script,
                 "camera": opts.camera, "law": opts.law.value, "teleop": opts.teleop,
                 "config": config.source}
+        # lockstep: the writer holds the batches until the closed loop is done (its work
+        # would slow the loop), and writes them while the open-loop run goes on
         recording = RunRecording(out_dir, [g.name for g in config.instruments],
-                                 format_config(config), meta, FPS)
+                                 format_config(config), meta, FPS, hold=not opts.realtime)
     try:
         if opts.teleop == "udp":
             if not opts.realtime:
@@ -456,6 +458,8 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         else:
             closed = run_once(config, opts, feedback=True, progress=progress,
                               recording=recording)
+            if recording is not None:
+                recording.release()
             open_loop = run_once(config, opts, feedback=False) if opts.baseline else None
     finally:
         if recording is not None:

@@ -15,8 +15,9 @@ and C plus pixel noise (drawn by the worker, a stream of the run's seed of its o
 tracker on them. That is a tenth of a rendered frame's work, but a sixth of a lockstep
 run's when the loop does it. On the two-core machine it was measured on, a lockstep run
 takes about as long either way (eight interleaved runs each: 1.99 s against 2.04 s
-median): the loop's ordinary cycles measured slower with the worker running, for a reason
-not found (a process keeping the other core busy does not slow them). What the worker does
+median): the loop's ordinary cycles measured slower with the worker running. Any busy
+process slows the loop there: one spinning beside it took a run from 1.8 to 2.4 s (median
+of six), though the loop's own CPU time stayed the same. What the worker does
 buy is the tracker out of the loop's cycles (p99 cycle 1.0 against 1.2 ms), which a run
 paced by the wall clock needs, and one path for both cameras.
 The captures go down a pipe, sent by the loop itself: a queue's feeder thread would wait

@@ -142,3 +142,73 @@ def test_the_can_log_is_what_python_can_writes_for_the_same_frames(tmp_path):
     expected = (tmp_path / "reference.log").read_bytes()
     assert (tmp_path / "ours.log").read_bytes() == expected
     assert expected.count(b"\n") == len(frames) and b"can2 601#R T" in expected
+
+
+def _record_cycles(rec, cycles: int, start: int = 0) -> None:
+    for k in range(start, start + cycles):
+        rec.time_s = k * 0.004
+        rec.mcap.cycle(rec.time_s, np.full((1, 3), float(k)), np.zeros((1, 3)), [None])
+        rec.can.on_message_received(can.Message(arbitration_id=0x181,
+                                                data=k.to_bytes(4, "little"),
+                                                is_extended_id=False))
+
+
+def _wait_for(path, timeout_s: float = 20.0) -> bool:
+    import time
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if path.exists():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_holding_writer_writes_nothing_until_released_then_everything_in_order(tmp_path):
+    import time
+
+    live = RunRecording(tmp_path / "live", ["left"], "", {}, 30.0)
+    held = RunRecording(tmp_path / "held", ["left"], "", {}, 30.0, hold=True)
+    for rec in (live, held):
+        _record_cycles(rec, 300)  # several batches
+        rec.mcap.event(1.2, "info", "x", "y")  # a batch goes out (it is older than 0.1 s)
+    # the live writer writes as the batches come: the held one has written nothing by then
+    assert _wait_for(tmp_path / "live" / "can.log")
+    time.sleep(0.5)
+    assert not (tmp_path / "held" / "can.log").exists()
+    held.release()
+    assert not held.holding
+    _record_cycles(held, 100, start=300)  # after the release: written as they come
+    for rec in (live, held):
+        rec.close()
+    frames = list(can.LogReader(str(tmp_path / "held" / "can.log")))
+    assert [int.from_bytes(bytes(f.data), "little") for f in frames] == list(range(400))
+    demand, complete = read_messages(tmp_path / "held" / "telemetry.mcap", {"/joints/demand"})
+    assert complete and len(demand) == 400
+    assert [t for _, t, _, _ in demand] == sorted(t for _, t, _, _ in demand)
+    assert len(list(can.LogReader(str(tmp_path / "live" / "can.log")))) == 300
+
+
+def test_a_holding_writer_past_its_limit_writes_as_it_goes(tmp_path):
+    rec = RunRecording(tmp_path, ["left"], "", {}, 30.0, hold=True, hold_max_bytes=2000)
+    _record_cycles(rec, 300)
+    rec.mcap.event(1.2, "info", "x", "y")
+    assert _wait_for(tmp_path / "can.log"), "the writer still holds past its limit"
+    rec.close()
+    frames = list(can.LogReader(str(tmp_path / "can.log")))
+    assert [int.from_bytes(bytes(f.data), "little") for f in frames] == list(range(300))
+
+
+def test_a_run_that_dies_while_its_writer_holds_still_gets_its_files(tmp_path):
+    rec = RunRecording(tmp_path, ["left"], "", {}, 30.0, hold=True)
+    _record_cycles(rec, 300)
+    rec._send()
+    rec._outbox.put(None)  # the sender sends what it has, then stops
+    rec._sender.join(10.0)
+    rec._data.close()  # as when the run's process is gone: the writer sees the pipe end
+    rec._process.join(30.0)
+    assert rec._process.exitcode == 0
+    frames = list(can.LogReader(str(tmp_path / "can.log")))
+    assert [int.from_bytes(bytes(f.data), "little") for f in frames] == list(range(300))
+    demand, complete = read_messages(tmp_path / "telemetry.mcap", {"/joints/demand"})
+    assert complete and len(demand) == 300
