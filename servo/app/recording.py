@@ -47,6 +47,8 @@ BATCH_ITEMS = 256  # a batch is sent when it holds this many records ...
 BATCH_FRAMES = 4096  # ... or this many CAN frames (128 kB) ...
 BATCH_PERIOD_S = 0.1  # ... or is this old
 CLOSE_TIMEOUT_S = 120.0  # to write out what is queued and finish the files
+READY_TIMEOUT_S = 60.0  # for the writer's start-up
+POLL_S = 0.5  # how often a waiting run checks that the writer is alive
 OUTBOX_BATCHES = 4096  # batches waiting for the writer (it starts up while the run goes on)
 HOLD_MAX_BYTES = 256 << 20  # what a holding writer keeps before it writes as it goes
 _RELEASE = b"release"  # on the pipe: write what is held (a batch is a pickle: b"\x80...")
@@ -88,8 +90,12 @@ class _Telemetry:
 
     def estimate(self, t_s: float, i: int, e, q_prior: np.ndarray, pixels: np.ndarray,
                  sigma_px: np.ndarray, frame: int = -1) -> None:
-        self._add(("estimate", t_s, i, e, np.array(q_prior, float), np.array(pixels, float),
-                   np.array(sigma_px, float), int(frame)))
+        # plain values: a `PoseEstimate`'s arrays took 25 us each to pickle, floats 1
+        self._add(("estimate", t_s, i, float(e.time_s), bool(e.valid), e.reason.value,
+                   float(e.residual_px), e.q.tolist(), e.cov_q.ravel().tolist(),
+                   e.p_cam_tip.tolist(), e.cov_tip.ravel().tolist(),
+                   np.ravel(q_prior).tolist(), np.ravel(pixels).tolist(),
+                   np.ravel(sigma_px).tolist(), int(frame)))
 
 
 # a CAN frame in a batch: stamp, identifier, flags (extended, remote, error, received),
@@ -212,6 +218,7 @@ class RunRecording:
         self._count = 0  # records in the batch
         self._sent_at = time.monotonic()
         self.holding = hold
+        self.ready = False  # the writer has started (`wait_ready`)
         self.closed = False
 
     def annotated_jpeg(self, t_s: float, jpeg: bytes) -> None:
@@ -263,19 +270,36 @@ class RunRecording:
                 self._send_error = exc
                 return
 
-    def _check(self) -> None:
-        """Raise what the writer reported, or that it is gone."""
+    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> None:
+        """Wait until the writer has started (its interpreter, OpenCV, the MCAP file open,
+        about a second of CPU), so that a lockstep run's clock does not start while the
+        start-up still shares the machine with it."""
+        end = time.monotonic() + timeout_s
+        while not self.ready:
+            self._check(wait_s=min(POLL_S, max(0.0, end - time.monotonic())))
+            if not self.ready and time.monotonic() >= end:
+                raise RuntimeError(f"recording: the writer did not start within "
+                                   f"{timeout_s:g} s")
+
+    def _check(self, wait_s: float = 0.0) -> None:
+        """Raise what the writer reported, or that it is gone (waiting up to ``wait_s`` for
+        a word from it)."""
         try:
-            waiting = self._status.poll()
+            waiting = self._status.poll(wait_s)
         except OSError:
             waiting = False
-        if waiting:
+        while waiting:
             try:
                 kind, text = self._status.recv()
             except (EOFError, OSError):
-                kind, text = "gone", ""
+                break
             if kind == "error":
                 raise RuntimeError(f"recording failed: {text}")
+            self.ready |= kind == "ready"
+            try:
+                waiting = self._status.poll()
+            except OSError:
+                waiting = False
         if self._send_error is not None or not self._process.is_alive():
             raise RuntimeError(f"recording: the writer process is gone (exit code "
                                f"{self._process.exitcode})")
@@ -293,10 +317,12 @@ class RunRecording:
         self._batch = []
         try:
             self._sender.join(CLOSE_TIMEOUT_S)
-            if not self._status.poll(CLOSE_TIMEOUT_S):
-                raise RuntimeError(f"recording: the writer did not finish within "
-                                   f"{CLOSE_TIMEOUT_S:g} s")
-            kind, value = self._status.recv()
+            kind = "ready"
+            while kind == "ready":  # its start-up's word, if not taken yet
+                if not self._status.poll(CLOSE_TIMEOUT_S):
+                    raise RuntimeError(f"recording: the writer did not finish within "
+                                       f"{CLOSE_TIMEOUT_S:g} s")
+                kind, value = self._status.recv()
         except (EOFError, OSError):
             raise RuntimeError(f"recording: the writer process died (exit code "
                                f"{self._process.exitcode})") from None
@@ -334,6 +360,7 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
         mcap = Recorder(out / "telemetry.mcap", names, config_text, metadata,
                         start_ns=start_ns)
         cpu0 = time.process_time()  # the writing's own, after the start-up
+        status.send(("ready", None))
         held: list[bytes] = []
         held_bytes = 0
 
@@ -377,7 +404,7 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
                 elif kind == "image":
                     mcap.image_jpeg(*item[1:])
                 elif kind == "estimate":
-                    mcap.estimate(*item[1:])
+                    mcap.estimate_fields(*item[1:])
                 elif kind == "annotated":
                     t, jpeg = item[1:]
                     mcap.image_jpeg(t, jpeg, annotated=True)

@@ -172,6 +172,8 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             c.supervisor.drives_enabled(0.0)
         if feedback:  # its start-up, like the drives', is not the simulation's time
             sim_camera.wait_ready()
+        if recording is not None:  # nor the writer's
+            recording.wait_ready()
         next_frame = [0.0]
         frame_no = [0]
         wall0 = time.perf_counter()

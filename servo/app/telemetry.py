@@ -163,10 +163,20 @@ class Recorder:
         """Instrument i's `PoseEstimate` ``e``, processed at ``t_s``, captured at its own
         ``time_s``, with the encoder prediction it was given, the detected points and the
         camera's frame index (-1: none)."""
-        self._put(self._write_estimate, t_s, i, float(e.time_s), bool(e.valid),
-                  e.reason.value, float(e.residual_px), np.array(e.q), np.array(e.cov_q),
-                  np.array(e.p_cam_tip), np.array(e.cov_tip), np.array(q_prior, float),
-                  np.array(pixels, float), np.array(sigma_px, float), int(frame))
+        self.estimate_fields(t_s, i, float(e.time_s), bool(e.valid), e.reason.value,
+                             float(e.residual_px), np.array(e.q), np.array(e.cov_q),
+                             np.array(e.p_cam_tip), np.array(e.cov_tip),
+                             np.array(q_prior, float), np.array(pixels, float),
+                             np.array(sigma_px, float), int(frame))
+
+    def estimate_fields(self, t_s: float, i: int, capture_s: float, valid: bool, reason: str,
+                        residual_px: float, q, cov_q, tip, cov_tip, q_prior, pixels, sigma_px,
+                        frame: int) -> None:
+        """`estimate` from its fields (each array as an array or its values flat, in C
+        order): what a recording's writer process is sent."""
+        self._put(self._write_estimate, t_s, i, capture_s, valid, reason, residual_px, q,
+                  cov_q, tip, np.reshape(np.asarray(cov_tip, float), (3, 3)), q_prior,
+                  pixels, sigma_px, frame)
 
     def _put(self, fn, *args) -> None:
         if self.closed:

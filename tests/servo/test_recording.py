@@ -212,3 +212,44 @@ def test_a_run_that_dies_while_its_writer_holds_still_gets_its_files(tmp_path):
     assert [int.from_bytes(bytes(f.data), "little") for f in frames] == list(range(300))
     demand, complete = read_messages(tmp_path / "telemetry.mcap", {"/joints/demand"})
     assert complete and len(demand) == 300
+
+
+def test_an_estimate_reaches_the_file_as_the_recorder_itself_writes_it(tmp_path):
+    """The run's process sends an estimate's fields as plain values: the messages in the
+    file are those `Recorder.estimate` writes from the `PoseEstimate`, byte for byte."""
+    from estimator.track import EstimateReason, PointStatus, PoseEstimate
+    from servo.app.telemetry import Recorder
+
+    rng = np.random.default_rng(3)
+    cov = rng.normal(size=(3, 3))
+    # not symmetric, so that a transposed matrix shows
+    e = PoseEstimate(np.array([12.0, 0.3, -0.4]), cov, np.array([1.0, -2.0, 35.0]),
+                     cov + np.diag([1.0, 2.0, 3.0]) + np.triu(cov), 0.41,
+                     (PointStatus.USED,) * 3, False, EstimateReason.OK, 4, 2.345)
+    args = (2.4, 0, e, np.array([12.1, 0.31, -0.38]),
+            np.array([[100.0, 200.0], [np.nan, np.nan], [300.5, 400.25]]), np.full(3, 0.5), 7)
+    ns0 = 1_700_000_000_000_000_000
+    rec = RunRecording(tmp_path / "run", ["left"], "", {}, 30.0, ns0)
+    rec.mcap.estimate(*args)
+    rec.close()
+    with Recorder(tmp_path / "direct.mcap", ["left"], start_ns=ns0) as direct:
+        direct.estimate(*args)
+    topics = {"/left/estimate", "/left/estimate/tip"}
+    sent, _ = read_messages(tmp_path / "run" / "telemetry.mcap", topics)
+    expected, _ = read_messages(tmp_path / "direct.mcap", topics)
+    assert len(sent) == 2 and sent == expected
+
+
+def test_waiting_for_the_writer_to_start_returns_once_it_has_or_says_why_it_cannot(tmp_path):
+    rec = RunRecording(tmp_path / "ok", ["left"], "", {}, 30.0)
+    rec.wait_ready()
+    assert rec.ready
+    rec.close()  # its start-up's word taken, the last one still comes
+    assert rec.closed and rec.writer_cpu_s >= 0
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "telemetry.mcap").mkdir()
+    bad = RunRecording(tmp_path / "bad", ["left"], "", {}, 30.0)
+    with pytest.raises(RuntimeError, match="recording failed: IsADirectoryError"):
+        bad.wait_ready()
+    with pytest.raises(RuntimeError):
+        bad.close()
