@@ -224,13 +224,16 @@ class ScriptedTeleop(TeleopSource):
 
     def __init__(self, scripts: dict[str, Script], dt: float = 0.004) -> None:
         self.scripts = scripts
-        self._tables = {name: s.table(dt) for name, s in scripts.items()}
+        self._tables = {}
+        for name, s in scripts.items():
+            times, targets = s.table(dt)
+            # the step and the last index as plain numbers: numpy scalars cost a poll more
+            self._tables[name] = (float(times[1] - times[0]), len(times) - 1, targets)
 
     def poll(self, t: float) -> dict[str, TeleopSample]:
         out = {}
-        for name, (times, targets) in self._tables.items():
-            k = min(int(round(t / (times[1] - times[0]))), len(times) - 1)
-            out[name] = TeleopSample(t, targets[k], True)
+        for name, (step, last, targets) in self._tables.items():
+            out[name] = TeleopSample(t, targets[min(int(round(t / step)), last)], True)
         return out
 
     @property

@@ -181,7 +181,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
         def camera_frame(t: float, motor_q: list[np.ndarray]) -> None:
             true_q = [rig.bank.true_q(n) for n in names]
             latency = rng.uniform(1.0, 2.0) / FPS
-            sim_camera.capture(Capture(frame_no[0], t, true_q, motor_q, list(last_targets)))
+            sim_camera.capture(Capture.of(frame_no[0], t, true_q, motor_q, last_targets))
             queue.append((t + latency, t, motor_q))
             frame_no[0] += 1
 

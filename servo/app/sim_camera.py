@@ -53,11 +53,29 @@ RESULT_TIMEOUT_S = 60.0  # no frame takes this long: the worker is stuck
 
 @dataclass(frozen=True)
 class Capture:
+    """What a frame needs, as plain floats (a numpy array takes ten times as long to
+    pickle): each instrument's three values, or None."""
+
     frame: int
     time_s: float
     true_q: list  # (3,) per instrument: what the renderer draws
     prior: list  # (3,) per instrument: the encoders' prediction given to the tracker
     targets: list | None  # teleop targets in C0, drawn on the annotated view (or None)
+
+    @classmethod
+    def of(cls, frame: int, time_s: float, true_q, prior, targets) -> Capture:
+        def plain(values):
+            return None if values is None else [None if v is None else
+                                                np.asarray(v, float).tolist() for v in values]
+        return cls(int(frame), float(time_s), plain(true_q), plain(prior), plain(targets))
+
+    def arrays(self) -> Capture:
+        """The same capture with each instrument's values as an array."""
+        def arr(values):
+            return None if values is None else [None if v is None else np.array(v, float)
+                                                for v in values]
+        return Capture(self.frame, self.time_s, arr(self.true_q), arr(self.prior),
+                       arr(self.targets))
 
 
 @dataclass(frozen=True)
@@ -100,6 +118,7 @@ class _Points:
         self.rng = np.random.default_rng([seed, POINTS_STREAM])
 
     def frame(self, c: Capture) -> FrameResult:
+        c = c.arrays()
         camera, sigma = self.camera, self.sigma
         estimates, pixels, tips = [], [], []
         latency = 0.0
@@ -134,6 +153,7 @@ class _Rendered:
 
         from .images import annotate
 
+        c = c.arrays()
         image, truths = self.renderer.render(c.true_q, c.frame, visibility=False)
         t0 = time.perf_counter()
         estimates = self.pipeline.step(image, c.prior, c.time_s)

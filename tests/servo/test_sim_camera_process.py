@@ -18,8 +18,20 @@ def _captures(config, n: int) -> list[Capture]:
         true_q = [sim.start_pose(m) + rng.normal(0.0, [0.3, 0.05, 0.05]) for m in models]
         prior = [q + rng.normal(0.0, [0.2, 0.02, 0.02]) for q in true_q]
         targets = [m.tip(q) for m, q in zip(models, true_q, strict=True)]
-        out.append(Capture(k, k / 30.0, true_q, prior, targets))
+        # as the loop sends them: plain floats, an instrument not heard from yet None
+        out.append(Capture.of(k, k / 30.0, true_q, prior, targets if k else [targets[0], None]))
     return out
+
+
+def test_a_capture_travels_as_plain_floats_and_comes_back_as_the_same_arrays():
+    q = [np.array([14.0, 1.2, 0.9]) + 1e-13, np.array([12.5, -1.1, -0.7])]
+    c = Capture.of(3, 0.1, q, [2 * v for v in q], [q[0], None])
+    assert all(type(v) is float for values in c.true_q + c.prior for v in values)
+    back = c.arrays()
+    for got, sent in zip(back.true_q + back.prior, q + [2 * v for v in q], strict=True):
+        assert isinstance(got, np.ndarray) and np.array_equal(got, sent)  # exactly
+    assert back.targets[1] is None and np.array_equal(back.targets[0], q[0])
+    assert Capture.of(0, 0.0, q, q, None).arrays().targets is None
 
 
 def test_the_worker_process_gives_what_the_local_camera_gives_bit_for_bit(config):
