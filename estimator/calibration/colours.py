@@ -50,9 +50,17 @@ class ColourOptions:
     erode_px: int = 2
     slack_mm: float = 1.5
     tissue_margin_px: int = 10
-    coverage: float = 0.99
+    # The ranges are judged by what the tracker does with them: `bench calibration`'s end
+    # to end, where the true shape is the model's and every error shows. At coverage 0.99
+    # and margin 15 (saturation from 24, value from 55-66) the calibrated configs' worst
+    # axis over the true configs' was 1.112 and 1.123 on seeds 0 and 2 (target 1.10), and
+    # the colours alone cost up to 9 %: the dim side of each band fell below the value
+    # floor, so its blob lay off the visible part the detector predicts. At 0.999 and 30
+    # (saturation from 46, value from 29-35, as the configured ranges) the worst over
+    # seeds 0-5 was 1.077, with tissue and metal as rarely selected as before.
+    coverage: float = 0.999
     hue_margin: int = 4
-    sv_margin: int = 15
+    sv_margin: int = 30
     min_samples: int = 200
 
 
