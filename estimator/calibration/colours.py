@@ -56,8 +56,12 @@ class ColourOptions:
     # axis over the true configs' was 1.112 and 1.123 on seeds 0 and 2 (target 1.10), and
     # the colours alone cost up to 9 %: the dim side of each band fell below the value
     # floor, so its blob lay off the visible part the detector predicts. At 0.999 and 30
-    # (saturation from 46, value from 29-35, as the configured ranges) the worst over
-    # seeds 0-5 was 1.077, with tissue and metal as rarely selected as before.
+    # (saturation from 46, value from 28-35, near the configured ranges) the worst over
+    # seeds 0-5 was 1.077 (the benchmark's 24 cases all within 10 %), and tissue and metal
+    # were still selected at most 0.015 % and 0.016 % of their pixels. On seeds 6-9, not
+    # used in choosing, the marker-based worst axis there was 1.120, 1.089, 1.033 and 1.059
+    # (before: 1.126, 1.128, 1.052, 1.090). A margin of 45 did as well (one of ten seeds
+    # over 1.10, seed 7 at 1.131); the ratio moves by several percent from seed to seed.
     coverage: float = 0.999
     hue_margin: int = 4
     sv_margin: int = 30
