@@ -14,7 +14,7 @@ received.
 
 A lockstep simulation's files are read only when it is over, while the writer's work,
 on the other core, still slows the loop: on a two-core machine, any busy process did (one
-spinning beside a points run took it from 1.8 to 2.4 s), and the writer's 0.5 s of work
+spinning beside a points run took it from 1.9 to 2.5 s), and the writer's 0.5 s of work
 cost the run about 0.4 s. With ``hold`` the writer only keeps the batches it
 receives, as they came, until `release` (the loop is done: a simulation's open-loop run
 goes on meanwhile) or close, and then writes them all; past ``hold_max_bytes`` held it
@@ -90,7 +90,7 @@ class _Telemetry:
 
     def estimate(self, t_s: float, i: int, e, q_prior: np.ndarray, pixels: np.ndarray,
                  sigma_px: np.ndarray, frame: int = -1) -> None:
-        # plain values: a `PoseEstimate`'s arrays took 25 us each to pickle, floats 1
+        # plain values: an estimate with its arrays took 23 us to pickle, as floats 1 us
         self._add(("estimate", t_s, i, float(e.time_s), bool(e.valid), e.reason.value,
                    float(e.residual_px), e.q.tolist(), e.cov_q.ravel().tolist(),
                    e.p_cam_tip.tolist(), e.cov_tip.ravel().tolist(),

@@ -16,7 +16,7 @@ tracker on them. That is a tenth of a rendered frame's work, but a sixth of a lo
 run's when the loop does it. On the two-core machine it was measured on, a lockstep run
 takes about as long either way (eight interleaved runs each: 1.99 s against 2.04 s
 median): the loop's ordinary cycles measured slower with the worker running. Any busy
-process slows the loop there: one spinning beside it took a run from 1.8 to 2.4 s (median
+process slows the loop there: one spinning beside it took a run from 1.9 to 2.5 s (median
 of six), though the loop's own CPU time stayed the same. What the worker does
 buy is the tracker out of the loop's cycles (p99 cycle 1.0 against 1.2 ms), which a run
 paced by the wall clock needs, and one path for both cameras.
@@ -53,8 +53,8 @@ RESULT_TIMEOUT_S = 60.0  # no frame takes this long: the worker is stuck
 
 @dataclass(frozen=True)
 class Capture:
-    """What a frame needs, as plain floats (a numpy array takes ten times as long to
-    pickle): each instrument's three values, or None."""
+    """What a frame needs, as plain floats (with numpy arrays a capture took 13 us to
+    pickle, with floats 2): each instrument's three values, or None."""
 
     frame: int
     time_s: float
