@@ -162,8 +162,6 @@ class Tracker:
         self._upper = np.asarray(model.limits.upper, dtype=float)
         self._range_variance = np.square(0.5 * (self._upper - self._lower))
         # per-frame buffers
-        self._P = np.empty((3, 3))
-        self._J = np.empty((9, 3))
         self._eval = None
         self._obs_in_front: list[tuple] = []
         self._last_q: tuple[float, float, float] | None = None
@@ -338,15 +336,16 @@ class Tracker:
         return (min(max(q[0], lo[0]), hi[0]), min(max(q[1], lo[1]), hi[1]),
                 min(max(q[2], lo[2]), hi[2]))
 
-    def _evaluate(self, q, prior, obs):
+    def _evaluate(self, q, prior, obs, kinematics=None):
         """Cost, normal equations and per-point terms at q, in plain floats.
 
-        Returns ``(cost, A, g, e2, H, r)`` with ``A`` the 6 upper entries of the information
-        ``H^T H (+ prior)``, ``g = H^T r (+ prior)``, and per used point its squared whitened
-        residual ``e2``, its rows of ``H = W d(pi)/dp J`` and its residual ``r = W (n - pi)``;
-        or None when a used point is predicted behind the camera.
+        Returns ``(cost, A, g, e2, H, r, columns, points, q)`` with ``A`` the 6 upper entries
+        of the information ``H^T H (+ prior)``, ``g = H^T r (+ prior)``, per used point its
+        squared whitened residual ``e2``, its rows of ``H = W d(pi)/dp J`` and its residual
+        ``r = W (n - pi)``, and the model's kinematics at q (``kinematics``, when given, is
+        that already computed); or None when a used point is predicted behind the camera.
         """
-        points, columns = self.model.kinematics(q[0], q[1], q[2])
+        points, columns = kinematics or self.model.kinematics(q[0], q[1], q[2])
         a00 = a01 = a02 = a11 = a12 = a22 = g0 = g1 = g2 = cost = 0.0
         e2, Hs, rs = [], [], []
         for i, nx, ny, w00, w01, w10, w11 in obs:
@@ -388,7 +387,7 @@ class Tracker:
             a00, a01, a02 = a00 + p00, a01 + p01, a02 + p02
             a11, a12, a22 = a11 + p11, a12 + p12, a22 + p22
             g0, g1, g2 = g0 - f0, g1 - f1, g2 - f2
-        return cost, (a00, a01, a02, a11, a12, a22), (g0, g1, g2), e2, Hs, rs, columns
+        return cost, (a00, a01, a02, a11, a12, a22), (g0, g1, g2), e2, Hs, rs, columns, points, q
 
     def _solve(self, q, prior, obs, status):
         """Projected Levenberg-Marquardt from q; returns (q, iterations, converged)."""
@@ -446,31 +445,31 @@ class Tracker:
         return (a[0][0], a[0][1], a[0][2], a[1][1], a[1][2], a[2][2]), tuple(g)
 
     def _retry_without_behind(self, q, prior, obs, status):
-        points, _ = self.model.kinematics(q[0], q[1], q[2])
+        kinematics = self.model.kinematics(q[0], q[1], q[2])
         front = []
         for o in obs:
-            if points[o[0]][2] > MIN_DEPTH_MM:
+            if kinematics[0][o[0]][2] > MIN_DEPTH_MM:
                 front.append(o)
             else:
                 status[o[0]] = PointStatus.BEHIND_CAMERA
         obs[:] = front
         self._obs_in_front = front
-        return self._evaluate(q, prior, front) if front else None
+        return self._evaluate(q, prior, front, kinematics) if front else None
 
     def _gate(self, q_pred, obs, status, variance, lone: bool = False) -> list[tuple]:
         """Drop points whose innovation against the encoder prediction is implausible:
         ``r^T S^-1 r`` above the gate, ``S = I + H diag(variance) H^T``. ``lone``: the last
         point; when it fails, nothing is kept."""
-        points, _ = self.model.kinematics(*q_pred)
+        kinematics = self.model.kinematics(*q_pred)
         front = []
         for o in obs:
-            if points[o[0]][2] > MIN_DEPTH_MM:
+            if kinematics[0][o[0]][2] > MIN_DEPTH_MM:
                 front.append(o)
             else:
                 status[o[0]] = PointStatus.BEHIND_CAMERA
         if not front:
             return front
-        ev = self._evaluate(q_pred, None, front)
+        ev = self._evaluate(q_pred, None, front, kinematics)
         v0, v1, v2 = variance
         kept = []
         for o, (h0, h1), (r0, r1) in zip(front, ev[4], ev[5], strict=True):
@@ -498,23 +497,21 @@ class Tracker:
         for o in obs:
             status[o[0]] = PointStatus.USED
         ev = self._eval if obs else None
-        if prior is None:
-            A = np.zeros((3, 3))
-        else:
-            p00, p01, p02, p11, p12, p22 = prior.info
-            A = np.array([[p00, p01, p02], [p01, p11, p12], [p02, p12, p22]])
         residual = math.nan
         if ev is not None:
-            a00, a01, a02, a11, a12, a22 = ev[1]
-            A = np.array([[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]])
+            A = ev[1]
             # whitened residuals are in sigmas: back to (linearised) pixels
             residual = math.sqrt(sum(e * sigma[o[0]] ** 2 for e, o in zip(ev[3], obs,
                                                                           strict=True))
                                  / len(obs))
+        else:
+            A = (0.0,) * 6 if prior is None else prior.info
         q_arr = np.array(q, dtype=float)
         cov_q = _inverse_psd(A, self._range_variance)
-        P, J = self.model.points_and_jacobian(q_arr, self._P, self._J)
-        J_tip = J[6:9]
+        # the fit's last evaluation was at q: its kinematics are the solution's
+        points, columns = (ev[7], ev[6]) if ev is not None and ev[8] == q else \
+            self.model.kinematics(q[0], q[1], q[2])
+        J_tip = np.array(columns[2]).T  # dC/dq, (3, 3)
         cov_tip = J_tip @ cov_q @ J_tip.T
         used = len(obs)
         if used == 0:
@@ -533,8 +530,8 @@ class Tracker:
             # (which stay the prior either way)
             self._last_q = tuple(q)
             self._last_q_encoder = q_enc
-        estimate = PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=P[2].copy(), cov_tip=cov_tip,
-                                residual_px=residual, point_status=tuple(status),
+        estimate = PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=np.array(points[2]),
+                                cov_tip=cov_tip, residual_px=residual, point_status=tuple(status),
                                 valid=valid, reason=reason, iterations=iterations,
                                 time_s=time_s)
         if valid and plain and q_enc is not None and math.isfinite(time_s):
@@ -578,8 +575,9 @@ def _newton_decrement(A, g) -> float:
     return x[0] * g[0] + x[1] * g[1] + x[2] * g[2]
 
 
-def _inverse_psd(A: np.ndarray, null_variance: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric positive semi-definite 3x3 information matrix.
+def _inverse_psd(A, null_variance: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive semi-definite 3x3 information matrix, given by its
+    6 upper entries (00, 01, 02, 11, 12, 22).
 
     A singular information is expected: roll is unobservable when the instrument is straight
     and no prior is given. A direction without information gets the variance of the joint
@@ -587,9 +585,21 @@ def _inverse_psd(A: np.ndarray, null_variance: np.ndarray) -> np.ndarray:
     covariance stays honest and finite; the tip covariance hardly sees it, since the tip does
     not move with roll there.
     """
-    scale = float(A.trace())
-    if scale > 0 and np.linalg.det(A) > 1e-30 * scale**3:
-        return np.linalg.inv(A)
+    a00, a01, a02, a11, a12, a22 = A
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    # regular when the determinant of the correlation matrix (det over the diagonal's
+    # product: free of the joints' units) is clear of rounding; an information of rank 2
+    # leaves some 1e-16 there
+    if a00 > 0 and a11 > 0 and a22 > 0 and det > 1e-12 * a00 * a11 * a22:
+        # by cofactors: what np.linalg.inv gives, without its overhead
+        c11 = a00 * a22 - a02 * a02
+        c12 = a01 * a02 - a00 * a12
+        c22 = a00 * a11 - a01 * a01
+        return np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det
+    A = np.array([[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]])
     w, V = np.linalg.eigh(A)
     null = w <= 1e-10 * max(float(w[-1]), 1e-300)
     inv_w = np.where(null, 0.0, 1.0 / np.where(null, 1.0, w))

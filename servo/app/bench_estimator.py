@@ -8,7 +8,9 @@ backlash error (AR(1), correlation time 1 s) whose spread is exactly the tracker
 prior, so the Bayesian bound ``J_tip (F + P)^-1 J_tip^T`` is the fair reference. Both
 solvers get identical inputs and warm starts (last solution moved by the encoders).
 
-Timing: the tracker is timed in a pass of its own over the frames, as it runs. Each frame
+Timing: the tracker is timed in a pass of its own over the frames, as it runs, with a fixed
+reference work (`reference.reference_us`) timed before and after each pass: the tracker's
+median over it is the figure that stays put on a machine whose speed drifts. Each frame
 then goes through a fresh tracker and scipy's solver one after the other, both timed there:
 the speed-up compares them under those same conditions, and the tracker's figure there
 (printed beside) shows what a heavy solver's work between its frames costs it.
@@ -30,6 +32,7 @@ from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraModel
 
 from .config import Config
+from .reference import reference_us
 
 FPS = 30.0
 FRAMES = 2000  # per instrument, by default
@@ -137,6 +140,7 @@ def run(config: Config, frames: int = FRAMES, seed: int = 0, sigma_px: float = 0
     rng = np.random.default_rng(seed)
     err_t, err_s, bound, bound_px = [], [], [], []
     t_track, t_track_mixed, t_scipy = [], [], []
+    reference = [reference_us()]
     for geometry in config.instruments:
         model = InstrumentModel(geometry)
         seq = make_sequence(rng, model, camera, prior_std, sigma_px, frames)
@@ -148,6 +152,7 @@ def run(config: Config, frames: int = FRAMES, seed: int = 0, sigma_px: float = 0
             est = tracker.update(seq.pixels[k], sigma_px, seq.q_encoder[k])
             t_track.append(time.perf_counter() - t0)
             err_t.append(est.p_cam_tip - seq.tip_true[k] if est.valid else np.full(3, np.nan))
+        reference.append(reference_us())  # right after the pass the budget's figure is of
         # then a fresh one with scipy's solver between its frames, each timed there: the
         # speed-up compares the two under the same conditions (scipy's work between the
         # tracker's frames leaves it slower: what the interleaved figure shows)
@@ -193,6 +198,9 @@ def run(config: Config, frames: int = FRAMES, seed: int = 0, sigma_px: float = 0
         "update_us_between_scipy": {"median": float(np.median(t_track_mixed)),
                                     "p99": float(np.percentile(t_track_mixed, 99))},
         "speedup_vs_scipy": float(np.median(t_scipy) / np.median(t_track_mixed)),
+        "reference_us": {"median": float(np.median(reference)), "min": float(min(reference)),
+                         "max": float(max(reference))},
+        "update_over_reference": float(np.median(t_track) / np.median(reference)),
         "hidden_marker": hidden,
     }
 
@@ -267,6 +275,10 @@ def print_table(r: dict, out=sys.stdout) -> None:
       f" its)")
     equal = all(abs(r["rms_mm"][a] / r["scipy"]["rms_mm"][a] - 1) < 0.05 for a in axes)
     p(f"{'... at equal accuracy (RMS within 5 %)':<44}{'':>12}  {ok(equal)}")
+    ref = r["reference_us"]
+    p(f"\nthis machine now: the reference work took {ref['median']:.1f} us (median of its"
+      f" {len(r['instruments']) + 1} timings around the tracker's passes, {ref['min']:.1f}-"
+      f"{ref['max']:.1f});\nthe tracker's median is {r['update_over_reference']:.2f} times it")
     h = r["hidden_marker"]
     held = (h["valid_fraction_hidden"] == 1.0 and h["tip_std_mm_hidden"] > h["tip_std_mm_visible"]
             and h["branch_jumps"] == 0 and h["valid_fraction_after"] == 1.0)

@@ -13,6 +13,7 @@ from estimator import (
 )
 from estimator.bounds import tip_covariance_bound
 from estimator.se3 import transform
+from estimator.track import _inverse_psd
 from tests.conftest import random_q
 
 PRIOR = np.array(TrackerSettings().prior_std)
@@ -203,6 +204,32 @@ def test_one_point_without_encoders_is_too_few(model, fisheye):
     uv[1:] = np.nan
     est = Tracker(model, fisheye).update(uv, 0.5)
     assert not est.valid and est.reason is EstimateReason.TOO_FEW_POINTS
+
+
+def test_one_point_without_encoders_has_a_bounded_covariance(model, fisheye):
+    # one point pins two of three directions: the third gets the joint range's variance,
+    # not the inverse of a rounding error (an information of rank 2 has a determinant of
+    # some 1e-16 of its scale, which passed for regular before)
+    tracker = Tracker(model, fisheye)
+    range_variance = np.square(0.5 * (np.asarray(model.limits.upper)
+                                      - np.asarray(model.limits.lower)))
+    for q, seen in (([20.0, 0.5, 0.9], 1), ([12.0, -0.4, 0.6], 2), ([25.0, 1.0, -0.7], 1)):
+        uv = _frame(model, fisheye, np.array(q))
+        uv[[i for i in range(3) if i != seen]] = np.nan
+        est = tracker.update(uv, 0.5)
+        assert est.reason is EstimateReason.TOO_FEW_POINTS
+        assert np.isfinite(est.cov_q).all()
+        assert np.linalg.eigvalsh(est.cov_q).max() <= 1.01 * range_variance.max()
+
+
+def test_covariance_by_cofactors_is_the_inverse():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        M = rng.normal(size=(3, 3)) * rng.uniform(0.01, 100.0, 3)
+        A = M.T @ M + np.diag(rng.uniform(1e-3, 1.0, 3))
+        upper = (A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2])
+        np.testing.assert_allclose(_inverse_psd(upper, np.ones(3)), np.linalg.inv(A),
+                                   rtol=1e-9, atol=1e-12 * np.abs(np.linalg.inv(A)).max())
 
 
 def test_no_points_is_an_invalid_estimate_at_the_encoders(model, fisheye):

@@ -44,6 +44,9 @@ def test_bench_estimator_json_has_the_promised_figures():
     assert r["speedup_vs_scipy"] == pytest.approx(r["scipy"]["update_us"]["median"]
                                                   / mixed["median"])
     assert r["frames"] == 300 and r["valid_fraction"] > 0.99
+    ref = r["reference_us"]
+    assert 0 < ref["min"] <= ref["median"] <= ref["max"]
+    assert r["update_over_reference"] == pytest.approx(r["update_us"]["median"] / ref["median"])
     # the tracker is at the bound and agrees with scipy on the same frames
     for axis in "xyz":
         assert 0.7 < r["crlb_ratio"][axis] < 1.4
