@@ -1,14 +1,19 @@
 """The rendered endoscope camera of ``endoservo sim`` and the estimator behind it.
 
-Rendering a frame and running the marker detector and tracker on it take about 9 ms, as long
-as the 8 servo cycles of a frame period together. In lockstep nothing depends on them until
-the frame is delivered, 1-2 frames after its capture, so `CameraProcess` does them in a
-process of its own while the loop runs on: the loop sends each capture (its index and time,
-the true joints the renderer draws, the encoders' prediction the tracker is given, the
-teleop targets the annotated view shows) and takes the frame's result when the frame is
-due, waiting only if the worker is behind. Frames are processed in capture order by the
-same renderer, detector and tracker as `LocalCamera` runs in the loop's process, so either
-gives the same estimates, bit for bit: a run stays deterministic per seed.
+A rendered frame is about 16 ms of work on the machine it was measured on (rendering 6.7
+ms, detection and tracking 5.3 ms, the annotated view and the two JPEGs of a recorded run
+4.1 ms: medians of 60 frames), where the 8 servo cycles of a frame period take about 4 ms.
+In lockstep nothing depends on that work until the frame is delivered, 1-2 frames after
+its capture, so `CameraProcess` does it in processes of its own while the loop runs on: the
+loop sends each capture (its index and time, the true joints the renderer draws, the
+encoders' prediction the tracker is given, the teleop targets the annotated view shows) and
+takes the frame's result when the frame is due, waiting only if the workers are behind.
+Rendering goes to one process and estimating to another, so on two cores rendering the next
+frame overlaps estimating this one and the loop's cycles: the default run went from 2.0x
+to 2.8x real time with it (two runs each, identical figures otherwise). Frames are
+processed in capture order by the same renderer, detector and tracker as `LocalCamera`
+runs in the loop's process, so either gives the same estimates, bit for bit: a run stays
+deterministic per seed.
 
 The points camera (``--camera points``) goes the same way: the true projections of A, B
 and C plus pixel noise (drawn by the worker, a stream of the run's seed of its own) and the
@@ -47,6 +52,7 @@ KINDS = ("render", "points")
 POINTS_STREAM = 1  # the points camera's noise: a stream of the run's seed of its own
 POLL_S = 0.5  # how often a waiting loop checks that the worker is alive
 MAX_IN_FLIGHT = 6  # frames captured and not taken; the latency keeps it at 3 or fewer
+SLOTS = MAX_IN_FLIGHT + 1  # rendered images handed from one worker to the other at once
 JPEG_QUALITY = 90
 RESULT_TIMEOUT_S = 60.0  # no frame takes this long: the worker is stuck
 
@@ -138,36 +144,66 @@ class _Points:
                            [np.full(3, sigma)] * len(pixels), tips, latency, None, None)
 
 
-class _Rendered:
-    """Renderer, detector and tracker: the work of one frame, wherever it runs."""
+class _Renderer:
+    """The rendering half of a rendered frame: the image, the true tips, the image's JPEG
+    when recording."""
 
     def __init__(self, config, seed: int, record: bool) -> None:
-        from .images import ImagePipeline, make_renderer
+        from .images import make_renderer
 
         self.renderer = make_renderer(config, seed)
+        self.record = record
+
+    def render(self, c: Capture):
+        """``(image, true tips, image JPEG or None)`` of a capture with arrays."""
+        import cv2
+
+        image, truths = self.renderer.render(c.true_q, c.frame, visibility=False)
+        raw = None
+        if self.record:  # encoded here, where it costs the loop nothing
+            raw = cv2.imencode(".jpg", image, [int(cv2.IMWRITE_JPEG_QUALITY),
+                                               JPEG_QUALITY])[1].tobytes()
+        return image, [tr.p_cam_points[2] for tr in truths], raw
+
+
+class _Estimation:
+    """The estimating half: marker detector and tracker on the image, the annotated view's
+    JPEG when recording."""
+
+    def __init__(self, config, record: bool) -> None:
+        from .images import ImagePipeline
+
         self.pipeline = ImagePipeline(config, "marker")
         self.record = record
 
-    def frame(self, c: Capture) -> FrameResult:
+    def estimate(self, c: Capture, image: np.ndarray, true_tips: list,
+                 raw: bytes | None) -> FrameResult:
         import cv2
 
         from .images import annotate
 
-        c = c.arrays()
-        image, truths = self.renderer.render(c.true_q, c.frame, visibility=False)
         t0 = time.perf_counter()
         estimates = self.pipeline.step(image, c.prior, c.time_s)
         latency = time.perf_counter() - t0
         dets = self.pipeline.last_detections
-        raw = view = None
-        if self.record:  # encoded here, where it costs the loop nothing
-            quality = [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY]
-            raw = cv2.imencode(".jpg", image, quality)[1].tobytes()
+        view = None
+        if self.record:
             view = cv2.imencode(".jpg", annotate(image, self.pipeline, estimates, c.targets),
-                                quality)[1].tobytes()
+                                [int(cv2.IMWRITE_JPEG_QUALITY), JPEG_QUALITY])[1].tobytes()
         return FrameResult(c.frame, c.time_s, estimates, [d.pixels for d in dets],
-                           [d.sigma_px for d in dets], [tr.p_cam_points[2] for tr in truths],
-                           latency, raw, view)
+                           [d.sigma_px for d in dets], true_tips, latency, raw, view)
+
+
+class _Rendered:
+    """Renderer, detector and tracker: the work of one frame in one process."""
+
+    def __init__(self, config, seed: int, record: bool) -> None:
+        self.renderer = _Renderer(config, seed, record)
+        self.estimation = _Estimation(config, record)
+
+    def frame(self, c: Capture) -> FrameResult:
+        c = c.arrays()
+        return self.estimation.estimate(c, *self.renderer.render(c))
 
 
 class LocalCamera:
@@ -199,7 +235,7 @@ class LocalCamera:
 
 
 def _work(config, seed: int, record: bool, kind: str, requests, results) -> None:
-    """The worker process: captures in, results out, until None."""
+    """The worker process of the points camera: captures in, results out, until None."""
     try:
         estimator = _estimator(config, seed, record, kind)
         results.put(("ready",))
@@ -209,35 +245,121 @@ def _work(config, seed: int, record: bool, kind: str, requests, results) -> None
         results.put(("error", traceback.format_exc(limit=6)))
 
 
+def _slots(images, config) -> np.ndarray:
+    """The shared image buffer as (SLOTS, H, W, 3) uint8."""
+    return np.frombuffer(images, np.uint8).reshape(
+        SLOTS, config.camera.height_px, config.camera.width_px, 3)
+
+
+def _render_work(config, seed: int, record: bool, requests, to_estimation, images, free,
+                 results) -> None:
+    """The rendering process of the rendered camera: captures in; each image into a free
+    slot of the shared buffer, and its capture, slot, true tips and JPEG on to the
+    estimating process; None passed on at the end. Ends quietly when the estimating
+    process is gone."""
+    try:
+        renderer = _Renderer(config, seed, record)
+        slots = _slots(images, config)
+        results.put(("ready",))
+        k = 0
+        while (c := requests.recv()) is not None:
+            image, tips, raw = renderer.render(c.arrays())
+            if not free.acquire(timeout=RESULT_TIMEOUT_S):  # never, with SLOTS slots
+                raise RuntimeError(f"no image slot freed in {RESULT_TIMEOUT_S:g} s: the "
+                                   f"estimating process is stuck")
+            slots[k % SLOTS] = image
+            to_estimation.send((c, k % SLOTS, tips, raw))
+            k += 1
+        to_estimation.send(None)
+    except (BrokenPipeError, ConnectionResetError):
+        return  # the estimating process is gone: the loop sees it dead, with its exit code
+    except BaseException:  # noqa: BLE001 - every failure goes back to the loop
+        results.put(("error", traceback.format_exc(limit=6)))
+
+
+def _estimate_work(config, record: bool, from_renderer, images, free, results) -> None:
+    """The estimating process of the rendered camera: each rendered image out of its slot
+    (freed at once), detector and tracker on it, the result out; ends with None, or
+    quietly when the rendering process is gone (it has said why, or the loop sees it
+    dead)."""
+    try:
+        estimation = _Estimation(config, record)
+        slots = _slots(images, config)
+        results.put(("ready",))
+        while True:
+            try:
+                item = from_renderer.recv()
+            except EOFError:
+                return
+            if item is None:
+                return
+            c, slot, tips, raw = item
+            image = slots[slot].copy()
+            free.release()
+            results.put(("frame", estimation.estimate(c.arrays(), image, tips, raw)))
+    except BaseException:  # noqa: BLE001 - every failure goes back to the loop
+        results.put(("error", traceback.format_exc(limit=6)))
+
+
 class CameraProcess:
-    """The frame's work in a spawned process (the loop's process has threads: no fork
+    """The frame's work in spawned processes (the loop's process has threads: no fork
     under them). ``capture`` never waits; ``result`` waits for the oldest frame. ``kind`` as
-    for `LocalCamera`."""
+    for `LocalCamera`.
+
+    The points camera has one worker. The rendered camera has two, one after the other:
+    one renders (and encodes the image when recording), the other detects, tracks (and
+    annotates), each frame's image handed over in a slot of a shared buffer. Each takes
+    the frames in capture order, so the estimates are `LocalCamera`'s, bit for bit; on two
+    cores rendering the next frame overlaps estimating this one and the loop's cycles."""
 
     def __init__(self, config, seed: int, record: bool, kind: str = "render") -> None:
         _check_kind(kind)  # here, not first in the worker
         ctx = mp.get_context("spawn")
         requests, self._requests = ctx.Pipe(duplex=False)
         self._results = ctx.Queue()
-        self._process = ctx.Process(
-            target=_work, name="endoservo-sim-camera", daemon=True,
-            args=(config, seed, record, kind, requests, self._results))
-        self._process.start()
-        requests.close()  # the worker's end
+        if kind == "points":
+            self._processes = [ctx.Process(
+                target=_work, name="endoservo-sim-camera", daemon=True,
+                args=(config, seed, record, kind, requests, self._results))]
+        else:
+            images = ctx.RawArray("B", SLOTS * config.camera.height_px
+                                  * config.camera.width_px * 3)
+            free = ctx.Semaphore(SLOTS)
+            from_renderer, to_estimation = ctx.Pipe(duplex=False)
+            self._processes = [
+                ctx.Process(target=_render_work, name="endoservo-sim-render", daemon=True,
+                            args=(config, seed, record, requests, to_estimation, images,
+                                  free, self._results)),
+                ctx.Process(target=_estimate_work, name="endoservo-sim-estimate",
+                            daemon=True,
+                            args=(config, record, from_renderer, images, free,
+                                  self._results))]
+        for process in self._processes:
+            process.start()
+        # kept while the workers run: a spawned child takes them up after its start, and a
+        # semaphore collected in the meantime is gone for it
+        self._shared = None if kind == "points" else (images, free)
+        requests.close()  # the workers' ends
+        if kind != "points":
+            from_renderer.close()
+            to_estimation.close()
+        self._process = self._processes[0]  # the one the captures go to
         self._pending = 0
-        self._ready = False
+        self._readies = 0  # workers that have said they are ready
 
     def wait_ready(self) -> None:
-        """Wait until the worker has started (a second or so: the interpreter, numpy,
+        """Wait until the workers have started (a second or so: the interpreter, numpy,
         OpenCV, the renderer), so a run's clock starts with a camera that keeps up."""
-        if self._ready:
+        if self._readies == len(self._processes):
             return
         if self._pending:
             raise RuntimeError("sim camera: wait_ready comes before the first capture")
-        item = self._get()  # the worker's first word: "ready", or its error (raised)
-        if item[0] != "ready":
-            raise RuntimeError(f"sim camera: {item[0]!r} from the worker before it was ready")
-        self._ready = True
+        while self._readies < len(self._processes):
+            item = self._get()  # each worker's first word: "ready", or its error (raised)
+            if item[0] != "ready":
+                raise RuntimeError(f"sim camera: {item[0]!r} from a worker before it was "
+                                   f"ready")
+            self._readies += 1
 
     def capture(self, c: Capture) -> None:
         if self._pending >= MAX_IN_FLIGHT:  # the loop has stopped taking them
@@ -247,8 +369,8 @@ class CameraProcess:
             self._requests.send(c)
         except OSError:
             self._process.join(POLL_S)
-            raise RuntimeError(f"sim camera: the worker process died (exit code "
-                               f"{self._process.exitcode})") from None
+            raise RuntimeError(f"sim camera: the worker process {self._process.name} died "
+                               f"(exit code {self._process.exitcode})") from None
         self._pending += 1
 
     def result(self) -> FrameResult:
@@ -257,10 +379,16 @@ class CameraProcess:
         while True:
             item = self._get()
             if item[0] == "ready":
-                self._ready = True
+                self._readies += 1
                 continue
             self._pending -= 1
             return item[1]
+
+    def _dead(self):
+        """A worker that is gone, one that failed first (the estimating one ends quietly
+        when the rendering one is gone), or None."""
+        dead = [p for p in self._processes if not p.is_alive()]
+        return min(dead, key=lambda p: p.exitcode == 0) if dead else None
 
     def _get(self) -> tuple:
         waited = 0.0
@@ -269,9 +397,9 @@ class CameraProcess:
                 item = self._results.get(timeout=POLL_S)
             except queue.Empty:
                 waited += POLL_S
-                if not self._process.is_alive():
-                    raise RuntimeError(f"sim camera: the worker process died (exit code "
-                                       f"{self._process.exitcode})") from None
+                if (dead := self._dead()) is not None:
+                    raise RuntimeError(f"sim camera: the worker process {dead.name} died "
+                                       f"(exit code {dead.exitcode})") from None
                 if waited >= RESULT_TIMEOUT_S:
                     raise RuntimeError(f"sim camera: no frame from the worker in "
                                        f"{RESULT_TIMEOUT_S:g} s") from None
@@ -283,11 +411,14 @@ class CameraProcess:
     def close(self, timeout_s: float = 5.0) -> None:
         if self._process.is_alive():
             with contextlib.suppress(OSError):  # a worker gone meanwhile
-                self._requests.send(None)
-            self._process.join(timeout_s)
-        if self._process.is_alive():
-            self._process.terminate()
-            self._process.join(1.0)
+                self._requests.send(None)  # passed on by the rendering one
+        deadline = time.monotonic() + timeout_s
+        for process in self._processes:
+            process.join(max(deadline - time.monotonic(), 0.0))
+        for process in self._processes:
+            if process.is_alive():
+                process.terminate()
+                process.join(1.0)
         self._requests.close()
         self._results.close()
         self._results.cancel_join_thread()

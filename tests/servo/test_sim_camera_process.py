@@ -125,6 +125,42 @@ def test_a_failing_worker_is_reported_with_its_error(config):
             cam.result()
 
 
+def test_a_failure_in_the_estimating_worker_is_reported_with_its_error(config):
+    c = _captures(config, 1)[0]
+    broken = Capture(0, 0.0, c.true_q, [[1.0, 2.0]] * len(c.prior), None)  # prior of 2 joints
+    with CameraProcess(config, 0, record=False) as cam:
+        cam.capture(broken)  # rendered fine; the tracker fails on its prior
+        with pytest.raises(RuntimeError, match="the worker failed") as failure:
+            cam.result()
+        assert "_estimate_work" in str(failure.value)
+
+
+def test_the_rendered_camera_works_in_two_processes_that_close_with_it(config):
+    c = _captures(config, 1)[0]
+    with CameraProcess(config, 0, record=False) as cam:
+        assert [p.name for p in cam._processes] == ["endoservo-sim-render",
+                                                    "endoservo-sim-estimate"]
+        cam.wait_ready()
+        cam.capture(c)
+        assert cam.result().frame == 0
+    assert not any(p.is_alive() for p in cam._processes)
+    assert all(p.exitcode == 0 for p in cam._processes)  # ended by the None, not killed
+    with CameraProcess(config, 0, record=False, kind="points") as cam:
+        assert len(cam._processes) == 1
+
+
+def test_an_estimating_worker_that_dies_is_reported_with_its_exit_code(config):
+    with CameraProcess(config, 0, record=False) as cam:
+        cam.capture(_captures(config, 1)[0])
+        cam.result()
+        estimating = cam._processes[1]
+        estimating.kill()
+        estimating.join()
+        cam.capture(_captures(config, 1)[0])  # rendered, and nobody to estimate it
+        with pytest.raises(RuntimeError, match=r"endoservo-sim-estimate died \(exit code -9\)"):
+            cam.result()
+
+
 def test_a_worker_that_dies_is_reported_with_its_exit_code(config):
     with CameraProcess(config, 0, record=False) as cam:
         cam.capture(_captures(config, 1)[0])
