@@ -39,6 +39,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import sym3
 from .camera import MIN_DEPTH_MM, CameraModel
 from .model import POINT_NAMES, InstrumentModel
 
@@ -586,18 +587,12 @@ def _inverse_psd(A, null_variance: np.ndarray) -> np.ndarray:
     not move with roll there.
     """
     a00, a01, a02, a11, a12, a22 = A
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    det = a00 * c00 + a01 * c01 + a02 * c02
+    (c00, c01, c02, c11, c12, c22), det = sym3.adjugate(A)
     # regular when the determinant of the correlation matrix (det over the diagonal's
     # product: free of the joints' units) is clear of rounding; an information of rank 2
     # leaves some 1e-16 there
     if a00 > 0 and a11 > 0 and a22 > 0 and det > 1e-12 * a00 * a11 * a22:
         # by cofactors: what np.linalg.inv gives, without its overhead
-        c11 = a00 * a22 - a02 * a02
-        c12 = a01 * a02 - a00 * a12
-        c22 = a00 * a11 - a01 * a01
         return np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det
     A = np.array([[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]])
     w, V = np.linalg.eigh(A)

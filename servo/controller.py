@@ -97,14 +97,17 @@ class InstrumentController:
         state = self.history.state_at(estimate.time_s)
         if state is None:  # nothing to compare with before the first cycle
             return
-        used = np.array([st is PointStatus.USED for st in estimate.point_status])
+        used = [st is PointStatus.USED for st in estimate.point_status]
+        n_used = sum(used)
         uncertain = (self.law.settings.kind is LawKind.IBVS
                      and estimate.reason is EstimateReason.UNCERTAIN)
-        pixels = np.where(used[:, None], pixels, np.nan)
-        if estimate.valid or (uncertain and used.sum() >= MIN_POINTS_UNCERTAIN):
+        # the points the tracker did not use as NaN rows (plain floats: the law's own form)
+        pixels = [row if u else [math.nan, math.nan]
+                  for row, u in zip(np.asarray(pixels, float).tolist(), used, strict=True)]
+        if estimate.valid or (uncertain and n_used >= MIN_POINTS_UNCERTAIN):
             self.law.correct(estimate, pixels, *state, sigma_px=sigma_px)
             self.estimate_time_s = estimate.time_s
-        elif uncertain and used.sum() == 1 and self.law.confirms(pixels, state[0], sigma_px):
+        elif uncertain and n_used == 1 and self.law.confirms(pixels, state[0], sigma_px):
             # one band in view: it corrects nothing, but it shows the model right where
             # it can see, so the model carries the motion until that check fails
             self.estimate_time_s = estimate.time_s

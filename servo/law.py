@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator import InstrumentModel, PoseEstimate, track_tip
+from estimator import InstrumentModel, PoseEstimate, sym3, track_tip
 from estimator.camera import CameraModel
 
 __all__ = ["LawKind", "LawSettings", "ServoLaw"]
@@ -130,8 +130,14 @@ class ServoLaw:
         self._max = np.asarray(settings.max_offset)
         self._max_b = np.asarray(settings.max_backlash)
         self._aim = [0.0, 0.0, 0.0]  # -1 / +1: the side the motor was last aimed past
-        self._P = np.diag(np.square(self._max))  # the offset's covariance: unknown at first
-        self._Q = np.diag(np.square(np.asarray(settings.offset_drift, float)))
+        self._max_t = tuple(float(x) for x in self._max)
+        self._max_b_t = tuple(float(x) for x in self._max_b)
+        # the offset's covariance (unknown at first) and its drift per frame, as
+        # `estimator.sym3` upper entries and a diagonal
+        m0, m1, m2 = (x * x for x in self._max_t)
+        self._P = (m0, 0.0, 0.0, m1, 0.0, m2)
+        self._Q_t = tuple(float(x) ** 2 for x in settings.offset_drift)
+        self._kalman = any(self._Q_t)  # else the fixed gain through damped least squares
 
     @property
     def band(self) -> np.ndarray:
@@ -276,9 +282,9 @@ class ServoLaw:
                   sigma_px: np.ndarray | None):
         """The image law's error ``e`` (2m,) of the m usable points (seen, and projecting
         both at the prediction and at the estimate), its Jacobian ``J`` (2m, 3) at the
-        estimate (the projection's through the points') and each feature's variance; None
-        without a usable point. Plain floats per point (the numpy calls would cost more
-        than the arithmetic), numpy for the result."""
+        estimate (the projection's through the points') and each feature's variance, as
+        lists of plain floats (numpy's calls would cost more than the arithmetic); None
+        without a usable point."""
         pixels = np.asarray(pixels, float).tolist()
         sig = None if sigma_px is None else np.asarray(sigma_px, float).tolist()
         predicted, _ = self.model.kinematics(*np.asarray(q_pred, float).tolist())
@@ -300,7 +306,7 @@ class ServoLaw:
             var += [s2, s2]
         if not e:
             return None
-        return np.array(e), np.array(J), np.array(var)
+        return e, J, var
 
     def correct(self, estimate: PoseEstimate, pixels: np.ndarray,
                 output_at_capture: np.ndarray, engaged_at_capture: np.ndarray,
@@ -315,31 +321,53 @@ class ServoLaw:
         if s.kind is LawKind.TIP:
             e = estimate.p_cam_tip - self.model.tip(q_pred)
             J = self.model.tip_jacobian(estimate.q)
+            if self._kalman:
+                W = np.linalg.inv(estimate.cov_tip + 1e-6 * np.eye(3))
+                H, g = J.T @ W @ J, J.T @ W @ e
+                step = self._kalman_step((H[0, 0], H[0, 1], H[0, 2], H[1, 1], H[1, 2],
+                                          H[2, 2]), g.tolist())
         else:
             features = self._features(pixels, q_pred, estimate.q, sigma_px)
             if features is None:
                 return
             e, J, feature_var = features
-        if np.any(self._Q):
-            # Kalman: each joint corrected by what this frame tells about it, so a weakly
-            # seen joint (insertion, mostly along the view) takes little of the pixel noise
-            self._P = self._P + self._Q
-            if s.kind is LawKind.TIP:
-                R = estimate.cov_tip + 1e-6 * np.eye(3)
-            else:
-                R = np.diag(feature_var)
-            S = J @ self._P @ J.T + R
-            K = self._P @ J.T @ np.linalg.inv(S)
-            step = K @ e
-            self._P = (np.eye(3) - K @ J) @ self._P
-            self.d0 = np.clip(self.d0 + step, -self._max, self._max)
+            if self._kalman:
+                # J^T R^-1 J and J^T R^-1 e of the independent features
+                h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
+                for (j0, j1, j2), ek, vk in zip(J, e, feature_var, strict=True):
+                    w0, w1, w2 = j0 / vk, j1 / vk, j2 / vk
+                    h00, h01, h02 = h00 + w0 * j0, h01 + w0 * j1, h02 + w0 * j2
+                    h11, h12, h22 = h11 + w1 * j1, h12 + w1 * j2, h22 + w2 * j2
+                    g0, g1, g2 = g0 + w0 * ek, g1 + w1 * ek, g2 + w2 * ek
+                step = self._kalman_step((h00, h01, h02, h11, h12, h22), (g0, g1, g2))
+        if self._kalman:
+            self.d0 = np.array([min(max(d + x, -m), m) for d, x, m in
+                                zip(self.d0.tolist(), step, self._max_t, strict=True)])
         else:
-            step = _dls(J, e, s.damping)  # true minus predicted, joint space
-            self.d0 = np.clip(self.d0 + s.gain * step, -self._max, self._max)
+            step = _dls(np.asarray(J, float), np.asarray(e, float), s.damping).tolist()
+            self.d0 = np.clip(self.d0 + s.gain * np.array(step), -self._max, self._max)
         if s.backlash_compensation:
             # d(prediction)/db: pushed up (-1) the output sits at u - b/2 (-1/2), pushed
             # down (+1) at u + b/2 (+1/2), free (0) it does not depend on b; gradient
             # descent on the squared error moves b along error x that derivative
-            dy_db = 0.5 * np.asarray(engaged_at_capture, float)
-            self.width = np.clip(self.width + s.backlash_gain * 2.0 * dy_db * step, 0.0,
-                                 self._max_b)
+            rate = s.backlash_gain  # x 2 x dy/db = x 2 x engaged / 2
+            self.width = np.array([min(max(b + rate * float(u) * x, 0.0), m) for b, u, x, m in
+                                   zip(self.width.tolist(), engaged_at_capture, step,
+                                       self._max_b_t, strict=True)])
+
+    def _kalman_step(self, H, g) -> tuple[float, float, float]:
+        """One Kalman update of the offset's covariance, returning the offset's step:
+        each joint corrected by what this frame tells about it, so a weakly seen joint
+        (insertion, mostly along the view) takes little of the pixel noise. In information
+        form, 3x3 throughout (``H = J^T R^-1 J``, ``g = J^T R^-1 e``, both given):
+        ``P <- ((P + Q)^-1 + H)^-1``, step ``P g``; the gain form
+        ``K = P J^T (J P J^T + R)^-1`` gives the same, through a matrix of the features'
+        size."""
+        p00, p01, p02, p11, p12, p22 = self._P
+        q0, q1, q2 = self._Q_t
+        info = sym3.inverse((p00 + q0, p01, p02, p11 + q1, p12, p22 + q2))
+        P = sym3.inverse(tuple(i + h for i, h in zip(info, H, strict=True)))
+        if info is None or P is None:  # cannot be, with P and Q positive definite
+            raise FloatingPointError(f"offset covariance lost its definiteness: {self._P}")
+        self._P = P
+        return sym3.matvec(P, g)

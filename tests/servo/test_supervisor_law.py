@@ -80,6 +80,30 @@ def test_the_correction_converges_to_the_true_offset(model, fisheye, drift):
         np.testing.assert_allclose(law.offset, offset, atol=2e-3, err_msg=kind.value)
 
 
+def test_the_kalman_step_in_information_form_is_the_gain_form(model, fisheye):
+    rng = np.random.default_rng(8)
+    drift = (0.05, 0.005, 0.005)
+    law = ServoLaw(model, fisheye, LawSettings(offset_drift=drift), np.array([18.0, 0.5, 0.8]))
+    Q = np.diag(np.square(drift))
+    for m in (1, 2, 4, 6):  # features: a tip law's 3 and an image law's 2 per point alike
+        M = rng.normal(size=(3, 3))
+        P = M @ M.T + 0.01 * np.eye(3)
+        law._P = (P[0, 0], P[0, 1], P[0, 2], P[1, 1], P[1, 2], P[2, 2])
+        J = rng.normal(size=(m, 3)) * [30.0, 5.0, 80.0]
+        R = np.diag(rng.uniform(0.1, 2.0, m))
+        e = rng.normal(size=m)
+        W = np.linalg.inv(R)
+        step = law._kalman_step(tuple((J.T @ W @ J)[np.triu_indices(3)]), (J.T @ W @ e))
+        # the textbook gain form, through the features' own m x m matrix
+        Pm = P + Q
+        K = Pm @ J.T @ np.linalg.inv(J @ Pm @ J.T + R)
+        np.testing.assert_allclose(step, K @ e, rtol=1e-8, atol=1e-12)
+        P_new = (np.eye(3) - K @ J) @ Pm
+        # (the gain form's (I - K J) P is the one that loses digits, to rounding)
+        np.testing.assert_allclose(np.array(law._P), P_new[np.triu_indices(3)], rtol=1e-6,
+                                   atol=1e-8 * np.abs(P_new).max())
+
+
 def test_open_loop_law_ignores_the_camera(model, fisheye):
     q = np.array([18.0, 0.5, 0.8])
     law = ServoLaw(model, fisheye, LawSettings(feedback=False), q)
