@@ -97,6 +97,18 @@ def _dls(J: np.ndarray, e: np.ndarray, damping: float) -> np.ndarray:
     return np.linalg.solve(JTJ + damping * np.diag(d) + floor * np.eye(J.shape[1]), J.T @ e)
 
 
+def _information(J, e, var):
+    """``J^T R^-1 J`` (as `estimator.sym3` upper entries) and ``J^T R^-1 e`` of independent
+    features: rows ``J`` (m, 3), errors ``e`` (m,) and variances ``var`` (m,), plain floats."""
+    h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
+    for (j0, j1, j2), ek, vk in zip(J, e, var, strict=True):
+        w0, w1, w2 = j0 / vk, j1 / vk, j2 / vk
+        h00, h01, h02 = h00 + w0 * j0, h01 + w0 * j1, h02 + w0 * j2
+        h11, h12, h22 = h11 + w1 * j1, h12 + w1 * j2, h22 + w2 * j2
+        g0, g1, g2 = g0 + w0 * ek, g1 + w1 * ek, g2 + w2 * ek
+    return (h00, h01, h02, h11, h12, h22), (g0, g1, g2)
+
+
 class ServoLaw:
     """One instrument's law: ``target_joints`` (IK, feed-forward), ``reference`` and the
     camera correction ``correct``."""
@@ -321,26 +333,19 @@ class ServoLaw:
         if s.kind is LawKind.TIP:
             e = estimate.p_cam_tip - self.model.tip(q_pred)
             J = self.model.tip_jacobian(estimate.q)
-            if self._kalman:
-                W = np.linalg.inv(estimate.cov_tip + 1e-6 * np.eye(3))
-                H, g = J.T @ W @ J, J.T @ W @ e
-                step = self._kalman_step((H[0, 0], H[0, 1], H[0, 2], H[1, 1], H[1, 2],
-                                          H[2, 2]), g.tolist())
         else:
             features = self._features(pixels, q_pred, estimate.q, sigma_px)
             if features is None:
                 return
             e, J, feature_var = features
-            if self._kalman:
-                # J^T R^-1 J and J^T R^-1 e of the independent features
-                h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = 0.0
-                for (j0, j1, j2), ek, vk in zip(J, e, feature_var, strict=True):
-                    w0, w1, w2 = j0 / vk, j1 / vk, j2 / vk
-                    h00, h01, h02 = h00 + w0 * j0, h01 + w0 * j1, h02 + w0 * j2
-                    h11, h12, h22 = h11 + w1 * j1, h12 + w1 * j2, h22 + w2 * j2
-                    g0, g1, g2 = g0 + w0 * ek, g1 + w1 * ek, g2 + w2 * ek
-                step = self._kalman_step((h00, h01, h02, h11, h12, h22), (g0, g1, g2))
         if self._kalman:
+            if s.kind is LawKind.TIP:  # R: the estimate's tip covariance
+                W = np.linalg.inv(estimate.cov_tip + 1e-6 * np.eye(3))
+                H, g = J.T @ W @ J, J.T @ W @ e
+                H, g = tuple(H[np.triu_indices(3)].tolist()), g.tolist()
+            else:  # R: each feature's own variance
+                H, g = _information(J, e, feature_var)
+            step = self._kalman_step(H, g)
             self.d0 = np.array([min(max(d + x, -m), m) for d, x, m in
                                 zip(self.d0.tolist(), step, self._max_t, strict=True)])
         else:
@@ -349,9 +354,10 @@ class ServoLaw:
         if s.backlash_compensation:
             # d(prediction)/db: pushed up (-1) the output sits at u - b/2 (-1/2), pushed
             # down (+1) at u + b/2 (+1/2), free (0) it does not depend on b; gradient
-            # descent on the squared error moves b along error x that derivative
-            rate = s.backlash_gain  # x 2 x dy/db = x 2 x engaged / 2
-            self.width = np.array([min(max(b + rate * float(u) * x, 0.0), m) for b, u, x, m in
+            # descent on the squared error moves b along error x that derivative:
+            # b += gain x 2 dy/db x step, and 2 dy/db is the engagement itself
+            gain = s.backlash_gain
+            self.width = np.array([min(max(b + gain * float(u) * x, 0.0), m) for b, u, x, m in
                                    zip(self.width.tolist(), engaged_at_capture, step,
                                        self._max_b_t, strict=True)])
 
