@@ -129,7 +129,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     q0 = {g.name: start_pose(m) for g, m in zip(config.instruments, models, strict=True)}
     rng = np.random.default_rng(opts.seed)  # the frames' latencies
     shapes = true_shapes(config, opts.seed)  # the camera's too
-    # started first: the worker's start-up overlaps the drives'
+    # started first: the workers' start-up overlaps the drives'
     sim_camera = (CameraProcess if opts.camera_process else LocalCamera)(
         config, opts.seed, recording is not None, opts.camera) if feedback \
         else contextlib.nullcontext()
