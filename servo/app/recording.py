@@ -21,9 +21,9 @@ goes on meanwhile) or close, and then writes them all; past ``hold_max_bytes`` h
 starts writing as it goes. A run that dies while the writer holds still gets its files:
 the writer writes what it holds when the pipe closes.
 
-A failure on the writer's side (a full disk, a video that cannot be opened) is raised on
-the run's next batch, or after `release` when the writer holds; a writer that died is
-reported with its exit code.
+A failure on the writer's side (a full disk, a video that cannot be opened) is raised with
+one of the run's next batches (they look every `CHECK_PERIOD_S`), or after `release` when
+the writer holds; a writer that died is reported with its exit code.
 """
 
 from __future__ import annotations
@@ -49,10 +49,22 @@ BATCH_PERIOD_S = 0.1  # ... or is this old
 CLOSE_TIMEOUT_S = 120.0  # to write out what is queued and finish the files
 READY_TIMEOUT_S = 60.0  # for the writer's start-up
 POLL_S = 0.5  # how often a waiting run checks that the writer is alive
+CHECK_PERIOD_S = 0.25  # how often a run's batches look for a word from the writer
 OUTBOX_BATCHES = 4096  # batches waiting for the writer (it starts up while the run goes on)
 HOLD_MAX_BYTES = 256 << 20  # what a holding writer keeps before it writes as it goes
 _RELEASE = b"release"  # on the pipe: write what is held (a batch is a pickle: b"\x80...")
 _LEVELS = ("info", "warn", "error")
+
+
+def _floats(values) -> list:
+    """``np.asarray(values, float).tolist()``, without the array when ``values`` is one of
+    floats already (the rows a run logs) or a list of such (its instruments')."""
+    if type(values) is np.ndarray and values.dtype == np.float64:
+        return values.tolist()
+    if type(values) is list and all(type(v) is np.ndarray and v.dtype == np.float64
+                                    for v in values):
+        return [v.tolist() for v in values]
+    return np.asarray(values, float).tolist()
 
 
 class _Telemetry:
@@ -64,12 +76,9 @@ class _Telemetry:
 
     def cycle(self, t_s: float, demand: np.ndarray, actual: np.ndarray,
               targets: list, true_tips: list | None = None) -> None:
-        self._add(("cycle", t_s, np.asarray(demand, float).tolist(),
-                   np.asarray(actual, float).tolist(),
-                   [None if p is None else tuple(np.asarray(p, float).tolist())
-                    for p in targets],
-                   None if true_tips is None else [tuple(np.asarray(p, float).tolist())
-                                                   for p in true_tips]))
+        self._add(("cycle", t_s, _floats(demand), _floats(actual),
+                   [None if p is None else tuple(_floats(p)) for p in targets],
+                   None if true_tips is None else [tuple(_floats(p)) for p in true_tips]))
 
     def supervisors(self, t_s: float, supervisors) -> None:
         """Each supervisor's state when it changes (as `Recorder.supervisors`)."""
@@ -199,7 +208,9 @@ class RunRecording:
         status_out.close()
         # a thread of ours pickles the batches and writes them to the pipe, so the run never
         # waits on it (the writer takes a second to start; the pipe holds 64 kB)
-        self._outbox: queue.Queue = queue.Queue(maxsize=OUTBOX_BATCHES)
+        # (a SimpleQueue: its put costs a run's cycle a few microseconds, a Queue's twenty
+        # and more after the loop's sleep; `_send` keeps it to OUTBOX_BATCHES)
+        self._outbox: queue.SimpleQueue = queue.SimpleQueue()
         self._send_error: OSError | None = None
         self._sender = threading.Thread(target=self._send_loop, name="endoservo-recording",
                                         daemon=True)
@@ -216,7 +227,7 @@ class RunRecording:
         self._frame_count = 0
         self._frames_lock = threading.Lock()  # the frames may come from a notifier thread
         self._count = 0  # records in the batch
-        self._sent_at = time.monotonic()
+        self._sent_at = self._checked_at = time.monotonic()
         self.holding = hold
         self.ready = False  # the writer has started (`wait_ready`)
         self.closed = False
@@ -236,10 +247,15 @@ class RunRecording:
             self._send()
 
     def _send(self) -> None:
-        self._check()
+        now = time.monotonic()
+        if now - self._checked_at >= CHECK_PERIOD_S:  # its two system calls, not each batch
+            self._check()
+            self._checked_at = now
+        while self._outbox.qsize() >= OUTBOX_BATCHES:  # the writer is behind: wait for it
+            self._check(wait_s=POLL_S / 50)
         self._take_frames()
         batch, self._batch, self._count = self._batch, [], 0
-        self._sent_at = time.monotonic()
+        self._sent_at = now
         self._outbox.put(batch)  # the records are the sender's from here
 
     def _take_frames(self) -> None:

@@ -5,7 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from servo.app.recording import RunRecording
+from servo.app import recording
+from servo.app.recording import RunRecording, _floats
 from servo.app.telemetry import read_messages
 from servo.supervisor import ServoState
 
@@ -83,6 +84,34 @@ def test_a_writer_that_died_is_reported_with_its_exit_code(tmp_path):
         for k in range(100000):
             rec.mcap.cycle(k * 0.004, np.zeros((1, 3)), np.zeros((1, 3)), [None])
         rec.close()
+
+
+def test_the_cycles_values_are_taken_as_numpy_takes_them():
+    rows = np.array([[20.0, 0.1, -0.2], [21.0, 0.2, 0.3]])
+    for values in (rows, list(rows), rows[0], rows.tolist(), [rows[0], None][:1],
+                   np.array([1, 2, 3]), [np.array([1, 2, 3]), np.array([4.0, 5.0, 6.0])],
+                   (1.5, 2, 3)):
+        got = _floats(values)
+        assert got == np.asarray(values, float).tolist()
+        assert all(type(v) is float for v in np.ravel(got).tolist())
+
+
+def test_a_run_waits_while_the_writer_is_behind_and_hears_when_it_is_gone(tmp_path,
+                                                                            monkeypatch):
+    monkeypatch.setattr(recording, "OUTBOX_BATCHES", 1)  # each batch waits for the last
+    rec = RunRecording(tmp_path / "a", ["left"], "", {}, 30.0)
+    for k in range(3 * recording.BATCH_ITEMS):
+        rec.mcap.cycle(k * 0.004, np.zeros((1, 3)), np.zeros((1, 3)), [None])
+    rec.close()
+    messages, complete = read_messages(tmp_path / "a" / "telemetry.mcap", {"/joints/demand"})
+    assert complete and len(messages) == 3 * recording.BATCH_ITEMS
+    monkeypatch.setattr(recording, "OUTBOX_BATCHES", 0)  # never room: the run waits
+    rec = RunRecording(tmp_path / "b", ["left"], "", {}, 30.0)
+    rec._process.kill()
+    rec._process.join()
+    with pytest.raises(RuntimeError, match=r"writer process is gone \(exit code -9\)"):
+        for k in range(recording.BATCH_ITEMS):
+            rec.mcap.cycle(k * 0.004, np.zeros((1, 3)), np.zeros((1, 3)), [None])
 
 
 def test_frames_from_a_notifier_thread_are_all_logged_with_their_channel(tmp_path):
