@@ -41,6 +41,7 @@ from .config import Config, format_config
 from .errors import InputError
 from .images import true_shapes
 from .recording import RunRecording
+from .reference import reference_us
 from .report import write_report
 from .sim_camera import CameraProcess, Capture, LocalCamera
 
@@ -429,6 +430,11 @@ def print_summary(rep: dict) -> None:
         label = f"simulation >= {need:g}x real time ({rep['camera']} camera)"
         print(f"{label:<50}{rep['realtime_factor']:>9.1f}x  "
               f"{ok(rep['realtime_factor'] >= need)}")
+        if "reference_us" in rep:
+            ref = rep["reference_us"]
+            print(f"  this machine now: a fixed reference work took {ref['before']:.0f} us "
+                  f"before the run and {ref['after']:.0f} us after (as `bench servo` prints "
+                  f"it)")
 
 
 def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:
@@ -458,8 +464,10 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
             open_loop = run_once(config, baseline, feedback=False, teleop=replay) \
                 if opts.baseline else None
         else:
+            reference = [reference_us()]
             closed = run_once(config, opts, feedback=True, progress=progress,
                               recording=recording)
+            reference.append(reference_us())
             if recording is not None:
                 recording.release()
             open_loop = run_once(config, opts, feedback=False) if opts.baseline else None
@@ -467,6 +475,10 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         if recording is not None:
             recording.close()
     rep = report(config, closed, open_loop)
+    if not opts.realtime:
+        # how fast this machine was, around the timed run: its real-time factor read beside
+        # the reference work (`reference.reference_us`, as the benchmarks print it)
+        rep["reference_us"] = {"before": reference[0], "after": reference[1]}
     if out_dir is not None:
         write_outputs(out_dir, rep, closed)
     print_summary(rep)

@@ -67,13 +67,15 @@ def test_sim_command_writes_the_report(tmp_path, capsys):
                 "overshoot_percent"):
         assert key in e
     assert set(rep["loop"]["cycle_compute_us"]) == {"median", "p99", "max"}
+    assert rep["reference_us"]["before"] > 0 and rep["reference_us"]["after"] > 0
     assert (out / "telemetry.csv").read_text().startswith("t_s,instrument,state")
     import cv2
 
     for name in ("left", "right"):
         sheet = cv2.imread(str(out / f"tip_{name}.png"))
         assert sheet is not None and sheet.shape[0] == 4 * 320  # x, y, z and the error
-    assert "closed-loop simulation" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "closed-loop simulation" in printed and "a fixed reference work took" in printed
 
 
 def test_sim_follows_a_csv_script_and_measures_its_step(config, tmp_path):
