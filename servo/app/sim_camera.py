@@ -10,7 +10,8 @@ encoders' prediction the tracker is given, the teleop targets the annotated view
 takes the frame's result when the frame is due, waiting only if the workers are behind.
 Rendering goes to one process and estimating to another, so on two cores rendering the next
 frame overlaps estimating this one and the loop's cycles: the default run went from 2.0x
-to 2.8x real time with it (two runs each, identical figures otherwise). Frames are
+to 2.8x real time with it (two runs each, identical figures otherwise, while the reference
+work of `bench servo` took about 175 us). Frames are
 processed in capture order by the same renderer, detector and tracker as `LocalCamera`
 runs in the loop's process, so either gives the same estimates, bit for bit: a run stays
 deterministic per seed.
