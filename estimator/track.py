@@ -558,17 +558,9 @@ def _solve_damped(A, g, mu):
     """Solve ``(A + mu diag(A)) x = g`` for the symmetric 3x3 A given by its upper entries."""
     a00, a01, a02, a11, a12, a22 = A
     f = 1.0 + mu
-    a00, a11, a22 = a00 * f + 1e-12, a11 * f + 1e-12, a22 * f + 1e-12
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    c11 = a00 * a22 - a02 * a02
-    c12 = a01 * a02 - a00 * a12
-    c22 = a00 * a11 - a01 * a01
-    g0, g1, g2 = g
-    return ((c00 * g0 + c01 * g1 + c02 * g2) / det, (c01 * g0 + c11 * g1 + c12 * g2) / det,
-            (c02 * g0 + c12 * g1 + c22 * g2) / det)
+    adj, det = sym3.adjugate((a00 * f + 1e-12, a01, a02, a11 * f + 1e-12, a12, a22 * f + 1e-12))
+    x0, x1, x2 = sym3.matvec(adj, g)
+    return x0 / det, x1 / det, x2 / det
 
 
 def _newton_decrement(A, g) -> float:
