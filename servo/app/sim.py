@@ -454,6 +454,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         # would slow the loop), and writes them while the open-loop run goes on
         recording = RunRecording(out_dir, [g.name for g in config.instruments],
                                  format_config(config), meta, FPS, hold=not opts.realtime)
+    reference: list[float] = []  # the reference work's time before and after a lockstep run
     try:
         if opts.teleop == "udp":
             if not opts.realtime:
@@ -471,7 +472,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
             open_loop = run_once(config, baseline, feedback=False, teleop=replay) \
                 if opts.baseline else None
         else:
-            reference = [reference_us()]
+            reference.append(reference_us())
             closed = run_once(config, opts, feedback=True, progress=progress,
                               recording=recording)
             reference.append(reference_us())
@@ -482,7 +483,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         if recording is not None:
             recording.close()
     rep = report(config, closed, open_loop)
-    if not opts.realtime:
+    if reference and not opts.realtime:
         # how fast this machine was, around the timed run: its real-time factor read beside
         # the reference work (`reference.reference_us`, as the benchmarks print it)
         rep["reference_us"] = {"before": reference[0], "after": reference[1]}
