@@ -372,8 +372,9 @@ class ServoLaw:
         p00, p01, p02, p11, p12, p22 = self._P
         q0, q1, q2 = self._Q_t
         info = sym3.inverse((p00 + q0, p01, p02, p11 + q1, p12, p22 + q2))
-        P = sym3.inverse(tuple(i + h for i, h in zip(info, H, strict=True)))
-        if info is None or P is None:  # cannot be, with P and Q positive definite
+        P = None if info is None else sym3.inverse(tuple(i + h for i, h in
+                                                         zip(info, H, strict=True)))
+        if P is None:  # cannot be, with P and Q positive definite
             raise FloatingPointError(f"offset covariance lost its definiteness: {self._P}")
         self._P = P
         return sym3.matvec(P, g)

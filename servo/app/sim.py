@@ -245,7 +245,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             log["state"][k] = [state_codes[c.supervisor.state] for c in controllers]
             log["true_q"][k] = true_q
             log["offset"][k] = [c.law.offset for c in controllers]
-            if recording is not None and k % 4 == 0:  # the recording's: now (the rest after)
+            if recording is not None and k % 4 == 0:  # the recording's, now (all after)
                 log["true"][k] = [shape.tip(q) for shape, q in zip(shapes, true_q, strict=True)]
             if recording is not None:
                 record_cycle(k, t)
@@ -265,12 +265,11 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
         loop = FixedRateLoop(period, clock, capacity=cycles + 1)
         stats = loop.run(step, cycles)
         wall = time.perf_counter() - wall0
-        # the true tips of the other cycles, from the true joints logged: nothing in the
-        # loop depends on them, so they are not its work
+        # the true tips, from the true joints logged: nothing in the loop depends on them
+        # (but the recording's quarter, taken there), so they are not its work
         for k in range(stats.cycles):
-            if recording is None or k % 4:
-                log["true"][k] = [shape.tip(q) for shape, q in
-                                  zip(shapes, log["true_q"][k], strict=True)]
+            log["true"][k] = [shape.tip(q) for shape, q in
+                              zip(shapes, log["true_q"][k], strict=True)]
         if progress:
             progress(cycles, cycles)
         frames_tx = stats.cycles * (len(config.drives) + 1)

@@ -104,6 +104,14 @@ def test_the_kalman_step_in_information_form_is_the_gain_form(model, fisheye):
                                    atol=1e-8 * np.abs(P_new).max())
 
 
+def test_a_covariance_that_lost_its_definiteness_is_an_error_that_says_so(model, fisheye):
+    law = ServoLaw(model, fisheye, LawSettings(offset_drift=(0.05, 0.005, 0.005)),
+                   np.array([18.0, 0.5, 0.8]))
+    law._P = (1.0, 2.0, 0.0, 1.0, 0.0, 1.0)  # eigenvalues -1, 1, 3: no covariance
+    with pytest.raises(FloatingPointError, match="lost its definiteness"):
+        law._kalman_step((1.0, 0.0, 0.0, 1.0, 0.0, 1.0), (0.1, 0.0, 0.0))
+
+
 def test_open_loop_law_ignores_the_camera(model, fisheye):
     q = np.array([18.0, 0.5, 0.8])
     law = ServoLaw(model, fisheye, LawSettings(feedback=False), q)
