@@ -57,6 +57,10 @@ class BusWatcher(can.Listener):
                 self.error_frames += 1
                 self._events.append(("bus_off" if bus_off else "error", text))
 
+    def frame(self, msg: can.Message, channel) -> None:
+        """A frame read where it was sent (the simulation's direct bus): it is only read."""
+        self.on_message_received(msg)
+
     def on_error(self, exc: Exception) -> None:
         with self._lock:
             self._events.append(("failed", f"{type(exc).__name__}: {exc}"))

@@ -8,6 +8,11 @@ client waits for it. Same frames, same order, no threads: deterministic and seve
 faster. A frame sent while its receiver is still handling one is queued and delivered right
 after, so callbacks never nest on one bus.
 
+A receiver gets the sender's frame itself, never to keep or change, where it says it only
+reads: canopen's own listener (its network is notified with a copy of the data, as that
+listener would do it), and a listener with a ``frame(msg, channel)`` method. Any other
+listener gets a copy of the frame, received (``is_rx``) on the channel.
+
 Each bus adds the time its ``send`` spends in the peers' hands (their listeners, and what
 they send back meanwhile) to ``peer_s``: on a real interface that work is another node's,
 so a sender timing its own share of a cycle takes it out (`DriveGroup.last_cost_s`).
@@ -16,16 +21,19 @@ so a sender timing its own share of a cycle takes it out (`DriveGroup.last_cost_
 from __future__ import annotations
 
 import collections
+import logging
 import threading
 import time
 
 import can
+from canopen.network import MessageListener
 
 __all__ = ["DirectBus", "copy_frame", "monitor", "unmonitor"]
 
 _channels: dict[str, list[DirectBus]] = collections.defaultdict(list)
 _monitors: dict[str, list] = collections.defaultdict(list)
 _lock = threading.RLock()
+logger = logging.getLogger(__name__)
 
 
 _new_message = can.Message.__new__
@@ -80,36 +88,58 @@ class DirectBus(can.BusABC):
         self._pending: collections.deque = collections.deque()
         self._delivering = False
         self.peer_s = 0.0  # time spent in the peers' hands during this bus's sends
+        self._monitors = _monitors[channel]  # the channel's own list, changed in place
+        self._peers: tuple[DirectBus, ...] = ()
         with _lock:
             _channels[channel].append(self)
+            _meet(channel)
 
     def listen(self, listeners: list) -> None:
         """Deliver received frames to these (a canopen ``Network.listeners`` list)."""
         self.listeners = listeners
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        channel = self._channel
         with _lock:
-            for callback in _monitors[self._channel]:
-                callback(msg, self._channel)
+            for callback in self._monitors:
+                callback(msg, channel)
             t0 = time.perf_counter()
-            for bus in tuple(_channels[self._channel]):  # a callback may shut a bus down
-                if bus is self:
-                    continue
-                bus._receive(copy_frame(msg, self._channel))
+            for bus in self._peers:  # made anew when a bus joins or leaves: a callback may
+                bus._receive(msg, channel)  # shut one down meanwhile
             self.peer_s += time.perf_counter() - t0
 
-    def _receive(self, msg: can.Message) -> None:
-        self._pending.append(msg)
-        if self._delivering:
-            return  # the outer delivery drains it
+    def _receive(self, msg: can.Message, channel: str) -> None:
+        if self._delivering:  # the outer delivery drains it; the sender may change its own
+            self._pending.append(copy_frame(msg, channel))
+            return
         self._delivering = True
         try:
+            self._deliver(msg, channel)
             while self._pending:
-                frame = self._pending.popleft()
-                for listener in list(self.listeners):
-                    listener.on_message_received(frame)
+                self._deliver(self._pending.popleft(), channel)
         finally:
             self._delivering = False
+
+    def _deliver(self, msg: can.Message, channel: str) -> None:
+        copy = None
+        for listener in list(self.listeners):
+            if type(listener) is MessageListener:  # what it does, without a frame of its own
+                if msg.is_error_frame or msg.is_remote_frame:
+                    continue
+                try:
+                    listener.network.notify(msg.arbitration_id, bytearray(msg.data),
+                                            msg.timestamp)
+                except Exception:  # as canopen's: a callback's failure is not the bus's
+                    logger.exception("%s: a subscriber failed on frame 0x%X",
+                                     self.channel_info, msg.arbitration_id)
+                continue
+            reader = getattr(listener, "frame", None)
+            if reader is not None:
+                reader(msg, channel)
+                continue
+            if copy is None:
+                copy = copy_frame(msg, channel)
+            listener.on_message_received(copy)
 
     def _recv_internal(self, timeout):
         return None, False  # frames arrive by `send` of a peer, never by polling
@@ -118,4 +148,13 @@ class DirectBus(can.BusABC):
         with _lock:
             if self in _channels[self._channel]:
                 _channels[self._channel].remove(self)
+                _meet(self._channel)
+            self._peers = ()
         super().shutdown()
+
+
+def _meet(channel: str) -> None:
+    """Each bus on ``channel`` told the others (under `_lock`)."""
+    buses = _channels[channel]
+    for bus in buses:
+        bus._peers = tuple(b for b in buses if b is not bus)

@@ -110,6 +110,7 @@ class _Telemetry:
 # a CAN frame in a batch: stamp, identifier, flags (extended, remote, error, received),
 # length, 8 data bytes (a record of packed frames pickles in no time; tuples would not)
 _FRAME = struct.Struct("<dIBB8s")
+_pack = _FRAME.pack
 _EXTENDED, _REMOTE, _ERROR, _RX = 1, 2, 4, 8
 _ERROR_CLASS = 0x20000080  # candump's error frame: CAN_ERR_FLAG | CAN_ERR_BUSERROR
 
@@ -172,13 +173,16 @@ class _CanLog(can.Listener):
     def frame(self, msg: can.Message, channel: str | None) -> None:
         """A frame as sent on ``channel`` (the in-process bus's monitor calls this, in the
         sender's thread; a notifier calls `on_message_received` in its own)."""
+        # thirteen of them a cycle: `frame_flags` inline, the data packed as it is
         r = self._recording
-        packed = _FRAME.pack(self._start_s + r.time_s, msg.arbitration_id, frame_flags(msg),
-                             msg.dlc, bytes(msg.data))
+        packed = _pack(self._start_s + r.time_s, msg.arbitration_id,
+                       msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
+                       | msg.is_rx << 3, msg.dlc, msg.data)
         with r._frames_lock:
-            if not r._frames or r._frames[-1][0] != channel:  # a new run of one channel
-                r._frames.append((channel, bytearray()))
-            r._frames[-1][1].extend(packed)
+            if channel != r._run_channel or r._run is None:  # a new run of one channel
+                r._run, r._run_channel = bytearray(), channel
+                r._frames.append((channel, r._run))
+            r._run += packed
             r._frame_count += 1
 
 
@@ -225,6 +229,8 @@ class RunRecording:
         # their own file in their own order, so they join the batch only when it is sent
         self._frames: list[tuple[str | None, bytearray]] = []
         self._frame_count = 0
+        self._run: bytearray | None = None  # the last of `_frames`, and its channel
+        self._run_channel: str | None = None
         self._frames_lock = threading.Lock()  # the frames may come from a notifier thread
         self._count = 0  # records in the batch
         self._sent_at = self._checked_at = time.monotonic()
@@ -263,6 +269,7 @@ class RunRecording:
         channel's record, then its frames."""
         with self._frames_lock:
             runs, self._frames, self._frame_count = self._frames, [], 0
+            self._run = None
         for channel, data in runs:
             self._batch.append(("channel", channel))
             self._batch.append(("can", bytes(data)))

@@ -81,6 +81,9 @@ class _Counter(can.Listener):
     def on_message_received(self, msg) -> None:
         self.frames += 1
 
+    def frame(self, msg, channel) -> None:  # on the direct bus: counted, no copy made
+        self.frames += 1
+
 
 class SimInputError(InputError):
     """A simulation that cannot be run as asked (a UDP run without real time, a UDP run

@@ -487,3 +487,52 @@ def test_the_direct_bus_copy_of_a_frame_has_every_field_of_a_message():
     assert copy.data is not sent.data
     assert copy.equals(can.Message(timestamp=2.5, arbitration_id=0x1ABCDE, dlc=3,
                                    data=bytes([1, 2, 3]), channel="bus0"))
+
+
+def test_the_direct_bus_gives_each_kind_of_receiver_what_it_may_keep(caplog):
+    """canopen's subscribers get their own data and a failing one is logged, not raised into
+    the sender; a plain listener gets its own received copy, a reader the sent frame
+    itself; a frame sent while its receiver is busy comes right after, as it was sent."""
+    import canopen
+
+    channel = "endoservo-test-receivers"
+    sender = direct_bus.DirectBus(channel)
+    network = canopen.Network(direct_bus.DirectBus(channel))
+    network.bus.listen(network.listeners)
+    kept, read, plain = [], [], _Frames()
+
+    class Reader:
+        def frame(self, msg, ch):
+            read.append((msg, ch))
+
+    network.listeners += [plain, Reader()]
+    network.subscribe(0x181, lambda cid, data, ts: kept.append(data))
+
+    def fails(cid, data, ts):
+        raise ValueError("broken subscriber")
+
+    network.subscribe(0x182, fails)
+
+    def answers(cid, data, ts):  # a reply reaches this bus while it delivers 0x183
+        reply.data = bytearray([7])
+        sender.send(reply)
+        reply.data[0] = 8  # and its sender changes it right after
+
+    reply = can.Message(arbitration_id=0x181, data=b"", is_extended_id=False)
+    network.subscribe(0x183, answers)
+    try:
+        msg = can.Message(arbitration_id=0x181, data=bytearray([1, 2]), is_extended_id=False)
+        sender.send(msg)
+        msg.data[0] = 9
+        with caplog.at_level("ERROR"):
+            sender.send(can.Message(arbitration_id=0x182, data=b"\x00", is_extended_id=False))
+        sender.send(can.Message(arbitration_id=0x183, data=b"", is_extended_id=False))
+    finally:
+        network.bus.shutdown()
+        sender.shutdown()
+    assert kept[0] == bytearray([1, 2]) and kept[1] == bytearray([7])  # copies, not the sent
+    assert "broken subscriber" in caplog.text and "0x182" in caplog.text
+    assert [m.arbitration_id for m in plain.frames] == [0x181, 0x182, 0x183, 0x181]
+    assert all(m.is_rx and m.channel == channel for m in plain.frames)
+    assert read[0][0] is msg and read[0][1] == channel
+    assert sender._peers == () and not direct_bus._channels[channel]

@@ -173,6 +173,32 @@ def test_the_can_log_is_what_python_can_writes_for_the_same_frames(tmp_path):
     assert expected.count(b"\n") == len(frames) and b"can2 601#R T" in expected
 
 
+def test_each_frame_is_packed_with_its_kind_its_stamp_and_its_channel(tmp_path):
+    """The bus's listener packs what `frame_flags` says of each kind of frame (the 16 of
+    extended, remote, error and received), stamped with the run's clock, in runs of one
+    channel."""
+    from itertools import product
+
+    from servo.app.recording import _FRAME, frame_flags
+
+    rec = RunRecording(tmp_path, ["left"], "", {}, 30.0)
+    sent = []
+    for k, (ext, remote, error, rx) in enumerate(product((False, True), repeat=4)):
+        msg = can.Message(arbitration_id=0x1ABCDE if ext else 0x181, is_extended_id=ext,
+                          is_remote_frame=remote, is_error_frame=error, is_rx=rx,
+                          data=b"" if remote else bytes([k, 1, 2]), dlc=3)
+        rec.time_s = 0.004 * k
+        channel = "vcan0" if k < 10 else "vcan1"
+        rec.can.frame(msg, channel)
+        sent.append((rec.start_ns / 1e9 + rec.time_s, msg.arbitration_id, frame_flags(msg),
+                     msg.dlc, bytes(msg.data).ljust(8, b"\0"), channel))
+    runs = [(channel, list(_FRAME.iter_unpack(data))) for channel, data in rec._frames]
+    rec.close()
+    assert [channel for channel, _ in runs] == ["vcan0", "vcan1"]
+    assert [f + (channel,) for channel, frames in runs for f in frames] == sent
+    assert {f[2] for f in sent} == set(range(16))
+
+
 def _record_cycles(rec, cycles: int, start: int = 0) -> None:
     for k in range(start, start + cycles):
         rec.time_s = k * 0.004
