@@ -47,6 +47,8 @@ EMCY_REGISTER_GENERIC = 0x01
 _FORMATS = {8: {True: "b", False: "B"}, 16: {True: "h", False: "H"}, 32: {True: "i", False: "I"}}
 _SIGNED_TYPES = {canopen.objectdictionary.INTEGER8, canopen.objectdictionary.INTEGER16,
                  canopen.objectdictionary.INTEGER32}
+_NMT_OPERATIONAL = next(code for code, name in canopen.nmt.NMT_STATES.items()
+                        if name == "OPERATIONAL")
 _POWERED = {State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED,
             State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE}
 
@@ -89,6 +91,7 @@ class SimulatedDrive:
         self._rpdo_layout = self._tpdo_layout = None
         self._layouts_dirty = True
         self._params: dict[tuple[int, int], int] = {}  # _param's cache, cleared on a write
+        self._heartbeat_every: int | None = None  # SYNCs per heartbeat (0: none), likewise
         self._subscribed_rpdo: int | None = None
         self.network = None
         self.silent = False
@@ -138,6 +141,7 @@ class SimulatedDrive:
 
     def _on_write(self, index, subindex, od, data):
         self._params.clear()  # the store takes the value after the callbacks
+        self._heartbeat_every = None
         if 0x1400 <= index <= 0x1BFF:
             self._layouts_dirty = True
         elif index == 0x6040:
@@ -219,7 +223,7 @@ class SimulatedDrive:
                 self.on_stepped()
             return
         self.sync_count += 1
-        operational = self.node.nmt.state == "OPERATIONAL"
+        operational = self.node.nmt._state == _NMT_OPERATIONAL  # `state`'s name, unmade
         if operational:
             if self._layouts_dirty:
                 self._build_layouts()
@@ -257,10 +261,13 @@ class SimulatedDrive:
             self._following_error_s = 0.0
 
     def _heartbeat(self) -> None:
-        period_ms = self._param(0x1017)
-        if period_ms <= 0 or not self.heartbeat_enabled:
+        every = self._heartbeat_every
+        if every is None:  # after a write: from the producer time, 0 for none
+            period_ms = self._param(0x1017)
+            every = self._heartbeat_every = 0 if period_ms <= 0 else max(
+                1, round(period_ms / 1000.0 / self.period_s))
+        if every == 0 or not self.heartbeat_enabled:
             return
-        every = max(1, round(period_ms / 1000.0 / self.period_s))
         if self.sync_count % every == 0:
             self.network.send_message(0x700 + self.id, bytes([self.node.nmt._state]))
 
