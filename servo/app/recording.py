@@ -28,6 +28,7 @@ the writer holds; a writer that died is reported with its exit code.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import multiprocessing as mp
 import pickle
@@ -173,17 +174,13 @@ class _CanLog(can.Listener):
     def frame(self, msg: can.Message, channel: str | None) -> None:
         """A frame as sent on ``channel`` (the in-process bus's monitor calls this, in the
         sender's thread; a notifier calls `on_message_received` in its own)."""
-        # thirteen of them a cycle: `frame_flags` inline, the data packed as it is
+        # thirteen of them a cycle: `frame_flags` inline, the data packed as it is, no lock
+        # (a deque's append and popleft are each atomic: `_take_frames` drains it)
         r = self._recording
-        packed = _pack(self._start_s + r.time_s, msg.arbitration_id,
-                       msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
-                       | msg.is_rx << 3, msg.dlc, msg.data)
-        with r._frames_lock:
-            if channel != r._run_channel or r._run is None:  # a new run of one channel
-                r._run, r._run_channel = bytearray(), channel
-                r._frames.append((channel, r._run))
-            r._run += packed
-            r._frame_count += 1
+        r._frames.append((channel, _pack(
+            self._start_s + r.time_s, msg.arbitration_id,
+            msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
+            | msg.is_rx << 3, msg.dlc, msg.data)))
 
 
 class RunRecording:
@@ -225,13 +222,10 @@ class RunRecording:
         self.mcap = _Telemetry(self._add, len(names))
         self.can = _CanLog(self)
         self._batch: list[tuple] = []
-        # the CAN frames since the last batch, packed, per run of one channel; they go to
-        # their own file in their own order, so they join the batch only when it is sent
-        self._frames: list[tuple[str | None, bytearray]] = []
-        self._frame_count = 0
-        self._run: bytearray | None = None  # the last of `_frames`, and its channel
-        self._run_channel: str | None = None
-        self._frames_lock = threading.Lock()  # the frames may come from a notifier thread
+        # the CAN frames since the last batch, (channel, packed), from the sender's thread
+        # or a notifier's; they go to their own file in their own order, so they join the
+        # batch only when it is sent
+        self._frames: collections.deque[tuple[str | None, bytes]] = collections.deque()
         self._count = 0  # records in the batch
         self._sent_at = self._checked_at = time.monotonic()
         self.holding = hold
@@ -248,7 +242,7 @@ class RunRecording:
             raise RuntimeError(f"{self.out_dir}: the recording is closed")
         self._batch.append(item)
         self._count += 1
-        if self._count >= BATCH_ITEMS or self._frame_count >= BATCH_FRAMES or \
+        if self._count >= BATCH_ITEMS or len(self._frames) >= BATCH_FRAMES or \
                 time.monotonic() - self._sent_at >= BATCH_PERIOD_S:
             self._send()
 
@@ -267,9 +261,12 @@ class RunRecording:
     def _take_frames(self) -> None:
         """The packed CAN frames so far into the batch: each run of one channel as the
         channel's record, then its frames."""
-        with self._frames_lock:
-            runs, self._frames, self._frame_count = self._frames, [], 0
-            self._run = None
+        frames, runs = self._frames, []
+        for _ in range(len(frames)):  # those in it now; any sent meanwhile go with the next
+            channel, packed = frames.popleft()
+            if not runs or runs[-1][0] != channel:  # a new run of one channel
+                runs.append((channel, bytearray()))
+            runs[-1][1].extend(packed)
         for channel, data in runs:
             self._batch.append(("channel", channel))
             self._batch.append(("can", bytes(data)))

@@ -192,7 +192,10 @@ def test_each_frame_is_packed_with_its_kind_its_stamp_and_its_channel(tmp_path):
         rec.can.frame(msg, channel)
         sent.append((rec.start_ns / 1e9 + rec.time_s, msg.arbitration_id, frame_flags(msg),
                      msg.dlc, bytes(msg.data).ljust(8, b"\0"), channel))
-    runs = [(channel, list(_FRAME.iter_unpack(data))) for channel, data in rec._frames]
+    rec._take_frames()  # into the batch, as a batch is sent
+    records = [r for r in rec._batch if r[0] in ("channel", "can")]
+    runs = [(channel[1], list(_FRAME.iter_unpack(data[1])))
+            for channel, data in zip(records[::2], records[1::2], strict=True)]
     rec.close()
     assert [channel for channel, _ in runs] == ["vcan0", "vcan1"]
     assert [f + (channel,) for channel, frames in runs for f in frames] == sent
