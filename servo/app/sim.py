@@ -444,6 +444,9 @@ def print_summary(rep: dict) -> None:
             print(f"  this machine now: a fixed reference work took {ref['before']:.0f} us "
                   f"before the run and {ref['after']:.0f} us after (as `bench servo` prints "
                   f"it)")
+        if rep.get("recorded"):
+            print("  recorded as it ran (telemetry.mcap, can.log, annotated.mp4), in the loop's "
+                  "time: --no-record times the simulation alone")
 
 
 def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:
@@ -489,6 +492,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         # how fast this machine was, around the timed run: its real-time factor read beside
         # the reference work (`reference.reference_us`, as the benchmarks print it)
         rep["reference_us"] = {"before": reference[0], "after": reference[1]}
+    rep["recorded"] = recording is not None
     if out_dir is not None:
         write_outputs(out_dir, rep, closed)
     print_summary(rep)

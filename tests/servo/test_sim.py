@@ -76,6 +76,11 @@ def test_sim_command_writes_the_report(tmp_path, capsys):
         assert sheet is not None and sheet.shape[0] == 4 * 320  # x, y, z and the error
     printed = capsys.readouterr().out
     assert "closed-loop simulation" in printed and "a fixed reference work took" in printed
+    assert rep["recorded"] and "--no-record times the simulation alone" in printed
+    code = main(["sim", "--camera", "points", "--duration-s", "2", "--no-baseline",
+                 "--no-record", "--out", str(out)])
+    assert code == 0 and not json.loads((out / "report.json").read_text())["recorded"]
+    assert "--no-record times" not in capsys.readouterr().out
 
 
 def test_sim_follows_a_csv_script_and_measures_its_step(config, tmp_path):
