@@ -112,14 +112,15 @@ class _Telemetry:
 # length, 8 data bytes (a record of packed frames pickles in no time; tuples would not)
 _FRAME = struct.Struct("<dIBB8s")
 _pack = _FRAME.pack
-_EXTENDED, _REMOTE, _ERROR, _RX = 1, 2, 4, 8
+_EXTENDED, _REMOTE, _ERROR, _RX = 1, 2, 4, 8  # as `frame_flags` makes them
 _ERROR_CLASS = 0x20000080  # candump's error frame: CAN_ERR_FLAG | CAN_ERR_BUSERROR
 
 
 def frame_flags(msg: can.Message) -> int:
-    """A frame's kind, as `_FRAME` packs it."""
-    return (msg.is_extended_id * _EXTENDED | msg.is_remote_frame * _REMOTE
-            | msg.is_error_frame * _ERROR | msg.is_rx * _RX)
+    """A frame's kind, as `_FRAME` packs it (the bits of `_EXTENDED`, `_REMOTE`, `_ERROR`,
+    `_RX`)."""
+    return (msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
+            | msg.is_rx << 3)
 
 
 class CandumpLog:
@@ -174,13 +175,11 @@ class _CanLog(can.Listener):
     def frame(self, msg: can.Message, channel: str | None) -> None:
         """A frame as sent on ``channel`` (the in-process bus's monitor calls this, in the
         sender's thread; a notifier calls `on_message_received` in its own)."""
-        # thirteen of them a cycle: `frame_flags` inline, the data packed as it is, no lock
-        # (a deque's append and popleft are each atomic: `_take_frames` drains it)
+        # thirteen of them a cycle: the data packed as it is, no lock (a deque's append and
+        # popleft are each atomic: `_take_frames` drains it)
         r = self._recording
-        r._frames.append((channel, _pack(
-            self._start_s + r.time_s, msg.arbitration_id,
-            msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
-            | msg.is_rx << 3, msg.dlc, msg.data)))
+        r._frames.append((channel, _pack(self._start_s + r.time_s, msg.arbitration_id,
+                                         frame_flags(msg), msg.dlc, msg.data)))
 
 
 class RunRecording:
