@@ -18,7 +18,7 @@ sim: $(STAMP)
 	$(BIN)/endoservo sim
 
 test: $(STAMP)
-	$(BIN)/ruff check servo drivers estimator tests
+	$(BIN)/ruff check servo drivers estimator tests docs/examples
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

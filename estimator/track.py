@@ -1,77 +1,34 @@
 """The model-based tracker: A, B, C in pixels -> joint state q, its covariance, the tip.
 
-Method (after Reilink et al. 2013, sec. "Pose estimation", made statistically explicit):
-maximum a posteriori estimate of q from
-
-- the seen points, undistorted to normalised coordinates ``n_i`` and weighted by their pixel
-  noise propagated through the distortion: ``r_i = (D_i / sigma_i) (n_i - pi(f_i(q)))`` with
-  ``D_i = d uv / d n`` at ``n_i``, so ``r_i`` is the linearised pixel residual in sigmas;
-- a Gaussian prior from the encoder-predicted q with the backlash uncertainty, which bounds
-  the estimate with one or two points, holds roll where it is unobservable (straight
-  instrument) and keeps the branch (q2, q3) of the encoders, never its mirror (q2 + pi, -q3).
-  With ``offset_correlation_s`` set, a frame whose fit leaves the tip too uncertain (a
-  direction it cannot see: depth, with the tip's end hidden) is fitted again with the offset
-  from the encoders that the last valid plain fit measured, carried as a first-order
-  Gauss-Markov process of that correlation time and the stationary spread ``prior_std``
-  (``a = exp(-dt / tau)``: mean ``q_enc + a offset``, covariance
-  ``a^2 P + (1 - a^2) diag(prior_std^2)``), fading to the plain prior. Only where the frame
-  uses the same points as that fit (the offset also absorbs the model's mismatch, which
-  other points see differently) and its own fit agrees with the carried prior (99 %
-  chi-square). Only plain fits are carried, never a carried one, so no run of frames
-  reinforces itself; the frames the plain prior already decides are left as they are.
-
-Solved by damped Gauss-Newton (Levenberg-Marquardt, projected on the joint limits), warm
-started from the last estimate moved by the encoders since. Points are gated against their
-predicted projections (Mahalanobis distance with the prior's spread) before the fit and
-against their whitened residual after it: when one fails, of three marker points the one
-whose removal leaves the most consistent fit goes (a biased point can leave the largest
-residual on another), otherwise the one with the largest residual. The covariance is the
-inverse of the information at the solution; the tip covariance is carried through the tip
-Jacobian.
+Maximum a posteriori q from the seen points (undistorted, weighted by their pixel noise) and
+a Gaussian prior from the encoders, by damped Gauss-Newton on the joint limits, warm started;
+points gated before and after the fit; the covariance the inverse information at the
+solution. The method, step by step, is in ``docs/estimator.md`` (after Reilink et al. 2013).
 """
 
 from __future__ import annotations
 
-import enum
 import math
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
 from . import sym3
 from .camera import MIN_DEPTH_MM, CameraModel
-from .model import POINT_NAMES, InstrumentModel
+from .estimate import (
+    EstimateReason,
+    PointStatus,
+    PoseEstimate,
+    TrackerSettings,
+    agrees,
+    chi2_2dof_threshold,
+)
+from .model import InstrumentModel
 
 __all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "Tracker", "TrackerSettings",
            "chi2_2dof_threshold"]
 
 
-_CHI2_3_99 = 11.345  # chi-square, 3 degrees of freedom, 99 %
-
-
-def chi2_2dof_threshold(probability: float) -> float:
-    """Quantile of the chi-square distribution with 2 degrees of freedom (closed form)."""
-    return -2.0 * math.log1p(-probability)
-
-
-class PointStatus(enum.Enum):
-    """What the tracker did with one of A, B, C in a frame."""
-
-    USED = "used"
-    NOT_FINITE = "not finite"  # NaN / inf pixel or sigma: not seen, or broken input
-    OUT_OF_DOMAIN = "outside camera model"  # pixel with no preimage through the distortion
-    BEHIND_CAMERA = "predicted behind camera"
-    GATED = "gated: far from prediction"
-    RESIDUAL = "rejected: residual after fit"
-
-
-class EstimateReason(enum.Enum):
-    OK = "ok"
-    NO_POINTS = "no usable point"
-    TOO_FEW_POINTS = "too few points without an encoder prior"
-    NOT_CONVERGED = "not converged"
-    UNCERTAIN = "tip uncertainty above limit"
 
 
 class _Prior(NamedTuple):
@@ -89,59 +46,6 @@ class _Offset(NamedTuple):
     offset: np.ndarray  # (3,) the fit's joints minus the encoders'
     cov: np.ndarray  # (3, 3) its covariance
     points: str  # the points the fit used, e.g. "ABC"
-
-
-@dataclass(frozen=True)
-class TrackerSettings:
-    """Tuning of the tracker; units in the names.
-
-    ``prior_std`` is the 1-sigma backlash uncertainty of the encoder-predicted q,
-    (insertion mm, roll rad, bending rad); ``offset_correlation_s`` how long that error stays
-    correlated (see the module's note; 0 takes every frame's prior from the encoders
-    alone). The gate tests each point against the prediction
-    with that spread widened by ``gate_prior_scale``: backlash is a dead band with heavy
-    tails, not a Gaussian, and the projection is far from linear over a few sigmas of roll,
-    while the outliers the gate is for (a wrong blob) lie tens of pixels away.
-    """
-
-    prior_std: tuple[float, float, float] = (0.5, 0.1, 0.08)
-    offset_correlation_s: float = 0.0  # 0: no frame is refitted with a carried offset
-    max_iterations: int = 20
-    gate_probability: float = 0.9999
-    gate_prior_scale: float = 3.0
-    max_tip_std_mm: float = 1.0
-    step_tolerance: float = 1e-6
-
-
-@dataclass(frozen=True, eq=False)
-class PoseEstimate:
-    """One instrument in one frame.
-
-    ``q`` (3,) [mm, rad, rad]; ``cov_q`` (3, 3); ``p_cam_tip`` (3,) mm, point C in C0;
-    ``cov_tip`` (3, 3) mm^2; ``residual_px`` RMS reprojection error of the used points;
-    ``point_status`` for A, B, C; ``time_s`` the capture time passed in.
-    """
-
-    q: np.ndarray
-    cov_q: np.ndarray
-    p_cam_tip: np.ndarray
-    cov_tip: np.ndarray
-    residual_px: float
-    point_status: tuple[PointStatus, PointStatus, PointStatus]
-    valid: bool
-    reason: EstimateReason
-    iterations: int
-    time_s: float = math.nan
-
-    @property
-    def points_used(self) -> str:
-        """Names of the points used, e.g. ``"AC"``."""
-        return "".join(n for n, s in zip(POINT_NAMES, self.point_status, strict=True)
-                       if s is PointStatus.USED)
-
-    @property
-    def tip_std_mm(self) -> np.ndarray:
-        return np.sqrt(np.diag(self.cov_tip))
 
 
 class Tracker:
@@ -239,7 +143,7 @@ class Tracker:
                                 time_s, plain=True)
         if carry and estimate.reason is EstimateReason.UNCERTAIN and obs:
             carried = self._carried_prior(q_enc, time_s, estimate.points_used)
-            if carried is not None and _agrees(estimate, *carried):
+            if carried is not None and agrees(estimate, *carried):
                 mean, C = carried
                 info = np.linalg.inv(C)
                 refit = _Prior(mean, (info[0, 0], info[0, 1], info[0, 2], info[1, 1],
@@ -406,7 +310,7 @@ class Tracker:
         for it in range(1, self.settings.max_iterations + 1):
             cost = ev[0]
             A, g = self._free(q, ev[1], ev[2])
-            step = _solve_damped(A, g, mu)
+            step = sym3.solve_damped(A, g, mu)
             q_new = self._clip((q[0] + step[0], q[1] + step[1], q[2] + step[2]))
             # converged when the step that is left (inside the limits) is negligible
             if max(abs(q_new[0] - q[0]) * 0.1, abs(q_new[1] - q[1]),
@@ -423,13 +327,13 @@ class Tracker:
                     break
         self._eval = ev
         A, g = self._free(q, ev[1], ev[2])
-        return q, self.settings.max_iterations, _newton_decrement(A, g) < 1e-6
+        return q, self.settings.max_iterations, sym3.newton_decrement(A, g) < 1e-6
 
     def _free(self, q, A, g):
         """The normal equations with every joint that sits on a limit and is pushed beyond
         it held fixed (active set): at such a joint the optimum is the limit itself, and a
         projected step there only stalls."""
-        step = _solve_damped(A, g, 0.0)
+        step = sym3.solve_damped(A, g, 0.0)
         active = [j for j in range(3)
                   if (q[j] <= self._lo_t[j] and step[j] < 0.0)
                   or (q[j] >= self._hi_t[j] and step[j] > 0.0)]
@@ -508,7 +412,7 @@ class Tracker:
         else:
             A = (0.0,) * 6 if prior is None else prior.info
         q_arr = np.array(q, dtype=float)
-        cov_q = _inverse_psd(A, self._range_variance)
+        cov_q = sym3.inverse_psd(A, self._range_variance)
         # the fit's last evaluation was at q: its kinematics are the solution's
         points, columns = (ev[7], ev[6]) if ev is not None and ev[8] == q else \
             self.model.kinematics(q[0], q[1], q[2])
@@ -540,56 +444,3 @@ class Tracker:
             self._offset = _Offset(time_s, q_arr - np.array(q_enc), cov_q,
                                    estimate.points_used)
         return estimate
-
-
-def _agrees(estimate: PoseEstimate, mean, C: np.ndarray) -> bool:
-    """Whether a frame's plain fit is consistent with a carried prior (``mean``, covariance
-    ``C``): ``d^T (cov + C)^-1 d`` within the 99 % chi-square bound of 3 degrees of freedom.
-    A frame whose points moved its fit away from what the frames before measured (a point
-    taken on the other instrument) is left uncertain."""
-    d = estimate.q - np.array(mean)
-    try:
-        return float(d @ np.linalg.solve(estimate.cov_q + C, d)) <= _CHI2_3_99
-    except np.linalg.LinAlgError:
-        return False
-
-
-def _solve_damped(A, g, mu):
-    """Solve ``(A + mu diag(A)) x = g`` for the symmetric 3x3 A given by its upper entries."""
-    a00, a01, a02, a11, a12, a22 = A
-    f = 1.0 + mu
-    adj, det = sym3.adjugate((a00 * f + 1e-12, a01, a02, a11 * f + 1e-12, a12, a22 * f + 1e-12))
-    x0, x1, x2 = sym3.matvec(adj, g)
-    return x0 / det, x1 / det, x2 / det
-
-
-def _newton_decrement(A, g) -> float:
-    x = _solve_damped(A, g, 0.0)
-    return x[0] * g[0] + x[1] * g[1] + x[2] * g[2]
-
-
-def _inverse_psd(A, null_variance: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric positive semi-definite 3x3 information matrix, given by its
-    6 upper entries (00, 01, 02, 11, 12, 22).
-
-    A singular information is expected: roll is unobservable when the instrument is straight
-    and no prior is given. A direction without information gets the variance of the joint
-    range (``null_variance``, per joint) instead of a spurious zero or infinity, so the
-    covariance stays honest and finite; the tip covariance hardly sees it, since the tip does
-    not move with roll there.
-    """
-    a00, a01, a02, a11, a12, a22 = A
-    (c00, c01, c02, c11, c12, c22), det = sym3.adjugate(A)
-    # regular when the determinant of the correlation matrix (det over the diagonal's
-    # product: free of the joints' units) is clear of rounding; an information of rank 2
-    # leaves some 1e-16 there
-    if a00 > 0 and a11 > 0 and a22 > 0 and det > 1e-12 * a00 * a11 * a22:
-        # by cofactors: what np.linalg.inv gives, without its overhead
-        return np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) / det
-    A = np.array([[a00, a01, a02], [a01, a11, a12], [a02, a12, a22]])
-    w, V = np.linalg.eigh(A)
-    null = w <= 1e-10 * max(float(w[-1]), 1e-300)
-    inv_w = np.where(null, 0.0, 1.0 / np.where(null, 1.0, w))
-    Vn = V[:, null]
-    var = float(np.max(Vn.T**2 @ null_variance)) if Vn.size else 0.0
-    return (V * inv_w) @ V.T + var * (Vn @ Vn.T)

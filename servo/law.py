@@ -114,7 +114,7 @@ class ServoLaw:
     camera correction ``correct``."""
 
     def __init__(self, model: InstrumentModel, camera: CameraModel, settings: LawSettings,
-                 q0: np.ndarray, period_s: float = 0.004) -> None:
+                 q0: np.ndarray, period_s: float) -> None:
         self.model = model
         self.camera = camera
         self.settings = settings

@@ -13,7 +13,7 @@ import pytest
 
 from drivers.sim.rig import InProcessRig
 from estimator import CameraIntrinsics, InstrumentModel, make_camera
-from servo.app.config import load_config
+from servo.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_TOML = ROOT / "configs" / "sim.toml"

@@ -1,6 +1,6 @@
 """Configuration of the CAN layer: timing and supervision, and one `DriveSpec` per motor.
 
-Built by ``servo.app.config`` from the ``[can]`` section; units are in the names.
+Built by ``servo.config`` from the ``[can]`` section; units are in the names.
 """
 
 from __future__ import annotations
@@ -96,10 +96,11 @@ def counts_per_unit(joint: JointKind, encoder_counts_per_rev: int, gear_ratio: f
 
 @dataclass(frozen=True)
 class CanSettings:
-    """Timing and supervision of the drive group."""
+    """Timing and supervision of the drive group. ``period_s``: one cycle, one SYNC (the
+    servo's control period, set by its config)."""
 
     eds_path: Path
-    cycle_rate_hz: float = 250.0
+    period_s: float
     heartbeat_period_ms: int = 50
     heartbeat_timeout_ms: float = 125.0
     feedback_timeout_ms: float = 20.0
@@ -107,7 +108,3 @@ class CanSettings:
     sdo_timeout_s: float = 0.5
     enable_timeout_cycles: int = 100
     log_path: Path | None = None
-
-    @property
-    def period_s(self) -> float:
-        return 1.0 / self.cycle_rate_hz

@@ -39,22 +39,17 @@ import can
 import canopen
 import numpy as np
 from canopen.profiles.p402 import BaseNode402
-from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from . import cia402
 from .bus import add_listener
 from .cia402 import MODE_CSP, State
 from .config import CanSettings, DriveSpec
 from .errors import CanError, DriveFault, DriveSetupError, FaultKind, SetpointRefused
+from .setup import configure, load_od
 from .supervision import BusWatcher, describe_emcy
 
 log = logging.getLogger(__name__)
 
-RPDO_OBJECTS = (0x6040, 0x607A)  # controlword, target position
-TPDO_OBJECTS = (0x6041, 0x6064, 0x6061)  # statusword, position actual, mode display
-_REQUIRED = (0x1000, 0x1017, 0x1400, 0x1600, 0x1800, 0x1A00, 0x6060, 0x6502) + RPDO_OBJECTS \
-    + TPDO_OBJECTS
-_FORMATS = {8: "bB", 16: "hH", 32: "iI"}
 _ENABLE_OPERATION = cia402.Command.ENABLE_OPERATION.value
 _FAULT_STATES = frozenset((State.FAULT, State.FAULT_REACTION_ACTIVE))
 
@@ -130,7 +125,7 @@ class DriveGroup:
         if len(set(ids)) != len(ids):
             raise CanError(f"node ids {ids} are not unique")
         for spec in specs:
-            node = BaseNode402(spec.node_id, _load_od(settings, spec))
+            node = BaseNode402(spec.node_id, load_od(settings, spec))
             network.add_node(node)
             node.sdo.RESPONSE_TIMEOUT = settings.sdo_timeout_s
             drive = _Drive(spec, node)
@@ -146,7 +141,8 @@ class DriveGroup:
         for d in self.drives:
             d.node.nmt.state = "PRE-OPERATIONAL"
         for d in self.drives:
-            self._configure(d)
+            configure(self.network, d, self.settings,
+                      lambda cid, data, ts, d=d: self._on_tpdo(d, data))
         for d in self.drives:
             d.node.nmt.state = "OPERATIONAL"
         self._started = True
@@ -155,86 +151,6 @@ class DriveGroup:
         except BaseException:
             self.close()
             raise
-
-    def _configure(self, d: _Drive) -> None:
-        od, label = d.node.object_dictionary, d.spec.label
-        for index in _REQUIRED:
-            if index not in od:
-                raise DriveSetupError(f"{label}: object 0x{index:04X} is missing from the "
-                                      f"object dictionary {self.settings.eds_path}")
-        for index in RPDO_OBJECTS + TPDO_OBJECTS:
-            if not od[index].pdo_mappable:
-                raise DriveSetupError(f"{label}: object 0x{index:04X} ({od[index].name}) is "
-                                      f"not PDO-mappable in {self.settings.eds_path}")
-        device_type = self._sdo(d, 0x1000)
-        if device_type & 0xFFFF != 402:
-            raise DriveSetupError(f"{label}: object 0x1000 (device type) = 0x{device_type:08X}"
-                                  ": not a CiA 402 drive (wrong node id?)")
-        if not self._sdo(d, 0x6502) & cia402.SUPPORTS_CSP_BIT:
-            raise DriveSetupError(f"{label}: object 0x6502 (supported drive modes) lacks "
-                                  "cyclic synchronous position")
-        self._sdo(d, 0x1017, self.settings.heartbeat_period_ms)
-        window = d.spec.following_error_window_counts
-        if window is not None:
-            for index, value in ((0x6065, window), (0x6066, d.spec.following_error_timeout_ms)):
-                if index not in od:
-                    raise DriveSetupError(f"{label}: object 0x{index:04X} is missing from the "
-                                          f"object dictionary {self.settings.eds_path}")
-                self._sdo(d, index, value)
-        if d.node.nmt.state != "PRE-OPERATIONAL":
-            raise DriveSetupError(f"{label}: PDOs are configured in NMT PRE-OPERATIONAL, the "
-                                  f"node is {d.node.nmt.state}")
-        d.rpdo = self._map_pdo(d, d.node.rpdo[1], 0x200, RPDO_OBJECTS)
-        d.rpdo_message = can.Message(arbitration_id=d.rpdo[0], is_extended_id=False,
-                                     data=bytes(d.rpdo[1].size))
-        d.tpdo = self._map_pdo(d, d.node.tpdo[1], 0x180, TPDO_OBJECTS)
-        self.network.subscribe(d.tpdo[0], lambda cid, data, ts, d=d: self._on_tpdo(d, data))
-        self._sdo(d, 0x6060, MODE_CSP)
-        shown = self._sdo(d, 0x6061)
-        if shown != MODE_CSP:
-            raise DriveSetupError(f"{label}: refused mode {MODE_CSP} (cyclic synchronous "
-                                  f"position): object 0x6061 (mode display) = {shown}")
-
-    def _map_pdo(self, d: _Drive, pdo, base: int, objects) -> tuple[int, struct.Struct]:
-        pdo.clear()
-        fmt = "<"
-        for index in objects:
-            var = pdo.add_variable(index)
-            signed = var.od.data_type in (canopen.objectdictionary.INTEGER8,
-                                          canopen.objectdictionary.INTEGER16,
-                                          canopen.objectdictionary.INTEGER32)
-            fmt += _FORMATS[var.length][0 if signed else 1]
-        pdo.cob_id = base + d.spec.node_id
-        pdo.trans_type = 1  # synchronous, every SYNC
-        pdo.enabled = True
-        try:
-            pdo.save()
-        except SdoCommunicationError as exc:
-            raise DriveSetupError(f"{d.spec.label}: no answer while writing the PDO mapping "
-                                  f"0x{pdo.map_array.od.index:04X}: {exc}") from None
-        except SdoAbortedError as exc:
-            raise DriveSetupError(f"{d.spec.label}: PDO mapping 0x{pdo.map_array.od.index:04X} "
-                                  f"refused: {exc}") from None
-        # our own decoder replaces canopen's per-variable one on the cyclic path
-        self.network.unsubscribe(pdo.cob_id, pdo.on_message)
-        return pdo.cob_id, struct.Struct(fmt)
-
-    def _sdo(self, d: _Drive, index: int, value: int | None = None) -> int:
-        """SDO read (value None) or write of a variable, with the node and object named."""
-        name = d.node.object_dictionary[index].name
-        op = "read" if value is None else "write"
-        try:
-            if value is None:
-                return d.node.sdo[index].raw
-            d.node.sdo[index].raw = value
-            return value
-        except SdoCommunicationError:
-            raise DriveSetupError(
-                f"{d.spec.label}: no answer to SDO {op} of 0x{index:04X} ({name}) within "
-                f"{self.settings.sdo_timeout_s:g} s") from None
-        except SdoAbortedError as exc:
-            raise DriveSetupError(f"{d.spec.label}: SDO {op} of 0x{index:04X} ({name}) "
-                                  f"refused: {exc}") from None
 
     def enable(self) -> Feedback:
         """Bring every drive to OPERATION ENABLED, targets held at the actual positions.
@@ -514,11 +430,3 @@ class DriveGroup:
     @property
     def missed_feedback(self) -> int:
         return sum(d.missed_total for d in self.drives)
-
-
-def _load_od(settings: CanSettings, spec: DriveSpec):
-    try:
-        return canopen.import_od(str(settings.eds_path), spec.node_id)
-    except (OSError, ValueError, KeyError) as exc:
-        raise DriveSetupError(f"{spec.label}: cannot read the EDS {settings.eds_path}: "
-                              f"{exc}") from None

@@ -32,7 +32,9 @@ from estimator.tube import arc_samples, ring_basis, tube_facets
 
 from .shape import TrueShape
 
-__all__ = ["EndoscopeRenderer", "InstrumentTruth", "RenderSettings"]
+__all__ = ["FPS", "EndoscopeRenderer", "InstrumentTruth", "RenderSettings"]
+
+FPS = 30.0  # the simulated endoscope camera's frame rate
 
 
 @dataclass(frozen=True)

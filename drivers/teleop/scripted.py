@@ -222,7 +222,7 @@ class ScriptedTeleop(TeleopSource):
     """Samples of the scripts, issued at every poll (a master device at the loop's rate).
     The figure-eight's phase is tabulated once, so a poll costs an interpolation."""
 
-    def __init__(self, scripts: dict[str, Script], dt: float = 0.004) -> None:
+    def __init__(self, scripts: dict[str, Script], dt: float) -> None:
         self.scripts = scripts
         self._tables = {}
         for name, s in scripts.items():

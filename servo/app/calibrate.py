@@ -37,8 +37,8 @@ from estimator.calibration.exit import (
 from estimator.calibration.intrinsics import CameraCalibration, calibrate_camera
 from estimator.camera import CameraIntrinsics
 from estimator.model import InstrumentModel
+from servo.config import Config, format_config
 
-from .config import Config, format_config
 from .images import IMAGE_SUFFIXES, InputError, make_renderer, read_encoders
 
 __all__ = ["camera_command", "exit_command", "markers_command", "render_board_dir",

@@ -20,9 +20,9 @@ import time
 from drivers.can.bus import CanLog, RemoteServer, connect_network, open_bus
 from drivers.can.errors import CanError
 from drivers.sim.drives import DriveBank
+from servo.config import Config
+from servo.errors import EXIT_FAULT, EXIT_OK
 
-from .config import Config
-from .errors import EXIT_FAULT, EXIT_OK
 from .realtime import freeze_heap, short_switch_interval
 
 log = logging.getLogger("endoservo.drives_sim")
@@ -106,7 +106,7 @@ def main(config: Config, start_server: bool, log_path=None, camera_port: int | N
 
         starts = {g.name: start_pose(InstrumentModel(g)) for g in config.instruments}
         bank = DriveBank(network, list(config.drives), config.can.eds_path, config.sim,
-                         config.can.period_s, starts)
+                         config.period_s, starts)
         can_log = CanLog(config.bus, log_path) if log_path else None
         nodes = ", ".join(str(d.node_id) for d in config.drives)
         if camera_port is not None:

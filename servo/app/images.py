@@ -20,16 +20,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from drivers.sim.camera import EndoscopeRenderer, RenderSettings
+from drivers.sim.camera import FPS, EndoscopeRenderer, RenderSettings
 from drivers.sim.shape import ShapeMismatch, TrueShape  # noqa: F401  (re-exported)
 from estimator import InstrumentModel, Tracker, make_camera, solve_tip
 from estimator.camera import CameraIntrinsics
 from estimator.detect import MarkerDetector
 from estimator.markerless import MarkerlessDetector
-
-from .bench_estimator import FPS
-from .config import Config, format_config
-from .errors import InputError  # the image commands' own, re-exported
+from servo.config import Config, format_config
+from servo.errors import InputError  # the image commands' own, re-exported
 
 ESTIMATE_COLUMNS = ("frame", "time_s", "instrument", "valid", "q1_mm", "q2_rad", "q3_rad",
                     "tip_x_mm", "tip_y_mm", "tip_z_mm", "tip_std_x_mm", "tip_std_y_mm",

@@ -18,11 +18,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .cdr import CdrReader
-from .config import Config, ConfigError, parse_config
-from .errors import InputError
+from servo.config import Config, ConfigError, parse_config
+from servo.errors import InputError
+from servo.record.cdr import CdrReader
+from servo.record.telemetry import attachment, metadata, read_messages
+
 from .images import ImagePipeline
-from .telemetry import attachment, metadata, read_messages
 
 __all__ = ["ReplayError", "replay"]
 

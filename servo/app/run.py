@@ -15,7 +15,6 @@ when the drives cannot be brought up.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import logging
 import signal
@@ -29,16 +28,15 @@ from drivers.can.bus import CanLog, connect_network, open_bus
 from drivers.can.drive import DriveGroup
 from drivers.teleop.scripted import ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
-from estimator import InstrumentModel, make_camera
 from servo.clock import RealClock
-from servo.controller import InstrumentController
+from servo.config import Config, format_config
+from servo.errors import EXIT_FAULT, EXIT_OK
 from servo.loop import FixedRateLoop
+from servo.record.recording import RunRecording
+from servo.station import Station
 
 from .camera_worker import CameraWorker
-from .config import Config, format_config
-from .errors import EXIT_FAULT, EXIT_OK
 from .realtime import freeze_heap, short_switch_interval
-from .recording import RunRecording
 
 
 class CameraFeed:
@@ -110,12 +108,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     stop = threading.Event()
     previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
     clock = RealClock()
-    period = config.can.period_s
+    period = config.period_s
     names = [g.name for g in config.instruments]
-    models = [InstrumentModel(g) for g in config.instruments]
-    camera = make_camera(config.camera)
-    index = {(d.instrument, d.joint.index): k for k, d in enumerate(config.drives)}
-    order = [[index[(n, j)] for j in range(3)] for n in names]
     # the camera is tried before anything is enabled: a wrong spec is bad input, not a fault;
     # its worker process then opens it again and starts while the drives come up
     if camera_spec != "off":
@@ -140,74 +134,48 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             can_log = CanLog(config.bus, config.can.log_path)
         if camera_spec != "off":
             feed = CameraFeed(config, camera_spec, names, recorder, camera_latency_s)
+        station = Station(config, feedback=feed is not None, recorder=recorder)
         with group:
             fb = group.start()
-            law = dataclasses.replace(config.servo.law, feedback=feed is not None)
-            controllers = []
-            for g, m, o in zip(config.instruments, models, order, strict=True):
-                lim = dataclasses.replace(config.servo.motion, lower=g.limits.lower,
-                                          upper=g.limits.upper)
-                c = InstrumentController(m, camera, law, lim, config.servo.supervisor, period,
-                                         fb.positions[o])
-                c.hold_here(fb.positions[o])
-                c.supervisor.enable(0.0)
-                c.supervisor.drives_enabled(0.0)
-                controllers.append(c)
-            homes = {n: m.tip(fb.positions[o]) for n, m, o in zip(names, models, order,
-                                                                    strict=True)}
+            station.start(fb)
+            homes = {n: m.tip(q) for n, m, q in zip(names, station.models, station.motors(fb),
+                                                    strict=True)}
             if teleop_kind == "udp":
                 teleop = UdpTeleop.around(homes, 25.0, "127.0.0.1", udp_port)
                 print(f"run: teleop on udp://{teleop.address[0]}:{teleop.address[1]}",
                       flush=True)
             else:
                 teleop = ScriptedTeleop(make_scripts(script, homes), period)
-            faults, tip_error = [], []
+            tip_error = []
             print(f"run: {len(group.drives)} drives enabled on {config.bus.interface} "
-                  f"{config.bus.channel}; {config.can.cycle_rate_hz:g} Hz; SIGINT stops",
+                  f"{config.bus.channel}; {config.servo.rate_hz:g} Hz; SIGINT stops",
                   flush=True)
-
-            targets: list = [None] * len(names)
+            log = logging.getLogger("endoservo.run")
 
             def step(k: int, t: float) -> bool:
                 nonlocal fb
                 if feed is not None:
                     if feed.origin is None:
                         feed.set_origin(clock.now() - t)
-                    feed.remember(t, [fb.positions[o] + c.law.offset
-                                      for o, c in zip(order, controllers, strict=True)],
-                                  targets)
+                    feed.remember(t, station.predicted(station.motors(fb)),
+                                  station.last_targets)
                     for estimates, pixels, sigmas in feed.drain():
-                        for c, e, px, sg in zip(controllers, estimates, pixels, sigmas,
-                                                strict=True):
-                            c.on_estimate(e, px, sg)
+                        station.on_frame(estimates, pixels, sigmas)
                 samples = teleop.poll(t)
-                setpoints = np.array(fb.positions)
-                for i, (c, n, m) in enumerate(zip(controllers, names, models, strict=True)):
-                    s = samples.get(n)
-                    motor = fb.positions[order[i]]
-                    if s is None:  # nothing heard yet: the supervisor holds
-                        setpoints[order[i]] = c.step(t, m.tip(motor), -1.0, False, motor)
-                        continue
-                    setpoints[order[i]] = c.step(t, s.tip_mm, s.time_s, s.enable, motor)
-                    tip_error.append(float(np.linalg.norm(m.tip(motor) - s.tip_mm)))
-                    targets[i] = s.tip_mm
-                if recorder is not None:
-                    recorder.cycle(t, np.array([setpoints[o] for o in order]),
-                                   np.array([fb.positions[o] for o in order]), targets)
-                    recorder.supervisors(t, [c.supervisor for c in controllers])
-                fb = group.cycle(setpoints)
-                for f in fb.faults:
-                    faults.append(str(f))
-                    logging.getLogger("endoservo.run").error("run: FAULT %s", f)
-                    if recorder is not None:
-                        recorder.event(t, "error", "drives", str(f))
-                    for c in controllers:
-                        c.supervisor.trip(t, str(f))
+                cycle = station.step(t, samples, fb)
+                for n, m, motor, target in zip(names, station.models, cycle.motor,
+                                               cycle.targets, strict=True):
+                    if n in samples:
+                        tip_error.append(float(np.linalg.norm(m.tip(motor) - target)))
+                fb = group.cycle(cycle.setpoints)
+                for f in station.on_feedback(t, fb):
+                    log.error("run: FAULT %s", f)
                 return not stop.is_set()
 
             cycles = int(round(duration_s / period))
             freeze_heap()  # everything built so far lives for the whole run
             stats = FixedRateLoop(period, clock, capacity=cycles + 1).run(step, cycles)
+        faults = [str(f) for f in station.faults]
         report = {
             "bus": f"{config.bus.interface}:{config.bus.channel}",
             "camera_feedback": feed is not None,
@@ -219,8 +187,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                 "median": float(np.median(tip_error)) if tip_error else None},
             "missed_feedback": group.missed_feedback,
             "teleop": dict(getattr(teleop, "counters", {})),
-            "states": {n: c.supervisor.state.value for n, c in zip(names, controllers,
-                                                                    strict=True)},
+            "states": {n: state.value for n, state in station.states.items()},
             "faults": faults}
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)

@@ -47,6 +47,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from servo.errors import WorkerError
+
 __all__ = ["CameraProcess", "Capture", "FrameResult", "LocalCamera"]
 
 KINDS = ("render", "points")
@@ -266,7 +268,7 @@ def _render_work(config, seed: int, record: bool, requests, to_estimation, image
         while (c := requests.recv()) is not None:
             image, tips, raw = renderer.render(c.arrays())
             if not free.acquire(timeout=RESULT_TIMEOUT_S):  # never, with SLOTS slots
-                raise RuntimeError(f"no image slot freed in {RESULT_TIMEOUT_S:g} s: the "
+                raise WorkerError(f"no image slot freed in {RESULT_TIMEOUT_S:g} s: the "
                                    f"estimating process is stuck")
             slots[k % SLOTS] = image
             to_estimation.send((c, k % SLOTS, tips, raw))
@@ -354,29 +356,29 @@ class CameraProcess:
         if self._readies == len(self._processes):
             return
         if self._pending:
-            raise RuntimeError("sim camera: wait_ready comes before the first capture")
+            raise WorkerError("sim camera: wait_ready comes before the first capture")
         while self._readies < len(self._processes):
             item = self._get()  # each worker's first word: "ready", or its error (raised)
             if item[0] != "ready":
-                raise RuntimeError(f"sim camera: {item[0]!r} from a worker before it was "
+                raise WorkerError(f"sim camera: {item[0]!r} from a worker before it was "
                                    f"ready")
             self._readies += 1
 
     def capture(self, c: Capture) -> None:
         if self._pending >= MAX_IN_FLIGHT:  # the loop has stopped taking them
-            raise RuntimeError(f"sim camera: {self._pending} frames in flight, more than "
+            raise WorkerError(f"sim camera: {self._pending} frames in flight, more than "
                                f"the {MAX_IN_FLIGHT} a frame's latency allows")
         try:  # a capture is a few hundred bytes: six of them never fill the pipe
             self._requests.send(c)
         except OSError:
             self._process.join(POLL_S)
-            raise RuntimeError(f"sim camera: the worker process {self._process.name} died "
+            raise WorkerError(f"sim camera: the worker process {self._process.name} died "
                                f"(exit code {self._process.exitcode})") from None
         self._pending += 1
 
     def result(self) -> FrameResult:
         if self._pending == 0:
-            raise RuntimeError("sim camera: no frame captured to take")
+            raise WorkerError("sim camera: no frame captured to take")
         while True:
             item = self._get()
             if item[0] == "ready":
@@ -399,14 +401,14 @@ class CameraProcess:
             except queue.Empty:
                 waited += POLL_S
                 if (dead := self._dead()) is not None:
-                    raise RuntimeError(f"sim camera: the worker process {dead.name} died "
+                    raise WorkerError(f"sim camera: the worker process {dead.name} died "
                                        f"(exit code {dead.exitcode})") from None
                 if waited >= RESULT_TIMEOUT_S:
-                    raise RuntimeError(f"sim camera: no frame from the worker in "
+                    raise WorkerError(f"sim camera: no frame from the worker in "
                                        f"{RESULT_TIMEOUT_S:g} s") from None
                 continue
             if item[0] == "error":
-                raise RuntimeError(f"sim camera: the worker failed:\n{item[1]}")
+                raise WorkerError(f"sim camera: the worker failed:\n{item[1]}")
             return item
 
     def close(self, timeout_s: float = 5.0) -> None:

@@ -14,7 +14,7 @@ import pytest
 from drivers.can import FaultKind
 from drivers.can.bus import RemoteServer, connect_network, open_bus
 from drivers.can.drive import DriveGroup
-from servo.app.config import load_config
+from servo.config import load_config
 from tests.conftest import ROOT
 
 
@@ -102,7 +102,7 @@ def test_enable_2000_csp_cycles_at_250_hz_disable(hil, host_stalls):
     config, group, proc = hil
     fb = group.start()
     q0 = fb.positions.copy()
-    period = config.can.period_s
+    period = config.period_s
     amplitude = np.array([2.0, 0.3, 0.2, 2.0, 0.3, 0.2])
     missed = []
 
@@ -162,7 +162,7 @@ def test_drives_sim_killed_mid_run_faults_without_hanging(hil):
             killed_at.append(k)
         return bool(fb.faults)
 
-    feedbacks, _, _ = _paced(group, lambda k: q0, 200, config.can.period_s, on_cycle)
+    feedbacks, _, _ = _paced(group, lambda k: q0, 200, config.period_s, on_cycle)
     faults = feedbacks[-1].faults
     assert killed_at and faults, "no fault after the drives died"
     assert len(feedbacks) - 1 - killed_at[0] <= config.can.max_missed_feedback + 2

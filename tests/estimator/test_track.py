@@ -13,7 +13,7 @@ from estimator import (
 )
 from estimator.bounds import tip_covariance_bound
 from estimator.se3 import transform
-from estimator.track import _inverse_psd
+from estimator.sym3 import inverse_psd as _inverse_psd
 from tests.conftest import random_q
 
 PRIOR = np.array(TrackerSettings().prior_std)

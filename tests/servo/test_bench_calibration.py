@@ -3,7 +3,7 @@ import pytest
 
 
 def test_calibration_ratio_pairs_the_estimates_both_arms_gave():
-    from servo.app.bench_calibration import paired_rms
+    from servo.bench.calibration import paired_rms
 
     a = np.full((4, 2, 3), np.nan)
     b = np.full((4, 2, 3), np.nan)

@@ -5,7 +5,7 @@ import sys
 import numpy as np
 import pytest
 
-from servo.app.bench_can import bus_load_percent, frame_bits
+from drivers.can.load import bus_load_percent, frame_bits
 
 
 def test_worst_case_frame_lengths():
@@ -42,7 +42,7 @@ def test_bench_can_json_has_the_promised_figures():
 
 
 def test_bench_servo_reports_the_cycle_cost(config):
-    from servo.app import bench_servo
+    from servo.bench import servo as bench_servo
 
     r = bench_servo.run(config, cycles=300, paced_cycles=100)
     for key in ("cycle_compute_us", "control_us", "can_client_us", "can_round_trip_us",

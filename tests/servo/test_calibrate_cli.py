@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from servo.app.cli import main
-from servo.app.config import default_config_path, parse_config
+from servo.config import default_config_path, parse_config
 
 
 def merged(section_file, *keys):

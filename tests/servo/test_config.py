@@ -5,7 +5,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from servo.app.config import ConfigError, format_config, load_config, parse_config
+from servo.config import ConfigError, format_config, load_config, parse_config
 from tests.conftest import SIM_TOML
 
 

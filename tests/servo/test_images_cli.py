@@ -4,10 +4,10 @@ import cv2
 import numpy as np
 import pytest
 
-from servo.app.bench_images import _sequences, run_sequence
 from servo.app.cli import main
-from servo.app.config import load_config
 from servo.app.images import ESTIMATE_COLUMNS
+from servo.bench.images import _sequences, run_sequence
+from servo.config import load_config
 
 
 def test_render_then_estimate(tmp_path, capsys):
@@ -88,7 +88,7 @@ def test_image_benchmark_figures(config):
 def test_image_benchmark_json_has_the_promised_keys(config):
     import json
 
-    from servo.app.bench_images import run
+    from servo.bench.images import run
 
     r = json.loads(json.dumps(run(config, seed=1, log=lambda *a: None, frames=8)))
     assert r["render_ms"]["median"] > 0
@@ -129,7 +129,7 @@ def test_markerless_estimate_on_frames_without_bands(tmp_path):
 
 
 def test_consistency_of_a_covariance_that_matches_its_errors():
-    from servo.app.bench_images import consistency, normalised_error
+    from servo.bench.images import consistency, normalised_error
 
     rng = np.random.default_rng(3)
     cov = np.diag([0.04, 0.09, 0.25])

@@ -5,9 +5,10 @@ import cv2
 import numpy as np
 import pytest
 
-from servo.app import recording
-from servo.app.recording import RunRecording, _floats
-from servo.app.telemetry import read_messages
+from servo.errors import WorkerError
+from servo.record import recording
+from servo.record.recording import RunRecording, _floats
+from servo.record.telemetry import read_messages
 from servo.supervisor import ServoState
 
 
@@ -70,7 +71,7 @@ def test_what_the_run_records_reaches_the_files_in_order(tmp_path):
 def test_a_writer_that_cannot_write_says_why(tmp_path):
     (tmp_path / "telemetry.mcap").mkdir()  # where the file should go
     rec = RunRecording(tmp_path, ["left"], "", {}, 30.0)
-    with pytest.raises(RuntimeError, match="recording failed: IsADirectoryError"):
+    with pytest.raises(WorkerError, match="recording failed: IsADirectoryError"):
         for k in range(100000):  # the failure comes back with a later batch, or at close
             rec.mcap.cycle(k * 0.004, np.zeros((1, 3)), np.zeros((1, 3)), [None])
         rec.close()
@@ -80,7 +81,7 @@ def test_a_writer_that_died_is_reported_with_its_exit_code(tmp_path):
     rec = RunRecording(tmp_path, ["left"], "", {}, 30.0)
     rec._process.kill()
     rec._process.join()
-    with pytest.raises(RuntimeError, match=r"writer process (is gone|died) \(exit code -9\)"):
+    with pytest.raises(WorkerError, match=r"writer process (is gone|died) \(exit code -9\)"):
         for k in range(100000):
             rec.mcap.cycle(k * 0.004, np.zeros((1, 3)), np.zeros((1, 3)), [None])
         rec.close()
@@ -109,7 +110,7 @@ def test_a_run_waits_while_the_writer_is_behind_and_hears_when_it_is_gone(tmp_pa
     rec = RunRecording(tmp_path / "b", ["left"], "", {}, 30.0)
     rec._process.kill()
     rec._process.join()
-    with pytest.raises(RuntimeError, match=r"writer process is gone \(exit code -9\)"):
+    with pytest.raises(WorkerError, match=r"writer process is gone \(exit code -9\)"):
         for k in range(recording.BATCH_ITEMS):
             rec.mcap.cycle(k * 0.004, np.zeros((1, 3)), np.zeros((1, 3)), [None])
 
@@ -143,7 +144,7 @@ def test_the_can_log_is_what_python_can_writes_for_the_same_frames(tmp_path):
     """Formatted from the packed frames, byte for byte python-can's own candump writer:
     standard, extended, remote and error frames, sent and received, an empty one, a stamp
     earlier than the first, and channels named, numbered and absent."""
-    from servo.app.recording import _FRAME, CandumpLog, frame_flags
+    from servo.record.candump import FRAME, CandumpLog, frame_flags
 
     frames = [
         (can.Message(timestamp=10.5, arbitration_id=0x181, data=bytes([1, 2, 0xAB]),
@@ -164,7 +165,7 @@ def test_the_can_log_is_what_python_can_writes_for_the_same_frames(tmp_path):
             is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
             is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=msg.data,
             channel=channel, is_rx=msg.is_rx))
-        ours.write(_FRAME.pack(msg.timestamp, msg.arbitration_id, frame_flags(msg),
+        ours.write(FRAME.pack(msg.timestamp, msg.arbitration_id, frame_flags(msg),
                                msg.dlc, bytes(msg.data)), channel)
     reference.stop()
     ours.close()
@@ -179,7 +180,7 @@ def test_each_frame_is_packed_with_its_kind_its_stamp_and_its_channel(tmp_path):
     channel."""
     from itertools import product
 
-    from servo.app.recording import _FRAME, frame_flags
+    from servo.record.candump import FRAME, frame_flags
 
     rec = RunRecording(tmp_path, ["left"], "", {}, 30.0)
     sent = []
@@ -194,7 +195,7 @@ def test_each_frame_is_packed_with_its_kind_its_stamp_and_its_channel(tmp_path):
                      msg.dlc, bytes(msg.data).ljust(8, b"\0"), channel))
     rec._take_frames()  # into the batch, as a batch is sent
     records = [r for r in rec._batch if r[0] in ("channel", "can")]
-    runs = [(channel[1], list(_FRAME.iter_unpack(data[1])))
+    runs = [(channel[1], list(FRAME.iter_unpack(data[1])))
             for channel, data in zip(records[::2], records[1::2], strict=True)]
     rec.close()
     assert [channel for channel, _ in runs] == ["vcan0", "vcan1"]
@@ -276,7 +277,7 @@ def test_an_estimate_reaches_the_file_as_the_recorder_itself_writes_it(tmp_path)
     """The run's process sends an estimate's fields as plain values: the messages in the
     file are those `Recorder.estimate` writes from the `PoseEstimate`, byte for byte."""
     from estimator.track import EstimateReason, PointStatus, PoseEstimate
-    from servo.app.telemetry import Recorder
+    from servo.record.telemetry import Recorder
 
     rng = np.random.default_rng(3)
     cov = rng.normal(size=(3, 3))
@@ -307,7 +308,7 @@ def test_waiting_for_the_writer_to_start_returns_once_it_has_or_says_why_it_cann
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "telemetry.mcap").mkdir()
     bad = RunRecording(tmp_path / "bad", ["left"], "", {}, 30.0)
-    with pytest.raises(RuntimeError, match="recording failed: IsADirectoryError"):
+    with pytest.raises(WorkerError, match="recording failed: IsADirectoryError"):
         bad.wait_ready()
-    with pytest.raises(RuntimeError):
+    with pytest.raises(WorkerError):
         bad.close()

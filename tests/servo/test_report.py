@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from servo.app.cli import main
-from servo.app.plots import state_timeline, time_ticks
-from servo.app.report import ReportError, load_run, write_report
+from servo.report.page import ReportError, load_run, write_report
+from servo.report.plots import state_timeline, time_ticks
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from drivers.can.bus import RemoteServer
-from servo.app.telemetry import read_messages
+from servo.record.telemetry import read_messages
 from tests.conftest import ROOT
 from tests.drivers.test_hil import (
     hil,  # noqa: F401  (the server + drives-sim fixture)
@@ -125,7 +125,7 @@ def test_run_closes_the_loop_on_the_streamed_camera(hil_camera, tmp_path):
     print(f"{len(errors)} estimates against the truth: RMS {np.round(rms, 3)} mm")
     assert len(errors) >= 180 and np.all(rms < 1.0)
     # the report of a real-time run, from its recording
-    from servo.app.report import load_run, write_report
+    from servo.report.page import load_run, write_report
 
     page = write_report(out).read_text()
     assert "Real time on remote:" in page and "% valid" in page

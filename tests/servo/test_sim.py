@@ -12,7 +12,7 @@ from servo.app.cli import main
 
 def test_default_script_speed_steps_and_workspace():
     teleop = ScriptedTeleop(default_script({"left": np.array([-5.0, 5.0, 35.0]),
-                                            "right": np.array([5.0, 5.0, 35.0])}))
+                                            "right": np.array([5.0, 5.0, 35.0])}), 0.004)
     s = teleop.scripts["left"]
     path = np.array([teleop.poll(t)["left"].tip_mm for t in np.arange(s.hold_s + 0.01,
                                                                       s.hold_s + s.eight_s, 0.004)])
@@ -161,7 +161,7 @@ def test_sim_servos_to_a_udp_master_and_replays_it_for_the_baseline(config):
     for i, n in enumerate(closed["names"]):
         np.testing.assert_allclose(target[-1, i], homes[n] + [2.0, -1.0, 0.0])
         assert np.linalg.norm(closed["log"]["true"][-1, i] - target[-1, i]) < 0.5
-    replay = ScriptedTeleop(closed["scripts"], config.can.period_s)
+    replay = ScriptedTeleop(closed["scripts"], config.period_s)
     base = sim.run_once(config, sim.SimOptions(duration_s=3.0, camera="points", seed=3),
                         feedback=False, teleop=replay)
     np.testing.assert_allclose(base["log"]["target"][heard], target[heard], atol=1e-9)
@@ -180,7 +180,7 @@ def test_realtime_sim_runs_on_its_own_time_axis(config):
     (30 fps) and the log follow the run, not the monotonic clock's origin."""
     opts = sim.SimOptions(duration_s=1.0, camera="points", realtime=True, seed=1)
     closed = sim.run_once(config, opts, feedback=True)
-    stats, period = closed["stats"], config.can.period_s
+    stats, period = closed["stats"], config.period_s
     t = closed["log"]["t"][:stats.cycles]
     # on deadlines from 0 s; a late cycle skips deadlines, never runs them late
     assert t[0] == 0.0 and np.all(np.diff(t) > 0)
@@ -189,7 +189,7 @@ def test_realtime_sim_runs_on_its_own_time_axis(config):
     captured = math.floor(t[-1] * sim.FPS + 1e-9) + 1  # frames at 0, 1/30, ... of run time
     assert captured - 3 <= len(closed["estimator_latency_s"]) <= captured  # 1-2 frames late
     script = closed["scripts"]["left"]
-    times, targets = script.table(config.can.period_s)
+    times, targets = script.table(config.period_s)
     np.testing.assert_allclose(closed["log"]["target"][0, 0], targets[0])
 
 

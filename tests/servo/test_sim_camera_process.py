@@ -8,6 +8,7 @@ import pytest
 from estimator import InstrumentModel
 from servo.app import sim
 from servo.app.sim_camera import MAX_IN_FLIGHT, CameraProcess, Capture, LocalCamera
+from servo.errors import WorkerError
 
 
 def _captures(config, n: int) -> list[Capture]:
@@ -112,7 +113,7 @@ def test_the_run_can_wait_for_the_worker_to_start_before_its_clock(config):
         assert cam.result().frame == 0
     with CameraProcess(config, 0, record=False) as cam:
         cam.capture(c)
-        with pytest.raises(RuntimeError, match="before the first capture"):
+        with pytest.raises(WorkerError, match="before the first capture"):
             cam.wait_ready()
 
 
@@ -121,7 +122,7 @@ def test_a_failing_worker_is_reported_with_its_error(config):
     broken = Capture(0, 0.0, [np.zeros(2)] * len(c.true_q), c.prior, None)  # q of 2 joints
     with CameraProcess(config, 0, record=False) as cam:
         cam.capture(broken)
-        with pytest.raises(RuntimeError, match="the worker failed"):
+        with pytest.raises(WorkerError, match="the worker failed"):
             cam.result()
 
 
@@ -130,7 +131,7 @@ def test_a_failure_in_the_estimating_worker_is_reported_with_its_error(config):
     broken = Capture(0, 0.0, c.true_q, [[1.0, 2.0]] * len(c.prior), None)  # prior of 2 joints
     with CameraProcess(config, 0, record=False) as cam:
         cam.capture(broken)  # rendered fine; the tracker fails on its prior
-        with pytest.raises(RuntimeError, match="the worker failed") as failure:
+        with pytest.raises(WorkerError, match="the worker failed") as failure:
             cam.result()
         assert "_estimate_work" in str(failure.value)
 
@@ -157,7 +158,7 @@ def test_an_estimating_worker_that_dies_is_reported_with_its_exit_code(config):
         estimating.kill()
         estimating.join()
         cam.capture(_captures(config, 1)[0])  # rendered, and nobody to estimate it
-        with pytest.raises(RuntimeError, match=r"endoservo-sim-estimate died \(exit code -9\)"):
+        with pytest.raises(WorkerError, match=r"endoservo-sim-estimate died \(exit code -9\)"):
             cam.result()
 
 
@@ -167,7 +168,7 @@ def test_a_worker_that_dies_is_reported_with_its_exit_code(config):
         cam.result()
         cam._process.kill()
         cam._process.join()
-        with pytest.raises(RuntimeError, match=r"died \(exit code -9\)"):
+        with pytest.raises(WorkerError, match=r"died \(exit code -9\)"):
             cam.capture(_captures(config, 1)[0])  # the pipe to it is broken
     with CameraProcess(config, 0, record=False) as cam:
         cam.wait_ready()  # then idle, waiting for a capture: stopped there, it takes none
@@ -175,17 +176,17 @@ def test_a_worker_that_dies_is_reported_with_its_exit_code(config):
         cam.capture(_captures(config, 1)[0])  # sent, and the worker dies before taking it
         cam._process.kill()
         cam._process.join()
-        with pytest.raises(RuntimeError, match=r"died \(exit code -9\)"):
+        with pytest.raises(WorkerError, match=r"died \(exit code -9\)"):
             cam.result()
 
 
 def test_the_worker_refuses_more_frames_in_flight_than_a_latency_allows(config):
     c = _captures(config, 1)[0]
     with CameraProcess(config, 0, record=True) as cam:
-        with pytest.raises(RuntimeError, match="no frame captured"):
+        with pytest.raises(WorkerError, match="no frame captured"):
             cam.result()
         for _ in range(MAX_IN_FLIGHT):
             cam.capture(c)
-        with pytest.raises(RuntimeError, match="frames in flight"):
+        with pytest.raises(WorkerError, match="frames in flight"):
             cam.capture(c)
         assert cam.result().frame == 0  # what was captured is still delivered

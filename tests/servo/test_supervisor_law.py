@@ -8,6 +8,12 @@ from estimator import Tracker, make_camera
 from servo.law import LawKind, LawSettings, ServoLaw
 from servo.supervisor import HoldReason, ServoState, Supervisor, roll_scale
 
+PERIOD_S = 0.004  # 250 Hz, the shipped control rate
+
+
+def _law(model, camera, settings, q0):
+    return ServoLaw(model, camera, settings, q0, PERIOD_S)
+
 
 def _servoing(t=0.0):
     s = Supervisor()
@@ -66,7 +72,7 @@ def test_the_correction_converges_to_the_true_offset(model, fisheye, drift):
     offset = np.array([0.5, 0.06, -0.08])
     q_motor = np.array([18.0, 0.5, 0.8])
     for kind in LawKind:
-        law = ServoLaw(model, fisheye, LawSettings(kind=kind, gain=0.5, offset_drift=drift),
+        law = _law(model, fisheye, LawSettings(kind=kind, gain=0.5, offset_drift=drift),
                        q_motor)
         tracker = Tracker(model, fisheye)
         for _ in range(25):
@@ -83,7 +89,7 @@ def test_the_correction_converges_to_the_true_offset(model, fisheye, drift):
 def test_the_kalman_step_in_information_form_is_the_gain_form(model, fisheye):
     rng = np.random.default_rng(8)
     drift = (0.05, 0.005, 0.005)
-    law = ServoLaw(model, fisheye, LawSettings(offset_drift=drift), np.array([18.0, 0.5, 0.8]))
+    law = _law(model, fisheye, LawSettings(offset_drift=drift), np.array([18.0, 0.5, 0.8]))
     Q = np.diag(np.square(drift))
     for m in (1, 2, 4, 6):  # features: a tip law's 3 and an image law's 2 per point alike
         M = rng.normal(size=(3, 3))
@@ -105,7 +111,7 @@ def test_the_kalman_step_in_information_form_is_the_gain_form(model, fisheye):
 
 
 def test_a_covariance_that_lost_its_definiteness_is_an_error_that_says_so(model, fisheye):
-    law = ServoLaw(model, fisheye, LawSettings(offset_drift=(0.05, 0.005, 0.005)),
+    law = _law(model, fisheye, LawSettings(offset_drift=(0.05, 0.005, 0.005)),
                    np.array([18.0, 0.5, 0.8]))
     law._P = (1.0, 2.0, 0.0, 1.0, 0.0, 1.0)  # eigenvalues -1, 1, 3: no covariance
     with pytest.raises(FloatingPointError, match="lost its definiteness"):
@@ -114,7 +120,7 @@ def test_a_covariance_that_lost_its_definiteness_is_an_error_that_says_so(model,
 
 def test_open_loop_law_ignores_the_camera(model, fisheye):
     q = np.array([18.0, 0.5, 0.8])
-    law = ServoLaw(model, fisheye, LawSettings(feedback=False), q)
+    law = _law(model, fisheye, LawSettings(feedback=False), q)
     tracker = Tracker(model, fisheye)
     uv, _ = fisheye.project(model.points(q + 0.2))
     law.correct(tracker.update(uv, 0.5, q), uv, q, np.zeros(3))
@@ -130,7 +136,7 @@ def test_backlash_is_learnt_online_and_inverted(model, fisheye):
     q0 = np.array([18.0, 0.6, 0.8])
     results = {}
     for compensate in (False, True):
-        law = ServoLaw(model, fisheye, LawSettings(backlash_compensation=compensate), q0)
+        law = _law(model, fisheye, LawSettings(backlash_compensation=compensate), q0)
         plant = [TransmissionState(JointTransmission(backlash=b), q0[j])
                  for j, b in enumerate(b_true)]
         tracker = Tracker(model, fisheye)
@@ -159,7 +165,7 @@ def test_backlash_is_learnt_online_and_inverted(model, fisheye):
 
 def test_target_joints_feed_forward_the_ik(model, fisheye):
     q = np.array([18.0, 0.5, 0.8])
-    law = ServoLaw(model, fisheye, LawSettings(), q)
+    law = _law(model, fisheye, LawSettings(), q)
     goal = model.tip(q + np.array([1.0, 0.05, -0.05]))
     np.testing.assert_allclose(model.tip(law.target_joints(goal)), goal, atol=1e-3)
     unreachable = model.tip(q) + np.array([0.0, 0.0, 500.0])
@@ -183,7 +189,7 @@ def _hold_behind_a_tendon(model, fisheye, settings, q0, q_goal, seconds=8.0):
              TransmissionState(JointTransmission(backlash=math.radians(8.0),
                                                  time_constant_s=0.06,
                                                  friction=math.radians(0.5)), q0[2])]
-    law = ServoLaw(model, fisheye, settings, q0)
+    law = _law(model, fisheye, settings, q0)
     tracker = Tracker(model, fisheye)
     pending = []
     errors, motors = [], []
@@ -228,7 +234,7 @@ def test_the_tendon_model_stops_the_motors_hunting_at_rest(model, fisheye):
 
 def test_the_open_loop_baseline_has_no_transmission_model(model, fisheye):
     q = np.array([18.0, 0.5, 0.8])
-    law = ServoLaw(model, fisheye, LawSettings(feedback=False, backlash=(1.0, 0.1, 0.1),
+    law = _law(model, fisheye, LawSettings(feedback=False, backlash=(1.0, 0.1, 0.1),
                                                lag_s=(0.0, 0.0, 0.06)), q)
     law.q_star = q + 0.05
     np.testing.assert_array_equal(law.backlash, 0.0)
@@ -237,7 +243,7 @@ def test_the_open_loop_baseline_has_no_transmission_model(model, fisheye):
 
 def test_one_seen_point_confirms_the_model_only_where_it_is_predicted(model, fisheye):
     q = np.array([18.0, 0.5, 0.8])
-    law = ServoLaw(model, fisheye, LawSettings(), q)
+    law = _law(model, fisheye, LawSettings(), q)
     uv, _ = fisheye.project(model.points(q))
     one = np.full((3, 2), np.nan)
     one[2] = uv[2] + 1.0  # 1.4 px off, the noise 0.7 px: 2 sigma

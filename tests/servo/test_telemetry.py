@@ -14,9 +14,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from servo.app.cdr import SCHEMAS, CdrReader, CdrWriter, JointStateTemplate, PointStampedTemplate
 from servo.app.cli import main
-from servo.app.telemetry import Recorder, attachment, read_messages
+from servo.record.cdr import SCHEMAS, CdrReader, CdrWriter, JointStateTemplate, PointStampedTemplate
+from servo.record.telemetry import Recorder, attachment, read_messages
 
 
 def decoded(path, topics=None):

@@ -38,11 +38,10 @@ from estimator.calibration.exit import ExitOptions, calibrate_exits, fit_exit
 from estimator.calibration.intrinsics import calibrate_camera
 from estimator.camera import CameraIntrinsics
 from estimator.se3 import exp_twist
-
-from .bench_images import AXES, run_sequence
-from .calibrate import learn_marker_colours, render_exit_views, with_colours, with_exits
-from .config import Config
-from .images import ShapeMismatch, make_renderer
+from servo.app.calibrate import learn_marker_colours, render_exit_views, with_colours, with_exits
+from servo.app.images import ShapeMismatch, make_renderer
+from servo.bench.images import AXES, run_sequence
+from servo.config import Config
 
 TARGET_FOCAL_PCT, TARGET_PP_PX = 0.5, 1.0
 TARGET_EXIT_MM, TARGET_EXIT_DEG = 0.2, 0.2

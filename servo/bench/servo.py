@@ -27,7 +27,6 @@ over it is the figure to compare between runs.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import tempfile
 import time
@@ -35,18 +34,41 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.sim.camera import FPS
 from drivers.sim.rig import InProcessRig
 from drivers.teleop.scripted import ScriptedTeleop, default_script
-from estimator import InstrumentModel, Tracker, make_camera
-from servo.controller import InstrumentController
-
-from .config import Config
-from .recording import RunRecording
-from .reference import reference_us
-from .sim import start_pose
+from estimator import Tracker
+from servo.app.reference import reference_us
+from servo.app.sim import start_pose
+from servo.bench.can import BenchFault
+from servo.config import Config
+from servo.record.recording import RunRecording
+from servo.station import Station
 
 TARGET_US = 250.0
 RECORDING_SHARE = 0.10  # of the cycle budget
+
+
+class _Timed:
+    """The recorder the station writes to, with the time its calls take (``s``, seconds)."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.s = inner, 0.0
+
+    def cycle(self, *args) -> None:
+        t0 = time.perf_counter()
+        self.inner.cycle(*args)
+        self.s += time.perf_counter() - t0
+
+    def supervisors(self, *args) -> None:
+        t0 = time.perf_counter()
+        self.inner.supervisors(*args)
+        self.s += time.perf_counter() - t0
+
+    def event(self, *args) -> None:
+        t0 = time.perf_counter()
+        self.inner.event(*args)
+        self.s += time.perf_counter() - t0
 
 
 def _session(config: Config, cycles: int, record: bool, paced: bool,
@@ -55,30 +77,22 @@ def _session(config: Config, cycles: int, record: bool, paced: bool,
     wall clock's deadlines (sleeping between them, as the real loop does) instead of back to
     back; ``direct``: on the direct bus instead of the threaded virtual one. Times in
     microseconds."""
-    period = config.can.period_s
-    names = [g.name for g in config.instruments]
-    models = [InstrumentModel(g) for g in config.instruments]
-    camera = make_camera(config.camera)
-    q0 = {g.name: start_pose(m) for g, m in zip(config.instruments, models, strict=True)}
+    period = config.period_s
+    station = Station(config, feedback=True)
+    names, models, camera = station.names, station.models, station.camera
+    q0 = {n: start_pose(m) for n, m in zip(names, models, strict=True)}
     teleop = ScriptedTeleop(default_script({n: m.tip(q0[n]) for n, m in zip(
         names, models, strict=True)}), period)
     trackers = [Tracker(m, camera, config.tracker) for m in models]
-    controllers = [InstrumentController(m, camera, config.servo.law, dataclasses.replace(
-        config.servo.motion, lower=g.limits.lower, upper=g.limits.upper),
-        config.servo.supervisor, period, q0[g.name])
-        for g, m in zip(config.instruments, models, strict=True)]
-    index = {(d.instrument, d.joint.index): k for k, d in enumerate(config.drives)}
-    order = [[index[(n, j)] for j in range(3)] for n in names]
     out = {k: [] for k in ("control", "can", "trip", "record", "late")}
     with tempfile.TemporaryDirectory() as tmp, InProcessRig(
             list(config.drives), config.can, config.sim, initial_q=q0, direct=direct) as rig:
         recording = RunRecording(Path(tmp), names, "", {}, 0.0) if record else None
-        recorder = recording.mcap if recording is not None else None
+        recorder = _Timed(recording.mcap) if recording is not None else None
+        station.recorder = recorder  # the station's own recording path, timed
         fb = rig.group.start()
-        for c, o in zip(controllers, order, strict=True):
-            c.hold_here(fb.positions[o])
-            c.supervisor.enable(0.0)
-            c.supervisor.drives_enabled(0.0)
+        station.start(fb)
+        frame_every = int(round(1 / (FPS * period)))
         start = time.perf_counter()
         for k in range(cycles):
             if paced:
@@ -86,42 +100,38 @@ def _session(config: Config, cycles: int, record: bool, paced: bool,
                 time.sleep(max(0.0, deadline - time.perf_counter()))
                 out["late"].append(time.perf_counter() - deadline)
             t = k * period
-            motor = [fb.positions[o] for o in order]
             recorded = 0.0
-            if k % int(round(1 / (30 * period))) == 0:  # a camera frame (not timed here)
-                for i, (c, tr, n, m) in enumerate(zip(controllers, trackers, names, models,
-                                                      strict=True)):
-                    q_true = rig.bank.true_q(n)
-                    uv, _ = camera.project(m.points(q_true))
-                    prior = motor[names.index(n)] + c.law.offset
-                    e = tr.update(uv, 0.5, prior, t)
-                    c.on_estimate(e, uv)
-                    if recorder is not None:
-                        r0 = time.perf_counter()
-                        recorder.estimate(t, i, e, prior, uv, np.full(3, 0.5))
-                        recorded += time.perf_counter() - r0
+            if k % frame_every == 0:  # a camera frame (not timed here)
+                prior = station.predicted(station.motors(fb))
+                frame = []
+                for n, m, tr, p in zip(names, models, trackers, prior, strict=True):
+                    uv, _ = camera.project(m.points(rig.bank.true_q(n)))
+                    frame.append((tr.update(uv, 0.5, p, t), uv))
+                station.on_frame([e for e, _ in frame], [uv for _, uv in frame])
+                if recorder is not None:
+                    r0 = time.perf_counter()
+                    for i, ((e, uv), p) in enumerate(zip(frame, prior, strict=True)):
+                        recorder.inner.estimate(t, i, e, p, uv, np.full(3, 0.5))
+                    recorded += time.perf_counter() - r0
             samples = teleop.poll(t)
+            true_tips = ([m.tip(q) for m, q in zip(models, station.motors(fb), strict=True)]
+                         if recorder is not None and k % 4 == 0 else None)
             t0 = time.perf_counter()
-            setpoints = np.array(fb.positions)
-            for i, (c, n) in enumerate(zip(controllers, names, strict=True)):
-                s = samples[n]
-                setpoints[order[i]] = c.step(t, s.tip_mm, s.time_s, s.enable, motor[i])
+            cycle = station.step(t, samples, fb, true_tips)
             t1 = time.perf_counter()
+            in_step = 0.0
             if recorder is not None:
-                demand = np.array([setpoints[o] for o in order])
-                true_tips = ([m.tip(q) for m, q in zip(models, motor, strict=True)]
-                             if k % 4 == 0 else None)
-                r0 = time.perf_counter()
-                recorder.cycle(t, demand, np.array(motor), [samples[n].tip_mm for n in names],
-                               true_tips)
-                recorder.supervisors(t, [c.supervisor for c in controllers])
-                out["record"].append(recorded + time.perf_counter() - r0)
+                in_step, recorder.s = recorder.s, 0.0
+                out["record"].append(recorded + in_step)
             t2 = time.perf_counter()
-            fb = rig.group.cycle(setpoints)
+            fb = rig.group.cycle(cycle.setpoints)
+            station.on_feedback(t, fb)
             t3 = time.perf_counter()
-            out["control"].append(t1 - t0)
+            out["control"].append(t1 - t0 - in_step)
             out["can"].append(rig.group.last_cost_s)
             out["trip"].append(t3 - t2)
+        if station.faults:
+            raise BenchFault("; ".join(str(f) for f in station.faults))
         if recording is not None:
             recording.close()
             out["writer"] = [recording.writer_cpu_s / cycles]
@@ -138,7 +148,7 @@ def run(config: Config, cycles: int = 2500, paced_cycles: int = 1000) -> dict:
     without and with the telemetry recorder: what recording adds to the cycle, and to how
     late the cycle starts (the writer thread works between cycles, under the same
     interpreter lock)."""
-    period = config.can.period_s
+    period = config.period_s
     before = reference_us()
     fast = _session(config, cycles, record=False, paced=False, direct=True)
     after = reference_us()  # the bracket around the budget's figure, as close as it can be

@@ -22,10 +22,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from servo.errors import InputError
+from servo.report.plots import line_plot, state_timeline
 from servo.supervisor import ServoState
-
-from .errors import InputError
-from .plots import line_plot, state_timeline
 
 __all__ = ["ReportError", "RunData", "load_run", "write_report"]
 
@@ -114,8 +113,8 @@ def load_run(folder: Path) -> tuple[RunData, dict]:
 def _load_mcap(path: Path) -> RunData:
     """A recording's per-cycle joints, targets and states and its estimates. What only a
     simulation knows (the true tip, the true joints) is NaN unless it was recorded."""
-    from .cdr import CdrReader
-    from .telemetry import metadata, read_messages
+    from servo.record.cdr import CdrReader
+    from servo.record.telemetry import metadata, read_messages
 
     meta = metadata(path) or {}
     messages, _ = read_messages(path)

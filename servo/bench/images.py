@@ -34,11 +34,10 @@ from scipy.stats import mannwhitneyu
 from estimator import InstrumentModel, make_camera
 from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraIntrinsics
-
-from .config import Config
-from .images import ImagePipeline, make_renderer, make_sequence
-from .images import ShapeMismatch as _ShapeMismatch
-from .reference import reference_us
+from servo.app.images import ImagePipeline, make_renderer, make_sequence
+from servo.app.images import ShapeMismatch as _ShapeMismatch
+from servo.app.reference import reference_us
+from servo.config import Config
 
 FRAMES = 300
 PAPER_MM = {"marker": {"x": 1.1, "y": 1.7, "z": 1.5}, "markerless": {"x": 1.5, "y": 1.6, "z": 1.8}}

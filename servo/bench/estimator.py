@@ -27,14 +27,13 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
+from drivers.sim.camera import FPS
 from estimator import InstrumentModel, Tracker, make_camera
 from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraModel
+from servo.app.reference import reference_us
+from servo.config import Config
 
-from .config import Config
-from .reference import reference_us
-
-FPS = 30.0
 FRAMES = 2000  # per instrument, by default
 TARGET_CRLB_RATIO = 1.15
 TARGET_SPEEDUP = 5.0

@@ -33,7 +33,6 @@ import contextlib
 import multiprocessing as mp
 import pickle
 import queue
-import struct
 import threading
 import time
 import traceback
@@ -41,6 +40,10 @@ from pathlib import Path
 
 import can
 import numpy as np
+
+from servo.errors import WorkerError
+
+from .candump import FRAME, CandumpLog, frame_flags
 
 __all__ = ["RunRecording"]
 
@@ -108,58 +111,7 @@ class _Telemetry:
                    np.ravel(sigma_px).tolist(), int(frame)))
 
 
-# a CAN frame in a batch: stamp, identifier, flags (extended, remote, error, received),
-# length, 8 data bytes (a record of packed frames pickles in no time; tuples would not)
-_FRAME = struct.Struct("<dIBB8s")
-_pack = _FRAME.pack
-_EXTENDED, _REMOTE, _ERROR, _RX = 1, 2, 4, 8  # as `frame_flags` makes them
-_ERROR_CLASS = 0x20000080  # candump's error frame: CAN_ERR_FLAG | CAN_ERR_BUSERROR
-
-
-def frame_flags(msg: can.Message) -> int:
-    """A frame's kind, as `_FRAME` packs it (the bits of `_EXTENDED`, `_REMOTE`, `_ERROR`,
-    `_RX`)."""
-    return (msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
-            | msg.is_rx << 3)
-
-
-class CandumpLog:
-    """``can.log`` in candump's ``-L`` format, as python-can's ``.log`` writer has it (and
-    its reader reads), written from the packed frames of a batch: a `can.Message` made for
-    each of them and formatted one by one was a third of the writer's time.
-
-    ``(stamp) channel ID#DATA R|T`` (``T`` sent by the recording side, ``R`` received), the
-    identifier in three hex digits, eight when extended; ``ID#R`` for a remote frame; an
-    error frame as candump's error class ``20000080#DATA``, without a direction. As
-    python-can does, a stamp earlier than the first frame's is written as the first's, and
-    a channel that is a number is named ``canN``."""
-
-    def __init__(self, path: Path, default_channel: str = "vcan0") -> None:
-        self._file = open(path, "w", encoding="ascii")  # noqa: SIM115 - kept for the run
-        self._default = default_channel
-        self._first: float | None = None
-
-    def write(self, packed: bytes, channel: str | int | None) -> None:
-        """The frames `_FRAME`-packed in ``packed``, all on ``channel``."""
-        name = self._default if channel is None else channel
-        if isinstance(name, int) or name.isdigit():
-            name = f"can{name}"
-        lines = []
-        for ts, cid, flags, dlc, data in _FRAME.iter_unpack(packed):
-            if self._first is None:
-                self._first = ts
-            stamp = ts if ts >= self._first else self._first
-            if flags & _ERROR:
-                head, end = f"{_ERROR_CLASS:08X}", "\n"
-            else:
-                head = f"{cid:08X}" if flags & _EXTENDED else f"{cid:03X}"
-                end = " R\n" if flags & _RX else " T\n"
-            body = "R" if flags & _REMOTE else data[:min(dlc, 8)].hex().upper()
-            lines.append(f"({stamp:f}) {name} {head}#{body}{end}")
-        self._file.write("".join(lines))
-
-    def close(self) -> None:
-        self._file.close()
+_pack = FRAME.pack
 
 
 class _CanLog(can.Listener):
@@ -238,7 +190,7 @@ class RunRecording:
 
     def _add(self, item: tuple) -> None:
         if self.closed:
-            raise RuntimeError(f"{self.out_dir}: the recording is closed")
+            raise WorkerError(f"{self.out_dir}: the recording is closed")
         self._batch.append(item)
         self._count += 1
         if self._count >= BATCH_ITEMS or len(self._frames) >= BATCH_FRAMES or \
@@ -273,7 +225,7 @@ class RunRecording:
     def release(self) -> None:
         """A holding writer writes what it holds, and from now on as it goes."""
         if self.closed:
-            raise RuntimeError(f"{self.out_dir}: the recording is closed")
+            raise WorkerError(f"{self.out_dir}: the recording is closed")
         self._check()
         if self.holding:
             self._send()  # what is batched so far goes first
@@ -297,7 +249,7 @@ class RunRecording:
         while not self.ready:
             self._check(wait_s=min(POLL_S, max(0.0, end - time.monotonic())))
             if not self.ready and time.monotonic() >= end:
-                raise RuntimeError(f"recording: the writer did not start within "
+                raise WorkerError(f"recording: the writer did not start within "
                                    f"{timeout_s:g} s")
 
     def _check(self, wait_s: float = 0.0) -> None:
@@ -313,14 +265,14 @@ class RunRecording:
             except (EOFError, OSError):
                 break
             if kind == "error":
-                raise RuntimeError(f"recording failed: {text}")
+                raise WorkerError(f"recording failed: {text}")
             self.ready |= kind == "ready"
             try:
                 waiting = self._status.poll()
             except OSError:
                 waiting = False
         if self._send_error is not None or not self._process.is_alive():
-            raise RuntimeError(f"recording: the writer process is gone (exit code "
+            raise WorkerError(f"recording: the writer process is gone (exit code "
                                f"{self._process.exitcode})")
 
     def close(self) -> None:
@@ -339,11 +291,11 @@ class RunRecording:
             kind = "ready"
             while kind == "ready":  # its start-up's word, if not taken yet
                 if not self._status.poll(CLOSE_TIMEOUT_S):
-                    raise RuntimeError(f"recording: the writer did not finish within "
+                    raise WorkerError(f"recording: the writer did not finish within "
                                        f"{CLOSE_TIMEOUT_S:g} s")
                 kind, value = self._status.recv()
         except (EOFError, OSError):
-            raise RuntimeError(f"recording: the writer process died (exit code "
+            raise WorkerError(f"recording: the writer process died (exit code "
                                f"{self._process.exitcode})") from None
         finally:
             self._process.join(5.0)
@@ -352,7 +304,7 @@ class RunRecording:
             self._data.close()
             self._status.close()
         if kind == "error":
-            raise RuntimeError(f"recording failed: {value}")
+            raise WorkerError(f"recording failed: {value}")
         self.video_frames, self.writer_cpu_s = value
 
     def __enter__(self) -> RunRecording:
@@ -370,7 +322,7 @@ def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metad
     ``hold_max_bytes``), then written in order."""
     import cv2
 
-    from .telemetry import Recorder
+    from servo.record.telemetry import Recorder
 
     out = Path(out_dir)
     mcap = log = video = channel = None

@@ -27,7 +27,7 @@ and its summary as metadata.
 
 The file is chunked (zstd) and flushed at least every ``flush_period_s`` of wall time, so a
 crash of the writer loses at most that much; `read_messages` reads a file cut short. (A run
-that dies leaves its writer process to finish the file: `servo.app.recording`.)
+that dies leaves its writer process to finish the file: `servo.record.recording`.)
 """
 
 from __future__ import annotations
@@ -44,7 +44,8 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
-from .cdr import SCHEMAS, CdrWriter, JointStateTemplate, PointStampedTemplate
+from servo.errors import WorkerError
+from servo.record.cdr import SCHEMAS, CdrWriter, JointStateTemplate, PointStampedTemplate
 
 __all__ = ["JOINTS", "CanLogListener", "Recorder", "attachment", "metadata",
            "read_messages"]
@@ -70,7 +71,7 @@ class Recorder:
     """Writes one run's telemetry to ``path``; ``close()`` (or the context) finishes it.
 
     It writes in the caller's thread. A run's loop does not call it: `RunRecording`
-    (``servo/app/recording.py``) runs it in a process of its own and feeds it batches."""
+    (``servo/record/recording.py``) runs it in a process of its own and feeds it batches."""
 
     def __init__(self, path: Path, names: list[str], config_text: str = "",
                  metadata: dict | None = None, flush_period_s: float = 0.5,
@@ -180,7 +181,7 @@ class Recorder:
 
     def _put(self, fn, *args) -> None:
         if self.closed:
-            raise RuntimeError(f"{self.path}: the recording is closed")
+            raise WorkerError(f"{self.path}: the recording is closed")
         fn(*args)
         self.maybe_flush()
 

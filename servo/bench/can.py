@@ -33,34 +33,15 @@ import numpy as np
 
 from drivers.can.bus import BusConfig, RemoteServer, connect_network, open_bus
 from drivers.can.drive import DriveGroup
+from drivers.can.load import bus_load_percent
 from drivers.sim.rig import InProcessRig
-
-from .config import Config, format_config
-from .errors import EXIT_FAULT
-from .reference import reference_us
+from servo.app.reference import reference_us
+from servo.config import Config, format_config
+from servo.errors import EXIT_FAULT
 
 RATES_HZ = (250, 500, 1000)
 TARGET_LOAD_PERCENT = 60.0
 TARGET_CYCLE_US = 150.0
-
-
-def frame_bits(data_bytes: int) -> int:
-    """Worst-case length of a standard (11-bit) data frame with ``data_bytes`` bytes: 47 bits
-    of frame and interframe space plus the data, and one stuff bit per 4 bits of the 34 + 8n
-    stuffed bits after the first (ISO 11898-1)."""
-    stuffed = 34 + 8 * data_bytes
-    return 47 + 8 * data_bytes + (stuffed - 1) // 4
-
-
-def bus_load_percent(group: DriveGroup, rate_hz: float, heartbeat_ms: int,
-                     bitrate: int) -> float:
-    bits = frame_bits(0)  # SYNC
-    for d in group.drives:
-        bits += frame_bits(d.rpdo[1].size) + frame_bits(d.tpdo[1].size)
-    per_s = bits * rate_hz
-    if heartbeat_ms > 0:
-        per_s += len(group.drives) * frame_bits(1) * 1000.0 / heartbeat_ms
-    return 100.0 * per_s / bitrate
 
 
 def _measure(group: DriveGroup, cycles: int) -> tuple[np.ndarray, np.ndarray]:
@@ -171,7 +152,7 @@ def run(config: Config, cycles: int = 2000, log=print) -> dict:
     return {
         "drives": len(config.drives),
         "bitrate": config.bus.bitrate,
-        "default_rate_hz": config.can.cycle_rate_hz,
+        "default_rate_hz": config.servo.rate_hz,
         "bus_load_percent": loads,
         "cycle_us": {"virtual": _stats(cost_v), "remote": _stats(cost_r),
                      "direct": _stats(cost_d)},

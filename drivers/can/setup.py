@@ -1,0 +1,116 @@
+"""A CiA 402 drive's start-up over SDO: what `DriveGroup.start` does to each node before
+the group is enabled. Every refusal is a `DriveSetupError` naming the node and the object."""
+
+from __future__ import annotations
+
+import struct
+
+import can
+import canopen
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
+from . import cia402
+from .cia402 import MODE_CSP
+from .config import CanSettings, DriveSpec
+from .errors import DriveSetupError
+
+__all__ = ["RPDO_OBJECTS", "TPDO_OBJECTS", "configure", "load_od", "map_pdo", "sdo"]
+
+RPDO_OBJECTS = (0x6040, 0x607A)  # controlword, target position
+TPDO_OBJECTS = (0x6041, 0x6064, 0x6061)  # statusword, position actual, mode display
+_REQUIRED = (0x1000, 0x1017, 0x1400, 0x1600, 0x1800, 0x1A00, 0x6060, 0x6502) + RPDO_OBJECTS \
+    + TPDO_OBJECTS
+_FORMATS = {8: "bB", 16: "hH", 32: "iI"}
+
+
+def configure(network: canopen.Network, d, settings: CanSettings, on_tpdo) -> None:
+    """One drive ``d`` checked and set up for CSP, by SDO, in NMT PRE-OPERATIONAL: its object
+    dictionary, device type and modes, heartbeat, following-error window, RPDO1 and TPDO1
+    (``on_tpdo(cob_id, data, timestamp)`` gets the TPDO), mode 8 read back."""
+    od, label = d.node.object_dictionary, d.spec.label
+    for index in _REQUIRED:
+        if index not in od:
+            raise DriveSetupError(f"{label}: object 0x{index:04X} is missing from the "
+                                  f"object dictionary {settings.eds_path}")
+    for index in RPDO_OBJECTS + TPDO_OBJECTS:
+        if not od[index].pdo_mappable:
+            raise DriveSetupError(f"{label}: object 0x{index:04X} ({od[index].name}) is "
+                                  f"not PDO-mappable in {settings.eds_path}")
+    device_type = sdo(d, settings, 0x1000)
+    if device_type & 0xFFFF != 402:
+        raise DriveSetupError(f"{label}: object 0x1000 (device type) = 0x{device_type:08X}"
+                              ": not a CiA 402 drive (wrong node id?)")
+    if not sdo(d, settings, 0x6502) & cia402.SUPPORTS_CSP_BIT:
+        raise DriveSetupError(f"{label}: object 0x6502 (supported drive modes) lacks "
+                              "cyclic synchronous position")
+    sdo(d, settings, 0x1017, settings.heartbeat_period_ms)
+    window = d.spec.following_error_window_counts
+    if window is not None:
+        for index, value in ((0x6065, window), (0x6066, d.spec.following_error_timeout_ms)):
+            if index not in od:
+                raise DriveSetupError(f"{label}: object 0x{index:04X} is missing from the "
+                                      f"object dictionary {settings.eds_path}")
+            sdo(d, settings, index, value)
+    if d.node.nmt.state != "PRE-OPERATIONAL":
+        raise DriveSetupError(f"{label}: PDOs are configured in NMT PRE-OPERATIONAL, the "
+                              f"node is {d.node.nmt.state}")
+    d.rpdo = map_pdo(network, d, d.node.rpdo[1], 0x200, RPDO_OBJECTS)
+    d.rpdo_message = can.Message(arbitration_id=d.rpdo[0], is_extended_id=False,
+                                 data=bytes(d.rpdo[1].size))
+    d.tpdo = map_pdo(network, d, d.node.tpdo[1], 0x180, TPDO_OBJECTS)
+    network.subscribe(d.tpdo[0], on_tpdo)
+    sdo(d, settings, 0x6060, MODE_CSP)
+    shown = sdo(d, settings, 0x6061)
+    if shown != MODE_CSP:
+        raise DriveSetupError(f"{label}: refused mode {MODE_CSP} (cyclic synchronous "
+                              f"position): object 0x6061 (mode display) = {shown}")
+
+def map_pdo(network: canopen.Network, d, pdo, base: int, objects) -> tuple[int, struct.Struct]:
+    """``pdo`` mapped to ``objects``, synchronous, saved; its precompiled decoder."""
+    pdo.clear()
+    fmt = "<"
+    for index in objects:
+        var = pdo.add_variable(index)
+        signed = var.od.data_type in (canopen.objectdictionary.INTEGER8,
+                                      canopen.objectdictionary.INTEGER16,
+                                      canopen.objectdictionary.INTEGER32)
+        fmt += _FORMATS[var.length][0 if signed else 1]
+    pdo.cob_id = base + d.spec.node_id
+    pdo.trans_type = 1  # synchronous, every SYNC
+    pdo.enabled = True
+    try:
+        pdo.save()
+    except SdoCommunicationError as exc:
+        raise DriveSetupError(f"{d.spec.label}: no answer while writing the PDO mapping "
+                              f"0x{pdo.map_array.od.index:04X}: {exc}") from None
+    except SdoAbortedError as exc:
+        raise DriveSetupError(f"{d.spec.label}: PDO mapping 0x{pdo.map_array.od.index:04X} "
+                              f"refused: {exc}") from None
+    # our own decoder replaces canopen's per-variable one on the cyclic path
+    network.unsubscribe(pdo.cob_id, pdo.on_message)
+    return pdo.cob_id, struct.Struct(fmt)
+
+def sdo(d, settings: CanSettings, index: int, value: int | None = None) -> int:
+    """SDO read (value None) or write of a variable, with the node and object named."""
+    name = d.node.object_dictionary[index].name
+    op = "read" if value is None else "write"
+    try:
+        if value is None:
+            return d.node.sdo[index].raw
+        d.node.sdo[index].raw = value
+        return value
+    except SdoCommunicationError:
+        raise DriveSetupError(
+            f"{d.spec.label}: no answer to SDO {op} of 0x{index:04X} ({name}) within "
+            f"{settings.sdo_timeout_s:g} s") from None
+    except SdoAbortedError as exc:
+        raise DriveSetupError(f"{d.spec.label}: SDO {op} of 0x{index:04X} ({name}) "
+                              f"refused: {exc}") from None
+
+
+def load_od(settings: CanSettings, spec: DriveSpec):
+    try:
+        return canopen.import_od(str(settings.eds_path), spec.node_id)
+    except (OSError, ValueError, KeyError) as exc:
+        raise DriveSetupError(f"{spec.label}: cannot read the EDS {settings.eds_path}: "
+                              f"{exc}") from None

@@ -1,0 +1,180 @@
+"""The simulation's figures: tracking against the targets (the open-loop run beside it),
+steps' settling and overshoot, the loop, the camera, the CAN bus; the summary printed against
+the targets, and the files of ``out/``."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from servo.config import Config
+from servo.report.page import write_report
+from servo.supervisor import ServoState
+
+__all__ = ["print_summary", "report", "write_outputs"]
+
+SETTLE_MM = 0.5
+EXCLUDE_AFTER_STEP_S = 1.0
+
+
+def _rms(e: np.ndarray) -> dict:
+    if e.size == 0:
+        return {"x": math.nan, "y": math.nan, "z": math.nan, "3d": math.nan}
+    r = np.sqrt(np.mean(e ** 2, axis=0))
+    return {"x": float(r[0]), "y": float(r[1]), "z": float(r[2]),
+            "3d": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))}
+
+
+def _continuous(t: np.ndarray, script) -> np.ndarray:
+    mask = t >= script.hold_s + 1.0
+    for ts, _ in script.step_events:
+        mask &= ~((t >= ts) & (t < ts + EXCLUDE_AFTER_STEP_S))
+    return mask
+
+
+def _steps(t, true, target, script) -> tuple[list, list]:
+    settling, overshoot = [], []
+    events = script.step_events
+    ends = [ts for ts, _ in events[1:]] + [t[-1] + 1e-9] if events else []
+    for (ts, jump), te in zip(events, ends, strict=True):
+        w = (t >= ts) & (t < te)
+        size = float(np.linalg.norm(jump))
+        if w.sum() < 2:
+            continue
+        err = np.linalg.norm(true[w] - target[w], axis=1)
+        outside = np.nonzero(err >= SETTLE_MM)[0]
+        settled_at = 0 if outside.size == 0 else outside[-1] + 1
+        settling.append(float(t[w][settled_at] - ts) if settled_at < w.sum() else math.inf)
+        if size == 0.0:
+            continue
+        before = target[max(np.searchsorted(t, ts) - 1, 0)]
+        progress = (true[w] - before) @ (jump / size)
+        overshoot.append(float(max(0.0, progress.max() - size) / size * 100.0))
+    return settling, overshoot
+
+
+def report(config: Config, closed: dict, open_loop: dict | None) -> dict:
+    t = closed["log"]["t"]
+    out = {"sim_time_s": closed["sim_s"], "wall_time_s": closed["wall_s"],
+           "realtime_factor": closed["sim_s"] / max(closed["wall_s"], 1e-9),
+           "camera": closed["camera"], "script": closed["script"],
+           "realtime": closed["realtime"], "teleop": closed["teleop"], "instruments": []}
+    for i, name in enumerate(closed["names"]):
+        script = closed["scripts"][name]
+        true, target = closed["log"]["true"][:, i], closed["log"]["target"][:, i]
+        mask = _continuous(t, script) & np.all(np.isfinite(target), axis=1)
+        err = true[mask] - target[mask]
+        est = [(e[3] - e[4]) for e in closed["estimates"] if e[1] == i and e[2]]
+        all_est = [e for e in closed["estimates"] if e[1] == i]
+        settling, overshoot = _steps(t, true, target, script)
+        entry = {"name": name, "tracking_rms_mm": _rms(err),
+                 "max_tracking_error_mm": float(np.max(np.linalg.norm(err, axis=1)))
+                 if err.size else math.nan,
+                 "estimation_rms_mm": _rms(np.array(est).reshape(-1, 3)),
+                 "estimate_valid_fraction": float(np.mean([e[2] for e in all_est]))
+                 if all_est else math.nan,
+                 "settling_time_s": max(settling) if settling else math.nan,
+                 "settling_times_s": settling,
+                 "overshoot_percent": max(overshoot) if overshoot else math.nan,
+                 "roll_scaled_cycles": closed["controllers"][i].roll_scaled,
+                 "model_carried_frames": closed["controllers"][i].confirmed_only,
+                 "unreachable_targets": closed["controllers"][i].law.unreachable}
+        if open_loop is not None:
+            ot = open_loop["log"]["true"][:, i]
+            otg = open_loop["log"]["target"][:, i]
+            entry["open_loop_rms_mm"] = _rms(ot[mask] - otg[mask])
+        out["instruments"].append(entry)
+    s = closed["stats"]
+    out["loop"] = {"rate_hz": s.rate_hz, "cycles": s.cycles, "overruns": s.overruns,
+                   "cycle_compute_us": s.compute_us, "jitter_us": s.jitter_us}
+    lat = np.array(closed["estimator_latency_s"]) * 1e3
+    out["estimator"] = {"frames": int(len(lat)),
+                        "latency_ms": {"median": float(np.median(lat)) if lat.size else 0.0,
+                                       "p99": float(np.percentile(lat, 99)) if lat.size else 0.0}}
+    out["can"] = closed["can"]
+    out["faults"] = [str(f) for f in closed["faults"]]
+    return out
+
+
+def write_outputs(out_dir: Path, rep: dict, closed: dict) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "report.json").write_text(json.dumps(rep, indent=2))
+    log = closed["log"]
+    states = list(ServoState)
+    with open(out_dir / "telemetry.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t_s", "instrument", "state", "target_x_mm", "target_y_mm", "target_z_mm",
+                    "tip_x_mm", "tip_y_mm", "tip_z_mm", "motor_q1_mm", "motor_q2_rad",
+                    "motor_q3_rad", "setpoint_q1_mm", "setpoint_q2_rad", "setpoint_q3_rad",
+                    "true_q1_mm", "true_q2_rad", "true_q3_rad"])
+        for k in range(len(log["t"])):
+            for i, name in enumerate(closed["names"]):
+                w.writerow([f"{log['t'][k]:.4f}", name, states[log["state"][k, i]].value,
+                            *(f"{v:.4f}" for v in log["target"][k, i]),
+                            *(f"{v:.4f}" for v in log["true"][k, i]),
+                            *(f"{v:.5f}" for v in log["motor"][k, i]),
+                            *(f"{v:.5f}" for v in log["setpoint"][k, i]),
+                            *(f"{v:.5f}" for v in log["true_q"][k, i])])
+    with open(out_dir / "estimates.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["capture_time_s", "instrument", "valid", "est_x_mm", "est_y_mm", "est_z_mm",
+                    "true_x_mm", "true_y_mm", "true_z_mm"])
+        for capture, i, valid, est, true in closed["estimates"]:
+            w.writerow([f"{capture:.4f}", closed["names"][i], int(valid),
+                        *(f"{v:.4f}" for v in est), *(f"{v:.4f}" for v in true)])
+    write_report(out_dir)
+
+
+def print_summary(rep: dict) -> None:
+    print(f"\nclosed-loop simulation: {rep['sim_time_s']:.1f} s simulated in "
+          f"{rep['wall_time_s']:.1f} s ({rep['realtime_factor']:.1f}x real time)")
+    print(f"\n{'tip [mm]':<14}{'tracking RMS 3d':>16}{'open loop 3d':>14}{'estimation 3d':>15}"
+          f"{'max err':>9}{'valid':>8}{'settle s':>10}{'overshoot':>11}")
+    for e in rep["instruments"]:
+        ol = e.get("open_loop_rms_mm", {}).get("3d", math.nan)
+        print(f"{e['name']:<14}{e['tracking_rms_mm']['3d']:>16.3f}{ol:>14.3f}"
+              f"{e['estimation_rms_mm']['3d']:>15.3f}{e['max_tracking_error_mm']:>9.2f}"
+              f"{100 * e['estimate_valid_fraction']:>7.1f}%{e['settling_time_s']:>10.2f}"
+              f"{e['overshoot_percent']:>10.1f}%")
+    lp = rep["loop"]
+    print(f"\nloop {lp['rate_hz']:.0f} Hz, {lp['cycles']} cycles, {lp['overruns']} overruns, "
+          f"compute median {lp['cycle_compute_us']['median']:.0f} us (p99 "
+          f"{lp['cycle_compute_us']['p99']:.0f}); estimator {rep['estimator']['frames']} frames, "
+          f"{rep['estimator']['latency_ms']['median']:.2f} ms median; CAN "
+          f"{rep['can']['bus_load_percent']:.1f} % load, {rep['can']['errors']} errors; faults: "
+          f"{len(rep['faults'])}")
+    ok = lambda c: "ok" if c else "MISSED"  # noqa: E731
+    print(f"\n{'target':<50}{'measured':>10}  status")
+    for e in rep["instruments"]:
+        r = e["tracking_rms_mm"]["3d"]
+        ol = e.get("open_loop_rms_mm", {}).get("3d", math.nan)
+        print(f"{e['name'] + ': tracking RMS <= 0.5 mm (3d)':<50}{r:>8.3f}mm  {ok(r <= 0.5)}")
+        if math.isfinite(ol):
+            print(f"{e['name'] + ': <= 10 % of open loop':<50}{100 * r / ol:>9.1f}%  "
+                  f"{ok(r <= 0.1 * ol)}")
+        if not e["settling_times_s"]:
+            print(f"{e['name'] + ': steps':<50}{'none':>10}  -")
+            continue
+        st = e["settling_time_s"]
+        shown = f"{st:>9.2f}s" if math.isfinite(st) else f"{'never':>10}"
+        print(f"{e['name'] + ': step settles within 0.5 mm in <= 0.6 s':<50}"
+              f"{shown}  {ok(st <= 0.6)}")
+        print(f"{e['name'] + ': overshoot <= 10 %':<50}{e['overshoot_percent']:>9.1f}%  "
+              f"{ok(e['overshoot_percent'] <= 10)}")
+    if not rep["realtime"]:
+        need = 2.0 if rep["camera"] == "render" else 10.0
+        label = f"simulation >= {need:g}x real time ({rep['camera']} camera)"
+        print(f"{label:<50}{rep['realtime_factor']:>9.1f}x  "
+              f"{ok(rep['realtime_factor'] >= need)}")
+        if "reference_us" in rep:
+            ref = rep["reference_us"]
+            print(f"  this machine now: a fixed reference work took {ref['before']:.0f} us "
+                  f"before the run and {ref['after']:.0f} us after (as `bench servo` prints "
+                  f"it)")
+        if rep.get("recorded"):
+            print("  recorded as it ran (telemetry.mcap, can.log, annotated.mp4), in the loop's "
+                  "time: --no-record times the simulation alone")

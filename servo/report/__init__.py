@@ -1,0 +1,1 @@
+"""A run's report: its files read back (`page.load_run`), the plots, the one-page HTML."""
