@@ -136,11 +136,11 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     duration = opts.duration_s or getattr(teleop, "duration_s", UDP_DEFAULT_S)
     cycles = int(round(duration / period))
     frames_rx = _Counter()
-    n = len(names)
-    log = {"t": np.zeros(cycles), "target": np.zeros((cycles, n, 3)),
-           "true": np.zeros((cycles, n, 3)), "setpoint": np.zeros((cycles, n, 3)),
-           "motor": np.zeros((cycles, n, 3)), "state": np.zeros((cycles, n), int),
-           "true_q": np.zeros((cycles, n, 3)), "offset": np.zeros((cycles, n, 3))}
+    rows = (cycles, len(names), 3)  # per cycle, instrument and axis
+    log = {"t": np.zeros(cycles), "target": np.zeros(rows), "true": np.zeros(rows),
+           "setpoint": np.zeros(rows), "motor": np.zeros(rows),
+           "state": np.zeros(rows[:2], int), "true_q": np.zeros(rows),
+           "offset": np.zeros(rows)}
     estimates, est_latency = [], []
     queue: list[tuple[float, float, list]] = []  # (release, capture time, encoders)
     state_codes = {s: i for i, s in enumerate(ServoState)}

@@ -55,20 +55,19 @@ class _Timed:
     def __init__(self, inner) -> None:
         self.inner, self.s = inner, 0.0
 
-    def cycle(self, *args) -> None:
+    def _timed(self, method, *args) -> None:
         t0 = time.perf_counter()
-        self.inner.cycle(*args)
+        method(*args)
         self.s += time.perf_counter() - t0
+
+    def cycle(self, *args) -> None:
+        self._timed(self.inner.cycle, *args)
 
     def supervisors(self, *args) -> None:
-        t0 = time.perf_counter()
-        self.inner.supervisors(*args)
-        self.s += time.perf_counter() - t0
+        self._timed(self.inner.supervisors, *args)
 
     def event(self, *args) -> None:
-        t0 = time.perf_counter()
-        self.inner.event(*args)
-        self.s += time.perf_counter() - t0
+        self._timed(self.inner.event, *args)
 
 
 def _session(config: Config, cycles: int, record: bool, paced: bool,
