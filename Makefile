@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: sim test lint bench figures clean
+.PHONY: sim test lint bench figures config-docs clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -33,6 +33,10 @@ figures: $(STAMP)
 	$(BIN)/endoservo sim --quiet --out out/sim
 	mkdir -p .github/readme
 	cp out/sim/view.png out/sim/tip_left.png .github/readme/
+
+# configs/README.md's key tables, made again from the keys' declarations (a test checks them).
+config-docs: $(STAMP)
+	$(BIN)/python -m servo.config.reference configs/README.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -3,15 +3,17 @@ and the node ids: one `DriveSpec` per joint of every instrument."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from drivers.can.bus import INTERFACES, BusConfig
 from drivers.can.config import CanSettings, DriveSpec, JointKind
 from drivers.can.errors import CanError
 
+from .keys import Key, build, read_keys
 from .reader import MISSING, Table, is_number, show
 
-__all__ = ["JOINT_DEFAULTS", "JOINT_UNITS", "read_can"]
+__all__ = ["CAN_KEYS", "JOINT_DEFAULTS", "JOINT_KEYS", "JOINT_UNITS", "default_can", "read_can"]
 
 JOINT_DEFAULTS = {
     JointKind.INSERTION: dict(gear_ratio=16.0, lead_mm_per_rev=2.0, max_speed_rpm=8000.0,
@@ -22,59 +24,146 @@ JOINT_DEFAULTS = {
 }
 JOINT_UNITS = {JointKind.INSERTION: "mm", JointKind.ROLL: "rad", JointKind.BENDING: "rad"}
 
+EDS_DEFAULT = "drives/endoservo_csp_drive.eds"
+
+CAN_KEYS = (
+    Key("interface", "", 'python-can interface: `"virtual"` (in-process), `"socketcan"`, '
+        '`"remote"` (python-can-remote)', "bus.interface", kind="choice", choices=INTERFACES),
+    Key("channel", "", 'virtual: a name; socketcan: `"vcan0"`, `"can0"`; remote: '
+        '`"ws://127.0.0.1:PORT/"`', "bus.channel", kind="string"),
+    Key("bitrate", "bit/s", "bus bitrate (the bus-load figures use it)", "bus.bitrate",
+        kind="integer", lo=10_000, hi=1_000_000),
+    Key("allow_non_loopback", "", "a remote channel must name a loopback host unless this is "
+        "true", "bus.allow_non_loopback", kind="bool"),
+    Key("eds", "path", "the drives' EDS, relative to the config file", kind="string",
+        default="drives/endoservo_csp_drive.eds"),
+    Key("heartbeat_period_ms", "ms", "producer heartbeat time written to every drive "
+        "(0x1017); 0 = off", "can.heartbeat_period_ms", kind="integer", lo=0, hi=10_000),
+    Key("heartbeat_timeout_ms", "ms", "a drive silent this long is a fault "
+        "(`HEARTBEAT_LOST`)", "can.heartbeat_timeout_ms", lo=1, hi=60_000),
+    Key("feedback_timeout_ms", "ms", "how long a cycle waits for the TPDOs after SYNC",
+        "can.feedback_timeout_ms", lo=0.1, hi=1000),
+    Key("max_missed_feedback", "cycles", "this many cycles in a row without a drive's TPDO is "
+        "a fault (`FEEDBACK_MISSING`)", "can.max_missed_feedback", kind="integer", lo=1,
+        hi=10_000),
+    Key("sdo_timeout_s", "s", "SDO answer timeout at start-up; a node that does not answer is "
+        "named in the error", "can.sdo_timeout_s", lo=0.01, hi=60),
+    Key("log", "path", 'candump `.log` of all traffic (python-can `Logger`); `""` = none',
+        kind="custom", default=""),
+    Key("encoder_counts_per_rev", "counts", "motor encoder resolution (quadrature counts per "
+        "motor revolution)", "drive.encoder_counts_per_rev", kind="integer", lo=1, hi=2**24,
+        default=4096),
+    Key("following_error_timeout_ms", "ms", "written to 0x6066",
+        "drive.following_error_timeout_ms", kind="integer", lo=1, hi=60_000, default=20),
+)
+
+_JOINT_DOCS = {
+    "gear_ratio": ("", 1e6, "motor turns per output turn"),
+    "lead_mm_per_rev": ("mm", 1e4, "lead screw advance per output turn"),
+    "tendon_offset_mm": ("mm", 1e4, "tendon distance from the neutral axis: it shortens by "
+                                    "`offset × q3`"),
+    "pulley_radius_mm": ("mm", 1e4, "the pulley that winds the tendon"),
+    "max_speed_rpm": ("rpm", 1e6, "motor speed limit (the simulated drive's)"),
+    "following_error_window": ("", 1e6, "written to 0x6065 in counts; a drive beyond it for "
+                                        "the timeout faults with EMCY 0x8611"),
+}
+
+
+def _joint_keys(kind: JointKind) -> tuple[Key, ...]:
+    keys = []
+    for attr, (unit, hi, doc) in _JOINT_DOCS.items():
+        if attr not in JOINT_DEFAULTS[kind]:
+            continue
+        name = attr
+        if attr == "following_error_window":
+            unit = JOINT_UNITS[kind]
+            name = f"{attr}_{unit}"
+        keys.append(Key(name, unit, doc, attr, lo=0, hi=hi,
+                        lo_open=True, default=JOINT_DEFAULTS[kind][attr]))
+    return tuple(keys)
+
+
+JOINT_KEYS = {kind: _joint_keys(kind) for kind in JointKind}
+
+
+def default_can(rate_hz: float) -> dict:
+    """The ``[can]`` section's settings before the file: the bus, the drive group's timing
+    (its EDS path and each drive's own keys come from the keys' declared defaults)."""
+    return {"bus": BusConfig(),
+            "can": CanSettings(eds_path=Path(EDS_DEFAULT), period_s=1.0 / rate_hz)}
+
 
 def read_can(t: Table, source: Path, instruments, names: list[str],
              rate_hz: float) -> tuple | None:
     """``names``: every instrument name the file gives, valid instrument or not, so that a
     broken instrument does not turn its node ids into unknown keys. ``rate_hz``: the
     control rate (``[servo] rate_hz``), the SYNC's."""
-    interface = t.string("interface", INTERFACES, default="virtual")
-    channel = t.string("channel", default="endoservo")
-    bitrate = t.number("bitrate", "bit/s", 10_000, 1_000_000, integer=True, default=1_000_000)
-    non_loopback = t.raw("allow_non_loopback", default=False)
-    if not isinstance(non_loopback, bool):
-        t.error("allow_non_loopback", non_loopback, "true or false")
-    eds = t.string("eds", default="drives/endoservo_csp_drive.eds")
+    base = default_can(rate_hz)
+    v = read_keys(t, CAN_KEYS, base)
     if "cycle_rate_hz" in t.data:  # the key of earlier releases: said where it went
         t.used.add("cycle_rate_hz")
         t.errors.append(f"{t.source}: can.cycle_rate_hz = {show(t.data['cycle_rate_hz'])}: "
                         "moved: the control rate is [servo] rate_hz")
-    hb = t.number("heartbeat_period_ms", "ms", 0, 10_000, integer=True, default=50)
-    hb_timeout = t.number("heartbeat_timeout_ms", "ms", 1, 60_000, default=125.0)
-    fb_timeout = t.number("feedback_timeout_ms", "ms", 0.1, 1000, default=20.0)
-    missed = t.number("max_missed_feedback", "cycles", 1, 10_000, integer=True, default=5)
-    sdo_timeout = t.number("sdo_timeout_s", "s", 0.01, 60, default=0.5)
     log_path = t.raw("log", default="")
     if not isinstance(log_path, str):
         t.error("log", log_path, 'a candump .log path, or "" for none')
         log_path = None
-    cpr = t.number("encoder_counts_per_rev", "counts", 1, 2**24, integer=True, default=4096)
-    fe_timeout = t.number("following_error_timeout_ms", "ms", 1, 60_000, integer=True,
-                          default=20)
-    joints = {}
-    jt = t.table("joints") if "joints" in t.data else Table({}, t.key("joints"), t.source,
-                                                           t.errors)
-    for kind, defaults in JOINT_DEFAULTS.items():
-        sub = jt.table(kind.value) if kind.value in jt.data else Table(
-            {}, jt.key(kind.value), t.source, t.errors)
-        unit = JOINT_UNITS[kind]
-        values = {"gear_ratio": sub.number("gear_ratio", "", 0, 1e6, lo_open=True,
-                                           default=defaults["gear_ratio"]),
-                  "max_speed_rpm": sub.number("max_speed_rpm", "rpm", 0, 1e6, lo_open=True,
-                                              default=defaults["max_speed_rpm"]),
-                  "following_error_window": sub.number(
-                      f"following_error_window_{unit}", unit, 0, 1e6, lo_open=True,
-                      default=defaults["following_error_window"])}
-        for key in ("lead_mm_per_rev", "tendon_offset_mm", "pulley_radius_mm"):
-            if key in defaults:
-                values[key] = sub.number(key, "mm", 0, 1e4, lo_open=True, default=defaults[key])
-        sub.finish()
-        joints[kind] = values
-    if "joints" in t.data:
-        jt.finish()
+    joints = _read_joints(t)
     nt = t.table("nodes") if "nodes" in t.data else None
     t.finish()
-    node_ids = {}
+    node_ids, nodes_ok = _read_nodes(t, nt, instruments, names)
+    if v is None or log_path is None or any(j is None for j in joints.values()):
+        return None
+    if not nodes_ok:
+        return None
+    section = build(base, tuple(k for k in CAN_KEYS if k.attr and k.attr[:4] in ("bus.", "can.")),
+                    v)
+    bus = section["bus"]
+    if bus.interface == "remote":
+        try:
+            bus.remote_address()
+        except CanError as exc:
+            t.error("channel", bus.channel, f"a loopback ws://HOST:PORT/ address ({exc})")
+            return None
+    folder = source.parent if source.suffix else Path.cwd()
+    settings = dataclasses.replace(
+        section["can"], eds_path=(folder / v["eds"]).resolve(),
+        log_path=(folder / log_path).resolve() if log_path else None)
+    drives = []
+    for g in instruments:
+        for kind in JointKind:
+            drives.append(DriveSpec(
+                node_id=node_ids[g.name][kind.index], instrument=g.name, joint=kind,
+                lower=g.limits.lower[kind.index], upper=g.limits.upper[kind.index],
+                encoder_counts_per_rev=v["encoder_counts_per_rev"],
+                following_error_timeout_ms=v["following_error_timeout_ms"],
+                **joints[kind]))
+    return bus, settings, tuple(drives)
+
+
+
+def _read_joints(t: Table) -> dict[JointKind, dict | None]:
+    """``[can.joints.KIND]``: each joint's transmission, by its `DriveSpec` field names."""
+    joints: dict[JointKind, dict | None] = {}
+    jt = t.table("joints") if "joints" in t.data else Table({}, t.key("joints"), t.source,
+                                                           t.errors)
+    for kind in JointKind:
+        sub = jt.table(kind.value) if kind.value in jt.data else Table(
+            {}, jt.key(kind.value), t.source, t.errors)
+        jv = read_keys(sub, JOINT_KEYS[kind])
+        joints[kind] = None if jv is None else {
+            k.attr: jv[k.name] for k in JOINT_KEYS[kind] if k.attr is not None}
+        sub.finish()
+    if "joints" in t.data:
+        jt.finish()
+    return joints
+
+
+def _read_nodes(t: Table, nt: Table | None, instruments,
+                names: list[str]) -> tuple[dict[str, tuple], bool]:
+    """``[can.nodes]``: each instrument's node ids (1, 2, 3 for the first by default), and
+    whether they and the instruments are all sound."""
+    node_ids: dict[str, tuple] = {}
     for k, name in enumerate(names):
         if nt is None:
             node_ids[name] = (3 * k + 1, 3 * k + 2, 3 * k + 3)
@@ -94,33 +183,4 @@ def read_can(t: Table, source: Path, instruments, names: list[str],
     flat = [i for ids in node_ids.values() for i in ids]
     if len(set(flat)) != len(flat):
         t.error("nodes", flat, "unique node ids")
-    parts = (interface, channel, bitrate, eds, hb, hb_timeout, fb_timeout, missed,
-             sdo_timeout, cpr, fe_timeout, log_path)
-    if any(p is None for p in parts) or any(v is None for j in joints.values()
-                                            for v in j.values()):
-        return None
-    if len(node_ids) != len(names) or not instruments_ok:
-        return None
-    bus = BusConfig(interface, channel, bitrate, bool(non_loopback))
-    if interface == "remote":
-        try:
-            bus.remote_address()
-        except CanError as exc:
-            t.error("channel", channel, f"a loopback ws://HOST:PORT/ address ({exc})")
-            return None
-    base = source.parent if source.suffix else Path.cwd()
-    settings = CanSettings(eds_path=(base / eds).resolve(), period_s=1.0 / rate_hz,
-                           heartbeat_period_ms=hb, heartbeat_timeout_ms=hb_timeout,
-                           feedback_timeout_ms=fb_timeout, max_missed_feedback=missed,
-                           sdo_timeout_s=sdo_timeout,
-                           log_path=(base / log_path).resolve() if log_path else None)
-    drives = []
-    for g in instruments:
-        for kind in JointKind:
-            drives.append(DriveSpec(
-                node_id=node_ids[g.name][kind.index], instrument=g.name, joint=kind,
-                lower=g.limits.lower[kind.index], upper=g.limits.upper[kind.index],
-                encoder_counts_per_rev=cpr, following_error_timeout_ms=fe_timeout,
-                **joints[kind]))
-    return bus, settings, tuple(drives)
-
+    return node_ids, len(node_ids) == len(names) and instruments_ok

@@ -13,29 +13,48 @@ from estimator.errors import EstimatorError
 from estimator.markers import PALETTE, MarkerSet, MarkerSpec
 from estimator.se3 import is_rotation, rotation_from_euler_xyz, transform
 
+from .keys import REQUIRED, Key, build, read_keys
 from .reader import Table, is_number, show
 
-__all__ = ["read_camera", "read_instrument", "read_markers", "read_tracker"]
+__all__ = ["CAMERA_KEYS", "INSTRUMENT_KEYS", "MARKERS_KEYS", "TRACKER_KEYS", "default_tracker",
+           "read_camera", "read_instrument", "read_markers", "read_tracker"]
 
 _DISTORTION_TERMS = {"pinhole": 5, "fisheye": 4}
 
 
+CAMERA_KEYS = (
+    Key("model", "", '`"fisheye"` (Kannala–Brandt, as `cv2.fisheye`; wide-angle endoscopes) '
+        "or `\"pinhole\"` (OpenCV's `projectPoints` model)", "model", kind="choice",
+        choices=tuple(_DISTORTION_TERMS), default=REQUIRED),
+    Key("width_px", "pixels", "sensor width", "width_px", kind="integer", lo=16, hi=16384,
+        default=REQUIRED),
+    Key("height_px", "pixels", "sensor height", "height_px", kind="integer", lo=16, hi=16384,
+        default=REQUIRED),
+    Key("fx_px", "pixels", "focal length along x", "fx_px", lo=0, hi=1e5, lo_open=True,
+        default=REQUIRED),
+    Key("fy_px", "pixels", "focal length along y", "fy_px", lo=0, hi=1e5, lo_open=True,
+        default=REQUIRED),
+    Key("cx_px", "pixels", "principal point x, from 0 to `width_px`", "cx_px", lo=0,
+        hi="width_px", default=REQUIRED),
+    Key("cy_px", "pixels", "principal point y, from 0 to `height_px`", "cy_px", lo=0,
+        hi="height_px", default=REQUIRED),
+    Key("distortion", "", "fisheye: `[k1, k2, k3, k4]`; pinhole: `[k1, k2, p1, p2, k3]`. "
+        "Must be one-to-one out to the image corners", "distortion", kind="custom",
+        default=REQUIRED),
+)
+
+
 def read_camera(t: Table) -> CameraIntrinsics | None:
-    model = t.string("model", tuple(_DISTORTION_TERMS))
-    width = t.number("width_px", "pixels", 16, 16384, integer=True)
-    height = t.number("height_px", "pixels", 16, 16384, integer=True)
-    fx = t.number("fx_px", "pixels", 0, 1e5, lo_open=True)
-    fy = t.number("fy_px", "pixels", 0, 1e5, lo_open=True)
-    cx = t.number("cx_px", "pixels", 0, width or math.inf)
-    cy = t.number("cy_px", "pixels", 0, height or math.inf)
-    n_terms = _DISTORTION_TERMS.get(model or "", 0)
+    v = read_keys(t, CAMERA_KEYS)
+    model = t.data.get("model") if v is None else v["model"]
+    n_terms = _DISTORTION_TERMS.get(model, 0) if isinstance(model, str) else 0
     names = "(k1, k2, p1, p2, k3)" if model == "pinhole" else "(k1, k2, k3, k4)"
     distortion = t.vector("distortion", n_terms, names) if n_terms else t.raw("distortion")
     t.finish()
-    parts = (model, width, height, fx, fy, cx, cy, distortion)
-    if any(p is None for p in parts) or not n_terms:
+    if v is None or distortion is None or not n_terms:
         return None
-    intrinsics = CameraIntrinsics(model, width, height, fx, fy, cx, cy, distortion)
+    intrinsics = CameraIntrinsics(v["model"], v["width_px"], v["height_px"], v["fx_px"],
+                                  v["fy_px"], v["cx_px"], v["cy_px"], distortion)
     try:
         camera = make_camera(intrinsics)
     except EstimatorError as exc:
@@ -75,13 +94,30 @@ def _exit_pose(t: Table) -> np.ndarray | None:
     return transform(R, np.array(position))
 
 
+INSTRUMENT_KEYS = (
+    Key("name", "", "the instrument's name in logs, CSV and reports", "name", kind="string",
+        default=REQUIRED),
+    Key("bending_length_mm", "mm", "arc length L of the constant-curvature bending section",
+        "bending_length_mm", lo=0, hi=500, lo_open=True, default=REQUIRED),
+    Key("distal_length_mm", "mm", "length of the rigid distal part after the bend",
+        "distal_length_mm", lo=0, hi=500, default=REQUIRED),
+    Key("tip_offset_mm", "mm", "point C (the tip marker, \"the tip\") along the distal part "
+        "from the end of the bend, from 0 to `distal_length_mm`", "tip_offset_mm", lo=0,
+        hi="distal_length_mm", default=REQUIRED),
+    Key("b_offset_mm", "mm", "point B along the distal part, from 0 to `tip_offset_mm`; 0 "
+        "puts B at the end of the bend as in the reference method", "b_offset_mm", lo=0,
+        hi="tip_offset_mm", default=0.0),
+    Key("diameter_mm", "mm", "instrument diameter (rendering, marker bands)", "diameter_mm",
+        lo=0, hi=50, lo_open=True, default=REQUIRED),
+    Key("markers", "names", "the band colours at A, B, C, from the `[markers]` palette; the "
+        "default shifts green, blue, yellow cyclically per instrument so that bands meeting "
+        "where instruments cross differ in colour", kind="custom",
+        shown="palette shifted by the instrument's index"),
+)
+
+
 def read_instrument(t: Table, index: int) -> InstrumentGeometry | None:
-    name = t.string("name")
-    bending = t.number("bending_length_mm", "mm", 0, 500, lo_open=True)
-    distal = t.number("distal_length_mm", "mm", 0, 500)
-    tip = t.number("tip_offset_mm", "mm", 0, distal if distal is not None else 500)
-    b_offset = t.number("b_offset_mm", "mm", 0, tip if tip is not None else 500, default=0.0)
-    diameter = t.number("diameter_mm", "mm", 0, 50, lo_open=True)
+    v = read_keys(t, INSTRUMENT_KEYS)
     t.used.add("markers")  # read with [markers]
     T = _exit_pose(t.table("exit"))
     lt = t.table("limits")
@@ -90,46 +126,76 @@ def read_instrument(t: Table, index: int) -> InstrumentGeometry | None:
     q3 = lt.interval("bending_rad", "rad", -math.pi, math.pi)
     lt.finish()
     t.finish()
-    parts = (name, bending, distal, tip, b_offset, diameter, T, q1, q2, q3)
-    if any(p is None for p in parts):
+    if v is None or T is None or q1 is None or q2 is None or q3 is None:
         return None
     limits = JointLimits((q1[0], q2[0], q3[0]), (q1[1], q2[1], q3[1]))
     try:
-        return InstrumentGeometry(name, bending, distal, tip, diameter, T, limits, b_offset)
+        return InstrumentGeometry(v["name"], v["bending_length_mm"], v["distal_length_mm"],
+                                  v["tip_offset_mm"], v["diameter_mm"], T, limits,
+                                  v["b_offset_mm"])
     except EstimatorError as exc:
         t.error("", t.data, f"a consistent geometry ({exc})")
         return None
 
 
-def read_tracker(t: Table) -> tuple[TrackerSettings, float] | None:
-    d = TrackerSettings()
-    sigma = t.number("pixel_sigma_px", "pixels", 0, 100, lo_open=True, default=0.5)
-    s1 = t.number("prior_insertion_std_mm", "mm", 0, 100, lo_open=True, default=d.prior_std[0])
-    s2 = t.number("prior_roll_std_rad", "rad", 0, 10, lo_open=True, default=d.prior_std[1])
-    s3 = t.number("prior_bending_std_rad", "rad", 0, 10, lo_open=True, default=d.prior_std[2])
-    tau = t.number("offset_correlation_s", "s", 0, 3600, default=d.offset_correlation_s)
-    iters = t.number("max_iterations", "", 1, 1000, integer=True, default=d.max_iterations)
-    gate = t.number("gate_probability", "", 0.5, 1.0 - 1e-12, default=d.gate_probability)
-    gate_scale = t.number("gate_prior_scale", "", 1, 100, default=d.gate_prior_scale)
-    max_std = t.number("max_tip_std_mm", "mm", 0, 1000, lo_open=True,
-                       default=d.max_tip_std_mm)
-    t.finish()
-    parts = (sigma, s1, s2, s3, tau, iters, gate, gate_scale, max_std)
-    if any(p is None for p in parts):
-        return None
-    settings = TrackerSettings(prior_std=(s1, s2, s3), offset_correlation_s=tau,
-                               max_iterations=iters,
-                               gate_probability=gate, gate_prior_scale=gate_scale,
-                               max_tip_std_mm=max_std)
-    return settings, sigma
+TRACKER_KEYS = (
+    Key("pixel_sigma_px", "pixels", "detection noise (1σ) assumed when a detector reports none",
+        "pixel_sigma_px", lo=0, hi=100, lo_open=True),
+    Key("prior_insertion_std_mm", "mm", "1σ backlash uncertainty of the encoder-predicted "
+        "insertion q1", "settings.prior_std.0", lo=0, hi=100, lo_open=True),
+    Key("prior_roll_std_rad", "rad", "same for roll q2; holds roll where it is unobservable "
+        "(straight instrument) and keeps the branch", "settings.prior_std.1", lo=0, hi=10,
+        lo_open=True),
+    Key("prior_bending_std_rad", "rad", "same for the bending angle q3",
+        "settings.prior_std.2", lo=0, hi=10, lo_open=True),
+    Key("offset_correlation_s", "s", "how long the encoders' error (backlash, tendon stretch) "
+        "stays correlated: a frame too uncertain to be valid (the tip's end hidden) is fitted "
+        "again with the offset the last valid fit of the same points measured, fading with "
+        "this time constant to the plain prior, if its own fit agrees with it (99 % "
+        "chi-square) and, marker-less, C is not predicted behind the other instrument; 0 "
+        "turns this off (the shipped configs use 0.5)", "settings.offset_correlation_s",
+        lo=0, hi=3600),
+    Key("max_iterations", "", "Levenberg–Marquardt iterations per frame; an estimate that has "
+        "not converged is invalid", "settings.max_iterations", kind="integer", lo=1, hi=1000),
+    Key("gate_probability", "", "chi-square (2 dof) quantile of the outlier gates: before the "
+        "fit against the encoder prediction, after it on each point's residual",
+        "settings.gate_probability", lo=0.5, hi=1.0 - 1e-12),
+    Key("gate_prior_scale", "", "the pre-fit gate widens the prior spread by this factor "
+        "(backlash is a dead band with heavy tails; the projection is not linear over "
+        "several sigmas of roll)", "settings.gate_prior_scale", lo=1, hi=100),
+    Key("max_tip_std_mm", "mm", "an estimate whose tip spread `sqrt(trace(cov_tip))` exceeds "
+        "this is invalid (reason `UNCERTAIN`): the servo must not act on a worse one",
+        "settings.max_tip_std_mm", lo=0, hi=1000, lo_open=True),
+)
 
+
+def default_tracker() -> dict:
+    """The ``[tracker]`` section's settings: the tracker's, and the pixel noise assumed."""
+    return {"settings": TrackerSettings(), "pixel_sigma_px": 0.5}
+
+
+def read_tracker(t: Table) -> tuple[TrackerSettings, float] | None:
+    base = default_tracker()
+    values = read_keys(t, TRACKER_KEYS, base)
+    t.finish()
+    if values is None:
+        return None
+    section = build(base, TRACKER_KEYS, values)
+    return section["settings"], section["pixel_sigma_px"]
+
+
+MARKERS_KEYS = (
+    Key("width_mm", "mm", "band width along the instrument", "width_mm", lo=0, hi=20,
+        lo_open=True, default=2.0),
+    Key("min_area_px", "pixels", "smallest blob the detector considers", "min_area_px",
+        kind="integer", lo=1, hi=10_000, default=6),
+)
 
 
 def read_markers(t: Table, raw_instruments) -> tuple[MarkerSet, ...] | None:
     """``[markers]``: band width, blob size, the palette; each instrument's colours at A, B, C
     by name (``instruments[i].markers``), by default the palette cyclically shifted by i."""
-    width = t.number("width_mm", "mm", 0, 20, lo_open=True, default=2.0)
-    min_area = t.number("min_area_px", "pixels", 1, 10_000, integer=True, default=6)
+    v = read_keys(t, MARKERS_KEYS)
     palette = dict(PALETTE)
     if "palette" in t.data:
         pt = t.table("palette")
@@ -147,8 +213,9 @@ def read_markers(t: Table, raw_instruments) -> tuple[MarkerSet, ...] | None:
                 ct.error("", ct.data, "colour values in range (H <= 179, others <= 255)")
         pt.finish()
     t.finish()
-    if width is None or min_area is None:
+    if v is None:
         return None
+    width, min_area = v["width_mm"], v["min_area_px"]
     names = tuple(palette)
     sets = []
     for i, item in enumerate(raw_instruments):

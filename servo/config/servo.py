@@ -7,90 +7,100 @@ from servo.law import LawKind, LawSettings
 from servo.smoothing import MotionLimits
 from servo.supervisor import SupervisorSettings
 
+from .keys import Key, build, read_keys
 from .model import ServoConfig
 from .reader import Table
 
-__all__ = ["read_servo"]
+__all__ = ["SERVO_KEYS", "default_servo", "read_servo"]
+
+_MM_RAD = "[mm, rad, rad]"
+
+
+def default_servo() -> ServoConfig:
+    return ServoConfig(law=LawSettings(), motion=MotionLimits(),
+                       supervisor=SupervisorSettings())
+
+
+SERVO_KEYS = (
+    Key("rate_hz", "Hz", "the control rate: the loop's cycle, the SYNC on the bus and one "
+        "setpoint per drive; earlier releases' `[can] cycle_rate_hz` is refused with a line "
+        "naming this key", "rate_hz", lo=1, hi=2000),
+    Key("law", "", '`"ibvs"`: the image error of A, B, C through the image Jacobian; `"tip"`: '
+        "the tip error through the 3×3 tip Jacobian", "law.kind", kind="choice",
+        choices=tuple(k.value for k in LawKind)),
+    Key("gain", "per frame", "fraction of the measured offset error corrected per camera "
+        "frame (when `offset_drift` is 0)", "law.gain", lo=0, hi=1, lo_open=True),
+    Key("damping", "", "damped least squares, each joint damped by its own diagonal",
+        "law.damping", lo=0, hi=10),
+    Key("backlash_compensation", "", "backlash as a play operator per joint, its width learnt "
+        "online and inverted in the reference", "law.backlash_compensation", kind="bool"),
+    Key("backlash_gain", "per frame", "learning rate of the backlash width",
+        "law.backlash_gain", lo=0, hi=1),
+    Key("offset_drift", _MM_RAD + " per frame", "the offset as a random walk with this drift, "
+        "corrected by a Kalman gain that weighs each feature by its detector's pixel sigma (a "
+        "weakly seen joint takes little of the noise); all 0: the fixed `gain`. With the "
+        "transmission modelled (`backlash`, `tendon_*`) what is left is slow: "
+        "`configs/sim.toml` uses [0.005, 0.0005, 0.0005], which averages the camera's noise "
+        "over more frames", "law.offset_drift", kind="vector", lo=0),
+    Key("backlash", _MM_RAD, "the band widths the law starts from, then learns online: "
+        "`calibrate exit` measures the static band, which is this plus twice "
+        "`tendon_friction`", "law.backlash", kind="vector", lo=0,
+        hi=LawSettings().max_backlash),
+    Key("tendon_lag_s", "[s, s, s]", "each joint's first-order lag behind its band (the "
+        "tendon's elasticity: a step's 63 % time); the law predicts the joints through it "
+        "and leads a moving target by it", "law.lag_s", kind="vector", lo=0,
+        hi=(1.0, 1.0, 1.0)),
+    Key("tendon_friction", _MM_RAD, "each joint's static friction: the output sticks while "
+        "the pull stays inside it; the law pushes that much further in the direction of "
+        "motion", "law.friction", kind="vector", lo=0, hi=(1.0, 0.2, 0.2)),
+    Key("max_velocity", "[mm/s, rad/s, rad/s]", "ruckig's velocity limit per joint "
+        "(insertion, roll, bending)", "motion.max_velocity", kind="vector", lo=0,
+        lo_open=True),
+    Key("max_acceleration", "[mm/s², rad/s², rad/s²]", "ruckig's acceleration limit",
+        "motion.max_acceleration", kind="vector", lo=0, lo_open=True),
+    Key("max_jerk", "[mm/s³, rad/s³, rad/s³]", "ruckig's jerk limit", "motion.max_jerk",
+        kind="vector", lo=0, lo_open=True),
+    Key("limit_margin", _MM_RAD, "kept from each end of the instrument's joint range "
+        "(enforced by the smoother, which ruckig does not do)", "motion.margin",
+        kind="vector", lo=0),
+    Key("crossing_velocity", "[mm/s, rad/s, rad/s]", "on a joint above 0, the backlash "
+        "crossing (the motor's move from one side of the band to the other, which leaves "
+        "the tip where it is) is smoothed by a ruckig of its own with these limits and added "
+        "to the rest; its velocity adds to `max_velocity`, so the sum must stay within the "
+        "motor's; 0: the crossing goes with the rest", "motion.crossing_velocity",
+        kind="vector", lo=0),
+    Key("crossing_acceleration", "[mm/s², rad/s², rad/s²]", "its acceleration limit (above 0 "
+        "where `crossing_velocity` is)", "motion.crossing_acceleration", kind="vector", lo=0),
+    Key("crossing_jerk", "[mm/s³, rad/s³, rad/s³]", "its jerk limit (above 0 where "
+        "`crossing_velocity` is)", "motion.crossing_jerk", kind="vector", lo=0),
+    Key("estimate_timeout_s", "s", "an estimate older than this holds the instrument",
+        "supervisor.estimate_timeout_s", lo=0, hi=10, lo_open=True),
+    Key("teleop_timeout_s", "s", "a teleop command older than this holds it",
+        "supervisor.teleop_timeout_s", lo=0, hi=10, lo_open=True),
+    Key("tip_speed_mm_s", "mm/s", "the tip target moves no faster",
+        "supervisor.tip_speed_mm_s", lo=0, hi=1000, lo_open=True),
+    Key("singular_low", "", "condition number of the length-scaled tip Jacobian where roll "
+        "starts to slow (near a straight instrument)", "supervisor.singular_low", lo=1,
+        hi=1e6),
+    Key("singular_high", "", "and where it stops (above `singular_low`)",
+        "supervisor.singular_high", lo=1, hi=1e6),
+)
 
 
 def read_servo(t: Table) -> ServoConfig | None:
-    dl, dm, ds = LawSettings(), MotionLimits(), SupervisorSettings()
-    rate = t.number("rate_hz", "Hz", 1, 2000, default=ServoConfig.rate_hz)
-    law = t.string("law", tuple(k.value for k in LawKind), default=dl.kind.value)
-    gain = t.number("gain", "per frame", 0, 1, lo_open=True, default=dl.gain)
-    damping = t.number("damping", "", 0, 10, default=dl.damping)
-    backlash = t.raw("backlash_compensation", default=dl.backlash_compensation)
-    if not isinstance(backlash, bool):
-        t.error("backlash_compensation", backlash, "true or false")
-        backlash = None
-    b_gain = t.number("backlash_gain", "per frame", 0, 1, default=dl.backlash_gain)
-    drift = t.vector("offset_drift", 3, "[mm, rad, rad] per frame",
-                     default=list(dl.offset_drift))
-    width = t.vector("backlash", 3, "[mm, rad, rad]", default=list(dl.backlash))
-    lag = t.vector("tendon_lag_s", 3, "[s, s, s]", default=list(dl.lag_s))
-    friction = t.vector("tendon_friction", 3, "[mm, rad, rad]", default=list(dl.friction))
-    vel = t.vector("max_velocity", 3, "[mm/s, rad/s, rad/s]", default=list(dm.max_velocity))
-    acc = t.vector("max_acceleration", 3, "[mm/s^2, rad/s^2, rad/s^2]",
-                   default=list(dm.max_acceleration))
-    jerk = t.vector("max_jerk", 3, "[mm/s^3, rad/s^3, rad/s^3]", default=list(dm.max_jerk))
-    margin = t.vector("limit_margin", 3, "[mm, rad, rad]", default=list(dm.margin))
-    c_vel = t.vector("crossing_velocity", 3, "[mm/s, rad/s, rad/s] (0: not split)",
-                     default=list(dm.crossing_velocity))
-    c_acc = t.vector("crossing_acceleration", 3, "[mm/s^2, rad/s^2, rad/s^2]",
-                     default=list(dm.crossing_acceleration))
-    c_jerk = t.vector("crossing_jerk", 3, "[mm/s^3, rad/s^3, rad/s^3]",
-                      default=list(dm.crossing_jerk))
-    est_to = t.number("estimate_timeout_s", "s", 0, 10, lo_open=True,
-                      default=ds.estimate_timeout_s)
-    tel_to = t.number("teleop_timeout_s", "s", 0, 10, lo_open=True, default=ds.teleop_timeout_s)
-    tip_speed = t.number("tip_speed_mm_s", "mm/s", 0, 1000, lo_open=True,
-                         default=ds.tip_speed_mm_s)
-    low = t.number("singular_low", "", 1, 1e6, default=ds.singular_low)
-    high = t.number("singular_high", "", 1, 1e6, default=ds.singular_high)
+    base = default_servo()
+    v = read_keys(t, SERVO_KEYS, base)
     t.finish()
-    for key, v in (("max_velocity", vel), ("max_acceleration", acc), ("max_jerk", jerk)):
-        if v is not None and not all(x > 0 for x in v):
-            t.error(key, list(v), "three numbers > 0")
-            return None
-    if c_vel is not None and c_acc is not None and c_jerk is not None:
-        for key, v in (("crossing_velocity", c_vel), ("crossing_acceleration", c_acc),
-                       ("crossing_jerk", c_jerk)):
-            if not all(x >= 0 for x in v):
-                t.error(key, list(v), "three numbers >= 0")
-                return None
-        if any(v > 0 and not (a > 0 and j > 0) for v, a, j in zip(c_vel, c_acc, c_jerk,
-                                                                  strict=True)):
-            t.error("crossing_acceleration", list(c_acc), "a number > 0 (and crossing_jerk "
-                    "too) for every joint with a crossing_velocity above 0")
-            return None
-    if margin is not None and not all(x >= 0 for x in margin):
-        t.error("limit_margin", list(margin), "three numbers >= 0")
+    if v is None:
         return None
-    if low is not None and high is not None and not low < high:
-        t.error("singular_high", high, f"a condition number above singular_low = {low:g}")
+    c_vel, c_acc, c_jerk = v["crossing_velocity"], v["crossing_acceleration"], v["crossing_jerk"]
+    if any(x > 0 and not (a > 0 and j > 0) for x, a, j in zip(c_vel, c_acc, c_jerk,
+                                                              strict=True)):
+        t.error("crossing_acceleration", list(c_acc), "a number > 0 (and crossing_jerk too) "
+                "for every joint with a crossing_velocity above 0")
         return None
-    if drift is not None and not all(x >= 0 for x in drift):
-        t.error("offset_drift", list(drift), "three numbers >= 0")
+    if not v["singular_low"] < v["singular_high"]:
+        t.error("singular_high", v["singular_high"],
+                f"a condition number above singular_low = {v['singular_low']:g}")
         return None
-    for key, v, hi in (("backlash", width, dl.max_backlash), ("tendon_lag_s", lag, (1.0,) * 3),
-                       ("tendon_friction", friction, (1.0, 0.2, 0.2))):
-        if v is not None and not all(0 <= x <= h for x, h in zip(v, hi, strict=True)):
-            t.error(key, list(v), "three numbers from 0 to " + ", ".join(f"{h:g}" for h in hi))
-            return None
-    parts = (rate, law, gain, damping, backlash, b_gain, drift, width, lag, friction, vel, acc,
-             jerk, margin, c_vel, c_acc, c_jerk, est_to, tel_to, tip_speed, low, high)
-    if any(p is None for p in parts):
-        return None
-    return ServoConfig(
-        rate_hz=rate,
-        law=LawSettings(kind=LawKind(law), gain=gain, damping=damping,
-                        backlash_compensation=backlash, backlash_gain=b_gain,
-                        offset_drift=drift, backlash=tuple(width), lag_s=tuple(lag),
-                        friction=tuple(friction)),
-        motion=MotionLimits(max_velocity=vel, max_acceleration=acc, max_jerk=jerk,
-                            margin=margin, crossing_velocity=tuple(c_vel),
-                            crossing_acceleration=tuple(c_acc), crossing_jerk=tuple(c_jerk)),
-        supervisor=SupervisorSettings(estimate_timeout_s=est_to, teleop_timeout_s=tel_to,
-                                      tip_speed_mm_s=tip_speed, singular_low=low,
-                                      singular_high=high))
-
+    return build(base, SERVO_KEYS, v)

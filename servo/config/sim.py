@@ -6,44 +6,60 @@ import math
 
 from drivers.sim.drives import SimSettings
 from drivers.sim.shape import ShapeMismatch
-from drivers.sim.transmission import JointTransmission
 
+from .keys import Key, build, read_keys
 from .reader import Table
 
-__all__ = ["read_shape", "read_sim"]
+__all__ = ["SHAPE_KEYS", "SIM_KEYS", "read_shape", "read_sim"]
+
+_DEG = math.pi / 180.0
+
+SIM_KEYS = (
+    Key("seed", "", "seeds every random choice of the simulation", "seed", kind="integer",
+        lo=0, hi=2**32 - 1),
+    Key("initial_q", "[mm, rad, rad]", "joint values the instruments (and motors) start at",
+        "initial_q", kind="vector"),
+    Key("motor_bandwidth_hz", "Hz", "the drives' position loop (second order)",
+        "motor_bandwidth_hz", lo=0, hi=1000, lo_open=True),
+    Key("motor_damping", "", "its damping ratio", "motor_damping", lo=0, hi=10, lo_open=True),
+    Key("motor_max_accel_rev_s2", "rev/s²", "current limit, as motor acceleration",
+        "motor_max_accel_rev_s2", lo=0, hi=1e6, lo_open=True),
+    Key("backlash_insertion_mm", "mm", "dead band between motor and instrument, insertion",
+        "transmissions.0.backlash", lo=0, hi=20),
+    Key("backlash_roll_deg", "deg", "the same, roll", "transmissions.1.backlash", lo=0, hi=90,
+        scale=_DEG),
+    Key("backlash_bending_deg", "deg", "the same, bending", "transmissions.2.backlash", lo=0,
+        hi=90, scale=_DEG),
+    Key("bending_time_constant_s", "s", "tendon elasticity: the bend follows the motor with "
+        "this lag", "transmissions.2.time_constant_s", lo=0, hi=10),
+    Key("bending_friction_deg", "deg", "tendon friction: the bend sticks until the tendon "
+        "pulls this much further", "transmissions.2.friction", lo=0, hi=45, scale=_DEG),
+    Key("drift_bending_deg_per_min", "deg/min", "slow drift of the bend (cable creep)",
+        "transmissions.2.drift_per_s", lo=-60, hi=60, scale=_DEG / 60.0),
+    Key("drop_tpdo_probability", "", "each simulated TPDO is dropped with this probability "
+        "(fault injection)", "drop_tpdo_probability", lo=0, hi=1),
+)
+
+SHAPE_KEYS = (
+    Key("curvature_variation", "fraction", "curvature varies linearly along the bend by ± "
+        "this (0.15 = ±15 %); the total bending angle stays q3", "curvature_variation",
+        lo=0, hi=0.9),
+    Key("exit_play_deg", "deg", "the exit pose is turned by up to this (drawn per seed)",
+        "exit_play_deg", lo=0, hi=10),
+    Key("exit_play_mm", "mm", "and shifted by up to this", "exit_play_mm", lo=0, hi=5),
+)
+
 
 def read_sim(t: Table) -> SimSettings | None:
     t.used.add("shape")
-    seed = t.number("seed", "", 0, 2**32 - 1, integer=True, default=0)
-    q0 = t.vector("initial_q", 3, "[mm, rad, rad]", default=[15.0, 0.0, 0.3])
-    bw = t.number("motor_bandwidth_hz", "Hz", 0, 1000, lo_open=True, default=40.0)
-    damping = t.number("motor_damping", "", 0, 10, lo_open=True, default=1.0)
-    accel = t.number("motor_max_accel_rev_s2", "rev/s^2", 0, 1e6, lo_open=True, default=5000.0)
-    b1 = t.number("backlash_insertion_mm", "mm", 0, 20, default=1.0)
-    b2 = t.number("backlash_roll_deg", "deg", 0, 90, default=6.0)
-    b3 = t.number("backlash_bending_deg", "deg", 0, 90, default=8.0)
-    tau = t.number("bending_time_constant_s", "s", 0, 10, default=0.06)
-    friction = t.number("bending_friction_deg", "deg", 0, 45, default=0.5)
-    drift = t.number("drift_bending_deg_per_min", "deg/min", -60, 60, default=0.0)
-    drop = t.number("drop_tpdo_probability", "", 0, 1, default=0.0)
+    base = SimSettings()
+    values = read_keys(t, SIM_KEYS, base)
     t.finish()
-    parts = (seed, q0, bw, damping, accel, b1, b2, b3, tau, friction, drift, drop)
-    if any(p is None for p in parts):
-        return None
-    transmissions = (JointTransmission(backlash=b1),
-                     JointTransmission(backlash=math.radians(b2)),
-                     JointTransmission(backlash=math.radians(b3), time_constant_s=tau,
-                                       friction=math.radians(friction),
-                                       drift_per_s=math.radians(drift) / 60.0))
-    return SimSettings(seed=seed, motor_bandwidth_hz=bw, motor_damping=damping,
-                       motor_max_accel_rev_s2=accel, transmissions=transmissions,
-                       initial_q=q0, drop_tpdo_probability=drop)
+    return None if values is None else build(base, SIM_KEYS, values)
 
 
 def read_shape(t: Table) -> ShapeMismatch | None:
-    e = t.number("curvature_variation", "fraction", 0, 0.9, default=0.0)
-    deg = t.number("exit_play_deg", "deg", 0, 10, default=0.0)
-    mm = t.number("exit_play_mm", "mm", 0, 5, default=0.0)
+    base = ShapeMismatch()
+    values = read_keys(t, SHAPE_KEYS, base)
     t.finish()
-    return None if None in (e, deg, mm) else ShapeMismatch(e, deg, mm)
-
+    return None if values is None else build(base, SHAPE_KEYS, values)
