@@ -19,6 +19,7 @@ sim: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check servo drivers estimator tests docs/examples
+	$(BIN)/python -m mypy
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

@@ -306,7 +306,7 @@ class MarkerDetector:
         h_win, w_win = hsv.shape[:2]
         labels = cv2.CV_16U if ((h_win + 1) // 2) * ((w_win + 1) // 2) < 65535 else cv2.CV_32S
         for m, ranges in enumerate(self._ranges):
-            mask = cv2.inRange(hsv, *ranges[0])
+            mask: np.ndarray = cv2.inRange(hsv, *ranges[0])
             for lo, hi in ranges[1:]:
                 mask |= cv2.inRange(hsv, lo, hi)
             n, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8,

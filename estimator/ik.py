@@ -10,6 +10,7 @@ mirror branch are tried. A target no start reaches is reported as an `IKResult` 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,8 +32,9 @@ class IKResult:
     message: str
 
 
-def _newton(model: InstrumentModel, target: np.ndarray, q0: np.ndarray, tol_mm: float,
-            max_iterations: int, cache: dict | None = None) -> tuple[np.ndarray, float, int]:
+def _newton(model: InstrumentModel, target: np.ndarray | Sequence[float],
+            q0: np.ndarray | Sequence[float], tol_mm: float, max_iterations: int,
+            cache: dict | None = None) -> tuple[tuple[float, float, float], float, int]:
     """Damped Newton (Levenberg-Marquardt) on the tip, projected on the joint limits, in
     plain floats on the model's scalar kinematics: the servo calls this every cycle.
     ``cache``: the tip and its Jacobian at the q this returned last time, kept in the dict
@@ -147,8 +149,9 @@ def track_tip(model: InstrumentModel, target: tuple[float, float, float],
     infinite residual."""
     if not all(math.isfinite(x) for x in target):
         lo, hi = model.limits.lower, model.limits.upper
-        return tuple(min(max(float(v) if math.isfinite(v) else 0.0, lo[j]), hi[j])
-                     for j, v in enumerate(seed)), math.inf
+        q0, q1, q2 = (min(max(float(v) if math.isfinite(v) else 0.0, lo[j]), hi[j])
+                      for j, v in enumerate(seed))
+        return (q0, q1, q2), math.inf
     q, err, _ = _newton(model, target, seed, tol_mm, max_iterations, cache)
     return q, err
 
@@ -170,8 +173,8 @@ def solve_tip(model: InstrumentModel, p_cam_target: np.ndarray, q_seed: np.ndarr
         return IKResult(model.limits.clip(np.nan_to_num(seed)), False, math.inf, 0,
                         f"target {target.tolist()} is not a finite 3-vector")
     total = 0
-    q, err, it = _newton(model, target, seed, tol_mm, max_iterations)
-    q = np.array(q)
+    q_first, err, it = _newton(model, target, seed, tol_mm, max_iterations)
+    q = np.array(q_first)
     total += it
     if err >= tol_mm and not same_branch:
         start = _closed_form_start(model, target)

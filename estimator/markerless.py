@@ -183,7 +183,7 @@ class MarkerlessDetector:
             pixels[m] = point
             cov[m] = across_sigma ** 2 * np.outer(n[m], n[m]) + along_sigma ** 2 * \
                 np.outer(t[m], t[m])
-        return MarkerlessDetection(pixels, cov, tip_end, tuple(behind))
+        return MarkerlessDetection(pixels, cov, tip_end, (behind[0], behind[1], behind[2]))
 
     def _profile(self, mask, origin, direction, t_values) -> np.ndarray:
         """The likelihood sampled along ``origin + t * direction``; NaN where a sample is

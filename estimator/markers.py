@@ -45,4 +45,5 @@ def default_markers(shift: int = 0) -> MarkerSet:
     cross, the bands that meet (A with A, B with B) then differ in colour."""
     names = ("green", "blue", "yellow")
     order = [names[(k + shift) % 3] for k in range(3)]
-    return MarkerSet(width_mm=2.0, markers=tuple(PALETTE[n] for n in order))
+    a, b, c = (PALETTE[n] for n in order)
+    return MarkerSet(width_mm=2.0, markers=(a, b, c))

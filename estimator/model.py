@@ -210,8 +210,8 @@ class InstrumentModel:
         wq2, vq2 = self._twist_q2_t
         L = self._L
         s3, c3 = math.sin(q3), math.cos(q3)
-        half = _arc(0.5 * q3, 0.5 * L) if 0 in which else None
         full = _arc(q3, L)
+        half = _arc(0.5 * q3, 0.5 * L) if 0 in which else full  # full: A not asked for
         points, columns = [], []
         for i in which:
             offset = self._offsets[i]

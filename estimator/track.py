@@ -29,6 +29,25 @@ __all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "Tracker", "TrackerS
            "chi2_2dof_threshold"]
 
 
+Vec3 = tuple[float, float, float]
+
+
+class _Evaluation(NamedTuple):
+    """The fit's terms at ``q``, in plain floats: the cost, the normal equations (``A``: the
+    6 upper entries of the information ``H^T H`` (+ the prior's), ``g = H^T r`` (+ the
+    prior's)), per used point its squared whitened residual ``e2``, its two rows of
+    ``H = W d(pi)/dp J`` and its residual ``r = W (n - pi)``, and the model's kinematics at
+    ``q`` (``points``, ``columns``)."""
+
+    cost: float
+    A: tuple[float, float, float, float, float, float]
+    g: Vec3
+    e2: list[float]
+    H: list[tuple[Vec3, Vec3]]
+    r: list[tuple[float, float]]
+    columns: list
+    points: list
+    q: Vec3
 
 
 class _Prior(NamedTuple):
@@ -67,7 +86,7 @@ class Tracker:
         self._upper = np.asarray(model.limits.upper, dtype=float)
         self._range_variance = np.square(0.5 * (self._upper - self._lower))
         # per-frame buffers
-        self._eval = None
+        self._eval: _Evaluation | None = None  # the fit's last evaluation
         self._obs_in_front: list[tuple] = []
         self._last_q: tuple[float, float, float] | None = None
         self._last_q_encoder: tuple[float, float, float] | None = None
@@ -81,7 +100,8 @@ class Tracker:
         since, else the encoders (what a detector centres its search on), (3,)."""
         q_enc = None
         if q_encoder is not None and np.all(np.isfinite(q_encoder)):
-            q_enc = tuple(float(x) for x in q_encoder)
+            e0, e1, e2 = (float(x) for x in q_encoder)
+            q_enc = (e0, e1, e2)
         return np.array(self._initial_q(q_enc))
 
     def reset(self) -> None:
@@ -118,7 +138,8 @@ class Tracker:
             sigma = tuple(float(s) for s in np.asarray(sigma_px, dtype=float).reshape(3))
         q_enc = None
         if q_encoder is not None:
-            q_enc = tuple(float(x) for x in q_encoder)
+            e0, e1, e2 = (float(x) for x in q_encoder)
+            q_enc = (e0, e1, e2)
             # a broken encoder reading must not steer the estimate: no prior then
             q_enc = q_enc if all(map(math.isfinite, q_enc)) else None
         prior = None if q_enc is None else _Prior(q_enc, self._diag_info)
@@ -134,8 +155,8 @@ class Tracker:
                 # encoders within their stated spread, not the widened one
                 obs = self._gate(self._clip(q_enc), obs, status, self._prior_var_t, lone=True)
         q, iterations, converged = self._solve(q, prior, obs, status)
-        if len(obs) > 1 and (prior is not None or len(obs) > 2) and \
-                max(self._eval[3]) > self._gate_threshold:
+        if len(obs) > 1 and (prior is not None or len(obs) > 2) and self._eval is not None \
+                and max(self._eval.e2) > self._gate_threshold:
             q, obs, more, converged = self._drop_outlier(
                 q, prior, obs, status, try_each=len(obs) == 3 and pixel_cov is None)
             iterations += more
@@ -178,14 +199,15 @@ class Tracker:
         alone fits the prior about as well; nor with points measured in one direction only
         (``pixel_cov``), which constrain unequally, so that their costs do not compare.
         There the largest residual goes."""
-        e2, iterations, best = self._eval[3], 0, None
+        assert self._eval is not None  # the fit that found an outlier evaluated it
+        e2, iterations, best = self._eval.e2, 0, None
         if try_each:
             for k in range(len(obs)):
                 rest = obs[:k] + obs[k + 1:]
                 q_k, more, converged_k = self._solve(q, prior, rest, status)
                 iterations += more
-                if self._eval is not None and (best is None or self._eval[0] < best[0]):
-                    best = (self._eval[0], k, q_k, converged_k, self._eval, rest)
+                if self._eval is not None and (best is None or self._eval.cost < best[0]):
+                    best = (self._eval.cost, k, q_k, converged_k, self._eval, rest)
         if best is not None:
             _, k, q, converged, self._eval, rest = best
         else:
@@ -241,15 +263,10 @@ class Tracker:
         return (min(max(q[0], lo[0]), hi[0]), min(max(q[1], lo[1]), hi[1]),
                 min(max(q[2], lo[2]), hi[2]))
 
-    def _evaluate(self, q, prior, obs, kinematics=None):
-        """Cost, normal equations and per-point terms at q, in plain floats.
-
-        Returns ``(cost, A, g, e2, H, r, columns, points, q)`` with ``A`` the 6 upper entries
-        of the information ``H^T H (+ prior)``, ``g = H^T r (+ prior)``, per used point its
-        squared whitened residual ``e2``, its rows of ``H = W d(pi)/dp J`` and its residual
-        ``r = W (n - pi)``, and the model's kinematics at q (``kinematics``, when given, is
-        that already computed); or None when a used point is predicted behind the camera.
-        """
+    def _evaluate(self, q, prior, obs, kinematics=None) -> _Evaluation | None:
+        """Cost, normal equations and per-point terms at q, in plain floats (see
+        `_Evaluation`; ``kinematics``, when given, is the model's at q already computed); None
+        when a used point is predicted behind the camera."""
         points, columns = kinematics or self.model.kinematics(q[0], q[1], q[2])
         a00 = a01 = a02 = a11 = a12 = a22 = g0 = g1 = g2 = cost = 0.0
         e2, Hs, rs = [], [], []
@@ -292,12 +309,13 @@ class Tracker:
             a00, a01, a02 = a00 + p00, a01 + p01, a02 + p02
             a11, a12, a22 = a11 + p11, a12 + p12, a22 + p22
             g0, g1, g2 = g0 - f0, g1 - f1, g2 - f2
-        return cost, (a00, a01, a02, a11, a12, a22), (g0, g1, g2), e2, Hs, rs, columns, points, q
+        return _Evaluation(cost, (a00, a01, a02, a11, a12, a22), (g0, g1, g2), e2, Hs, rs,
+                           columns, points, q)
 
     def _solve(self, q, prior, obs, status):
         """Projected Levenberg-Marquardt from q; returns (q, iterations, converged)."""
         if not obs:
-            self._eval = None
+            self._eval: _Evaluation | None = None  # the fit's last evaluation
             return (q if prior is None else self._clip(prior.mean)), 0, prior is not None
         ev = self._evaluate(q, prior, obs)
         if ev is None:  # the start itself puts a point behind the camera
@@ -308,8 +326,8 @@ class Tracker:
         mu = 1e-3
         tol = self.settings.step_tolerance
         for it in range(1, self.settings.max_iterations + 1):
-            cost = ev[0]
-            A, g = self._free(q, ev[1], ev[2])
+            cost = ev.cost
+            A, g = self._free(q, ev.A, ev.g)
             step = sym3.solve_damped(A, g, mu)
             q_new = self._clip((q[0] + step[0], q[1] + step[1], q[2] + step[2]))
             # converged when the step that is left (inside the limits) is negligible
@@ -318,7 +336,7 @@ class Tracker:
                 self._eval = ev
                 return q, it, True
             ev_new = self._evaluate(q_new, prior, obs)
-            if ev_new is not None and ev_new[0] <= cost:
+            if ev_new is not None and ev_new.cost <= cost:
                 q, ev = q_new, ev_new
                 mu = max(mu * 0.3, 1e-9)
             else:
@@ -326,7 +344,7 @@ class Tracker:
                 if mu > 1e8:  # no descent left: converged if the gradient is negligible
                     break
         self._eval = ev
-        A, g = self._free(q, ev[1], ev[2])
+        A, g = self._free(q, ev.A, ev.g)
         return q, self.settings.max_iterations, sym3.newton_decrement(A, g) < 1e-6
 
     def _free(self, q, A, g):
@@ -375,9 +393,11 @@ class Tracker:
         if not front:
             return front
         ev = self._evaluate(q_pred, None, front, kinematics)
+        if ev is None:  # not reached: every point in front was checked to be in front
+            return front
         v0, v1, v2 = variance
         kept = []
-        for o, (h0, h1), (r0, r1) in zip(front, ev[4], ev[5], strict=True):
+        for o, (h0, h1), (r0, r1) in zip(front, ev.H, ev.r, strict=True):
             s00 = 1.0 + v0 * h0[0] * h0[0] + v1 * h0[1] * h0[1] + v2 * h0[2] * h0[2]
             s01 = v0 * h0[0] * h1[0] + v1 * h0[1] * h1[1] + v2 * h0[2] * h1[2]
             s11 = 1.0 + v0 * h1[0] * h1[0] + v1 * h1[1] * h1[1] + v2 * h1[2] * h1[2]
@@ -404,9 +424,9 @@ class Tracker:
         ev = self._eval if obs else None
         residual = math.nan
         if ev is not None:
-            A = ev[1]
+            A = ev.A
             # whitened residuals are in sigmas: back to (linearised) pixels
-            residual = math.sqrt(sum(e * sigma[o[0]] ** 2 for e, o in zip(ev[3], obs,
+            residual = math.sqrt(sum(e * sigma[o[0]] ** 2 for e, o in zip(ev.e2, obs,
                                                                           strict=True))
                                  / len(obs))
         else:
@@ -414,7 +434,7 @@ class Tracker:
         q_arr = np.array(q, dtype=float)
         cov_q = sym3.inverse_psd(A, self._range_variance)
         # the fit's last evaluation was at q: its kinematics are the solution's
-        points, columns = (ev[7], ev[6]) if ev is not None and ev[8] == q else \
+        points, columns = (ev.points, ev.columns) if ev is not None and ev.q == q else \
             self.model.kinematics(q[0], q[1], q[2])
         J_tip = np.array(columns[2]).T  # dC/dq, (3, 3)
         cov_tip = J_tip @ cov_q @ J_tip.T

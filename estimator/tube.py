@@ -87,7 +87,8 @@ def arc_samples(q1: float, bending_length: float, distal_length: float, band_cen
     rest = np.arange(q1, end, spacing)
     centres = np.asarray(band_centres, dtype=float)
     half = 0.5 * band_width
-    edges = np.concatenate([centres - half, centres + half]) if centres.size else []
+    edges = np.concatenate([centres - half, centres + half]) if centres.size else \
+        np.empty(0)
     arc = np.unique(np.clip(np.concatenate([shaft, rest, [end], edges]), 0.0, end))
     mid = 0.5 * (arc[1:] + arc[:-1])
     material = np.zeros(mid.size, np.int32)

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +57,10 @@ __all__ = ["LawKind", "LawSettings", "ServoLaw"]
 
 IK_TOL_MM = 1e-4  # the tip IK's tolerance: farther, the target is out of reach
 CONFIRM_GATE = 11.8  # chi-square, 2 dof, 99.7 %: a seen point that confirms the model
+
+
+Vector = np.ndarray | Sequence[float]  # three joints, as an array or plain floats
+Points = np.ndarray | Sequence[Sequence[float]]  # (m, 2) pixels, as an array or rows
 
 
 class LawKind(enum.Enum):
@@ -236,7 +241,7 @@ class ServoLaw:
         lead, crossing = self.reference_floats(velocity)
         return np.array(lead), np.array(crossing)
 
-    def reference_floats(self, velocity: np.ndarray | None = None
+    def reference_floats(self, velocity: Vector | None = None
                          ) -> tuple[list[float], list[float]]:
         """`reference_parts` as lists of floats, for the per-cycle path."""
         q_star, d0, out = self.q_star.tolist(), self.d0.tolist(), self._out
@@ -262,7 +267,7 @@ class ServoLaw:
         """How far the crossing part can ever go: half the largest band, and the friction."""
         return 0.5 * self._max_b + np.array(self._friction)
 
-    def confirms(self, pixels: np.ndarray, output_at_capture: np.ndarray,
+    def confirms(self, pixels: Points, output_at_capture: np.ndarray,
                  sigma_px: np.ndarray | None = None, gate: float = CONFIRM_GATE) -> bool:
         """Whether the seen points (NaN rows not) lie where the model predicted them at
         the frame's capture time, each within ``gate`` of its pixel noise (chi-square,
@@ -290,7 +295,7 @@ class ServoLaw:
             return self.settings.pixel_sigma_px
         return sigma_px[i]
 
-    def _features(self, pixels: np.ndarray, q_pred: np.ndarray, q_est: np.ndarray,
+    def _features(self, pixels: Points, q_pred: np.ndarray, q_est: np.ndarray,
                   sigma_px: np.ndarray | None):
         """The image law's error ``e`` (2m,) of the m usable points (seen, and projecting
         both at the prediction and at the estimate), its Jacobian ``J`` (2m, 3) at the
@@ -307,7 +312,8 @@ class ServoLaw:
             if not (math.isfinite(u) and math.isfinite(v)):
                 continue
             uv = project(*predicted[i])
-            pj = project(*points[i], jacobian=True)
+            x, y, z = points[i]
+            pj = project(x, y, z, jacobian=True)
             if uv is None or pj is None:
                 continue
             _, _, a0, a1, a2, b0, b1, b2 = pj
@@ -320,7 +326,7 @@ class ServoLaw:
             return None
         return e, J, var
 
-    def correct(self, estimate: PoseEstimate, pixels: np.ndarray,
+    def correct(self, estimate: PoseEstimate, pixels: Points,
                 output_at_capture: np.ndarray, engaged_at_capture: np.ndarray,
                 sigma_px: np.ndarray | None = None) -> None:
         """Update ``d0`` (and the backlash) from one estimate (the tip law: a valid one)

@@ -53,17 +53,17 @@ class MotionLimits:
         """The limits of the band-crossing part, which stays within ``reach`` (3,) of 0 (a
         joint not split keeps it at 0, its limits then the joint's own)."""
         split = self.split
-        reach = tuple(float(x) for x in reach)
+        r0, r1, r2 = (float(x) for x in reach)
 
-        def pick(own, other):
-            return tuple(float(o if s else x) for s, o, x in zip(split, own, other,
-                                                                   strict=True))
+        def pick(own, other) -> tuple[float, float, float]:
+            a, b, c = (float(o if s else x) for s, o, x in zip(split, own, other, strict=True))
+            return a, b, c
 
         return MotionLimits(max_velocity=pick(self.crossing_velocity, self.max_velocity),
                             max_acceleration=pick(self.crossing_acceleration,
                                                   self.max_acceleration),
                             max_jerk=pick(self.crossing_jerk, self.max_jerk),
-                            lower=tuple(-x for x in reach), upper=reach, margin=(0.0,) * 3)
+                            lower=(-r0, -r1, -r2), upper=(r0, r1, r2), margin=(0.0, 0.0, 0.0))
 
 
 class JointSmoother:

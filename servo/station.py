@@ -136,13 +136,14 @@ class Station:
         drives' last feedback; an instrument not heard from yet holds at its motors.
         ``true_tips`` (the simulation's) go into the recording beside the cycle."""
         motor = self.motors(fb)
-        demand, targets = [], []
+        demand: list[np.ndarray] = []
+        targets: list = []
         for i, c in enumerate(self.controllers):
             s = samples.get(self.names[i])
             if s is None:  # nothing heard yet: the supervisor holds
                 demand.append(c.step(t, self.models[i].tip(motor[i]), -1.0, False, motor[i]))
                 targets.append(NAN3)
-            else:
+            else:  # s.tip_mm: the sample's (3,) target
                 demand.append(c.step(t, s.tip_mm, s.time_s, s.enable, motor[i]))
                 targets.append(s.tip_mm)
                 self.last_targets[i] = s.tip_mm

@@ -207,7 +207,7 @@ class DriveGroup:
                 raise SetpointRefused(f"{s.label}: setpoint {float(value)!r} outside the joint "
                                       f"range [{s.lower:g}, {s.upper:g}]; nothing sent")
 
-    def cycle(self, targets: Sequence[float]) -> Feedback:
+    def cycle(self, targets: Sequence[float] | np.ndarray) -> Feedback:
         """Send each drive its target (joint units), one SYNC, and collect the feedback.
 
         Targets are checked against the joint ranges before anything is sent. In fault the

@@ -152,8 +152,8 @@ def learn_colours(images: list[np.ndarray], masks: list[tuple], names: list[str]
         raise CalibrationError(f"{len(metal_s)} pixels of bare instrument found, need "
                                f"{options.min_samples}: are the instruments in view?")
     floor = float(np.percentile(metal_s, 100.0 * options.coverage)) + options.sv_margin
-    samples = {n: [] for n in names}
-    bgr_samples = {n: [] for n in names}
+    samples: dict[str, list] = {n: [] for n in names}
+    bgr_samples: dict[str, list] = {n: [] for n in names}
     counts = {n: np.zeros(len(images), int) for n in names}
     for k, (hsv, image, (bands, _, _)) in enumerate(zip(hsvs, images, masks, strict=True)):
         for n in names:
@@ -193,7 +193,8 @@ def _fit_range(name: str, hsv: np.ndarray, bgr: np.ndarray, o: ColourOptions,
     if hi_dev - lo_dev + 2 * o.hue_margin >= 179:
         h_lo, h_hi = 0, 179
     v_lo = int(max(0, np.percentile(hsv[:, 2], 100.0 * (1 - o.coverage)) - o.sv_margin))
-    colour = tuple(int(v) for v in np.median(bgr, axis=0))
+    b, g, r = (int(v) for v in np.median(bgr, axis=0))
+    colour = (b, g, r)
     return MarkerSpec(name, colour, (h_lo, s_lo, v_lo), (h_hi, 255, 255))
 
 

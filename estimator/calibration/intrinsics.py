@@ -188,7 +188,8 @@ def _intrinsic_std(intrinsics: CameraIntrinsics, poses: dict, usable: dict) -> t
 
     def camera(k: np.ndarray):
         return make_camera(CameraIntrinsics(intrinsics.model, intrinsics.width_px,
-                                            intrinsics.height_px, *k[:4], tuple(k[4:])))
+                                            intrinsics.height_px, k[0], k[1], k[2], k[3],
+                                            tuple(k[4:])))
 
     def view_residual(cam, i: int, T: np.ndarray) -> np.ndarray:
         det = usable[names[i]]

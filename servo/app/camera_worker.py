@@ -91,7 +91,7 @@ class PriorRing:
         return rows[before[-1]] if before.size else rows[0]
 
     def close(self) -> None:
-        self._count = self._rows = None
+        del self._count, self._rows  # the views of the block go before the block
         self._shm.close()
         if self._owner:
             self._shm.unlink()

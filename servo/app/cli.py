@@ -54,13 +54,16 @@ class _Format(logging.Formatter):
         return msg
 
 
+class _Handler(logging.StreamHandler):
+    """The program's own handler on the root logger (set up again, it replaces itself)."""
+
+
 def setup_logging(verbose: bool = False, quiet: bool = False) -> None:
     root = logging.getLogger()
     for h in list(root.handlers):
-        if getattr(h, "_endoservo", False):
+        if isinstance(h, _Handler):
             root.removeHandler(h)
-    handler = logging.StreamHandler(sys.stderr)
-    handler._endoservo = True
+    handler = _Handler(sys.stderr)
     handler.setFormatter(_Format(verbose))
     root.addHandler(handler)
     root.setLevel(logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO)
@@ -225,6 +228,8 @@ def _calibrate(args) -> int:
         board = Board(args.board, args.rows, args.cols, args.square_mm, args.marker_mm,
                       args.dictionary)
     if args.command == "calibrate" and args.what == "camera":
+        if board is None:
+            raise images.InputError("calibrate camera needs --board")
         return calibrate.camera_command(Path(args.images), board, args.model,
                                         Path(args.out))
     config = load_config(args.config)
@@ -235,6 +240,8 @@ def _calibrate(args) -> int:
             if count < 1 or not 0 <= args.blurred <= count:
                 raise images.InputError("--frames must be >= 1 and --blurred in "
                                         "[0, frames]")
+            if board is None:
+                raise images.InputError("render board needs --board")
             calibrate.render_board_dir(config, out, board, count, args.seed, args.blurred)
             print(f"rendered {count} board views to {out / 'frames'}; poses in "
                   f"{out / 'truth.csv'}, the camera in {out / 'camera_truth.toml'}")
@@ -247,8 +254,8 @@ def _calibrate(args) -> int:
     if args.what == "exit":
         from estimator.calibration.exit import ExitOptions
 
-        options = ExitOptions(fit_bending_length={"auto": "auto", "fit": True,
-                                                  "fixed": False}[args.bending_length],
+        fit: dict[str, bool | str] = {"auto": "auto", "fit": True, "fixed": False}
+        options = ExitOptions(fit_bending_length=fit[args.bending_length],
                               fit_marker_offsets=args.fit_marker_offsets)
         return calibrate.exit_command(config, Path(args.images), Path(args.joints),
                                       Path(args.out), options)

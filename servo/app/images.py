@@ -9,6 +9,7 @@ writes one row per frame and instrument. It never reads ``truth.csv``.
 
 from __future__ import annotations
 
+import collections.abc
 import csv
 import logging
 import math
@@ -16,6 +17,7 @@ import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -130,6 +132,7 @@ def render_dir(config: Config, out: Path, frames: int, seed: int, markers: bool 
             cv2.imwrite(str(frames_dir / f"frame_{k:06d}.png"), image)
             t = k / FPS
             for i, tr in enumerate(truths):
+                assert tr.visible is not None  # rendered with its visibility
                 truth.writerow([k, f"{t:.6f}", tr.name, *_fmt(tr.q),
                                 *_fmt(tr.p_cam_points.ravel()), *_fmt(tr.pixels.ravel()),
                                 *(int(v) for v in tr.visible)])
@@ -216,19 +219,23 @@ class ImagePipeline:
         self.camera = make_camera(camera or config.camera)
         self.models = [InstrumentModel(g) for g in config.instruments]
         self.trackers = [Tracker(m, self.camera, config.tracker) for m in self.models]
+        self.detector: MarkerDetector | MarkerlessDetector
         if method == "marker":
             self.detector = MarkerDetector(self.camera, self.models, list(config.markers))
         else:
             self.detector = MarkerlessDetector(self.camera, self.models)
-        self.last_detections = None
+        # the last frame's detections, per instrument (`MarkerDetection` or, marker-less,
+        # `MarkerlessDetection`)
+        self.last_detections: list[Any] = []
 
-    def step(self, image: np.ndarray, q_encoder: list[np.ndarray | None], time_s: float):
+    def step(self, image: np.ndarray, q_encoder: collections.abc.Sequence[np.ndarray | None],
+             time_s: float):
         predicted = []
         for tracker, model, q in zip(self.trackers, self.models, q_encoder, strict=True):
             p = tracker.predict(q)
             mid = 0.5 * (np.asarray(model.limits.lower) + np.asarray(model.limits.upper))
             predicted.append(p if np.all(np.isfinite(p)) else mid)
-        detections = self.detector.detect(image, predicted)
+        detections: list[Any] = self.detector.detect(image, predicted)
         self.last_detections = detections
         estimates = []
         for tracker, det, q in zip(self.trackers, detections, q_encoder, strict=True):
@@ -276,7 +283,7 @@ def estimate(config: Config, source: Path, method: str, out: Path, encoders: Pat
                                *_fmt(std), f"{e.residual_px:.4f}", e.points_used])
             if video is not None:
                 if writer is None:
-                    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), FPS,
+                    writer = cv2.VideoWriter(str(video), cv2.VideoWriter.fourcc(*"mp4v"), FPS,
                                              size)
                 writer.write(annotate(image, pipeline, estimates))
             if progress:

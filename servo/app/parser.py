@@ -46,7 +46,7 @@ def parser() -> argparse.ArgumentParser:
     common.add_argument("-q", "--quiet", action="store_true",
                         help="warnings and errors only, no progress bars")
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser = _with_parents(sub.add_parser, common)
+    sub.add_parser = _with_parents(sub.add_parser, common)  # type: ignore[method-assign]
     check = sub.add_parser("check-config", help="validate a config and print it resolved")
     check.add_argument("file", help="TOML config file")
     bench = sub.add_parser("bench", help="benchmarks that print their figures")
@@ -118,7 +118,7 @@ def parser() -> argparse.ArgumentParser:
     calibrate = sub.add_parser("calibrate", help="calibrate the camera, the channel exits or "
                                                  "the marker colours")
     csub = calibrate.add_subparsers(dest="what", required=True)
-    csub.add_parser = _with_parents(csub.add_parser, common)
+    csub.add_parser = _with_parents(csub.add_parser, common)  # type: ignore[method-assign]
     cam = csub.add_parser("camera", help="intrinsics from board images")
     cam.add_argument("--images", required=True, help="folder of board images (PNG/JPEG)")
     _board_arguments(cam, required=True)

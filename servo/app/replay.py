@@ -61,7 +61,8 @@ def replay(path: Path, config: Config | None = None, progress=None) -> dict:
     messages, complete = read_messages(path, topics)
     if not messages:
         raise ReplayError(f"{path}: no frames and no estimates recorded")
-    frames, recorded = [], {n: {} for n in names}
+    frames: list[tuple[int, bytes]] = []
+    recorded: dict[str, dict[float, dict]] = {n: {} for n in names}
     for topic, _, data, _ in messages:
         if topic == "/camera/image":
             r = CdrReader(data)
@@ -81,18 +82,19 @@ def replay(path: Path, config: Config | None = None, progress=None) -> dict:
                           "this program")
     start_ns = int(meta["start_ns"])
     pipeline = ImagePipeline(config, "marker")
-    diffs = {n: [] for n in names}
-    agree = {n: [] for n in names}
+    diffs: dict[str, list[np.ndarray]] = {n: [] for n in names}
+    agree: dict[str, list[bool]] = {n: [] for n in names}
     replayed = 0
     for k, (stamp_ns, jpeg) in enumerate(frames):
         capture = round((stamp_ns - start_ns) / 1e9, 6)
-        rec = [recorded[n].get(capture) for n in names]
-        if any(r is None for r in rec):
+        rec = [r for n in names if (r := recorded[n].get(capture)) is not None]
+        if len(rec) != len(names):
             continue  # the run ended (or was cut) before this frame's estimate
         image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
         if image is None:
             raise ReplayError(f"{path}: frame {k} is not a readable JPEG")
-        priors = [np.array([np.nan if v is None else v for v in r["q_prior"]]) for r in rec]
+        priors = [np.array([np.nan if v is None else v for v in r["q_prior"]], float)
+                  for r in rec]
         estimates = pipeline.step(image, priors, capture)
         replayed += 1
         for n, r, e in zip(names, rec, estimates, strict=True):

@@ -20,6 +20,7 @@ import logging
 import signal
 import threading
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -176,7 +177,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             freeze_heap()  # everything built so far lives for the whole run
             stats = FixedRateLoop(period, clock, capacity=cycles + 1).run(step, cycles)
         faults = [str(f) for f in station.faults]
-        report = {
+        report: dict[str, Any] = {
             "bus": f"{config.bus.interface}:{config.bus.channel}",
             "camera_feedback": feed is not None,
             "camera": feed.report() if feed is not None else None,

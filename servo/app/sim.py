@@ -43,6 +43,7 @@ from .images import true_shapes
 from .reference import reference_us
 from .sim_camera import CameraProcess, Capture, LocalCamera
 from .sim_report import print_summary, report, write_outputs
+from .sim_run import EstimateRow, SimLog, SimRun
 
 
 @dataclass(frozen=True)
@@ -99,12 +100,12 @@ def udp_teleop(homes: dict[str, np.ndarray], port: int = 0) -> UdpTeleop:
     return UdpTeleop.around(homes, UDP_WORKSPACE_MM, "127.0.0.1", port)
 
 
-def recorded_scripts(closed: dict) -> dict[str, CsvScript]:
+def recorded_scripts(closed: SimRun) -> dict[str, CsvScript]:
     """The targets a run received, as scripts: a UDP run's report and its open-loop replay."""
-    t = closed["log"]["t"]
+    t = closed.log.t
     out = {}
-    for i, n in enumerate(closed["names"]):
-        target = closed["log"]["target"][:, i]
+    for i, n in enumerate(closed.names):
+        target = closed.log.target[:, i]
         heard = np.all(np.isfinite(target), axis=1)
         if not heard.any():
             raise SimInputError(f"no teleop target was received for {n}")
@@ -112,9 +113,58 @@ def recorded_scripts(closed: dict) -> dict[str, CsvScript]:
     return out
 
 
+class _Frames:
+    """The simulated camera's frames in a run: each captured on the camera's schedule with
+    the joints the encoders predict, its estimates given to the station once its latency
+    (1-2 frame periods, drawn from ``rng``) is over, kept beside the truth and recorded."""
+
+    def __init__(self, camera, station: Station, rig: InProcessRig, rng: np.random.Generator,
+                 recording: RunRecording | None) -> None:
+        self.camera, self.station, self.rig = camera, station, rig
+        self.rng, self.recording = rng, recording
+        self.rows: list[EstimateRow] = []
+        self.latency_s: list[float] = []
+        self._queue: list[tuple[float, float, list]] = []  # (release, capture time, encoders)
+        self._next_s = 0.0
+        self._number = 0
+
+    def capture_due(self, t: float, fb) -> None:
+        if t + 1e-9 < self._next_s:
+            return
+        self._next_s += 1.0 / FPS
+        motor_q = self.station.predicted(self.station.motors(fb))
+        true_q = [self.rig.bank.true_q(n) for n in self.station.names]
+        latency = self.rng.uniform(1.0, 2.0) / FPS
+        self.camera.capture(Capture.of(self._number, t, true_q, motor_q,
+                                       self.station.last_targets))
+        self._queue.append((t + latency, t, motor_q))
+        self._number += 1
+
+    def deliver_due(self, now: float) -> None:
+        while self._queue and self._queue[0][0] <= now + 1e-9:
+            _, capture, motor_q = self._queue.pop(0)
+            self._deliver(capture, motor_q, now)
+
+    def _deliver(self, capture: float, motor_q: list, now: float) -> None:
+        frame = self.camera.result()
+        recording = self.recording
+        self.latency_s.append(frame.latency_s)
+        if recording is not None and frame.image_jpeg is not None:
+            recording.mcap.image_jpeg(capture, frame.image_jpeg)
+        self.station.on_frame(frame.estimates, frame.pixels, frame.sigmas)
+        for i, e in enumerate(frame.estimates):
+            self.rows.append(EstimateRow(capture, i, e.valid, e.p_cam_tip.copy(),
+                                         frame.true_tips[i]))
+            if recording is not None:
+                recording.mcap.estimate(now, i, e, motor_q[i], frame.pixels[i],
+                                        frame.sigmas[i])
+        if recording is not None and frame.view_jpeg is not None:
+            recording.annotated_jpeg(now, frame.view_jpeg)
+
+
 def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
              events=None, teleop: TeleopSource | None = None,
-             recording: RunRecording | None = None) -> dict:
+             recording: RunRecording | None = None) -> SimRun:
     """One run. ``events(k, t, rig, controllers)``, when given, is called at the start of
     every cycle: scripted incidents (a drive fault, an occlusion) for tests and studies.
     ``teleop``: a source other than ``opts.script`` (a UDP stream, a recorded run). An
@@ -136,13 +186,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     duration = opts.duration_s or getattr(teleop, "duration_s", UDP_DEFAULT_S)
     cycles = int(round(duration / period))
     frames_rx = _Counter()
-    rows = (cycles, len(names), 3)  # per cycle, instrument and axis
-    log = {"t": np.zeros(cycles), "target": np.zeros(rows), "true": np.zeros(rows),
-           "setpoint": np.zeros(rows), "motor": np.zeros(rows),
-           "state": np.zeros(rows[:2], int), "true_q": np.zeros(rows),
-           "offset": np.zeros(rows)}
-    estimates, est_latency = [], []
-    queue: list[tuple[float, float, list]] = []  # (release, capture time, encoders)
+    log = SimLog.zeros(cycles, len(names))
     state_codes = {s: i for i, s in enumerate(ServoState)}
     # direct: the simulated drives answer each SYNC inside the send, no bus threads
     with sim_camera, InProcessRig(list(config.drives), config.can, config.sim, initial_q=q0,
@@ -153,66 +197,40 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
         fb = rig.group.start()
         station.start(fb)
         controllers = station.controllers
-        if feedback:  # its start-up, like the drives', is not the simulation's time
-            sim_camera.wait_ready()
+        if not isinstance(sim_camera, contextlib.nullcontext):
+            sim_camera.wait_ready()  # its start-up, like the drives', is not the sim's time
         if recording is not None:  # nor the writer's
             recording.wait_ready()
-        next_frame = [0.0]
-        frame_no = [0]
+        frames = _Frames(sim_camera, station, rig, rng, recording)
         wall0 = time.perf_counter()
-
-        def camera_frame(t: float, motor_q: list[np.ndarray]) -> None:
-            true_q = [rig.bank.true_q(n) for n in names]
-            latency = rng.uniform(1.0, 2.0) / FPS
-            sim_camera.capture(Capture.of(frame_no[0], t, true_q, motor_q,
-                                          station.last_targets))
-            queue.append((t + latency, t, motor_q))
-            frame_no[0] += 1
-
-        def process(capture: float, motor_q: list, now: float) -> None:
-            frame = sim_camera.result()
-            est_latency.append(frame.latency_s)
-            if recording is not None and frame.image_jpeg is not None:
-                recording.mcap.image_jpeg(capture, frame.image_jpeg)
-            station.on_frame(frame.estimates, frame.pixels, frame.sigmas)
-            for i, e in enumerate(frame.estimates):
-                estimates.append((capture, i, e.valid, e.p_cam_tip.copy(), frame.true_tips[i]))
-                if recording is not None:
-                    recording.mcap.estimate(now, i, e, motor_q[i], frame.pixels[i],
-                                            frame.sigmas[i])
-            if recording is not None and frame.view_jpeg is not None:
-                recording.annotated_jpeg(now, frame.view_jpeg)
 
         def step(k: int, t: float) -> bool:
             nonlocal fb
             if events is not None:
                 events(k, t, rig, controllers)
-            if feedback and t + 1e-9 >= next_frame[0]:
-                camera_frame(t, station.predicted(station.motors(fb)))
-                next_frame[0] += 1.0 / FPS
+            if feedback:
+                frames.capture_due(t, fb)
             if recording is not None:
                 recording.time_s = t
-            while queue and queue[0][0] <= t + 1e-9:
-                _, capture, data = queue.pop(0)
-                process(capture, data, t)
+            frames.deliver_due(t)
             true_q = [rig.bank.true_q(n) for n in names]
             # the true tips (simulation only) at a quarter of the rate, into the recording:
             # for plots, and the recording stays within its share of the cycle
             true_tips = None
             if recording is not None and k % 4 == 0:
                 true_tips = [shape.tip(q) for shape, q in zip(shapes, true_q, strict=True)]
-                log["true"][k] = true_tips
+                log.true[k] = true_tips
             cycle = station.step(t, teleop.poll(t), fb, true_tips)
             # a cycle's rows at once: one array write each, not one per instrument
-            log["target"][k] = cycle.targets
-            log["setpoint"][k] = cycle.demand
-            log["motor"][k] = cycle.motor
-            log["state"][k] = [state_codes[c.supervisor.state] for c in controllers]
-            log["true_q"][k] = true_q
-            log["offset"][k] = [c.law.offset for c in controllers]
+            log.target[k] = cycle.targets
+            log.setpoint[k] = cycle.demand
+            log.motor[k] = cycle.motor
+            log.state[k] = [state_codes[c.supervisor.state] for c in controllers]
+            log.true_q[k] = true_q
+            log.offset[k] = [c.law.offset for c in controllers]
             fb = rig.group.cycle(cycle.setpoints)
             station.on_feedback(t, fb)
-            log["t"][k] = t
+            log.t[k] = t
             if progress and k % 50 == 0:
                 progress(k, cycles)
             return True
@@ -224,22 +242,22 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
         # the true tips, from the true joints logged: nothing in the loop depends on them
         # (but the recording's quarter, taken there), so they are not its work
         for k in range(stats.cycles):
-            log["true"][k] = [shape.tip(q) for shape, q in
-                              zip(shapes, log["true_q"][k], strict=True)]
+            log.true[k] = [shape.tip(q) for shape, q in zip(shapes, log.true_q[k], strict=True)]
         if progress:
             progress(cycles, cycles)
         frames_tx = stats.cycles * (len(config.drives) + 1)
         load = bus_load_percent(rig.group, config.servo.rate_hz,
                                 config.can.heartbeat_period_ms, config.bus.bitrate)
         errors = rig.group.watcher.error_frames
-    out = {"log": log, "estimates": estimates, "estimator_latency_s": est_latency,
-           "stats": stats, "wall_s": wall, "sim_s": stats.cycles * period,
-           "faults": list(station.faults), "names": names, "controllers": controllers,
-           "realtime": opts.realtime, "teleop": dict(getattr(teleop, "counters", {})),
-           "camera": opts.camera if feedback else "off", "script": opts.script,
-           "can": {"frames_tx": frames_tx, "frames_rx": frames_rx.frames,
-                   "bus_load_percent": load, "errors": errors}}
-    out["scripts"] = getattr(teleop, "scripts", None) or recorded_scripts(out)
+    out = SimRun(log=log, estimates=frames.rows, estimator_latency_s=frames.latency_s,
+                 stats=stats,
+                 wall_s=wall, sim_s=stats.cycles * period, faults=list(station.faults),
+                 names=names, controllers=controllers, realtime=opts.realtime,
+                 teleop=dict(getattr(teleop, "counters", {})),
+                 camera=opts.camera if feedback else "off", script=opts.script,
+                 can={"frames_tx": frames_tx, "frames_rx": frames_rx.frames,
+                      "bus_load_percent": load, "errors": errors})
+    out.scripts = getattr(teleop, "scripts", None) or recorded_scripts(out)
     return out
 
 
@@ -266,8 +284,8 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
                                   teleop=source, recording=recording)
             finally:
                 source.close()
-            replay = ScriptedTeleop(closed["scripts"], config.period_s)
-            baseline = dataclasses.replace(opts, realtime=False, duration_s=closed["sim_s"])
+            replay = ScriptedTeleop(closed.scripts, config.period_s)
+            baseline = dataclasses.replace(opts, realtime=False, duration_s=closed.sim_s)
             open_loop = run_once(config, baseline, feedback=False, teleop=replay) \
                 if opts.baseline else None
         else:

@@ -8,12 +8,15 @@ import csv
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from servo.config import Config
 from servo.report.page import write_report
 from servo.supervisor import ServoState
+
+from .sim_run import SimRun
 
 __all__ = ["print_summary", "report", "write_outputs"]
 
@@ -57,53 +60,53 @@ def _steps(t, true, target, script) -> tuple[list, list]:
     return settling, overshoot
 
 
-def report(config: Config, closed: dict, open_loop: dict | None) -> dict:
-    t = closed["log"]["t"]
-    out = {"sim_time_s": closed["sim_s"], "wall_time_s": closed["wall_s"],
-           "realtime_factor": closed["sim_s"] / max(closed["wall_s"], 1e-9),
-           "camera": closed["camera"], "script": closed["script"],
-           "realtime": closed["realtime"], "teleop": closed["teleop"], "instruments": []}
-    for i, name in enumerate(closed["names"]):
-        script = closed["scripts"][name]
-        true, target = closed["log"]["true"][:, i], closed["log"]["target"][:, i]
+def report(config: Config, closed: SimRun, open_loop: SimRun | None) -> dict:
+    t = closed.log.t
+    out: dict[str, Any] = {"sim_time_s": closed.sim_s, "wall_time_s": closed.wall_s,
+           "realtime_factor": closed.sim_s / max(closed.wall_s, 1e-9),
+           "camera": closed.camera, "script": closed.script,
+           "realtime": closed.realtime, "teleop": closed.teleop, "instruments": []}
+    for i, name in enumerate(closed.names):
+        script = closed.scripts[name]
+        true, target = closed.log.true[:, i], closed.log.target[:, i]
         mask = _continuous(t, script) & np.all(np.isfinite(target), axis=1)
         err = true[mask] - target[mask]
-        est = [(e[3] - e[4]) for e in closed["estimates"] if e[1] == i and e[2]]
-        all_est = [e for e in closed["estimates"] if e[1] == i]
+        est = [e.tip - e.true_tip for e in closed.estimates if e.instrument == i and e.valid]
+        all_est = [e for e in closed.estimates if e.instrument == i]
         settling, overshoot = _steps(t, true, target, script)
         entry = {"name": name, "tracking_rms_mm": _rms(err),
                  "max_tracking_error_mm": float(np.max(np.linalg.norm(err, axis=1)))
                  if err.size else math.nan,
                  "estimation_rms_mm": _rms(np.array(est).reshape(-1, 3)),
-                 "estimate_valid_fraction": float(np.mean([e[2] for e in all_est]))
+                 "estimate_valid_fraction": float(np.mean([e.valid for e in all_est]))
                  if all_est else math.nan,
                  "settling_time_s": max(settling) if settling else math.nan,
                  "settling_times_s": settling,
                  "overshoot_percent": max(overshoot) if overshoot else math.nan,
-                 "roll_scaled_cycles": closed["controllers"][i].roll_scaled,
-                 "model_carried_frames": closed["controllers"][i].confirmed_only,
-                 "unreachable_targets": closed["controllers"][i].law.unreachable}
+                 "roll_scaled_cycles": closed.controllers[i].roll_scaled,
+                 "model_carried_frames": closed.controllers[i].confirmed_only,
+                 "unreachable_targets": closed.controllers[i].law.unreachable}
         if open_loop is not None:
-            ot = open_loop["log"]["true"][:, i]
-            otg = open_loop["log"]["target"][:, i]
+            ot = open_loop.log.true[:, i]
+            otg = open_loop.log.target[:, i]
             entry["open_loop_rms_mm"] = _rms(ot[mask] - otg[mask])
         out["instruments"].append(entry)
-    s = closed["stats"]
+    s = closed.stats
     out["loop"] = {"rate_hz": s.rate_hz, "cycles": s.cycles, "overruns": s.overruns,
                    "cycle_compute_us": s.compute_us, "jitter_us": s.jitter_us}
-    lat = np.array(closed["estimator_latency_s"]) * 1e3
+    lat = np.array(closed.estimator_latency_s) * 1e3
     out["estimator"] = {"frames": int(len(lat)),
                         "latency_ms": {"median": float(np.median(lat)) if lat.size else 0.0,
                                        "p99": float(np.percentile(lat, 99)) if lat.size else 0.0}}
-    out["can"] = closed["can"]
-    out["faults"] = [str(f) for f in closed["faults"]]
+    out["can"] = closed.can
+    out["faults"] = [str(f) for f in closed.faults]
     return out
 
 
-def write_outputs(out_dir: Path, rep: dict, closed: dict) -> None:
+def write_outputs(out_dir: Path, rep: dict, closed: SimRun) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "report.json").write_text(json.dumps(rep, indent=2))
-    log = closed["log"]
+    log = closed.log
     states = list(ServoState)
     with open(out_dir / "telemetry.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -111,21 +114,21 @@ def write_outputs(out_dir: Path, rep: dict, closed: dict) -> None:
                     "tip_x_mm", "tip_y_mm", "tip_z_mm", "motor_q1_mm", "motor_q2_rad",
                     "motor_q3_rad", "setpoint_q1_mm", "setpoint_q2_rad", "setpoint_q3_rad",
                     "true_q1_mm", "true_q2_rad", "true_q3_rad"])
-        for k in range(len(log["t"])):
-            for i, name in enumerate(closed["names"]):
-                w.writerow([f"{log['t'][k]:.4f}", name, states[log["state"][k, i]].value,
-                            *(f"{v:.4f}" for v in log["target"][k, i]),
-                            *(f"{v:.4f}" for v in log["true"][k, i]),
-                            *(f"{v:.5f}" for v in log["motor"][k, i]),
-                            *(f"{v:.5f}" for v in log["setpoint"][k, i]),
-                            *(f"{v:.5f}" for v in log["true_q"][k, i])])
+        for k in range(len(log.t)):
+            for i, name in enumerate(closed.names):
+                w.writerow([f"{log.t[k]:.4f}", name, states[log.state[k, i]].value,
+                            *(f"{v:.4f}" for v in log.target[k, i]),
+                            *(f"{v:.4f}" for v in log.true[k, i]),
+                            *(f"{v:.5f}" for v in log.motor[k, i]),
+                            *(f"{v:.5f}" for v in log.setpoint[k, i]),
+                            *(f"{v:.5f}" for v in log.true_q[k, i])])
     with open(out_dir / "estimates.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["capture_time_s", "instrument", "valid", "est_x_mm", "est_y_mm", "est_z_mm",
                     "true_x_mm", "true_y_mm", "true_z_mm"])
-        for capture, i, valid, est, true in closed["estimates"]:
-            w.writerow([f"{capture:.4f}", closed["names"][i], int(valid),
-                        *(f"{v:.4f}" for v in est), *(f"{v:.4f}" for v in true)])
+        for e in closed.estimates:
+            w.writerow([f"{e.capture_s:.4f}", closed.names[e.instrument], int(e.valid),
+                        *(f"{v:.4f}" for v in e.tip), *(f"{v:.4f}" for v in e.true_tip)])
     write_report(out_dir)
 
 

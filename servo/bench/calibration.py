@@ -143,8 +143,10 @@ def paired_rms(a: np.ndarray, b: np.ndarray) -> tuple[dict, dict]:
     if not both.any():
         nan = dict.fromkeys(AXES, math.nan)
         return nan, dict(nan)
-    return tuple(dict(zip(AXES, np.sqrt(np.mean(e[both] ** 2, axis=0)).tolist(), strict=True))
-                 for e in (a, b))
+    def rms(e: np.ndarray) -> dict:
+        return dict(zip(AXES, np.sqrt(np.mean(e[both] ** 2, axis=0)).tolist(), strict=True))
+
+    return rms(a), rms(b)
 
 
 def _angle_deg(R: np.ndarray) -> float:

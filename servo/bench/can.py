@@ -68,7 +68,10 @@ def _codec_baseline(group: DriveGroup, repeats: int = 2000) -> dict:
     """One cycle's encode + decode: canopen PdoMap variables vs the group's struct."""
     drives = group.drives
     maps = [(d.node.rpdo[1], d.node.tpdo[1]) for d in drives]
-    tpdo_bytes = [d.tpdo[1].pack(0x1237, 123456, 8) for d in drives]
+    layouts = [d.tpdo for d in drives]
+    if any(t is None for t in layouts):
+        raise ValueError("the drives' TPDOs are not mapped: start the group first")
+    tpdo_bytes = [t[1].pack(0x1237, 123456, 8) for t in layouts if t is not None]
 
     def with_canopen():
         for (rpdo, tpdo), data in zip(maps, tpdo_bytes, strict=True):
@@ -121,6 +124,7 @@ def _remote(config: Config, cycles: int) -> tuple[np.ndarray, np.ndarray]:
         path.write_text(format_config(remote_config))
         proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
                                  "--config", str(path)], stdout=subprocess.PIPE, text=True)
+        assert proc.stdout is not None  # stdout=PIPE
         try:
             if not proc.stdout.readline().startswith("drives-sim:"):
                 raise RuntimeError("drives-sim did not start")

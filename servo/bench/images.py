@@ -27,6 +27,7 @@ import dataclasses
 import json
 import sys
 import time
+from typing import Any
 
 import numpy as np
 from scipy.stats import mannwhitneyu
@@ -105,8 +106,8 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     models = [InstrumentModel(g) for g in config.instruments]
     rendered, render_ms = _render(config, spec, seed, frames, seq, True)
     plain = _render(config, spec, seed, frames, seq, False)[0] if "markerless" in methods \
-        else None
-    out = {"render_ms": render_ms, "methods": {}}
+        else []
+    out: dict[str, Any] = {"render_ms": render_ms, "methods": {}}
     bound = []  # over the frames with all three markers in view (see the module's note)
     prior = np.diag(1.0 / np.square(config.tracker.prior_std))
     for _, truths in rendered:
@@ -159,7 +160,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
 
 
 def run(config: Config, seed: int = 0, log=print, frames: int = FRAMES) -> dict:
-    result = {"frames": frames, "instruments": [g.name for g in config.instruments],
+    result: dict[str, Any] = {"frames": frames, "instruments": [g.name for g in config.instruments],
               "sequences": {}}
     render_ms = []
     before = reference_us()

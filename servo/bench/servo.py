@@ -83,7 +83,7 @@ def _session(config: Config, cycles: int, record: bool, paced: bool,
     teleop = ScriptedTeleop(default_script({n: m.tip(q0[n]) for n, m in zip(
         names, models, strict=True)}), period)
     trackers = [Tracker(m, camera, config.tracker) for m in models]
-    out = {k: [] for k in ("control", "can", "trip", "record", "late")}
+    out: dict[str, list[float]] = {k: [] for k in ("control", "can", "trip", "record", "late")}
     with tempfile.TemporaryDirectory() as tmp, InProcessRig(
             list(config.drives), config.can, config.sim, initial_q=q0, direct=direct) as rig:
         recording = RunRecording(Path(tmp), names, "", {}, 0.0) if record else None

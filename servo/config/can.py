@@ -112,7 +112,8 @@ def read_can(t: Table, source: Path, instruments, names: list[str],
     nt = t.table("nodes") if "nodes" in t.data else None
     t.finish()
     node_ids, nodes_ok = _read_nodes(t, nt, instruments, names)
-    if v is None or log_path is None or any(j is None for j in joints.values()):
+    transmissions = {kind: j for kind, j in joints.items() if j is not None}
+    if v is None or log_path is None or len(transmissions) != len(joints):
         return None
     if not nodes_ok:
         return None
@@ -137,7 +138,7 @@ def read_can(t: Table, source: Path, instruments, names: list[str],
                 lower=g.limits.lower[kind.index], upper=g.limits.upper[kind.index],
                 encoder_counts_per_rev=v["encoder_counts_per_rev"],
                 following_error_timeout_ms=v["following_error_timeout_ms"],
-                **joints[kind]))
+                **transmissions[kind]))
     return bus, settings, tuple(drives)
 
 

@@ -73,10 +73,13 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     names = [g.name for g in instruments if g is not None]
     if len(set(names)) != len(names):
         errors.append(f"{source}: instruments: names {names}: expected unique names")
-    if errors:
-        raise ConfigError(errors)
+    valid = tuple(g for g in instruments if g is not None)
+    if errors or camera is None or tracker is None or can_parts is None or sim is None or \
+            markers is None or shape is None or servo is None or len(valid) != len(instruments):
+        # every reader that returns None has said why; the second line only guards that
+        raise ConfigError(errors or [f"{source}: not a valid config (no reason given)"])
     bus, can_settings, drives = can_parts
-    return Config(source=source, camera=camera, instruments=tuple(instruments),
+    return Config(source=source, camera=camera, instruments=valid,
                   tracker=tracker[0], pixel_sigma_px=tracker[1], bus=bus, can=can_settings,
                   drives=drives, sim=sim, markers=markers, shape=shape, servo=servo)
 

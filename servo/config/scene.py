@@ -192,6 +192,10 @@ MARKERS_KEYS = (
 )
 
 
+def _int3(v: tuple) -> tuple[int, int, int]:
+    return int(v[0]), int(v[1]), int(v[2])
+
+
 def read_markers(t: Table, raw_instruments) -> tuple[MarkerSet, ...] | None:
     """``[markers]``: band width, blob size, the palette; each instrument's colours at A, B, C
     by name (``instruments[i].markers``), by default the palette cyclically shifted by i."""
@@ -205,11 +209,12 @@ def read_markers(t: Table, raw_instruments) -> tuple[MarkerSet, ...] | None:
             lo = ct.vector("hsv_low", 3, "H 0-179, S 0-255, V 0-255")
             hi = ct.vector("hsv_high", 3, "H 0-179, S 0-255, V 0-255")
             ct.finish()
-            values = [v for v in (bgr, lo, hi) if v is not None]
-            if len(values) == 3 and all(0 <= x <= 255 for v in values for x in v) and \
+            if bgr is None or lo is None or hi is None:
+                continue
+            if all(0 <= x <= 255 for vec in (bgr, lo, hi) for x in vec) and \
                     lo[0] <= 179 and hi[0] <= 179:
-                palette[name] = MarkerSpec(name, *(tuple(int(x) for x in v) for v in values))
-            elif len(values) == 3:
+                palette[name] = MarkerSpec(name, _int3(bgr), _int3(lo), _int3(hi))
+            else:
                 ct.error("", ct.data, "colour values in range (H <= 179, others <= 255)")
         pt.finish()
     t.finish()
@@ -228,6 +233,7 @@ def read_markers(t: Table, raw_instruments) -> tuple[MarkerSet, ...] | None:
             t.errors.append(f"{t.source}: instruments[{i}].markers = {show(chosen)}: expected "
                             f"3 colour names for A, B, C from {list(names)}")
             return None
-        sets.append(MarkerSet(width, tuple(palette[c] for c in chosen), min_area))
+        a, b, c = (palette[c] for c in chosen)
+        sets.append(MarkerSet(width, (a, b, c), min_area))
     return tuple(sets)
 

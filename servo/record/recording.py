@@ -36,7 +36,9 @@ import queue
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -44,6 +46,18 @@ import numpy as np
 from servo.errors import WorkerError
 
 from .candump import FRAME, CandumpLog, frame_flags
+from .records import (
+    Annotated,
+    CanFrames,
+    Channel,
+    Close,
+    Cycle,
+    Estimate,
+    Event,
+    Image,
+    Record,
+    State,
+)
 
 __all__ = ["RunRecording"]
 
@@ -80,9 +94,9 @@ class _Telemetry:
 
     def cycle(self, t_s: float, demand: np.ndarray, actual: np.ndarray,
               targets: list, true_tips: list | None = None) -> None:
-        self._add(("cycle", t_s, _floats(demand), _floats(actual),
-                   [None if p is None else tuple(_floats(p)) for p in targets],
-                   None if true_tips is None else [tuple(_floats(p)) for p in true_tips]))
+        self._add(Cycle(t_s, _floats(demand), _floats(actual),
+                        [None if p is None else tuple(_floats(p)) for p in targets],
+                        None if true_tips is None else [tuple(_floats(p)) for p in true_tips]))
 
     def supervisors(self, t_s: float, supervisors) -> None:
         """Each supervisor's state when it changes (as `Recorder.supervisors`)."""
@@ -91,24 +105,24 @@ class _Telemetry:
             if state != self._last_state[i]:
                 self._last_state[i] = state
                 why = sup.transitions[-1][3] if sup.transitions else ""
-                self._add(("state", t_s, i, state, why))
+                self._add(State(t_s, i, state, why))
 
     def event(self, t_s: float, level: str, name: str, text: str) -> None:
         if level not in _LEVELS:
             raise ValueError(f"level {level!r}: expected one of {list(_LEVELS)}")
-        self._add(("event", t_s, level, name, text))
+        self._add(Event(t_s, level, name, text))
 
     def image_jpeg(self, t_s: float, jpeg: bytes, annotated: bool = False) -> None:
-        self._add(("image", t_s, bytes(jpeg), bool(annotated)))
+        self._add(Image(t_s, bytes(jpeg), bool(annotated)))
 
     def estimate(self, t_s: float, i: int, e, q_prior: np.ndarray, pixels: np.ndarray,
                  sigma_px: np.ndarray, frame: int = -1) -> None:
         # plain values: an estimate with its arrays took 23 us to pickle, as floats 1 us
-        self._add(("estimate", t_s, i, float(e.time_s), bool(e.valid), e.reason.value,
-                   float(e.residual_px), e.q.tolist(), e.cov_q.ravel().tolist(),
-                   e.p_cam_tip.tolist(), e.cov_tip.ravel().tolist(),
-                   np.ravel(q_prior).tolist(), np.ravel(pixels).tolist(),
-                   np.ravel(sigma_px).tolist(), int(frame)))
+        self._add(Estimate(t_s, i, float(e.time_s), bool(e.valid), e.reason.value,
+                           float(e.residual_px), e.q.tolist(), e.cov_q.ravel().tolist(),
+                           e.p_cam_tip.tolist(), e.cov_tip.ravel().tolist(),
+                           np.ravel(q_prior).tolist(), np.ravel(pixels).tolist(),
+                           np.ravel(sigma_px).tolist(), int(frame)))
 
 
 _pack = FRAME.pack
@@ -122,7 +136,7 @@ class _CanLog(can.Listener):
         self._start_s = recording.start_ns / 1e9
 
     def on_message_received(self, msg: can.Message) -> None:
-        self.frame(msg, msg.channel)
+        self.frame(msg, None if msg.channel is None else str(msg.channel))
 
     def frame(self, msg: can.Message, channel: str | None) -> None:
         """A frame as sent on ``channel`` (the in-process bus's monitor calls this, in the
@@ -172,7 +186,7 @@ class RunRecording:
         self.writer_cpu_s = float("nan")  # the writer's CPU time after its start-up, at close
         self.mcap = _Telemetry(self._add, len(names))
         self.can = _CanLog(self)
-        self._batch: list[tuple] = []
+        self._batch: list[Record] = []
         # the CAN frames since the last batch, (channel, packed), from the sender's thread
         # or a notifier's; they go to their own file in their own order, so they join the
         # batch only when it is sent
@@ -185,10 +199,10 @@ class RunRecording:
 
     def annotated_jpeg(self, t_s: float, jpeg: bytes) -> None:
         """One annotated frame (JPEG): into the telemetry and the video."""
-        self._add(("annotated", t_s, bytes(jpeg)))
+        self._add(Annotated(t_s, bytes(jpeg)))
         self.video_frames += 1
 
-    def _add(self, item: tuple) -> None:
+    def _add(self, item: Record) -> None:
         if self.closed:
             raise WorkerError(f"{self.out_dir}: the recording is closed")
         self._batch.append(item)
@@ -212,15 +226,16 @@ class RunRecording:
     def _take_frames(self) -> None:
         """The packed CAN frames so far into the batch: each run of one channel as the
         channel's record, then its frames."""
-        frames, runs = self._frames, []
+        frames = self._frames
+        runs: list[tuple[str | None, bytearray]] = []
         for _ in range(len(frames)):  # those in it now; any sent meanwhile go with the next
             channel, packed = frames.popleft()
             if not runs or runs[-1][0] != channel:  # a new run of one channel
                 runs.append((channel, bytearray()))
             runs[-1][1].extend(packed)
         for channel, data in runs:
-            self._batch.append(("channel", channel))
-            self._batch.append(("can", bytes(data)))
+            self._batch.append(Channel(channel))
+            self._batch.append(CanFrames(bytes(data)))
 
     def release(self) -> None:
         """A holding writer writes what it holds, and from now on as it goes."""
@@ -283,7 +298,7 @@ class RunRecording:
         self._take_frames()
         if self.holding:
             self._outbox.put(_RELEASE)
-        self._outbox.put(self._batch + [("close",)])
+        self._outbox.put([*self._batch, Close()])
         self._outbox.put(None)
         self._batch = []
         try:
@@ -317,96 +332,140 @@ class RunRecording:
 def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metadata: dict,
            fps: float, start_ns: int, hold: bool = False,
            hold_max_bytes: int = HOLD_MAX_BYTES) -> None:
-    """The writer process: batches in, files out, until "close" (or the run is gone). When
+    """The writer process: batches in, files out, until `Close` (or the run is gone). When
     ``hold``, the batches are kept as they came until the release (or the pipe's end, or
     ``hold_max_bytes``), then written in order."""
-    import cv2
-
-    from servo.record.telemetry import Recorder
-
-    out = Path(out_dir)
-    mcap = log = video = channel = None
-    frames = 0
+    writer = None
     try:
-        mcap = Recorder(out / "telemetry.mcap", names, config_text, metadata,
-                        start_ns=start_ns)
+        writer = _Writer(Path(out_dir), names, config_text, metadata, fps, start_ns)
         cpu0 = time.process_time()  # the writing's own, after the start-up
         status.send(("ready", None))
-        held: list[bytes] = []
-        held_bytes = 0
-
-        def batches():
-            nonlocal hold, held, held_bytes
-            while True:
-                try:
-                    data = conn.recv_bytes()
-                except EOFError:  # the run's process went away: the files from what came
-                    yield from held
+        for data in _batches(conn, hold, hold_max_bytes):
+            for item in pickle.loads(data):
+                handle = writer.handlers.get(type(item))
+                if handle is None:
+                    raise ValueError(f"unknown record {type(item).__name__}")
+                handle(item)
+                if writer.closed:
+                    status.send(("closed", (writer.frames, time.process_time() - cpu0)))
                     return
-                if data == _RELEASE or (hold and held_bytes + len(data) > hold_max_bytes):
-                    hold = False
-                    yield from held
-                    held, held_bytes = [], 0
-                    if data == _RELEASE:
-                        continue
-                if hold:
-                    held.append(data)
-                    held_bytes += len(data)
-                else:
-                    yield data
-
-        for data in batches():
-            batch = pickle.loads(data)
-            for item in batch:
-                kind = item[0]
-                if kind == "can":
-                    if log is None:  # a run that records no frames writes no log
-                        log = CandumpLog(out / "can.log")
-                    log.write(item[1], channel)
-                elif kind == "channel":
-                    channel = item[1]
-                elif kind == "cycle":
-                    t, demand, actual, targets, true_tips = item[1:]
-                    mcap.cycle(t, np.array(demand), np.array(actual), targets, true_tips)
-                elif kind == "state":
-                    mcap.state(*item[1:])
-                elif kind == "event":
-                    mcap.event(*item[1:])
-                elif kind == "image":
-                    mcap.image_jpeg(*item[1:])
-                elif kind == "estimate":
-                    mcap.estimate_fields(*item[1:])
-                elif kind == "annotated":
-                    t, jpeg = item[1:]
-                    mcap.image_jpeg(t, jpeg, annotated=True)
-                    view = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-                    if video is None:
-                        h, w = view.shape[:2]
-                        video = cv2.VideoWriter(str(out / "annotated.mp4"),
-                                                cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-                        if not video.isOpened():
-                            raise OSError(f"cannot write {out / 'annotated.mp4'} (mp4v)")
-                    video.write(view)
-                    frames += 1
-                elif kind == "close":
-                    mcap.close()
-                    if log is not None:
-                        log.close()
-                    mcap = log = None
-                    if video is not None:
-                        video.release()
-                        video = None
-                    status.send(("closed", (frames, time.process_time() - cpu0)))
-                    return
-                else:
-                    raise ValueError(f"unknown record {kind!r}")
     except BaseException:  # noqa: BLE001 - every failure goes back to the run
         with contextlib.suppress(OSError):
             status.send(("error", traceback.format_exc(limit=4).strip().splitlines()[-1]))
     finally:
-        for closer in (mcap.close if mcap is not None else None,
-                       log.close if log is not None else None,
-                       video.release if video is not None else None):
+        if writer is not None:
+            writer.abandon()
+
+
+def _batches(conn, hold: bool, hold_max_bytes: int):
+    """The pickled batches from the run as they come; while ``hold``, kept until the
+    release, the pipe's end or ``hold_max_bytes`` of them, then given in order."""
+    held: list[bytes] = []
+    held_bytes = 0
+    while True:
+        try:
+            data = conn.recv_bytes()
+        except EOFError:  # the run's process went away: the files from what came
+            yield from held
+            return
+        if data == _RELEASE or (hold and held_bytes + len(data) > hold_max_bytes):
+            hold = False
+            yield from held
+            held, held_bytes = [], 0
+            if data == _RELEASE:
+                continue
+        if hold:
+            held.append(data)
+            held_bytes += len(data)
+        else:
+            yield data
+
+
+class _Writer:
+    """The files of a recording, one handler per kind of record."""
+
+    def __init__(self, out: Path, names: list[str], config_text: str, metadata: dict,
+                 fps: float, start_ns: int) -> None:
+        from servo.record.telemetry import Recorder
+
+        self.out, self.fps = out, fps
+        self.mcap: Recorder | None = Recorder(out / "telemetry.mcap", names, config_text,
+                                              metadata, start_ns=start_ns)
+        self.log: CandumpLog | None = None
+        self.video: Any = None  # cv2.VideoWriter, at the first annotated frame
+        self.channel: str | None = None
+        self.frames = 0  # of the video
+        self.closed = False
+        self.handlers: dict[type, Callable[[Any], None]] = {
+            Cycle: self.cycle, State: self.state, Event: self.event, Image: self.image,
+            Estimate: self.estimate, Annotated: self.annotated, Channel: self.on_channel,
+            CanFrames: self.can_frames, Close: self.close}
+
+    @property
+    def _mcap(self):
+        if self.mcap is None:
+            raise ValueError("a record after the recording was closed")
+        return self.mcap
+
+    def cycle(self, r: Cycle) -> None:
+        self._mcap.cycle(r.t_s, np.array(r.demand), np.array(r.actual), r.targets,
+                         r.true_tips)
+
+    def state(self, r: State) -> None:
+        self._mcap.state(r.t_s, r.i, r.state, r.why)
+
+    def event(self, r: Event) -> None:
+        self._mcap.event(r.t_s, r.level, r.name, r.text)
+
+    def image(self, r: Image) -> None:
+        self._mcap.image_jpeg(r.t_s, r.jpeg, r.annotated)
+
+    def estimate(self, r: Estimate) -> None:
+        self._mcap.estimate_fields(*r)
+
+    def on_channel(self, r: Channel) -> None:
+        self.channel = r.name
+
+    def can_frames(self, r: CanFrames) -> None:
+        if self.log is None:  # a run that records no frames writes no log
+            self.log = CandumpLog(self.out / "can.log")
+        self.log.write(r.data, self.channel)
+
+    def annotated(self, r: Annotated) -> None:
+        import cv2
+
+        self._mcap.image_jpeg(r.t_s, r.jpeg, annotated=True)
+        view = cv2.imdecode(np.frombuffer(r.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        if view is None:
+            raise ValueError(f"annotated frame {self.frames} at {r.t_s:.3f} s is not a JPEG")
+        if self.video is None:
+            h, w = view.shape[:2]
+            fourcc = cv2.VideoWriter.fourcc(*"mp4v")
+            self.video = cv2.VideoWriter(str(self.out / "annotated.mp4"), fourcc, self.fps,
+                                         (w, h))
+            if not self.video.isOpened():
+                raise OSError(f"cannot write {self.out / 'annotated.mp4'} (mp4v)")
+        self.video.write(view)
+        self.frames += 1
+
+    def close(self, _: Close | None = None) -> None:
+        """Finish every file (a failure here is the run's to hear)."""
+        mcap, log, video = self.mcap, self.log, self.video
+        self.mcap = self.log = self.video = None
+        if mcap is not None:
+            mcap.close()
+        if log is not None:
+            log.close()
+        if video is not None:
+            video.release()
+        self.closed = True
+
+    def abandon(self) -> None:
+        """Finish what can be finished, after a failure or the run's end."""
+        for closer in (self.mcap.close if self.mcap is not None else None,
+                       self.log.close if self.log is not None else None,
+                       self.video.release if self.video is not None else None):
             if closer is not None:
-                with contextlib.suppress(Exception):  # finishing what can be finished
+                with contextlib.suppress(Exception):
                     closer()
+        self.mcap = self.log = self.video = None

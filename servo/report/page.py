@@ -121,7 +121,9 @@ def _load_mcap(path: Path) -> RunData:
     if "start_ns" not in meta or not messages:
         raise ReportError(f"{path}: not a recording of this program, or empty")
     start = int(meta["start_ns"])
-    demand, actual, names = [], [], None
+    demand: list[tuple[int, np.ndarray]] = []  # (stamp ns, every joint)
+    actual: list[tuple[int, np.ndarray]] = []
+    names = None
     points: dict[str, dict[int, np.ndarray]] = {}
     states: dict[str, list[tuple[int, str]]] = {}
     estimates: dict[str, list] = {}

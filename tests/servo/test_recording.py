@@ -181,6 +181,7 @@ def test_each_frame_is_packed_with_its_kind_its_stamp_and_its_channel(tmp_path):
     from itertools import product
 
     from servo.record.candump import FRAME, frame_flags
+    from servo.record.records import CanFrames, Channel
 
     rec = RunRecording(tmp_path, ["left"], "", {}, 30.0)
     sent = []
@@ -194,8 +195,10 @@ def test_each_frame_is_packed_with_its_kind_its_stamp_and_its_channel(tmp_path):
         sent.append((rec.start_ns / 1e9 + rec.time_s, msg.arbitration_id, frame_flags(msg),
                      msg.dlc, bytes(msg.data).ljust(8, b"\0"), channel))
     rec._take_frames()  # into the batch, as a batch is sent
-    records = [r for r in rec._batch if r[0] in ("channel", "can")]
-    runs = [(channel[1], list(FRAME.iter_unpack(data[1])))
+    records = [r for r in rec._batch if isinstance(r, Channel | CanFrames)]
+    assert all(isinstance(c, Channel) and isinstance(d, CanFrames)
+               for c, d in zip(records[::2], records[1::2], strict=True))
+    runs = [(channel.name, list(FRAME.iter_unpack(data.data)))
             for channel, data in zip(records[::2], records[1::2], strict=True)]
     rec.close()
     assert [channel for channel, _ in runs] == ["vcan0", "vcan1"]

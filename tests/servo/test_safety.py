@@ -130,11 +130,11 @@ def test_emcy_mid_motion_faults_quick_stops_and_nothing_moves_until_reset(config
 
     r = sim.run_once(config, sim.SimOptions(duration_s=5.0, camera="points"), True,
                      events=events)
-    t = r["log"]["t"]
-    assert r["faults"] and "0x2310" in str(r["faults"][0])
-    assert all(c.supervisor.state is ServoState.FAULT for c in r["controllers"])
+    t = r.log.t
+    assert r.faults and "0x2310" in str(r.faults[0])
+    assert all(c.supervisor.state is ServoState.FAULT for c in r.controllers)
     after = t > 3.3  # the quick stop has brought every motor to rest
-    motor = r["log"]["motor"][after]
+    motor = r.log.motor[after]
     assert np.abs(np.diff(motor, axis=0)).max() < 1e-6
 
 

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import math
 import time
@@ -41,7 +42,7 @@ def test_closed_loop_beats_open_loop_in_simulation(config, tmp_path):
     assert rep["loop"]["cycles"] == 2000 and rep["faults"] == []
     # nothing past a joint limit, whatever the targets
     for i, g in enumerate(config.instruments):
-        sp = closed["log"]["setpoint"][:, i]
+        sp = closed.log.setpoint[:, i]
         assert np.all(sp >= np.asarray(g.limits.lower) - 1e-9)
         assert np.all(sp <= np.asarray(g.limits.upper) + 1e-9)
 
@@ -96,8 +97,8 @@ def test_sim_follows_a_csv_script_and_measures_its_step(config, tmp_path):
     assert len(left["settling_times_s"]) == 1 and 0.0 < left["settling_time_s"] < 2.0
     assert 0.0 <= left["overshoot_percent"] < 50.0
     assert right["settling_times_s"] == [] and right["tracking_rms_mm"]["3d"] < 1.0
-    t = closed["log"]["t"]
-    target = closed["log"]["target"][:, 0]
+    t = closed.log.t
+    target = closed.log.target[:, 0]
     k = np.searchsorted(t, 3.0)
     np.testing.assert_allclose(target[k] - target[0], [0, 3, 0], atol=1e-9)
 
@@ -154,17 +155,17 @@ def test_sim_servos_to_a_udp_master_and_replays_it_for_the_baseline(config):
         stop.set()
         sender.join()
         source.close()
-    assert closed["teleop"]["accepted"] > 200 and closed["faults"] == []
-    target = closed["log"]["target"]
+    assert closed.teleop["accepted"] > 200 and closed.faults == []
+    target = closed.log.target
     heard = np.all(np.isfinite(target), axis=(1, 2))
     assert heard[-1] and heard.mean() > 0.9
-    for i, n in enumerate(closed["names"]):
+    for i, n in enumerate(closed.names):
         np.testing.assert_allclose(target[-1, i], homes[n] + [2.0, -1.0, 0.0])
-        assert np.linalg.norm(closed["log"]["true"][-1, i] - target[-1, i]) < 0.5
-    replay = ScriptedTeleop(closed["scripts"], config.period_s)
+        assert np.linalg.norm(closed.log.true[-1, i] - target[-1, i]) < 0.5
+    replay = ScriptedTeleop(closed.scripts, config.period_s)
     base = sim.run_once(config, sim.SimOptions(duration_s=3.0, camera="points", seed=3),
                         feedback=False, teleop=replay)
-    np.testing.assert_allclose(base["log"]["target"][heard], target[heard], atol=1e-9)
+    np.testing.assert_allclose(base.log.target[heard], target[heard], atol=1e-9)
     rep = sim.report(config, closed, base)
     assert all(np.isfinite(e["open_loop_rms_mm"]["3d"]) for e in rep["instruments"])
 
@@ -180,17 +181,17 @@ def test_realtime_sim_runs_on_its_own_time_axis(config):
     (30 fps) and the log follow the run, not the monotonic clock's origin."""
     opts = sim.SimOptions(duration_s=1.0, camera="points", realtime=True, seed=1)
     closed = sim.run_once(config, opts, feedback=True)
-    stats, period = closed["stats"], config.period_s
-    t = closed["log"]["t"][:stats.cycles]
+    stats, period = closed.stats, config.period_s
+    t = closed.log.t[:stats.cycles]
     # on deadlines from 0 s; a late cycle skips deadlines, never runs them late
     assert t[0] == 0.0 and np.all(np.diff(t) > 0)
     assert t[-1] == pytest.approx((stats.cycles - 1 + stats.skipped_deadlines) * period)
     np.testing.assert_allclose(t / period, np.round(t / period), atol=1e-6)
     captured = math.floor(t[-1] * sim.FPS + 1e-9) + 1  # frames at 0, 1/30, ... of run time
-    assert captured - 3 <= len(closed["estimator_latency_s"]) <= captured  # 1-2 frames late
-    script = closed["scripts"]["left"]
+    assert captured - 3 <= len(closed.estimator_latency_s) <= captured  # 1-2 frames late
+    script = closed.scripts["left"]
     times, targets = script.table(config.period_s)
-    np.testing.assert_allclose(closed["log"]["target"][0, 0], targets[0])
+    np.testing.assert_allclose(closed.log.target[0, 0], targets[0])
 
 
 def test_the_sim_gives_the_same_run_over_either_bus(config, no_gc_pauses, host_stalls):
@@ -209,24 +210,24 @@ def test_the_sim_gives_the_same_run_over_either_bus(config, no_gc_pauses, host_s
         walls.append(time.monotonic())
         assert host_stalls.during(walls[max(first - 2, 0)] - 0.02, walls[first + 1]), (
             first, host_stalls.intervals)
-        runs = [dict(r, log={k: v[:first] for k, v in r["log"].items()}) for r in runs]
+        runs = [dataclasses.replace(r, log=r.log.head(first)) for r in runs]
     assert_same_run(runs[0], runs[1], config)
     # the frame counts agree here run after run, but one clean-clone run saw the threaded bus
     # count 156 of 6084 fewer with the run itself identical: the count is its listener's, on
     # a notifier thread, so it is held to 5 % and the run, above, to the cycle
-    direct, virtual = runs[0]["can"]["frames_rx"], runs[1]["can"]["frames_rx"]
+    direct, virtual = runs[0].can["frames_rx"], runs[1].can["frames_rx"]
     assert direct > 0 and abs(virtual - direct) <= 0.05 * direct
 
 
 def first_difference(a, b, config) -> int | None:
     """The first cycle where `assert_same_run` would find the runs apart, or None."""
-    log0, log1 = a["log"], b["log"]
+    log0, log1 = a.log, b.log
     count = np.array([1.0 / d.counts_per_unit for d in config.drives[:3]])
-    apart = (np.any(log0["state"] != log1["state"], axis=1)
-             | np.any(log0["target"] != log1["target"], axis=(1, 2))
-             | np.any(np.abs(log0["true"] - log1["true"]) > 1e-4, axis=(1, 2))
-             | np.any(np.abs(log0["setpoint"] - log1["setpoint"]) > 1e-4, axis=(1, 2))
-             | np.any(np.abs(log0["motor"] - log1["motor"]) > 1.01 * count, axis=(1, 2)))
+    apart = (np.any(log0.state != log1.state, axis=1)
+             | np.any(log0.target != log1.target, axis=(1, 2))
+             | np.any(np.abs(log0.true - log1.true) > 1e-4, axis=(1, 2))
+             | np.any(np.abs(log0.setpoint - log1.setpoint) > 1e-4, axis=(1, 2))
+             | np.any(np.abs(log0.motor - log1.motor) > 1.01 * count, axis=(1, 2)))
     return int(np.argmax(apart)) if apart.any() else None
 
 
@@ -238,10 +239,10 @@ def assert_same_run(a, b, config):
     late, lost or reordered would instead shift the joints by a cycle of their motion: tens of
     micrometres and many counts.
     """
-    log0, log1 = a["log"], b["log"]
-    np.testing.assert_array_equal(log0["state"], log1["state"])
-    np.testing.assert_array_equal(log0["target"], log1["target"])
+    log0, log1 = a.log, b.log
+    np.testing.assert_array_equal(log0.state, log1.state)
+    np.testing.assert_array_equal(log0.target, log1.target)
     for key in ("true", "setpoint"):
-        np.testing.assert_allclose(log0[key], log1[key], rtol=0, atol=1e-4)
+        np.testing.assert_allclose(getattr(log0, key), getattr(log1, key), rtol=0, atol=1e-4)
     count = np.array([1.0 / d.counts_per_unit for d in config.drives[:3]])
-    assert np.all(np.abs(log0["motor"] - log1["motor"]) <= 1.01 * count)
+    assert np.all(np.abs(log0.motor - log1.motor) <= 1.01 * count)

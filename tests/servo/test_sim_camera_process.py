@@ -97,11 +97,11 @@ def test_a_run_is_the_same_with_the_camera_in_its_own_process(config, camera):
                                                 camera=camera),
                          feedback=True) for p in (True, False)]
     for key in ("setpoint", "motor", "true", "offset"):
-        np.testing.assert_array_equal(runs[0]["log"][key], runs[1]["log"][key])
-    assert len(runs[0]["estimates"]) == len(runs[1]["estimates"]) > 60
-    for a, b in zip(runs[0]["estimates"], runs[1]["estimates"], strict=True):
-        assert a[:3] == b[:3]
-        np.testing.assert_array_equal(a[3], b[3])
+        np.testing.assert_array_equal(getattr(runs[0].log, key), getattr(runs[1].log, key))
+    assert len(runs[0].estimates) == len(runs[1].estimates) > 60
+    for a, b in zip(runs[0].estimates, runs[1].estimates, strict=True):
+        assert (a.capture_s, a.instrument, a.valid) == (b.capture_s, b.instrument, b.valid)
+        np.testing.assert_array_equal(a.tip, b.tip)
 
 
 def test_the_run_can_wait_for_the_worker_to_start_before_its_clock(config):

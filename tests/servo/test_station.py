@@ -108,11 +108,11 @@ def test_the_sims_setpoints_are_the_stations_bit_for_bit(config, monkeypatch):
     (calls,) = tap.runs()
     tap.check_sent()
     cycles, frames = _replay(config, calls, monkeypatch)
-    assert cycles == closed["stats"].cycles == 750
+    assert cycles == closed.stats.cycles == 750
     assert frames >= 80  # 30 fps, 1-2 frames late: the camera's corrections are replayed too
     # and the run did servo: the setpoints moved with the script and the corrections
-    assert np.ptp(closed["log"]["setpoint"][:, 0, 0]) > 0.5
-    assert (closed["log"]["state"] == list(ServoState).index(ServoState.SERVOING)).any()
+    assert np.ptp(closed.log.setpoint[:, 0, 0]) > 0.5
+    assert (closed.log.state == list(ServoState).index(ServoState.SERVOING)).any()
 
 
 def test_the_runs_setpoints_are_the_stations_bit_for_bit(hil, tmp_path, monkeypatch):  # noqa: F811
