@@ -222,6 +222,29 @@ def _first_turning_point(profile, r_stop: float) -> float:
     return float(r[bad[0]]) if bad.size else r_stop
 
 
+def _pinhole(x, y, k1, k2, k3, p1, p2):
+    """OpenCV's pinhole distortion at normalised (x, y), plain floats or arrays alike:
+    ``(xd, yd, d00, d01, d11)``, the distorted point and ``d(xd, yd)/d(x, y)`` (symmetric:
+    ``d10 = d01``). The one definition every map of `PinholeCamera` uses."""
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+    xy = x * y
+    return (x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x),
+            y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy,
+            radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x,
+            2.0 * xy * dradial + 2.0 * p1 * x + 2.0 * p2 * y,
+            radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x)
+
+
+def _kannala_brandt(t, k1, k2, k3, k4):
+    """The fisheye's ``theta_d(theta)`` and its derivative, plain floats or arrays alike: the
+    one definition every map of `FisheyeCamera` uses."""
+    t2 = t * t
+    return (t * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))),
+            1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4))))
+
+
 class PinholeCamera(CameraModel):
     """OpenCV's pinhole model with distortion ``(k1, k2, p1, p2, k3)``."""
 
@@ -229,6 +252,7 @@ class PinholeCamera(CameraModel):
         if len(intrinsics.distortion) != 5:
             raise CameraModelError("pinhole distortion needs 5 terms (k1, k2, p1, p2, k3)")
         self.k1, self.k2, self.p1, self.p2, self.k3 = map(float, intrinsics.distortion)
+        self._terms = (self.k1, self.k2, self.k3, self.p1, self.p2)
         super().__init__(intrinsics)
 
     def _max_radius(self) -> float:
@@ -238,7 +262,7 @@ class PinholeCamera(CameraModel):
         # radius 5 is a field angle of 78.7 deg, past any pinhole lens; 2e-3 steps, 5 deg apart
         r = np.linspace(0.0, 5.0, 2501)[1:]
         k1, k2, k3 = self.k1, self.k2, self.k3
-        limit = _first_turning_point(lambda s: s * (1 + s * s * (k1 + s * s * (k2 + s * s * k3))),
+        limit = _first_turning_point(lambda s: _pinhole(s, 0.0, k1, k2, k3, 0.0, 0.0)[0],
                                      100.0)
         angles = np.linspace(0.0, 2 * np.pi, 72, endpoint=False)
         x = r[None, :] * np.cos(angles)[:, None]
@@ -251,36 +275,21 @@ class PinholeCamera(CameraModel):
         return limit
 
     def _distort(self, x, y):
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
-        xy = x * y
-        xd = x * radial + 2.0 * self.p1 * xy + self.p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * xy
+        xd, yd, *_ = _pinhole(x, y, *self._terms)
         return xd, yd
 
     def _distort_jacobian(self, x, y):
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
-        dradial = self.k1 + r2 * (2.0 * self.k2 + 3.0 * self.k3 * r2)  # d radial / d r2
-        p1, p2 = self.p1, self.p2
+        _, _, d00, d01, d11 = _pinhole(x, y, *self._terms)
         D = np.empty(np.shape(x) + (2, 2))
-        D[..., 0, 0] = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-        D[..., 0, 1] = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-        D[..., 1, 0] = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-        D[..., 1, 1] = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+        D[..., 0, 0] = d00
+        D[..., 0, 1] = d01
+        D[..., 1, 0] = d01
+        D[..., 1, 1] = d11
         return D
 
     def _distort_point(self, x, y):
-        k1, k2, k3, p1, p2 = self.k1, self.k2, self.k3, self.p1, self.p2
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-        xy = x * y
-        b = 2.0 * xy * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-        return (x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x),
-                y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy,
-                radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x, b, b,
-                radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x)
+        xd, yd, d00, d01, d11 = _pinhole(x, y, *self._terms)
+        return xd, yd, d00, d01, d01, d11
 
     def _undistort(self, xd, yd):
         x, y = np.array(xd, dtype=float), np.array(yd, dtype=float)
@@ -303,17 +312,12 @@ class PinholeCamera(CameraModel):
 
     def undistort_point(self, u, v):
         xd, yd = (u - self.cx) / self.fx, (v - self.cy) / self.fy
-        k1, k2, k3, p1, p2 = self.k1, self.k2, self.k3, self.p1, self.p2
+        terms = self._terms
         x, y = xd, yd
+        ex = ey = math.inf
         for _ in range(_NEWTON_ITERATIONS):
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-            ex = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
-            ey = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
-            a = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-            b = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-            d = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+            fx, fy, a, b, d = _pinhole(x, y, *terms)
+            ex, ey = fx - xd, fy - yd
             det = a * d - b * b
             if det == 0.0:
                 return None
@@ -322,13 +326,8 @@ class PinholeCamera(CameraModel):
                 break
         if not (abs(ex) + abs(ey) < 1e-9 and x * x + y * y < self.max_radius**2):
             return None
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-        b = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y  # D is symmetric
-        return (x, y, self.fx * (radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x),
-                self.fx * b, self.fy * b,
-                self.fy * (radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x))
+        _, _, a, b, d = _pinhole(x, y, *terms)
+        return x, y, self.fx * a, self.fx * b, self.fy * b, self.fy * d
 
 
 class FisheyeCamera(CameraModel):
@@ -341,14 +340,10 @@ class FisheyeCamera(CameraModel):
         super().__init__(intrinsics)
 
     def _theta_d(self, t):
-        k1, k2, k3, k4 = self.k
-        t2 = t * t
-        return t * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+        return _kannala_brandt(t, *self.k)[0]
 
     def _theta_d_prime(self, t):
-        k1, k2, k3, k4 = self.k
-        t2 = t * t
-        return 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+        return _kannala_brandt(t, *self.k)[1]
 
     def _max_radius(self) -> float:
         theta_max = _first_turning_point(self._theta_d, math.pi / 2 - 1e-6)
@@ -384,11 +379,7 @@ class FisheyeCamera(CameraModel):
         if r < 1e-8:
             scale, dscale = 1.0, 2.0 * (self.k[0] - 1.0 / 3.0)
         else:
-            k1, k2, k3, k4 = self.k
-            t = math.atan(r)
-            t2 = t * t
-            td = t * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
-            tdp = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            td, tdp = _kannala_brandt(math.atan(r), *self.k)
             scale = td / r
             dscale = (tdp / (1.0 + r * r) * r - td) / (r**3)
         xy = dscale * x * y
@@ -412,12 +403,12 @@ class FisheyeCamera(CameraModel):
     def undistort_point(self, u, v):
         xd, yd = (u - self.cx) / self.fx, (v - self.cy) / self.fy
         td = math.hypot(xd, yd)
-        k1, k2, k3, k4 = self.k
+        k = self.k
         t = min(td, self.theta_max)
+        f = fp = math.nan
         for _ in range(_NEWTON_ITERATIONS):
-            t2 = t * t
-            f = t * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - td
-            fp = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            f, fp = _kannala_brandt(t, *k)
+            f -= td
             t -= f / fp
             if abs(f) < 1e-15:
                 break
@@ -425,7 +416,7 @@ class FisheyeCamera(CameraModel):
             return None
         if td < 1e-12:
             x, y = xd, yd
-            s, ds = 1.0, 2.0 * (k1 - 1.0 / 3.0)
+            s, ds = 1.0, 2.0 * (k[0] - 1.0 / 3.0)
         else:
             r = math.tan(t)
             x, y = xd * r / td, yd * r / td

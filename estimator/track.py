@@ -23,39 +23,11 @@ from .estimate import (
     agrees,
     chi2_2dof_threshold,
 )
+from .fit import Evaluation, Prior, evaluate
 from .model import InstrumentModel
 
 __all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "Tracker", "TrackerSettings",
            "chi2_2dof_threshold"]
-
-
-Vec3 = tuple[float, float, float]
-
-
-class _Evaluation(NamedTuple):
-    """The fit's terms at ``q``, in plain floats: the cost, the normal equations (``A``: the
-    6 upper entries of the information ``H^T H`` (+ the prior's), ``g = H^T r`` (+ the
-    prior's)), per used point its squared whitened residual ``e2``, its two rows of
-    ``H = W d(pi)/dp J`` and its residual ``r = W (n - pi)``, and the model's kinematics at
-    ``q`` (``points``, ``columns``)."""
-
-    cost: float
-    A: tuple[float, float, float, float, float, float]
-    g: Vec3
-    e2: list[float]
-    H: list[tuple[Vec3, Vec3]]
-    r: list[tuple[float, float]]
-    columns: list
-    points: list
-    q: Vec3
-
-
-class _Prior(NamedTuple):
-    """A fit's prior: its mean (3,) and its information, the 6 upper entries (00, 01, 02,
-    11, 12, 22) of the inverse covariance."""
-
-    mean: tuple[float, float, float]
-    info: tuple[float, float, float, float, float, float]
 
 
 class _Offset(NamedTuple):
@@ -86,14 +58,14 @@ class Tracker:
         self._upper = np.asarray(model.limits.upper, dtype=float)
         self._range_variance = np.square(0.5 * (self._upper - self._lower))
         # per-frame buffers
-        self._eval: _Evaluation | None = None  # the fit's last evaluation
+        self._eval: Evaluation | None = None  # the fit's last evaluation
         self._obs_in_front: list[tuple] = []
         self._last_q: tuple[float, float, float] | None = None
         self._last_q_encoder: tuple[float, float, float] | None = None
         self._offset: _Offset | None = None  # the last valid plain fit's
         self._prior_cov0 = np.diag(self._prior_var_t)
         p0, p1, p2 = self._prior_info_t
-        self._diag_info = (p0, 0.0, 0.0, p1, 0.0, p2)  # the plain prior's, as ``_Prior``
+        self._diag_info = (p0, 0.0, 0.0, p1, 0.0, p2)  # the plain prior's, as ``Prior``
 
     def predict(self, q_encoder: np.ndarray | None = None) -> np.ndarray:
         """The joints expected in the next frame: the last estimate moved by the encoders
@@ -142,7 +114,7 @@ class Tracker:
             q_enc = (e0, e1, e2)
             # a broken encoder reading must not steer the estimate: no prior then
             q_enc = q_enc if all(map(math.isfinite, q_enc)) else None
-        prior = None if q_enc is None else _Prior(q_enc, self._diag_info)
+        prior = None if q_enc is None else Prior(q_enc, self._diag_info)
         status = [PointStatus.USED] * 3
         obs = self._observations(uv, sigma, status, None if pixel_cov is None else cov)
         q = self._initial_q(q_enc)
@@ -167,7 +139,7 @@ class Tracker:
             if carried is not None and agrees(estimate, *carried):
                 mean, C = carried
                 info = np.linalg.inv(C)
-                refit = _Prior(mean, (info[0, 0], info[0, 1], info[0, 2], info[1, 1],
+                refit = Prior(mean, (info[0, 0], info[0, 1], info[0, 2], info[1, 1],
                                       info[1, 2], info[2, 2]))
                 q, more, converged = self._solve(q, refit, obs, status)
                 estimate = self._finish(q, refit, q_enc, obs, sigma, status, iterations + more,
@@ -263,61 +235,12 @@ class Tracker:
         return (min(max(q[0], lo[0]), hi[0]), min(max(q[1], lo[1]), hi[1]),
                 min(max(q[2], lo[2]), hi[2]))
 
-    def _evaluate(self, q, prior, obs, kinematics=None) -> _Evaluation | None:
-        """Cost, normal equations and per-point terms at q, in plain floats (see
-        `_Evaluation`; ``kinematics``, when given, is the model's at q already computed); None
-        when a used point is predicted behind the camera."""
-        points, columns = kinematics or self.model.kinematics(q[0], q[1], q[2])
-        a00 = a01 = a02 = a11 = a12 = a22 = g0 = g1 = g2 = cost = 0.0
-        e2, Hs, rs = [], [], []
-        for i, nx, ny, w00, w01, w10, w11 in obs:
-            X, Y, Z = points[i]
-            if Z <= MIN_DEPTH_MM:
-                return None
-            iz = 1.0 / Z
-            ux, uy = X * iz, Y * iz
-            ex, ey = nx - ux, ny - uy
-            r0, r1 = w00 * ex + w01 * ey, w10 * ex + w11 * ey
-            c1, c2, c3 = columns[i]
-            # d(pi)/dq column j: ((cx - ux cz) / Z, (cy - uy cz) / Z), then whitened by W
-            dx1, dy1 = (c1[0] - ux * c1[2]) * iz, (c1[1] - uy * c1[2]) * iz
-            dx2, dy2 = (c2[0] - ux * c2[2]) * iz, (c2[1] - uy * c2[2]) * iz
-            dx3, dy3 = (c3[0] - ux * c3[2]) * iz, (c3[1] - uy * c3[2]) * iz
-            h01, h02, h03 = w00 * dx1 + w01 * dy1, w00 * dx2 + w01 * dy2, w00 * dx3 + w01 * dy3
-            h11, h12, h13 = w10 * dx1 + w11 * dy1, w10 * dx2 + w11 * dy2, w10 * dx3 + w11 * dy3
-            a00 += h01 * h01 + h11 * h11
-            a01 += h01 * h02 + h11 * h12
-            a02 += h01 * h03 + h11 * h13
-            a11 += h02 * h02 + h12 * h12
-            a12 += h02 * h03 + h12 * h13
-            a22 += h03 * h03 + h13 * h13
-            g0 += h01 * r0 + h11 * r1
-            g1 += h02 * r0 + h12 * r1
-            g2 += h03 * r0 + h13 * r1
-            e = r0 * r0 + r1 * r1
-            cost += e
-            e2.append(e)
-            Hs.append(((h01, h02, h03), (h11, h12, h13)))
-            rs.append((r0, r1))
-        if prior is not None:
-            (m0, m1, m2), (p00, p01, p02, p11, p12, p22) = prior
-            d0, d1, d2 = q[0] - m0, q[1] - m1, q[2] - m2
-            f0 = p00 * d0 + p01 * d1 + p02 * d2
-            f1 = p01 * d0 + p11 * d1 + p12 * d2
-            f2 = p02 * d0 + p12 * d1 + p22 * d2
-            cost += d0 * f0 + d1 * f1 + d2 * f2
-            a00, a01, a02 = a00 + p00, a01 + p01, a02 + p02
-            a11, a12, a22 = a11 + p11, a12 + p12, a22 + p22
-            g0, g1, g2 = g0 - f0, g1 - f1, g2 - f2
-        return _Evaluation(cost, (a00, a01, a02, a11, a12, a22), (g0, g1, g2), e2, Hs, rs,
-                           columns, points, q)
-
     def _solve(self, q, prior, obs, status):
         """Projected Levenberg-Marquardt from q; returns (q, iterations, converged)."""
         if not obs:
-            self._eval: _Evaluation | None = None  # the fit's last evaluation
+            self._eval: Evaluation | None = None  # the fit's last evaluation
             return (q if prior is None else self._clip(prior.mean)), 0, prior is not None
-        ev = self._evaluate(q, prior, obs)
+        ev = evaluate(self.model, q, prior, obs)
         if ev is None:  # the start itself puts a point behind the camera
             ev = self._retry_without_behind(q, prior, obs, status)
             if ev is None:
@@ -335,7 +258,7 @@ class Tracker:
                    abs(q_new[2] - q[2])) < tol:
                 self._eval = ev
                 return q, it, True
-            ev_new = self._evaluate(q_new, prior, obs)
+            ev_new = evaluate(self.model, q_new, prior, obs)
             if ev_new is not None and ev_new.cost <= cost:
                 q, ev = q_new, ev_new
                 mu = max(mu * 0.3, 1e-9)
@@ -377,7 +300,7 @@ class Tracker:
                 status[o[0]] = PointStatus.BEHIND_CAMERA
         obs[:] = front
         self._obs_in_front = front
-        return self._evaluate(q, prior, front, kinematics) if front else None
+        return evaluate(self.model, q, prior, front, kinematics) if front else None
 
     def _gate(self, q_pred, obs, status, variance, lone: bool = False) -> list[tuple]:
         """Drop points whose innovation against the encoder prediction is implausible:
@@ -392,7 +315,7 @@ class Tracker:
                 status[o[0]] = PointStatus.BEHIND_CAMERA
         if not front:
             return front
-        ev = self._evaluate(q_pred, None, front, kinematics)
+        ev = evaluate(self.model, q_pred, None, front, kinematics)
         if ev is None:  # not reached: every point in front was checked to be in front
             return front
         v0, v1, v2 = variance
@@ -417,7 +340,7 @@ class Tracker:
 
     def _finish(self, q, prior, q_enc, obs, sigma, status, iterations, converged, time_s,
                 plain: bool):
-        """``prior``: the fit's `_Prior` (None without encoders); ``q_enc`` the encoders;
+        """``prior``: the fit's `Prior` (None without encoders); ``q_enc`` the encoders;
         ``plain``: the prior is the encoders' own, not a carried offset."""
         for o in obs:
             status[o[0]] = PointStatus.USED

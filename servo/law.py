@@ -186,7 +186,8 @@ class ServoLaw:
 
     def advance(self, q_motor: np.ndarray) -> np.ndarray:
         """The play operator driven by the motors this cycle; returns the band's state
-        (whether each joint is pushed from below, -1, from above, +1, or free, 0)."""
+        (whether each joint is pushed from below, -1, from above, +1, or free, 0). The
+        array form of `advance_floats`, which the cycle calls."""
         return np.array(self.advance_floats(q_motor)[0])
 
     def advance_floats(self, q_motor) -> tuple[list[int], list[float]]:
@@ -229,21 +230,17 @@ class ServoLaw:
         """Motor reference, the transmission inverted: the output must reach ``q* - d0``;
         the band leads it by the lag times the target's joint velocity and by the friction
         in the direction it must move, and the motor pushes the band from half a band
-        behind (the direction held inside the hysteresis)."""
-        lead, crossing = self.reference_parts(velocity)
-        return lead + crossing
-
-    def reference_parts(self, velocity: np.ndarray | None = None
-                        ) -> tuple[np.ndarray, np.ndarray]:
-        """`reference` in two parts: where the band must lead the output, and the motor's
-        place relative to the band (half a band and the friction, on the side it must push
-        from), which a reversal crosses while the tip stays put."""
+        behind (the direction held inside the hysteresis). The array form of
+        `reference_floats`."""
         lead, crossing = self.reference_floats(velocity)
-        return np.array(lead), np.array(crossing)
+        return np.array(lead) + np.array(crossing)
 
     def reference_floats(self, velocity: Vector | None = None
                          ) -> tuple[list[float], list[float]]:
-        """`reference_parts` as lists of floats, for the per-cycle path."""
+        """The motor reference in two parts, as lists of floats (the per-cycle path): where
+        the band must lead the output, and the motor's place relative to the band (half a
+        band and the friction, on the side it must push from), which a reversal crosses
+        while the tip stays put."""
         q_star, d0, out = self.q_star.tolist(), self.d0.tolist(), self._out
         width, aim = self.width.tolist(), self._aim
         lag, hyst, friction = self._lag, self._hyst, self._friction

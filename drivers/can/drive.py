@@ -45,6 +45,7 @@ from .bus import add_listener
 from .cia402 import MODE_CSP, State
 from .config import CanSettings, DriveSpec
 from .errors import CanError, DriveFault, DriveSetupError, FaultKind, SetpointRefused
+from .protocols import TimesPeers
 from .setup import configure, load_od
 from .supervision import BusWatcher, describe_emcy
 
@@ -52,6 +53,10 @@ log = logging.getLogger(__name__)
 
 _ENABLE_OPERATION = cia402.Command.ENABLE_OPERATION.value
 _FAULT_STATES = frozenset((State.FAULT, State.FAULT_REACTION_ACTIVE))
+
+# what `BusWatcher.drain` reports, as faults
+_WATCHED = {"bus_off": FaultKind.BUS_OFF, "error": FaultKind.BUS_ERROR,
+            "failed": FaultKind.BUS_FAILED}
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,6 +123,8 @@ class DriveGroup:
         self._decode_s = 0.0
         self._waiting = 0  # TPDOs still to come in this cycle
         self.last_cost_s = math.nan  # controller time of the last cycle, without the wait
+        self._bus_checked: object = None  # the bus last checked for `TimesPeers`
+        self._times_peers = False
         self._sync = can.Message(arbitration_id=0x80, is_extended_id=False, data=b"")
         self.watcher = BusWatcher()
         add_listener(network, self.watcher)
@@ -237,8 +244,10 @@ class DriveGroup:
             if bus is None:
                 raise RuntimeError("not connected to a CAN bus")
             # a bus that runs its peers inside send (the simulation's direct bus) says how
-            # long they took: their work, not this client's
-            peer0 = getattr(bus, "peer_s", None)
+            # long they took: their work, not this client's (the check once per bus)
+            if bus is not self._bus_checked:
+                self._bus_checked, self._times_peers = bus, isinstance(bus, TimesPeers)
+            peer0 = bus.peer_s if self._times_peers else None
             # one message object per PDO, refilled each cycle: the bus copies what it sends
             with self.network.send_lock:
                 for d in self.drives:
@@ -296,6 +305,50 @@ class DriveGroup:
             with self._lock:
                 self._emcy.append((d, err.code, err.register))
 
+    def _bus_faults(self, fault: Callable[..., None]) -> None:
+        """The bus's and the drives' own reports: EMCYs, error frames, a receive thread
+        that died, an interface in error."""
+        emcy = []
+        if self._emcy:  # one read without the lock; one arriving now is taken next cycle
+            with self._lock:
+                emcy, self._emcy = self._emcy, []
+        for d, code, register in emcy:
+            fault(FaultKind.EMCY, d.spec.node_id, describe_emcy(code, register), once=False)
+        for kind, text in self.watcher.drain():
+            fault(_WATCHED[kind], 0, text, once=False)
+        try:
+            self.network.check()
+        except Exception as exc:  # the notifier thread died: the bus is gone
+            fault(FaultKind.BUS_FAILED, 0, f"receive failed: {exc}")
+        bus_state = getattr(self.network.bus, "state", can.BusState.ACTIVE)
+        if bus_state is can.BusState.ERROR:
+            fault(FaultKind.BUS_OFF, 0, "interface reports bus state ERROR")
+
+    def _drive_faults(self, d: _Drive, now: float, started: bool, heartbeat: bool,
+                      fault: Callable[..., None]) -> None:
+        """One drive's feedback this cycle: its TPDO missing, its state, mode, heartbeat."""
+        s, n = self.settings, d.node_id
+        if d.received:
+            d.missed_run = 0
+        elif d.tpdo is not None:
+            d.missed_run += 1
+            d.missed_total += 1
+            if d.missed_run >= s.max_missed_feedback:
+                fault(FaultKind.FEEDBACK_MISSING, n,
+                      f"{d.missed_run} cycles in a row without TPDO 0x{d.tpdo[0]:03X}")
+        state = d.state
+        if state in _FAULT_STATES:
+            fault(FaultKind.DRIVE_FAULT, n, f"statusword 0x{d.statusword:04X} ({state.label})")
+        if started and d.mode != MODE_CSP and d.ever_received:
+            fault(FaultKind.MODE_CHANGED, n, f"mode display {d.mode}")
+        if heartbeat:
+            last = d.last_heartbeat_s
+            if last != last:  # NaN: supervision starts with the first cycle
+                d.last_heartbeat_s = now
+            elif (now - last) * 1000.0 > s.heartbeat_timeout_ms:
+                fault(FaultKind.HEARTBEAT_LOST, n,
+                      f"no heartbeat for {(now - last) * 1000:.0f} ms")
+
     def _supervise(self, now: float) -> list[DriveFault]:
         new: list[DriveFault] = []
         s = self.settings
@@ -306,47 +359,11 @@ class DriveGroup:
             self._reported.add((kind, node))
             new.append(DriveFault(kind, node, now, detail))
 
-        emcy = []
-        if self._emcy:  # one read without the lock; one arriving now is taken next cycle
-            with self._lock:
-                emcy, self._emcy = self._emcy, []
-        for d, code, register in emcy:
-            fault(FaultKind.EMCY, d.spec.node_id, describe_emcy(code, register), once=False)
-        for kind, text in self.watcher.drain():
-            kinds = {"bus_off": FaultKind.BUS_OFF, "error": FaultKind.BUS_ERROR,
-                     "failed": FaultKind.BUS_FAILED}
-            fault(kinds[kind], 0, text, once=False)
-        try:
-            self.network.check()
-        except Exception as exc:  # the notifier thread died: the bus is gone
-            fault(FaultKind.BUS_FAILED, 0, f"receive failed: {exc}")
-        bus_state = getattr(self.network.bus, "state", can.BusState.ACTIVE)
-        if bus_state is can.BusState.ERROR:
-            fault(FaultKind.BUS_OFF, 0, "interface reports bus state ERROR")
+        self._bus_faults(fault)
         started = self._started
         heartbeat = started and s.heartbeat_period_ms > 0
         for d in self.drives:
-            n = d.node_id
-            if d.received:
-                d.missed_run = 0
-            elif d.tpdo is not None:
-                d.missed_run += 1
-                d.missed_total += 1
-                if d.missed_run >= s.max_missed_feedback:
-                    fault(FaultKind.FEEDBACK_MISSING, n,
-                          f"{d.missed_run} cycles in a row without TPDO 0x{d.tpdo[0]:03X}")
-            state = d.state
-            if state in _FAULT_STATES:
-                fault(FaultKind.DRIVE_FAULT, n, f"statusword 0x{d.statusword:04X} ({state.label})")
-            if started and d.mode != MODE_CSP and d.ever_received:
-                fault(FaultKind.MODE_CHANGED, n, f"mode display {d.mode}")
-            if heartbeat:
-                last = d.last_heartbeat_s
-                if last != last:  # NaN: supervision starts with the first cycle
-                    d.last_heartbeat_s = now
-                elif (now - last) * 1000.0 > s.heartbeat_timeout_ms:
-                    fault(FaultKind.HEARTBEAT_LOST, n,
-                          f"no heartbeat for {(now - last) * 1000:.0f} ms")
+            self._drive_faults(d, now, started, heartbeat, fault)
         if new:
             for f in new:
                 log.error("%s", f)

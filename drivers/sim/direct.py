@@ -28,11 +28,14 @@ import time
 import can
 from canopen.network import MessageListener
 
+from drivers.can.protocols import FrameReader
+
 __all__ = ["DirectBus", "copy_frame", "monitor", "unmonitor"]
 
 _channels: dict[str, list[DirectBus]] = collections.defaultdict(list)
 _monitors: dict[str, list] = collections.defaultdict(list)
 _lock = threading.RLock()
+_reader_types: dict[type, bool] = {}  # listener type: is it a `FrameReader`
 logger = logging.getLogger(__name__)
 
 
@@ -64,7 +67,7 @@ def monitor(channel: str, listener: can.Listener):
     peers get it: a passive listener (a CAN log). One with a ``frame(msg, channel)`` method
     gets the sender's frame itself (to read, never to keep or change); any other gets its
     own copy. Returns what `unmonitor` takes."""
-    callback = getattr(listener, "frame", None) or (
+    callback = listener.frame if isinstance(listener, FrameReader) else (
         lambda msg, ch: listener.on_message_received(copy_frame(msg, ch)))
     with _lock:
         _monitors[channel].append(callback)
@@ -133,9 +136,12 @@ class DirectBus(can.BusABC):
                     logger.exception("%s: a subscriber failed on frame 0x%X",
                                      self.channel_info, msg.arbitration_id)
                 continue
-            reader = getattr(listener, "frame", None)
-            if reader is not None:
-                reader(msg, channel)
+            kind = type(listener)
+            reads = _reader_types.get(kind)
+            if reads is None:  # the protocol's check, once per type (13 frames a cycle)
+                reads = _reader_types[kind] = isinstance(listener, FrameReader)
+            if reads:
+                listener.frame(msg, channel)
                 continue
             if copy is None:
                 copy = copy_frame(msg, channel)

@@ -9,9 +9,9 @@ process, and the loop process only reads what they give back:
 - `PriorRing`: the loop's encoder prediction of the true joints (motors plus each
   controller's offset) every cycle, in shared memory, so the worker takes the prior at each
   frame's capture time without a message per cycle;
-- the estimates come back on a queue with the frame's index, capture time (on the loop's
-  clock), the detections, the prior used, and, when recording, the frame and the annotated
-  view already JPEG-encoded.
+- the estimates come back on a queue (`WorkerFrame`) with the frame's index, capture time
+  (on the loop's clock), the detections, the prior used, and, when recording, the frame and
+  the annotated view already JPEG-encoded; a camera that fails says why (`WorkerFailure`).
 
 The loop never waits for the worker: an old estimate makes the supervisor hold.
 """
@@ -22,10 +22,33 @@ import multiprocessing as mp
 import queue
 import time
 from multiprocessing import shared_memory
+from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["CameraWorker", "PriorRing"]
+__all__ = ["CameraWorker", "PriorRing", "WorkerFailure", "WorkerFrame"]
+
+
+class WorkerFrame(NamedTuple):
+    """One frame the worker estimated: its times on the loop's clock (captured, done), each
+    instrument's estimate, detected pixels and their sigmas, the prior it used, and when
+    recording the frame and its annotated view as JPEG."""
+
+    frame: int  # its index in the source
+    capture_s: float
+    done_s: float
+    estimates: list
+    pixels: list[np.ndarray]
+    sigmas: list[np.ndarray]
+    prior: list[np.ndarray]
+    raw_jpeg: bytes | None
+    view_jpeg: bytes | None
+
+
+class WorkerFailure(NamedTuple):
+    """The camera failed (it could not be opened, or stopped giving frames): why."""
+
+    text: str
 
 RING_ROWS = 2048
 
@@ -111,7 +134,7 @@ def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, st
     try:
         source = open_camera(spec, latency_s)
     except CameraError as exc:
-        out.put(("error", str(exc)))
+        out.put(WorkerFailure(str(exc)))
         ring.close()
         return
     pipeline = ImagePipeline(config, "marker")
@@ -121,7 +144,7 @@ def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, st
             try:
                 frame = source.read(0.2)
             except CameraError as exc:
-                out.put(("error", str(exc)))
+                out.put(WorkerFailure(str(exc)))
                 return
             if frame is None or origin.value < 0:
                 continue
@@ -137,9 +160,9 @@ def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, st
                 targets = ring.targets_at(time.monotonic() - origin.value)
                 view = cv2.imencode(".jpg", annotate(frame.image, pipeline, estimates,
                                                      targets), jpeg)[1].tobytes()
-            out.put(("estimates", frame.index, capture, time.monotonic() - origin.value,
-                     estimates, [d.pixels for d in dets], [d.sigma_px for d in dets], prior,
-                     raw, view))
+            out.put(WorkerFrame(frame.index, capture, time.monotonic() - origin.value,
+                                estimates, [d.pixels for d in dets],
+                                [d.sigma_px for d in dets], prior, raw, view))
     finally:
         source.close()
         ring.close()
@@ -165,7 +188,7 @@ class CameraWorker:
     def remember(self, t: float, priors: list[np.ndarray], targets: list | None = None) -> None:
         self.ring.write(t, priors, targets)
 
-    def poll(self) -> list[tuple]:
+    def poll(self) -> list[WorkerFrame | WorkerFailure]:
         items = []
         while True:
             try:

@@ -121,27 +121,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(args) -> int:
     try:
-        if args.command == "check-config":
-            print(format_config(load_config(args.file)), end="")
-            return EXIT_OK
-        if args.command == "replay":
-            import json
-
-            from .images import progress_bar
-            from .replay import print_result, replay
-
-            result = replay(Path(args.file), load_config(args.config) if args.config
-                            else None, None if args.json else progress_bar("replay"))
-            if args.json:
-                print(json.dumps(result, indent=2))
-            else:
-                print_result(result)
-            return EXIT_OK
-        if args.command == "report":
-            from servo.report.page import write_report
-
-            print(f"report: {write_report(Path(args.folder))}")
-            return EXIT_OK
+        if args.command in _WITHOUT_CONFIG:
+            return _WITHOUT_CONFIG[args.command](args)
         if args.command in OUT_FOLDER_COMMANDS and getattr(args, "out", None):
             problem = _out_folder_problem(Path(args.out))
             if problem is not None:
@@ -153,70 +134,101 @@ def _main(args) -> int:
             return _fail(f"--frames applies to bench estimator and bench images, not to "
                          f"bench {args.what}")
         config = load_config(args.config)
-        if args.command in ("render", "estimate"):
-            return _images(args, config)
-        if args.command == "sim":
-            from servo.app import sim
-            from servo.law import LawKind
-
-            from .images import progress_bar
-
-            if args.duration_s is not None and (problem := _duration_problem(args.duration_s)):
-                return _fail(problem)
-            opts = sim.SimOptions(duration_s=args.duration_s, realtime=args.realtime,
-                                  law=LawKind(args.law), camera=args.camera,
-                                  baseline=not args.no_baseline, seed=args.seed,
-                                  script=args.script, teleop=args.teleop,
-                                  udp_port=args.udp_port, bus=args.bus,
-                                  record=not args.no_record)
-            return sim.main(config, opts, Path(args.out), progress_bar("sim"))
-        if args.command == "bench" and args.what == "servo":
-            from servo.bench import servo as bench_servo
-
-            return bench_servo.main(config, args.json)
-        if args.command == "bench" and args.what == "calibration":
-            from servo.bench import calibration as bench_calibration
-
-            return bench_calibration.main(config, args.json, args.seed)
-        if args.command == "bench" and args.what == "images":
-            from servo.bench import images as bench_images
-
-            frames = bench_images.FRAMES if args.frames is None else args.frames
-            if frames < bench_images.FRAMES:
-                return _fail(f"--frames must be >= {bench_images.FRAMES}: the benchmark's "
-                             "sequences are at least that long")
-            return bench_images.main(config, args.json, args.seed, frames)
-        if args.command == "run":
-            from servo.app import run
-
-            if problem := _duration_problem(args.duration_s):
-                return _fail(problem)
-            return run.main(config, args.duration_s, Path(args.out), args.teleop,
-                            args.udp_port, args.script, args.camera,
-                            args.camera_latency_ms / 1e3)
-        if args.command == "drives-sim":
-            from servo.app import drives_sim
-
-            return drives_sim.main(config, args.start_server, args.log, args.camera_port,
-                                   args.truth)
-        if args.command == "bench" and args.what == "can":
-            from servo.bench import can as bench_can
-
-            return bench_can.main(config, args.json)
-        if args.command == "bench":
-            from servo.bench import estimator as bench_estimator
-
-            frames = bench_estimator.FRAMES if args.frames is None else args.frames
-            if frames < 100:
-                return _fail("--frames must be >= 100")
-            return bench_estimator.main(config, args.json, frames, args.seed)
+        return _WITH_CONFIG[args.command](args, config)
     except ConfigError as exc:
         for line in exc.errors:
             log.error("%s", line, extra={"plain": True})  # each line names its file
         return EXIT_BAD_INPUT
     except BAD_INPUT as exc:
         return _fail(str(exc))
+
+
+def _check_config(args) -> int:
+    print(format_config(load_config(args.file)), end="")
     return EXIT_OK
+
+
+def _replay(args) -> int:
+    import json
+
+    from .images import progress_bar
+    from .replay import print_result, replay
+
+    result = replay(Path(args.file), load_config(args.config) if args.config
+                    else None, None if args.json else progress_bar("replay"))
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print_result(result)
+    return EXIT_OK
+
+
+def _report(args) -> int:
+    from servo.report.page import write_report
+
+    print(f"report: {write_report(Path(args.folder))}")
+    return EXIT_OK
+
+
+def _sim(args, config) -> int:
+    from servo.app import sim
+    from servo.law import LawKind
+
+    from .images import progress_bar
+
+    if args.duration_s is not None and (problem := _duration_problem(args.duration_s)):
+        return _fail(problem)
+    opts = sim.SimOptions(duration_s=args.duration_s, realtime=args.realtime,
+                          law=LawKind(args.law), camera=args.camera,
+                          baseline=not args.no_baseline, seed=args.seed,
+                          script=args.script, teleop=args.teleop,
+                          udp_port=args.udp_port, bus=args.bus,
+                          record=not args.no_record)
+    return sim.main(config, opts, Path(args.out), progress_bar("sim"))
+
+
+def _run(args, config) -> int:
+    from servo.app import run
+
+    if problem := _duration_problem(args.duration_s):
+        return _fail(problem)
+    return run.main(config, args.duration_s, Path(args.out), args.teleop, args.udp_port,
+                    args.script, args.camera, args.camera_latency_ms / 1e3)
+
+
+def _drives_sim(args, config) -> int:
+    from servo.app import drives_sim
+
+    return drives_sim.main(config, args.start_server, args.log, args.camera_port, args.truth)
+
+
+def _bench(args, config) -> int:
+    if args.what == "servo":
+        from servo.bench import servo as bench_servo
+
+        return bench_servo.main(config, args.json)
+    if args.what == "calibration":
+        from servo.bench import calibration as bench_calibration
+
+        return bench_calibration.main(config, args.json, args.seed)
+    if args.what == "can":
+        from servo.bench import can as bench_can
+
+        return bench_can.main(config, args.json)
+    if args.what == "images":
+        from servo.bench import images as bench_images
+
+        frames = bench_images.FRAMES if args.frames is None else args.frames
+        if frames < bench_images.FRAMES:
+            return _fail(f"--frames must be >= {bench_images.FRAMES}: the benchmark's "
+                         "sequences are at least that long")
+        return bench_images.main(config, args.json, args.seed, frames)
+    from servo.bench import estimator as bench_estimator
+
+    frames = bench_estimator.FRAMES if args.frames is None else args.frames
+    if frames < 100:
+        return _fail("--frames must be >= 100")
+    return bench_estimator.main(config, args.json, frames, args.seed)
 
 
 def _calibrate(args) -> int:
@@ -286,6 +298,12 @@ def _images(args, config) -> int:
     print(f"estimates in {args.out}" + (f"; {failed} frames could not be read" if failed
                                          else ""))
     return EXIT_OK
+
+
+# the commands by name: those that read no config, and those given the loaded one
+_WITHOUT_CONFIG = {"check-config": _check_config, "replay": _replay, "report": _report}
+_WITH_CONFIG = {"render": _images, "estimate": _images, "sim": _sim, "run": _run,
+                "drives-sim": _drives_sim, "bench": _bench}
 
 
 if __name__ == "__main__":

@@ -44,19 +44,9 @@ def recorded_config(path: Path) -> Config:
         raise ReplayError(f"{path}: the attached config is not TOML ({exc})") from None
 
 
-def replay(path: Path, config: Config | None = None, progress=None) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise ReplayError(f"{path}: no such file")
-    with open(path, "rb") as f:
-        if f.read(8) != b"\x89MCAP0\r\n":
-            raise ReplayError(f"{path}: not an MCAP file")
-    try:
-        config = config or recorded_config(path)
-    except ConfigError as exc:
-        raise ReplayError(f"{path}: the attached config is invalid ({exc.errors[0]}); give "
-                          "--config") from None
-    names = [g.name for g in config.instruments]
+def _recorded(path: Path, names: list[str]):
+    """A recording's camera frames ``(stamp ns, JPEG)``, each instrument's estimates by
+    capture time, whether the file is complete, and the run's start (ns)."""
     topics = {"/camera/image"} | {f"/{n}/estimate" for n in names}
     messages, complete = read_messages(path, topics)
     if not messages:
@@ -80,7 +70,23 @@ def replay(path: Path, config: Config | None = None, progress=None) -> dict:
     if "start_ns" not in meta:
         raise ReplayError(f"{path}: no endoservo metadata (start_ns): not a recording of "
                           "this program")
-    start_ns = int(meta["start_ns"])
+    return frames, recorded, complete, int(meta["start_ns"])
+
+
+def replay(path: Path, config: Config | None = None, progress=None) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ReplayError(f"{path}: no such file")
+    with open(path, "rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise ReplayError(f"{path}: not an MCAP file")
+    try:
+        config = config or recorded_config(path)
+    except ConfigError as exc:
+        raise ReplayError(f"{path}: the attached config is invalid ({exc.errors[0]}); give "
+                          "--config") from None
+    names = [g.name for g in config.instruments]
+    frames, recorded, complete, start_ns = _recorded(path, names)
     pipeline = ImagePipeline(config, "marker")
     diffs: dict[str, list[np.ndarray]] = {n: [] for n in names}
     agree: dict[str, list[bool]] = {n: [] for n in names}

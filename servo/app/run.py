@@ -36,7 +36,7 @@ from servo.loop import FixedRateLoop
 from servo.record.recording import RunRecording
 from servo.station import Station
 
-from .camera_worker import CameraWorker
+from .camera_worker import CameraWorker, WorkerFailure, WorkerFrame
 from .realtime import freeze_heap, short_switch_interval
 
 
@@ -54,6 +54,16 @@ class CameraFeed:
         self.latency_s: list[float] = []
         self.error: str | None = None
 
+    def exchange(self, station: Station, fb, t: float, now_s) -> None:
+        """One cycle's share: the loop's clock tied to the worker's at the first (``now_s``:
+        the loop's clock), the encoders' prediction and the targets written, the frames
+        done since the last cycle given to the station."""
+        if self.origin is None:
+            self.set_origin(now_s() - t)
+        self.remember(t, station.predicted(station.motors(fb)), station.last_targets)
+        for estimates, pixels, sigmas in self.drain():
+            station.on_frame(estimates, pixels, sigmas)
+
     def set_origin(self, monotonic_s: float) -> None:
         self.origin = monotonic_s
         self.worker.set_origin(monotonic_s)
@@ -67,26 +77,30 @@ class CameraFeed:
         """(estimates, pixels, sigmas) of every frame done since the last call."""
         out = []
         for item in self.worker.poll():
-            if item[0] == "error":
+            if isinstance(item, WorkerFailure):
                 if self.error is None:
-                    self.error = item[1]
+                    self.error = item.text
                     logging.getLogger("endoservo.run").error("camera: %s; the loop holds "
-                                                             "without it", item[1])
+                                                             "without it", item.text)
                 continue
-            _, index, capture, done, estimates, pixels, sigmas, prior, raw, view = item
             self.frames += 1
-            self.latency_s.append(done - capture)
-            self.estimates += len(estimates)
-            self.valid += sum(bool(e.valid) for e in estimates)
-            out.append((estimates, pixels, sigmas))
+            self.latency_s.append(item.done_s - item.capture_s)
+            self.estimates += len(item.estimates)
+            self.valid += sum(bool(e.valid) for e in item.estimates)
+            out.append((item.estimates, item.pixels, item.sigmas))
             if self.recorder is not None:
-                if raw is not None:
-                    self.recorder.image_jpeg(capture, raw)
-                for i, e in enumerate(estimates):
-                    self.recorder.estimate(done, i, e, prior[i], pixels[i], sigmas[i], index)
-                if view is not None:
-                    self.recorder.image_jpeg(done, view, annotated=True)
+                self._record(item)
         return out
+
+    def _record(self, f: WorkerFrame) -> None:
+        assert self.recorder is not None
+        if f.raw_jpeg is not None:
+            self.recorder.image_jpeg(f.capture_s, f.raw_jpeg)
+        for i, e in enumerate(f.estimates):
+            self.recorder.estimate(f.done_s, i, e, f.prior[i], f.pixels[i], f.sigmas[i],
+                                   f.frame)
+        if f.view_jpeg is not None:
+            self.recorder.image_jpeg(f.done_s, f.view_jpeg, annotated=True)
 
     def close(self) -> None:
         self.worker.close()
@@ -141,12 +155,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             station.start(fb)
             homes = {n: m.tip(q) for n, m, q in zip(names, station.models, station.motors(fb),
                                                     strict=True)}
-            if teleop_kind == "udp":
-                teleop = UdpTeleop.around(homes, 25.0, "127.0.0.1", udp_port)
-                print(f"run: teleop on udp://{teleop.address[0]}:{teleop.address[1]}",
-                      flush=True)
-            else:
-                teleop = ScriptedTeleop(make_scripts(script, homes), period)
+            teleop = _teleop(teleop_kind, homes, udp_port, script, period)
             tip_error = []
             print(f"run: {len(group.drives)} drives enabled on {config.bus.interface} "
                   f"{config.bus.channel}; {config.servo.rate_hz:g} Hz; SIGINT stops",
@@ -156,12 +165,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             def step(k: int, t: float) -> bool:
                 nonlocal fb
                 if feed is not None:
-                    if feed.origin is None:
-                        feed.set_origin(clock.now() - t)
-                    feed.remember(t, station.predicted(station.motors(fb)),
-                                  station.last_targets)
-                    for estimates, pixels, sigmas in feed.drain():
-                        station.on_frame(estimates, pixels, sigmas)
+                    feed.exchange(station, fb, t, clock.now)
                 samples = teleop.poll(t)
                 cycle = station.step(t, samples, fb)
                 for n, m, motor, target in zip(names, station.models, cycle.motor,
@@ -176,38 +180,51 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             cycles = int(round(duration_s / period))
             freeze_heap()  # everything built so far lives for the whole run
             stats = FixedRateLoop(period, clock, capacity=cycles + 1).run(step, cycles)
-        faults = [str(f) for f in station.faults]
-        report: dict[str, Any] = {
-            "bus": f"{config.bus.interface}:{config.bus.channel}",
-            "camera_feedback": feed is not None,
-            "camera": feed.report() if feed is not None else None,
-            "loop": {"rate_hz": stats.rate_hz, "cycles": stats.cycles,
-                     "overruns": stats.overruns, "cycle_compute_us": stats.compute_us,
-                     "jitter_us": stats.jitter_us},
-            "model_tip_vs_target_mm": {
-                "median": float(np.median(tip_error)) if tip_error else None},
-            "missed_feedback": group.missed_feedback,
-            "teleop": dict(getattr(teleop, "counters", {})),
-            "states": {n: state.value for n, state in station.states.items()},
-            "faults": faults}
+        report = _report(config, station, group, stats, feed, teleop, tip_error)
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             (out_dir / "report.json").write_text(json.dumps(report, indent=2))
-        lp = report["loop"]
-        print(f"run: {lp['cycles']} cycles at {lp['rate_hz']:g} Hz, {lp['overruns']} overruns,"
-              f" jitter median {lp['jitter_us']['median']:.0f} us (p99 "
-              f"{lp['jitter_us']['p99']:.0f}); compute median "
-              f"{lp['cycle_compute_us']['median']:.0f} us; faults: {len(faults)}")
-        return EXIT_FAULT if faults else EXIT_OK
+        _print_summary(report)
+        return EXIT_FAULT if report["faults"] else EXIT_OK
     finally:
         realtime.close()
-        if feed is not None:
-            feed.close()
-        if teleop is not None and hasattr(teleop, "close"):
-            teleop.close()
-        if recording is not None:
-            recording.close()
-        if can_log is not None:
-            can_log.close()
+        for closer in (feed, teleop, recording, can_log):  # each one's own, if it was made
+            if closer is not None and hasattr(closer, "close"):
+                closer.close()
         network.disconnect()
         signal.signal(signal.SIGINT, previous)
+
+
+def _teleop(kind: str, homes: dict, udp_port: int, script: str, period: float):
+    """The master's commands: a UDP stream on the loopback, or a script."""
+    if kind == "udp":
+        teleop = UdpTeleop.around(homes, 25.0, "127.0.0.1", udp_port)
+        print(f"run: teleop on udp://{teleop.address[0]}:{teleop.address[1]}", flush=True)
+        return teleop
+    return ScriptedTeleop(make_scripts(script, homes), period)
+
+
+def _report(config: Config, station: Station, group: DriveGroup, stats, feed, teleop,
+            tip_error: list[float]) -> dict[str, Any]:
+    """``report.json`` of a run."""
+    return {
+        "bus": f"{config.bus.interface}:{config.bus.channel}",
+        "camera_feedback": feed is not None,
+        "camera": feed.report() if feed is not None else None,
+        "loop": {"rate_hz": stats.rate_hz, "cycles": stats.cycles,
+                 "overruns": stats.overruns, "cycle_compute_us": stats.compute_us,
+                 "jitter_us": stats.jitter_us},
+        "model_tip_vs_target_mm": {
+            "median": float(np.median(tip_error)) if tip_error else None},
+        "missed_feedback": group.missed_feedback,
+        "teleop": dict(getattr(teleop, "counters", {})),
+        "states": {n: state.value for n, state in station.states.items()},
+        "faults": [str(f) for f in station.faults]}
+
+
+def _print_summary(report: dict[str, Any]) -> None:
+    lp = report["loop"]
+    print(f"run: {lp['cycles']} cycles at {lp['rate_hz']:g} Hz, {lp['overruns']} overruns,"
+          f" jitter median {lp['jitter_us']['median']:.0f} us (p99 "
+          f"{lp['jitter_us']['p99']:.0f}); compute median "
+          f"{lp['cycle_compute_us']['median']:.0f} us; faults: {len(report['faults'])}")

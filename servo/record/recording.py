@@ -4,10 +4,11 @@
 Encoding a cycle's telemetry (CDR, MCAP records, zstd) and a candump line for each of its
 thirteen CAN frames costs more interpreter time than the cycle itself; on a writer thread it
 would still hold the interpreter lock against the loop. So `RunRecording` only batches what
-it is given, as plain values (CAN frames packed, one run per channel, joining the batch when
-it is sent; a camera frame as its JPEG), and sends each batch to a spawned process that owns
-the files and writes them with `Recorder` and `CandumpLog` (candump -L lines, as python-can
-writes and reads them, straight from the packed frames). Batches go at
+it is given, as plain values (one `records` type per kind; CAN frames packed, one run per
+channel, joining the batch when it is sent; a camera frame as its JPEG), and sends each batch
+to a spawned process (`writer`) that owns the files and writes them with `Recorder` and
+`CandumpLog` (candump -L lines, as python-can writes and reads them, straight from the packed
+frames). Batches go at
 least every `BATCH_PERIOD_S` of wall time; the process flushes the MCAP file every 0.5 s, so
 a crash loses little, and a run that dies leaves the writer to finish the files from what it
 received.
@@ -29,23 +30,19 @@ the writer holds; a writer that died is reported with its exit code.
 from __future__ import annotations
 
 import collections
-import contextlib
 import multiprocessing as mp
 import pickle
 import queue
 import threading
 import time
-import traceback
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import can
 import numpy as np
 
 from servo.errors import WorkerError
 
-from .candump import FRAME, CandumpLog, frame_flags
+from .candump import FRAME, frame_flags
 from .records import (
     Annotated,
     CanFrames,
@@ -58,6 +55,7 @@ from .records import (
     Record,
     State,
 )
+from .writer import RELEASE, serve
 
 __all__ = ["RunRecording"]
 
@@ -70,7 +68,6 @@ POLL_S = 0.5  # how often a waiting run checks that the writer is alive
 CHECK_PERIOD_S = 0.25  # how often a run's batches look for a word from the writer
 OUTBOX_BATCHES = 4096  # batches waiting for the writer (it starts up while the run goes on)
 HOLD_MAX_BYTES = 256 << 20  # what a holding writer keeps before it writes as it goes
-_RELEASE = b"release"  # on the pipe: write what is held (a batch is a pickle: b"\x80...")
 _LEVELS = ("info", "warn", "error")
 
 
@@ -166,7 +163,7 @@ class RunRecording:
         data_in, self._data = ctx.Pipe(duplex=False)  # batches to the writer
         self._status, status_out = ctx.Pipe(duplex=False)  # its errors and its last word
         self._process = ctx.Process(
-            target=_serve, name="endoservo-recording", daemon=True,
+            target=serve, name="endoservo-recording", daemon=True,
             args=(data_in, status_out, str(self.out_dir), list(names), config_text,
                   dict(metadata), fps, self.start_ns, hold, int(hold_max_bytes)))
         self._process.start()
@@ -244,13 +241,13 @@ class RunRecording:
         self._check()
         if self.holding:
             self._send()  # what is batched so far goes first
-            self._outbox.put(_RELEASE)
+            self._outbox.put(RELEASE)
             self.holding = False
 
     def _send_loop(self) -> None:
         while (batch := self._outbox.get()) is not None:
             try:
-                self._data.send_bytes(batch if batch is _RELEASE else
+                self._data.send_bytes(batch if batch is RELEASE else
                                       pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
             except OSError as exc:
                 self._send_error = exc
@@ -297,7 +294,7 @@ class RunRecording:
         self.closed = True
         self._take_frames()
         if self.holding:
-            self._outbox.put(_RELEASE)
+            self._outbox.put(RELEASE)
         self._outbox.put([*self._batch, Close()])
         self._outbox.put(None)
         self._batch = []
@@ -327,145 +324,3 @@ class RunRecording:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _serve(conn, status, out_dir: str, names: list[str], config_text: str, metadata: dict,
-           fps: float, start_ns: int, hold: bool = False,
-           hold_max_bytes: int = HOLD_MAX_BYTES) -> None:
-    """The writer process: batches in, files out, until `Close` (or the run is gone). When
-    ``hold``, the batches are kept as they came until the release (or the pipe's end, or
-    ``hold_max_bytes``), then written in order."""
-    writer = None
-    try:
-        writer = _Writer(Path(out_dir), names, config_text, metadata, fps, start_ns)
-        cpu0 = time.process_time()  # the writing's own, after the start-up
-        status.send(("ready", None))
-        for data in _batches(conn, hold, hold_max_bytes):
-            for item in pickle.loads(data):
-                handle = writer.handlers.get(type(item))
-                if handle is None:
-                    raise ValueError(f"unknown record {type(item).__name__}")
-                handle(item)
-                if writer.closed:
-                    status.send(("closed", (writer.frames, time.process_time() - cpu0)))
-                    return
-    except BaseException:  # noqa: BLE001 - every failure goes back to the run
-        with contextlib.suppress(OSError):
-            status.send(("error", traceback.format_exc(limit=4).strip().splitlines()[-1]))
-    finally:
-        if writer is not None:
-            writer.abandon()
-
-
-def _batches(conn, hold: bool, hold_max_bytes: int):
-    """The pickled batches from the run as they come; while ``hold``, kept until the
-    release, the pipe's end or ``hold_max_bytes`` of them, then given in order."""
-    held: list[bytes] = []
-    held_bytes = 0
-    while True:
-        try:
-            data = conn.recv_bytes()
-        except EOFError:  # the run's process went away: the files from what came
-            yield from held
-            return
-        if data == _RELEASE or (hold and held_bytes + len(data) > hold_max_bytes):
-            hold = False
-            yield from held
-            held, held_bytes = [], 0
-            if data == _RELEASE:
-                continue
-        if hold:
-            held.append(data)
-            held_bytes += len(data)
-        else:
-            yield data
-
-
-class _Writer:
-    """The files of a recording, one handler per kind of record."""
-
-    def __init__(self, out: Path, names: list[str], config_text: str, metadata: dict,
-                 fps: float, start_ns: int) -> None:
-        from servo.record.telemetry import Recorder
-
-        self.out, self.fps = out, fps
-        self.mcap: Recorder | None = Recorder(out / "telemetry.mcap", names, config_text,
-                                              metadata, start_ns=start_ns)
-        self.log: CandumpLog | None = None
-        self.video: Any = None  # cv2.VideoWriter, at the first annotated frame
-        self.channel: str | None = None
-        self.frames = 0  # of the video
-        self.closed = False
-        self.handlers: dict[type, Callable[[Any], None]] = {
-            Cycle: self.cycle, State: self.state, Event: self.event, Image: self.image,
-            Estimate: self.estimate, Annotated: self.annotated, Channel: self.on_channel,
-            CanFrames: self.can_frames, Close: self.close}
-
-    @property
-    def _mcap(self):
-        if self.mcap is None:
-            raise ValueError("a record after the recording was closed")
-        return self.mcap
-
-    def cycle(self, r: Cycle) -> None:
-        self._mcap.cycle(r.t_s, np.array(r.demand), np.array(r.actual), r.targets,
-                         r.true_tips)
-
-    def state(self, r: State) -> None:
-        self._mcap.state(r.t_s, r.i, r.state, r.why)
-
-    def event(self, r: Event) -> None:
-        self._mcap.event(r.t_s, r.level, r.name, r.text)
-
-    def image(self, r: Image) -> None:
-        self._mcap.image_jpeg(r.t_s, r.jpeg, r.annotated)
-
-    def estimate(self, r: Estimate) -> None:
-        self._mcap.estimate_fields(*r)
-
-    def on_channel(self, r: Channel) -> None:
-        self.channel = r.name
-
-    def can_frames(self, r: CanFrames) -> None:
-        if self.log is None:  # a run that records no frames writes no log
-            self.log = CandumpLog(self.out / "can.log")
-        self.log.write(r.data, self.channel)
-
-    def annotated(self, r: Annotated) -> None:
-        import cv2
-
-        self._mcap.image_jpeg(r.t_s, r.jpeg, annotated=True)
-        view = cv2.imdecode(np.frombuffer(r.jpeg, np.uint8), cv2.IMREAD_COLOR)
-        if view is None:
-            raise ValueError(f"annotated frame {self.frames} at {r.t_s:.3f} s is not a JPEG")
-        if self.video is None:
-            h, w = view.shape[:2]
-            fourcc = cv2.VideoWriter.fourcc(*"mp4v")
-            self.video = cv2.VideoWriter(str(self.out / "annotated.mp4"), fourcc, self.fps,
-                                         (w, h))
-            if not self.video.isOpened():
-                raise OSError(f"cannot write {self.out / 'annotated.mp4'} (mp4v)")
-        self.video.write(view)
-        self.frames += 1
-
-    def close(self, _: Close | None = None) -> None:
-        """Finish every file (a failure here is the run's to hear)."""
-        mcap, log, video = self.mcap, self.log, self.video
-        self.mcap = self.log = self.video = None
-        if mcap is not None:
-            mcap.close()
-        if log is not None:
-            log.close()
-        if video is not None:
-            video.release()
-        self.closed = True
-
-    def abandon(self) -> None:
-        """Finish what can be finished, after a failure or the run's end."""
-        for closer in (self.mcap.close if self.mcap is not None else None,
-                       self.log.close if self.log is not None else None,
-                       self.video.release if self.video is not None else None):
-            if closer is not None:
-                with contextlib.suppress(Exception):
-                    closer()
-        self.mcap = self.log = self.video = None

@@ -1,6 +1,8 @@
 import cv2
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from estimator import CameraIntrinsics, CameraModelError, make_camera
 
@@ -136,3 +138,54 @@ def test_fisheye_field_of_view(fisheye):
 def test_bad_intrinsics_are_refused(model, terms):
     with pytest.raises(CameraModelError):
         make_camera(CameraIntrinsics(model, 720, 576, 400, 400, 360, 288, terms))
+
+
+# -- the per-point maps and the vectorised ones: one model, two paths, held equal ----------
+
+_small = st.floats(-1.0, 1.0)
+
+
+@st.composite
+def _cameras(draw):
+    model = draw(st.sampled_from(["fisheye", "pinhole"]))
+    f = draw(st.floats(200.0, 800.0))
+    if model == "fisheye":
+        dist = (0.05 * draw(_small), 0.01 * draw(_small), 0.005 * draw(_small),
+                0.002 * draw(_small))
+    else:
+        dist = (0.3 * draw(_small), 0.1 * draw(_small), 0.01 * draw(_small),
+                0.01 * draw(_small), 0.05 * draw(_small))
+    intrinsics = CameraIntrinsics(model, 720, 576, f, f * draw(st.floats(0.95, 1.05)),
+                                  360.0 + 20 * draw(_small), 288.0 + 20 * draw(_small), dist)
+    try:
+        return make_camera(intrinsics)
+    except CameraModelError:
+        assume(False)
+
+
+_point = st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(0.5, 100.0))
+
+
+@settings(max_examples=150, deadline=None)
+@given(_cameras(), _point)
+def test_a_point_projects_the_same_by_both_paths(camera, p):
+    P = np.array([p[0] * p[2], p[1] * p[2], p[2]])
+    uv, J, valid = camera.project_jacobian(P[None])
+    got = camera.project_point(*P, jacobian=True)
+    assert (got is not None) == bool(valid[0])
+    if got is not None:
+        np.testing.assert_allclose(got[:2], uv[0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.reshape(got[2:], (2, 3)), J[0], rtol=1e-9,
+                                   atol=1e-9 * np.abs(J[0]).max())
+
+
+@settings(max_examples=150, deadline=None)
+@given(_cameras(), st.floats(0.0, 719.0), st.floats(0.0, 575.0))
+def test_a_pixel_undistorts_the_same_by_both_paths(camera, u, v):
+    n, ok = camera.undistort(np.array([[u, v]]))
+    got = camera.undistort_point(u, v)
+    assert (got is not None) == bool(ok[0])
+    if got is not None:
+        np.testing.assert_allclose(got[:2], n[0], rtol=0, atol=1e-11)
+        D = camera.distortion_jacobian(n)[0]
+        np.testing.assert_allclose(np.reshape(got[2:], (2, 2)), D, rtol=1e-9, atol=1e-9)
