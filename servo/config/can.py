@@ -10,7 +10,7 @@ from drivers.can.bus import INTERFACES, BusConfig
 from drivers.can.config import CanSettings, DriveSpec, JointKind
 from drivers.can.errors import CanError
 
-from .keys import Key, build, read_keys
+from .keys import Key, build, field_default, read_keys
 from .reader import MISSING, Table, is_number, show
 
 __all__ = ["CAN_KEYS", "JOINT_DEFAULTS", "JOINT_KEYS", "JOINT_UNITS", "default_can", "read_can"]
@@ -54,7 +54,8 @@ CAN_KEYS = (
         "motor revolution)", "drive.encoder_counts_per_rev", kind="integer", lo=1, hi=2**24,
         default=4096),
     Key("following_error_timeout_ms", "ms", "written to 0x6066",
-        "drive.following_error_timeout_ms", kind="integer", lo=1, hi=60_000, default=20),
+        "drive.following_error_timeout_ms", kind="integer", lo=1, hi=60_000,
+        default=field_default(DriveSpec, "following_error_timeout_ms")),
 )
 
 _JOINT_DOCS = {

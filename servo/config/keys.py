@@ -21,7 +21,8 @@ from typing import Any
 
 from .reader import MISSING, Table
 
-__all__ = ["FROM_SETTINGS", "REQUIRED", "Key", "build", "default_of", "format_keys",
+__all__ = ["FROM_SETTINGS", "REQUIRED", "Key", "build", "default_of", "field_default",
+           "format_keys",
            "get_path", "markdown_table", "read_keys", "set_path"]
 
 REQUIRED = object()  # the file must give the key
@@ -98,6 +99,15 @@ def set_path(obj: Any, path: str, value: Any) -> Any:
         return obj[:i] + (new,) + obj[i + 1:]
     new = set_path(getattr(obj, head), rest, value) if rest else value
     return dataclasses.replace(obj, **{head: new})
+
+
+def field_default(cls: type, name: str) -> Any:
+    """A dataclass field's default: for a key whose settings cannot be built without the
+    file (a drive needs its node id), the default still written once, where it is used."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    if f.default is dataclasses.MISSING:
+        raise TypeError(f"{cls.__name__}.{name} has no default")
+    return f.default
 
 
 def default_of(key: Key, base: Any = None) -> Any:

@@ -14,6 +14,7 @@ from pathlib import Path
 from drivers.can.config import JointKind
 from drivers.sim.drives import SimSettings
 from drivers.sim.shape import ShapeMismatch
+from estimator.markers import default_markers
 
 from .can import CAN_KEYS, JOINT_KEYS, default_can
 from .keys import markdown_table, toml_value
@@ -59,7 +60,7 @@ def tables() -> dict[str, str]:
         "can.joints": joints_table(),
         "sim": markdown_table(SIM_KEYS, SimSettings()),
         "sim.shape": markdown_table(SHAPE_KEYS, ShapeMismatch()),
-        "markers": markdown_table(MARKERS_KEYS),
+        "markers": markdown_table(MARKERS_KEYS, default_markers()),
         "servo": markdown_table(SERVO_KEYS, default_servo()),
     }
 

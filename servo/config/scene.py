@@ -10,7 +10,7 @@ import numpy as np
 from estimator import CameraIntrinsics, InstrumentGeometry, JointLimits, TrackerSettings
 from estimator.camera import make_camera
 from estimator.errors import EstimatorError
-from estimator.markers import PALETTE, MarkerSet, MarkerSpec
+from estimator.markers import PALETTE, MarkerSet, MarkerSpec, default_markers
 from estimator.se3 import is_rotation, rotation_from_euler_xyz, transform
 
 from .keys import REQUIRED, Key, build, read_keys
@@ -186,9 +186,9 @@ def read_tracker(t: Table) -> tuple[TrackerSettings, float] | None:
 
 MARKERS_KEYS = (
     Key("width_mm", "mm", "band width along the instrument", "width_mm", lo=0, hi=20,
-        lo_open=True, default=2.0),
+        lo_open=True),
     Key("min_area_px", "pixels", "smallest blob the detector considers", "min_area_px",
-        kind="integer", lo=1, hi=10_000, default=6),
+        kind="integer", lo=1, hi=10_000),
 )
 
 
@@ -199,7 +199,7 @@ def _int3(v: tuple) -> tuple[int, int, int]:
 def read_markers(t: Table, raw_instruments) -> tuple[MarkerSet, ...] | None:
     """``[markers]``: band width, blob size, the palette; each instrument's colours at A, B, C
     by name (``instruments[i].markers``), by default the palette cyclically shifted by i."""
-    v = read_keys(t, MARKERS_KEYS)
+    v = read_keys(t, MARKERS_KEYS, default_markers())
     palette = dict(PALETTE)
     if "palette" in t.data:
         pt = t.table("palette")

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 import time
 from pathlib import Path
 
@@ -285,6 +286,11 @@ def _nums(a) -> list:
     return [v if math.isfinite(v) else None for v in np.asarray(a, float).ravel().tolist()]
 
 
+# what the MCAP reader raises where a file ends mid-record (a record's own fields cut off
+# raise struct.error from its unpacking)
+_CUT = (McapError, EOFError, ValueError, OSError, struct.error)
+
+
 def read_messages(path: Path, topics: set[str] | None = None):
     """(topic, log_time_ns, data bytes, schema name) of every message in file order, up to
     where a crash cut the file; the second value returned says whether it was complete."""
@@ -297,7 +303,7 @@ def read_messages(path: Path, topics: set[str] | None = None):
                     out.append((channel.topic, message.log_time, message.data,
                                 schema.name if schema else ""))
             complete = True
-        except (McapError, EOFError, ValueError, OSError):
+        except _CUT:
             pass  # cut short: what came before the cut is all there is
     return out, complete
 
@@ -310,7 +316,7 @@ def metadata(path: Path, name: str = "endoservo") -> dict | None:
             for m in reader.iter_metadata():
                 if m.name == name:
                     return dict(m.metadata)
-        except (McapError, EOFError, ValueError, OSError):
+        except _CUT:
             return None
     return None
 
@@ -323,7 +329,7 @@ def attachment(path: Path, name: str) -> bytes | None:
             for a in reader.iter_attachments():
                 if a.name == name:
                     return a.data
-        except (McapError, EOFError, ValueError, OSError):
+        except _CUT:
             return None
     return None
 

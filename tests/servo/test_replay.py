@@ -6,6 +6,7 @@ import pytest
 
 from servo.app.cli import main
 from servo.app.replay import ReplayError, recorded_config, replay
+from servo.record.telemetry import read_messages
 
 
 @pytest.fixture(scope="module")
@@ -42,6 +43,23 @@ def test_replay_reads_a_recording_cut_short(recording, tmp_path):
     cut.write_bytes(data[: int(0.6 * len(data))])
     r = replay(cut)
     assert not r["complete"] and 20 < r["replayed"] < 0.8 * replay(recording)["replayed"]
+
+
+def test_a_recording_cut_anywhere_reads_up_to_the_cut(recording, tmp_path):
+    """Wherever a crash cuts the file (in a chunk, a message index, the summary), what came
+    before the cut is read and the file is said to be incomplete."""
+    data = recording.read_bytes()
+    whole, complete = read_messages(recording)
+    assert complete
+    cut = tmp_path / "cut.mcap"
+    counts = []
+    for k in range(1, 200):
+        cut.write_bytes(data[: k * len(data) // 200])
+        messages, complete = read_messages(cut)
+        assert not complete
+        assert messages == whole[:len(messages)]
+        counts.append(len(messages))
+    assert counts == sorted(counts) and counts[-1] > 0.5 * len(whole)
 
 
 def test_replay_refuses_what_it_cannot_use(tmp_path, capsys):
