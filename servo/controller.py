@@ -18,7 +18,13 @@ from estimator.camera import CameraModel
 
 from .law import LawKind, LawSettings, ServoLaw
 from .smoothing import JointSmoother, MotionLimits
-from .supervisor import ServoState, Supervisor, SupervisorSettings, roll_scale
+from .supervisor import (
+    FUTURE_TOLERANCE_S,
+    ServoState,
+    Supervisor,
+    SupervisorSettings,
+    roll_scale,
+)
 
 __all__ = ["InstrumentController", "MotorHistory"]
 
@@ -51,6 +57,15 @@ class MotorHistory:
         m = min(self.n, self.t.size)
         return int(np.argmin(np.abs(self.t[:m] - t)))
 
+    def covers(self, t: float, tolerance_s: float) -> bool:
+        """Whether ``t`` lies within the cycles kept, give or take ``tolerance_s``."""
+        if self.n == 0:
+            return False
+        size = self.t.size
+        newest = self.t[(self.n - 1) % size]
+        oldest = self.t[self.n % size] if self.n >= size else self.t[0]
+        return oldest - tolerance_s <= t <= newest + tolerance_s
+
     def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """(modelled output, engagement) of the transmission model at the cycle nearest
         ``t``; None before the first cycle."""
@@ -81,6 +96,7 @@ class InstrumentController:
         self._reference = np.asarray(q0, float).tolist()
         self.roll_scaled = 0
         self.confirmed_only = 0  # frames that kept the feedback fresh by one band's check
+        self.rejected_stamps = 0  # estimates whose capture time the loop has no state for
         self._servoing = False
 
     def on_estimate(self, estimate: PoseEstimate, pixels: np.ndarray,
@@ -94,6 +110,12 @@ class InstrumentController:
         feedback alive when two points were used. One point does not: it leaves a joint
         unmeasured, and a partly covered band's bias, the same frame after frame, would
         walk the offset along that joint."""
+        if not self.history.covers(estimate.time_s, FUTURE_TOLERANCE_S + self.period_s):
+            # captured before the first cycle, too long ago, or stamped ahead of the loop's
+            # clock: no state of the model to compare it with (counted, never applied)
+            if self.history.n:
+                self.rejected_stamps += 1
+            return
         state = self.history.state_at(estimate.time_s)
         if state is None:  # nothing to compare with before the first cycle
             return

@@ -33,9 +33,15 @@ class ServoState(enum.Enum):
 class HoldReason(enum.Enum):
     NONE = "servoing"
     ESTIMATE_STALE = "estimate older than the limit"
+    ESTIMATE_FUTURE = "estimate stamped in the future"
     TELEOP_STALE = "teleop older than the limit"
     DEADMAN = "deadman released"
     NO_ESTIMATE = "no valid estimate yet"
+
+
+# how far a stamp may lie ahead of the loop's clock (clocks tied together at the start drift
+# apart by less); one further ahead is no measure of age
+FUTURE_TOLERANCE_S = 0.02
 
 
 @dataclass(frozen=True)
@@ -95,6 +101,8 @@ class Supervisor:
             self.reason = HoldReason.NO_ESTIMATE
         elif t - estimate_time_s > s.estimate_timeout_s:
             self.reason = HoldReason.ESTIMATE_STALE
+        elif estimate_time_s - t > FUTURE_TOLERANCE_S:  # a clock that is off: its age unknown
+            self.reason = HoldReason.ESTIMATE_FUTURE
         elif not math.isfinite(teleop_time_s) or t - teleop_time_s > s.teleop_timeout_s:
             self.reason = HoldReason.TELEOP_STALE
         elif not deadman:

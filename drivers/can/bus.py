@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import logging
 import subprocess
 import sys
 import time
@@ -71,6 +72,15 @@ def connect_network(bus: can.BusABC):
     network = canopen.Network(bus)
     network.NOTIFIER_CYCLE = 0.05
     return network.connect()
+
+
+def disconnect_network(network) -> None:
+    """Stop the network's receive thread and shut its bus down; a bus that has already
+    failed (its server gone) is logged, not raised: the run's own outcome is what counts."""
+    try:
+        network.disconnect()
+    except (can.CanError, OSError) as exc:
+        logging.getLogger(__name__).warning("CAN bus shutdown: %s (the bus had failed)", exc)
 
 
 def add_listener(network, listener: can.Listener) -> None:

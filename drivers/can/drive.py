@@ -123,6 +123,8 @@ class DriveGroup:
         self._decode_s = 0.0
         self._waiting = 0  # TPDOs still to come in this cycle
         self.last_cost_s = math.nan  # controller time of the last cycle, without the wait
+        self.send_failures = 0  # cycles whose frames the bus refused
+        self._send_error: str | None = None  # this cycle's, for supervision
         self._bus_checked: object = None  # the bus last checked for `TimesPeers`
         self._times_peers = False
         self._sync = can.Message(arbitration_id=0x80, is_extended_id=False, data=b"")
@@ -267,8 +269,10 @@ class DriveGroup:
             if peer0 is not None:
                 peer_s = bus.peer_s - peer0
         except (can.CanError, OSError, RuntimeError) as exc:
-            faults.append(DriveFault(FaultKind.BUS_FAILED, 0, self._clock(),
-                                     f"send failed: {exc}"))
+            # a fault once (`_bus_faults`); a bus that stays dead fails every cycle after
+            # it: counted
+            self.send_failures += 1
+            self._send_error = self._send_error or f"send failed: {exc}"
         t_sent = time.perf_counter()
         self._all_in.wait(self.settings.feedback_timeout_ms / 1000.0)
         t_back = time.perf_counter()
@@ -316,10 +320,14 @@ class DriveGroup:
             fault(FaultKind.EMCY, d.spec.node_id, describe_emcy(code, register), once=False)
         for kind, text in self.watcher.drain():
             fault(_WATCHED[kind], 0, text, once=False)
-        try:
-            self.network.check()
-        except Exception as exc:  # the notifier thread died: the bus is gone
-            fault(FaultKind.BUS_FAILED, 0, f"receive failed: {exc}")
+        if self._send_error is not None:
+            fault(FaultKind.BUS_FAILED, 0, self._send_error)
+            self._send_error = None
+        if (FaultKind.BUS_FAILED, 0) not in self._reported:  # (canopen logs each check)
+            try:
+                self.network.check()
+            except Exception as exc:  # the notifier hit an error: the bus is gone
+                fault(FaultKind.BUS_FAILED, 0, f"receive failed: {exc}")
         bus_state = getattr(self.network.bus, "state", can.BusState.ACTIVE)
         if bus_state is can.BusState.ERROR:
             fault(FaultKind.BUS_OFF, 0, "interface reports bus state ERROR")

@@ -8,7 +8,9 @@ most.
 
 from __future__ import annotations
 
+import math
 import threading
+import time
 
 import can
 from canopen.emcy import EmcyError
@@ -42,13 +44,26 @@ def describe_error_frame(msg: can.Message) -> tuple[bool, str]:
     return bool(msg.arbitration_id & CAN_ERR_BUSOFF), f"error frame: {detail}"
 
 
+# An interface that fails fails again at once: python-can's notifier calls `recv` again
+# after a handled error, and a dead remote server answers each call at once with the same
+# error. Each failure after the first waits this long in the notifier's thread, so a dead bus
+# costs no CPU, and is reported at most once per FAILURE_REPORT_S.
+FAILURE_PAUSE_S = 0.05
+FAILURE_REPORT_S = 1.0
+
+
 class BusWatcher(can.Listener):
-    """Collects error frames and interface failures from the notifier thread."""
+    """Collects error frames and interface failures from the notifier thread. The first
+    failure is an event at once; those after it are counted (``interface_failures``) and
+    reported as one event per `FAILURE_REPORT_S`, each pausing the thread that hit it."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._events: list[tuple[str, str]] = []
         self.error_frames = 0
+        self.interface_failures = 0
+        self._unreported = 0
+        self._reported_at = -math.inf
 
     def on_message_received(self, msg: can.Message) -> None:
         if msg.is_error_frame:
@@ -62,8 +77,19 @@ class BusWatcher(can.Listener):
         self.on_message_received(msg)
 
     def on_error(self, exc: Exception) -> None:
+        now = time.monotonic()
         with self._lock:
-            self._events.append(("failed", f"{type(exc).__name__}: {exc}"))
+            self.interface_failures += 1
+            first = self.interface_failures == 1
+            if first or now - self._reported_at >= FAILURE_REPORT_S:
+                more = f" ({self._unreported} more since the last report)" \
+                    if self._unreported else ""
+                self._events.append(("failed", f"{type(exc).__name__}: {exc}{more}"))
+                self._reported_at, self._unreported = now, 0
+            else:
+                self._unreported += 1
+        if not first:
+            time.sleep(FAILURE_PAUSE_S)
 
     def drain(self) -> list[tuple[str, str]]:
         if not self._events:  # the usual cycle: nothing to take (one read, no lock)

@@ -6,10 +6,12 @@ One datagram per command::
      "enable": true}
 
 or ``"tip_velocity_mm_s": [vx, vy, vz]`` instead of ``tip_mm`` (integrated from the last
-target). Nothing a sender does can crash the loop: a datagram that is not JSON, lacks a field,
-carries NaN or infinity, names an unknown instrument or arrives out of order (``seq`` not
-above the last one) is dropped; a target outside the workspace box is clamped into it; more
-datagrams than ``max_per_poll`` in one poll are dropped as a flood. Each case is counted in
+target). Nothing a sender does can crash the loop: a datagram that is not JSON (nested past
+the parser's depth too), lacks a field, carries NaN or infinity (or a number too large for a
+float), names an unknown instrument or arrives out of order (``seq`` not above the last one)
+is dropped; so is one that fails in a way no check foresaw (``rejected_by_error``, the first
+logged); a target outside the workspace box is clamped into it; more datagrams than
+``max_per_poll`` in one poll are dropped as a flood. Each case is counted in
 ``counters``. Samples are stamped with the controller's clock at reception, so their age is
 the controller's to judge. The socket binds a loopback address unless ``allow_non_loopback``.
 """
@@ -17,6 +19,7 @@ the controller's to judge. The socket binds a loopback address unless ``allow_no
 from __future__ import annotations
 
 import json
+import logging
 import math
 import socket
 from collections import Counter
@@ -27,6 +30,8 @@ from ..net import is_loopback
 from .base import TeleopSample, TeleopSource
 
 __all__ = ["UdpTeleop"]
+
+log = logging.getLogger(__name__)
 
 
 class UdpTeleop(TeleopSource):
@@ -67,7 +72,13 @@ class UdpTeleop(TeleopSource):
             if k == self.max_per_poll:  # more than one poll's worth: a flood
                 self.counters["flood"] += 1 + self._drain()
                 break
-            self._accept(data, t)
+            try:
+                self._accept(data, t)
+            except Exception:  # noqa: BLE001 - a datagram no check foresaw: dropped, counted
+                self.counters["rejected_by_error"] += 1
+                if self.counters["rejected_by_error"] == 1:
+                    log.exception("teleop: a datagram failed its checks (dropped; the next "
+                                  "ones are counted, not logged)")
         return dict(self._last)
 
     def _drain(self) -> int:
@@ -82,7 +93,8 @@ class UdpTeleop(TeleopSource):
     def _accept(self, data: bytes, t: float) -> None:
         try:
             msg = json.loads(data.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError):
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+            # RecursionError: nesting deeper than the parser goes ("[[[[...")
             self.counters["malformed"] += 1
             return
         if not isinstance(msg, dict):
@@ -126,7 +138,13 @@ class UdpTeleop(TeleopSource):
 
 
 def _vector(value) -> np.ndarray | None:
+    """Three numbers as floats (NaN for a non-finite one); None for anything else,
+    an integer too large for a float among them."""
     if not (isinstance(value, list) and len(value) == 3 and all(
             isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
         return None
-    return np.array([float(v) if math.isfinite(float(v)) else math.nan for v in value])
+    try:
+        floats = [float(v) for v in value]
+    except OverflowError:  # an integer literal of hundreds of digits
+        return None
+    return np.array([v if math.isfinite(v) else math.nan for v in floats])

@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["CameraWorker", "PriorRing", "WorkerFailure", "WorkerFrame"]
+__all__ = ["CameraWorker", "PriorRing", "WorkerDropped", "WorkerFailure", "WorkerFrame"]
 
 
 class WorkerFrame(NamedTuple):
@@ -45,12 +45,21 @@ class WorkerFrame(NamedTuple):
     view_jpeg: bytes | None
 
 
+class WorkerDropped(NamedTuple):
+    """A frame not estimated: its capture stamp lies ahead of the loop's clock, or before the
+    run (a source whose clock is not the machine's monotonic one, a negative latency)."""
+
+    frame: int
+    why: str
+
+
 class WorkerFailure(NamedTuple):
     """The camera failed (it could not be opened, or stopped giving frames): why."""
 
     text: str
 
 RING_ROWS = 2048
+STAMP_TOLERANCE_S = 0.02  # how far a capture stamp may lie ahead of the loop's clock
 
 
 class PriorRing:
@@ -149,6 +158,12 @@ def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, st
             if frame is None or origin.value < 0:
                 continue
             capture = frame.capture_s - origin.value
+            now = time.monotonic() - origin.value
+            if not -STAMP_TOLERANCE_S <= capture <= now + STAMP_TOLERANCE_S:  # NaN too
+                out.put(WorkerDropped(frame.index, f"capture stamp {capture - now:+.3f} s "
+                                      "from now" if capture > 0 else
+                                      f"capture stamp {capture:+.3f} s, before the run"))
+                continue
             prior = ring.at(capture)
             if prior is None:
                 continue
@@ -188,7 +203,7 @@ class CameraWorker:
     def remember(self, t: float, priors: list[np.ndarray], targets: list | None = None) -> None:
         self.ring.write(t, priors, targets)
 
-    def poll(self) -> list[WorkerFrame | WorkerFailure]:
+    def poll(self) -> list[WorkerFrame | WorkerDropped | WorkerFailure]:
         items = []
         while True:
             try:

@@ -192,6 +192,9 @@ def _run(args, config) -> int:
 
     if problem := _duration_problem(args.duration_s):
         return _fail(problem)
+    if not 0.0 <= args.camera_latency_ms <= 10_000.0:  # NaN fails too
+        return _fail(f"--camera-latency-ms {args.camera_latency_ms:g}: expected 0 to 10000 ms "
+                     "(how long after its capture a frame arrives)")
     return run.main(config, args.duration_s, Path(args.out), args.teleop, args.udp_port,
                     args.script, args.camera, args.camera_latency_ms / 1e3)
 

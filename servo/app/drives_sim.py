@@ -17,7 +17,7 @@ import signal
 import threading
 import time
 
-from drivers.can.bus import CanLog, RemoteServer, connect_network, open_bus
+from drivers.can.bus import CanLog, RemoteServer, connect_network, disconnect_network, open_bus
 from drivers.can.errors import CanError
 from drivers.sim.drives import DriveBank
 from servo.config import Config
@@ -134,6 +134,6 @@ def main(config: Config, start_server: bool, log_path=None, camera_port: int | N
         if can_log is not None:
             can_log.close()
         if network is not None:
-            network.disconnect()
+            disconnect_network(network)
         if server is not None:
             server.stop()

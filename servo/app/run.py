@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from drivers.camera import open_camera
-from drivers.can.bus import CanLog, connect_network, open_bus
+from drivers.can.bus import CanLog, connect_network, disconnect_network, open_bus
 from drivers.can.drive import DriveGroup
 from drivers.teleop.scripted import ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
@@ -36,8 +36,10 @@ from servo.loop import FixedRateLoop
 from servo.record.recording import RunRecording
 from servo.station import Station
 
-from .camera_worker import CameraWorker, WorkerFailure, WorkerFrame
+from .camera_worker import CameraWorker, WorkerDropped, WorkerFailure, WorkerFrame
 from .realtime import freeze_heap, short_switch_interval
+
+FAULT_STOP_S = 0.1  # cycles after the first fault, the quick stop on the bus, before the end
 
 
 class CameraFeed:
@@ -51,6 +53,7 @@ class CameraFeed:
         self.worker = CameraWorker(config, spec, recorder is not None, latency_s)
         self.origin: float | None = None  # monotonic time of the loop's t = 0
         self.frames = self.estimates = self.valid = 0
+        self.dropped = 0  # frames whose capture stamps the loop could not place
         self.latency_s: list[float] = []
         self.error: str | None = None
 
@@ -83,6 +86,13 @@ class CameraFeed:
                     logging.getLogger("endoservo.run").error("camera: %s; the loop holds "
                                                              "without it", item.text)
                 continue
+            if isinstance(item, WorkerDropped):
+                self.dropped += 1
+                if self.dropped == 1:
+                    logging.getLogger("endoservo.run").warning(
+                        "camera: frame %d dropped: %s (the next are counted)", item.frame,
+                        item.why)
+                continue
             self.frames += 1
             self.latency_s.append(item.done_s - item.capture_s)
             self.estimates += len(item.estimates)
@@ -108,6 +118,7 @@ class CameraFeed:
     def report(self) -> dict:
         lat = np.array(self.latency_s) * 1e3
         return {"source": self.spec, "frames": self.frames,
+                "frames_dropped_for_their_stamps": self.dropped,
                 "estimates_valid_fraction": self.valid / self.estimates if self.estimates
                 else None,
                 "latency_ms": {"median": float(np.median(lat)) if lat.size else None,
@@ -121,7 +132,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     if teleop_kind == "script":  # a broken script is refused before any drive is enabled
         make_scripts(script, {g.name: np.zeros(3) for g in config.instruments})
     stop = threading.Event()
-    previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    previous = signal.signal(signal.SIGINT, _interrupt_handler(stop))
     clock = RealClock()
     period = config.period_s
     names = [g.name for g in config.instruments]
@@ -156,31 +167,14 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             homes = {n: m.tip(q) for n, m, q in zip(names, station.models, station.motors(fb),
                                                     strict=True)}
             teleop = _teleop(teleop_kind, homes, udp_port, script, period)
-            tip_error = []
             print(f"run: {len(group.drives)} drives enabled on {config.bus.interface} "
                   f"{config.bus.channel}; {config.servo.rate_hz:g} Hz; SIGINT stops",
                   flush=True)
-            log = logging.getLogger("endoservo.run")
-
-            def step(k: int, t: float) -> bool:
-                nonlocal fb
-                if feed is not None:
-                    feed.exchange(station, fb, t, clock.now)
-                samples = teleop.poll(t)
-                cycle = station.step(t, samples, fb)
-                for n, m, motor, target in zip(names, station.models, cycle.motor,
-                                               cycle.targets, strict=True):
-                    if n in samples:
-                        tip_error.append(float(np.linalg.norm(m.tip(motor) - target)))
-                fb = group.cycle(cycle.setpoints)
-                for f in station.on_feedback(t, fb):
-                    log.error("run: FAULT %s", f)
-                return not stop.is_set()
-
+            step = _Step(station, group, fb, teleop, feed, clock, stop)
             cycles = int(round(duration_s / period))
             freeze_heap()  # everything built so far lives for the whole run
             stats = FixedRateLoop(period, clock, capacity=cycles + 1).run(step, cycles)
-        report = _report(config, station, group, stats, feed, teleop, tip_error)
+        report = _report(config, station, group, stats, feed, teleop, step.tip_error)
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             (out_dir / "report.json").write_text(json.dumps(report, indent=2))
@@ -191,8 +185,54 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
         for closer in (feed, teleop, recording, can_log):  # each one's own, if it was made
             if closer is not None and hasattr(closer, "close"):
                 closer.close()
-        network.disconnect()
+        disconnect_network(network)
         signal.signal(signal.SIGINT, previous)
+
+
+class _Step:
+    """One cycle of ``run``: the camera's frames in, the teleop polled, the station's step,
+    the drives' cycle, their feedback supervised. It ends the loop on SIGINT, and
+    `FAULT_STOP_S` after the first fault (the drives get the quick stop meanwhile; the
+    group's close confirms it, or finds the drives gone)."""
+
+    def __init__(self, station: Station, group: DriveGroup, fb, teleop, feed, clock,
+                 stop: threading.Event) -> None:
+        self.station, self.group, self.fb = station, group, fb
+        self.teleop, self.feed, self.clock, self.stop = teleop, feed, clock, stop
+        self.tip_error: list[float] = []  # the model's tip against the target, each cycle
+        self.faulted_at: float | None = None  # the first fault, on the loop's clock
+        self._log = logging.getLogger("endoservo.run")
+
+    def __call__(self, k: int, t: float) -> bool:
+        station = self.station
+        if self.feed is not None:
+            self.feed.exchange(station, self.fb, t, self.clock.now)
+        samples = self.teleop.poll(t)
+        cycle = station.step(t, samples, self.fb)
+        for n, m, motor, target in zip(station.names, station.models, cycle.motor,
+                                       cycle.targets, strict=True):
+            if n in samples:
+                self.tip_error.append(float(np.linalg.norm(m.tip(motor) - target)))
+        self.fb = self.group.cycle(cycle.setpoints)
+        for f in station.on_feedback(t, self.fb):
+            self._log.error("run: FAULT %s", f)
+        if station.faults:
+            now = self.clock.now()
+            if self.faulted_at is None:
+                self.faulted_at = now
+            if now - self.faulted_at >= FAULT_STOP_S:
+                return False
+        return not self.stop.is_set()
+
+
+def _interrupt_handler(stop: threading.Event):
+    """SIGINT: the first ends the loop (the drives are stopped as at its end), a second
+    interrupts whatever the program does."""
+    def interrupted(*_) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+    return interrupted
 
 
 def _teleop(kind: str, homes: dict, udp_port: int, script: str, period: float):
@@ -219,6 +259,9 @@ def _report(config: Config, station: Station, group: DriveGroup, stats, feed, te
         "missed_feedback": group.missed_feedback,
         "teleop": dict(getattr(teleop, "counters", {})),
         "states": {n: state.value for n, state in station.states.items()},
+        "estimates_rejected_for_their_stamps": {
+            n: c.rejected_stamps for n, c in zip(station.names, station.controllers,
+                                                 strict=True)},
         "faults": [str(f) for f in station.faults]}
 
 

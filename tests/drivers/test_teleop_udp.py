@@ -4,6 +4,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.teleop.udp import UdpTeleop
 
@@ -82,3 +84,52 @@ def test_a_flood_is_cut_and_counted(teleop):
 def test_binding_beyond_loopback_needs_the_key():
     with pytest.raises(ValueError, match="not a loopback address"):
         UdpTeleop(BOX, "0.0.0.0", 0)
+
+
+def test_deep_nesting_and_huge_numbers_are_malformed_not_a_crash(teleop):
+    huge = '{"seq": 1, "instrument": "left", "enable": true, "tip_mm": [1' + "0" * 400 + \
+        ", 0, 0]}"
+    _send(teleop, b"[" * 2000, huge.encode(), _msg(2))
+    sample = teleop.poll(1.0)["left"]
+    np.testing.assert_allclose(sample.tip_mm, [1.0, 2.0, 40.0])
+    assert teleop.counters["malformed"] == 2 and teleop.counters["accepted"] == 1
+    assert teleop.counters["rejected_by_error"] == 0
+
+
+# -- whatever a sender sends: dropped and counted by a check, or taken; never raised ------
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.sampled_from(["seq", "time", "instrument", "tip_mm", "tip_velocity_mm_s",
+                         "enable", "x"]), inner, max_size=6),
+    max_leaves=20)
+_fields = st.fixed_dictionaries(
+    {}, optional={"seq": st.integers() | _json, "instrument": st.sampled_from(["left", "x"]) |
+                  _json, "enable": st.booleans() | _json,
+                  "tip_mm": st.lists(st.floats() | st.integers(), max_size=4) | _json,
+                  "tip_velocity_mm_s": st.lists(st.floats(), max_size=4) | _json})
+
+
+def _verdicts(t) -> int:
+    """Datagrams judged so far: each is accepted or dropped by one check ("clamped" is said
+    of an accepted one besides)."""
+    return sum(v for k, v in t.counters.items() if k != "clamped")
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.binary(max_size=300) | _json.map(lambda v: json.dumps(v).encode())
+       | _fields.map(lambda v: json.dumps(v).encode()))
+def test_any_datagram_gets_one_verdict_and_never_raises(data):
+    t = UdpTeleop(BOX, "127.0.0.1", 0)
+    try:
+        t._accept(data, 1.0)
+        assert _verdicts(t) == 1
+        assert t.counters["rejected_by_error"] == 0  # a check said why, not the safety net
+        sample = t.poll(2.0).get("left")
+        if sample is not None:  # taken: finite, inside the workspace
+            lo, hi = BOX["left"]
+            assert np.all(np.isfinite(sample.tip_mm))
+            assert np.all(sample.tip_mm >= lo) and np.all(sample.tip_mm <= hi)
+    finally:
+        t.close()

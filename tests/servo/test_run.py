@@ -6,6 +6,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -147,3 +148,124 @@ def test_run_refuses_a_camera_it_cannot_open(tmp_path, capsys):
     assert main(["run", "--config", str(ROOT / "configs" / "hil.toml"), "--camera",
                  "stream://192.0.2.1:5000", "--duration-s", "1"]) == 2
     assert "not a loopback address" in capsys.readouterr().err
+    for latency in ("-1e9", "nan", "1e12"):  # refused before anything starts
+        assert main(["run", "--config", str(ROOT / "configs" / "hil.toml"), "--camera",
+                     str(tmp_path), f"--camera-latency-ms={latency}", "--duration-s",
+                     "1"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--camera-latency-ms" in err[0], err
+
+
+@pytest.fixture
+def hil_parts(tmp_path, no_gc_pauses):
+    """As the `hil` fixture, with the server given too: (config path, server, drives-sim)."""
+    path, config = hil_config(tmp_path, heartbeat_timeout_ms=500.0)
+    server = RemoteServer(config.bus).start()
+    proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim", "--config",
+                             str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        assert proc.stdout.readline().startswith("drives-sim: 6 drives")
+        yield path, server, proc
+    finally:
+        for p in (proc, server.process):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+def _run_until_killed(path, out, victim, duration_s=8):
+    """``run`` for ``duration_s``; ``victim`` killed once the drives are enabled. Returns
+    (exit code, seconds from the kill to the exit, stderr), the telemetry checked to be
+    complete up to 0.2 s before the kill or later."""
+    runner = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "run", "--config",
+                               str(path), "--duration-s", str(duration_s), "--out", str(out)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert runner.stdout.readline().startswith("run: 6 drives enabled")
+        time.sleep(0.5)
+        victim.kill()
+        killed, killed_wall = time.monotonic(), time.time()
+        _, err = runner.communicate(timeout=30)
+        # the recording is complete and reaches the fault (its cycles stamped on the wall)
+        demand, complete = read_messages(out / "telemetry.mcap", {"/joints/demand"})
+        assert complete and demand[-1][1] / 1e9 > killed_wall - 0.2
+        return runner.returncode, time.monotonic() - killed, err
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+            runner.wait()
+
+
+def test_run_stops_soon_when_the_bus_server_dies(hil_parts, tmp_path):
+    path, server, _ = hil_parts
+    code, after_s, err = _run_until_killed(path, tmp_path / "r", server.process)
+    assert code == 3, err[-2000:]
+    assert after_s < 3.0, after_s  # the fault within the feedback timeouts, the exit 0.1 s on
+    lines = err.splitlines()
+    assert len(lines) < 40, lines[:40]  # each failure counted, reported at a bounded rate
+    assert any("BUS_FAILED" in line or "bus" in line.lower() for line in lines), lines
+    rep = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert rep["faults"] and set(rep["states"].values()) == {"fault"}
+
+
+def test_run_stops_within_a_second_of_the_drives_dying(hil_parts, tmp_path):
+    path, _, proc = hil_parts
+    code, after_s, err = _run_until_killed(path, tmp_path / "r", proc)
+    assert code == 3, err[-2000:]
+    # the fault after max_missed_feedback cycles of the feedback timeout, the exit soon after
+    assert after_s < 2.0, after_s
+    assert "feedback TPDOs missing" in err
+
+
+def test_a_camera_stamping_the_future_then_silent_holds_and_is_counted(hil, tmp_path):  # noqa: F811
+    """Stamps 1e6 s ahead for 2 s, then nothing: no frame is estimated (each dropped and
+    counted), so no estimate keeps the feedback fresh and both instruments hold."""
+    import socket
+    import threading
+
+    import cv2
+
+    from drivers.camera.stream import encode_frame
+
+    config, group, proc = hil
+    path = next(p for p in tmp_path.iterdir() if p.suffix == ".toml")
+    jpeg = cv2.imencode(".jpg", np.zeros((576, 720, 3), np.uint8))[1].tobytes()
+    listener = socket.create_server(("127.0.0.1", 0))
+    port = listener.getsockname()[1]
+    done = threading.Event()
+
+    def serve():  # each connection in turn (``run`` tries the camera once before it starts)
+        while not done.is_set():
+            try:
+                conn, _ = listener.accept()
+            except OSError:
+                return
+            with conn:
+                try:
+                    t_end = time.monotonic() + 2.0
+                    k = 0
+                    while time.monotonic() < t_end:
+                        conn.sendall(encode_frame(k, time.monotonic() + 1e6, jpeg))
+                        k += 1
+                        time.sleep(1 / 30)
+                    done.wait(20)  # silent, the connection open
+                except OSError:
+                    continue
+
+    server = threading.Thread(target=serve, daemon=True)
+    server.start()
+    out = tmp_path / "r"
+    try:
+        ran = subprocess.run([sys.executable, "-m", "servo.app.cli", "run", "--config",
+                              str(path), "--camera", f"stream://127.0.0.1:{port}",
+                              "--duration-s", "4", "--out", str(out)], capture_output=True,
+                             text=True, timeout=90)
+    finally:
+        done.set()
+        listener.close()
+    assert ran.returncode == 0, ran.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["camera"]["frames"] == 0 and rep["camera"]["frames_dropped_for_their_stamps"] > 20
+    assert set(rep["states"].values()) == {"hold"}
+    assert "capture stamp" in ran.stderr

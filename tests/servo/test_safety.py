@@ -226,3 +226,43 @@ def test_the_split_crossing_reverses_faster_and_ends_in_the_same_place(model, fi
     t_flip = next(t for t, aim, _ in flips[True] if t > 0.5 and aim < 0)
     t_done = next(t for t, _, x in flips[True] if t > t_flip and x <= -reach + 1e-6)
     assert t_done - t_flip < 0.12 < 0.6 * 2 * math.sqrt(2 * reach / 10.0)
+
+
+def test_an_estimate_stamped_ahead_of_the_loop_or_long_ago_is_never_applied(model, fisheye):
+    """A camera whose stamps are off (1e6 s ahead, or before the kept cycles) must not keep
+    the feedback fresh: rejected and counted, and the silent camera holds within the
+    estimate timeout."""
+    from estimator import Tracker
+
+    c = _controller(model, fisheye)
+    home = model.tip(c.smoother.position)
+    _run(c, model, 0.0, 250, lambda t: home)  # 1 s of cycles in the history, servoing
+    assert c.supervisor.state is ServoState.SERVOING
+    q = c.smoother.position.copy()
+    uv, _ = fisheye.project(model.points(q + 0.3))
+    for stamp in (1e6, 1.0 + 0.5, -50.0):  # ahead, ahead by more than the tolerance, ago
+        c.on_estimate(Tracker(model, fisheye).update(uv, 0.5, q, stamp), uv)
+    np.testing.assert_array_equal(c.law.d0, 0.0)  # nothing applied
+    assert c.rejected_stamps == 3
+    # a valid one of the last cycle is taken
+    c.on_estimate(Tracker(model, fisheye).update(uv, 0.5, q, 0.996), uv)
+    assert c.rejected_stamps == 3 and np.any(c.law.d0 != 0.0)
+    # the camera falls silent: the hold comes within the timeout of the last estimate
+    states, t = [], 1.0
+    for _ in range(60):
+        c.step(t, home, t, True, c.smoother.position.copy())
+        states.append((t, c.supervisor.state))
+        t += PERIOD
+    held = [t for t, s in states if s is ServoState.HOLD]
+    assert held and held[0] - 0.996 <= SupervisorSettings().estimate_timeout_s + PERIOD + 1e-9
+
+
+def test_the_supervisor_holds_on_a_stamp_from_the_future():
+    from servo.supervisor import HoldReason, Supervisor
+
+    s = Supervisor(SupervisorSettings())
+    s.enable(0.0)
+    s.drives_enabled(0.0)
+    assert s.update(1.0, 1.0, 1.0, True) is ServoState.SERVOING
+    assert s.update(1.004, 1e6, 1.004, True) is ServoState.HOLD
+    assert s.reason is HoldReason.ESTIMATE_FUTURE
