@@ -35,13 +35,18 @@ class BusConfig:
     def remote_address(self) -> tuple[str, int]:
         """Host and port of a remote channel, checked to be loopback unless allowed."""
         url = urllib.parse.urlparse(self.channel)
-        if url.scheme not in ("ws", "wss") or not url.hostname or not url.port:
-            raise CanError(f"remote channel {self.channel!r}: expected ws://HOST:PORT/")
+        try:
+            port = url.port
+        except ValueError:  # out of 0-65535, or not a number
+            port = None
+        if url.scheme not in ("ws", "wss") or not url.hostname or not port:
+            raise CanError(f"remote channel {self.channel!r}: expected ws://HOST:PORT/ with "
+                           "a port from 1 to 65535")
         host = url.hostname
         if not self.allow_non_loopback and not is_loopback(host):
             raise CanError(f"remote channel {self.channel!r}: host {host} is not a loopback "
                            "address; set can.allow_non_loopback = true to use it")
-        return host, url.port
+        return host, port
 
 
 def open_bus(config: BusConfig, receive_own_messages: bool = False) -> can.BusABC:

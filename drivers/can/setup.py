@@ -3,7 +3,9 @@ the group is enabled. Every refusal is a `DriveSetupError` naming the node and t
 
 from __future__ import annotations
 
+import configparser
 import struct
+from pathlib import Path
 
 import can
 import canopen
@@ -14,7 +16,8 @@ from .cia402 import MODE_CSP
 from .config import CanSettings, DriveSpec
 from .errors import DriveSetupError
 
-__all__ = ["RPDO_OBJECTS", "TPDO_OBJECTS", "configure", "load_od", "map_pdo", "sdo"]
+__all__ = ["RPDO_OBJECTS", "TPDO_OBJECTS", "configure", "eds_problem", "load_od", "map_pdo",
+           "sdo"]
 
 RPDO_OBJECTS = (0x6040, 0x607A)  # controlword, target position
 TPDO_OBJECTS = (0x6041, 0x6064, 0x6061)  # statusword, position actual, mode display
@@ -108,9 +111,34 @@ def sdo(d, settings: CanSettings, index: int, value: int | None = None) -> int:
                               f"refused: {exc}") from None
 
 
+# what canopen's EDS import raises on a file that is not one (configparser.Error on text
+# that is not INI, UnicodeDecodeError on binary)
+_EDS_ERRORS = (OSError, ValueError, KeyError, configparser.Error)
+
+
 def load_od(settings: CanSettings, spec: DriveSpec):
     try:
         return canopen.import_od(str(settings.eds_path), spec.node_id)
-    except (OSError, ValueError, KeyError) as exc:
+    except _EDS_ERRORS as exc:
         raise DriveSetupError(f"{spec.label}: cannot read the EDS {settings.eds_path}: "
-                              f"{exc}") from None
+                              f"{_one_line(exc)}") from None
+
+
+def eds_problem(path: Path) -> str | None:
+    """Why the file at ``path`` is not an EDS the drives can be set up from (not a file, not
+    an EDS, an object the start-up needs missing), or None."""
+    if not path.is_file():
+        return "no such file" if not path.exists() else "not a regular file"
+    try:
+        od = canopen.import_od(str(path), 1)
+    except _EDS_ERRORS as exc:
+        return f"not an EDS: {_one_line(exc)}"
+    missing = [f"0x{i:04X}" for i in _REQUIRED if i not in od]
+    if missing:
+        return f"objects {', '.join(missing)} missing (a CiA 402 drive in CSP needs them)"
+    return None
+
+
+def _one_line(exc: Exception) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}"

@@ -8,6 +8,11 @@ from dataclasses import dataclass
 import numpy as np
 
 
+class TeleopError(ValueError):
+    """A teleop source that cannot be set up: a script that cannot be run, a port that
+    cannot be bound. Bad input: nothing was enabled."""
+
+
 @dataclass(frozen=True, eq=False)
 class TeleopSample:
     """The surgeon's command for one instrument: the tip target in the camera frame (mm),

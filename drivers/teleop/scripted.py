@@ -24,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import TeleopSample, TeleopSource
+from .base import TeleopError, TeleopSample, TeleopSource
 
 BUILTINS = ("eight", "circle", "steps")
 
 
-class ScriptError(ValueError):
+class ScriptError(TeleopError):
     """A teleop script that cannot be run: the file, the line and what is wrong."""
 
 

@@ -18,6 +18,7 @@ the controller's to judge. The socket binds a loopback address unless ``allow_no
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import math
@@ -27,7 +28,7 @@ from collections import Counter
 import numpy as np
 
 from ..net import is_loopback
-from .base import TeleopSample, TeleopSource
+from .base import TeleopError, TeleopSample, TeleopSource
 
 __all__ = ["UdpTeleop"]
 
@@ -40,8 +41,10 @@ class UdpTeleop(TeleopSource):
                  max_per_poll: int = 64) -> None:
         """``instruments``: name -> (workspace lower corner, upper corner) in C0, mm."""
         if not allow_non_loopback and not is_loopback(host):
-            raise ValueError(f"teleop host {host!r} is not a loopback address; binding it "
-                             "needs allow_non_loopback")
+            raise TeleopError(f"teleop host {host!r} is not a loopback address; binding it "
+                              "needs allow_non_loopback")
+        if not 0 <= port <= 65535:
+            raise TeleopError(f"teleop port {port}: expected 0 (any free one) to 65535")
         self.workspace = {n: (np.asarray(lo, float), np.asarray(hi, float))
                           for n, (lo, hi) in instruments.items()}
         self.max_per_poll = max_per_poll
@@ -50,7 +53,13 @@ class UdpTeleop(TeleopSource):
         self._seq: dict[str, int] = {}
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
-        self._sock.bind((host, port))
+        try:
+            self._sock.bind((host, port))
+        except OSError as exc:
+            self._sock.close()
+            why = f"port {port} is in use" if exc.errno == errno.EADDRINUSE else \
+                (exc.strerror or str(exc))
+            raise TeleopError(f"teleop udp://{host}:{port}: {why}") from None
         self.address = self._sock.getsockname()
 
     @classmethod

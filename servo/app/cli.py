@@ -17,7 +17,7 @@ from pathlib import Path
 
 from drivers.camera import CameraError
 from drivers.can.errors import CanError
-from drivers.teleop.scripted import ScriptError
+from drivers.teleop.base import TeleopError
 from estimator.calibration.errors import CalibrationError
 from servo.app.parser import parser
 from servo.config import ConfigError, format_config, load_config
@@ -26,9 +26,9 @@ from servo.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_O
 log = logging.getLogger("endoservo")
 
 # every package's bad input, one line and exit code 2: the servo's own tree (`servo.errors`),
-# the CAN layer's (a drive that cannot be brought up: nothing was enabled), a teleop script,
+# the CAN layer's (a drive that cannot be brought up: nothing was enabled), a teleop source,
 # a camera source, a calibration
-BAD_INPUT = (InputError, CanError, ScriptError, CameraError, CalibrationError)
+BAD_INPUT = (InputError, CanError, TeleopError, CameraError, CalibrationError)
 
 
 class _Format(logging.Formatter):
@@ -48,7 +48,7 @@ class _Format(logging.Formatter):
                 text += "\n" + self.formatException(record.exc_info)
             return text
         if record.levelno >= logging.ERROR:
-            return msg if getattr(record, "plain", False) else f"endoservo: {msg}"
+            return f"endoservo: {msg}"
         if record.levelno >= logging.WARNING:
             return f"endoservo: warning: {msg}"
         return msg
@@ -137,7 +137,7 @@ def _main(args) -> int:
         return _WITH_CONFIG[args.command](args, config)
     except ConfigError as exc:
         for line in exc.errors:
-            log.error("%s", line, extra={"plain": True})  # each line names its file
+            log.error("%s", line)  # each line names its file, after the program's name
         return EXIT_BAD_INPUT
     except BAD_INPUT as exc:
         return _fail(str(exc))

@@ -4,16 +4,19 @@ and the node ids: one `DriveSpec` per joint of every instrument."""
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 from drivers.can.bus import INTERFACES, BusConfig
 from drivers.can.config import CanSettings, DriveSpec, JointKind
 from drivers.can.errors import CanError
+from drivers.can.setup import eds_problem
 
 from .keys import Key, build, field_default, read_keys
 from .reader import MISSING, Table, is_number, show
 
-__all__ = ["CAN_KEYS", "JOINT_DEFAULTS", "JOINT_KEYS", "JOINT_UNITS", "default_can", "read_can"]
+__all__ = ["CAN_KEYS", "JOINT_DEFAULTS", "JOINT_KEYS", "JOINT_UNITS", "can_file_problems",
+           "default_can", "read_can"]
 
 JOINT_DEFAULTS = {
     JointKind.INSERTION: dict(gear_ratio=16.0, lead_mm_per_rev=2.0, max_speed_rpm=8000.0,
@@ -142,6 +145,30 @@ def read_can(t: Table, source: Path, instruments, names: list[str],
                 **transmissions[kind]))
     return bus, settings, tuple(drives)
 
+
+
+def can_file_problems(settings: CanSettings, source: str) -> list[str]:
+    """The files ``[can]`` names, as a config file on disk gives them: the EDS read and
+    checked for what the drives' start-up needs, the CAN log's place writable."""
+    problems = []
+    if (problem := eds_problem(settings.eds_path)) is not None:
+        problems.append(f"{source}: can.eds = {show(str(settings.eds_path))}: expected the "
+                        f"drives' EDS ({problem})")
+    if settings.log_path is not None and (problem := _log_problem(settings.log_path)):
+        problems.append(f"{source}: can.log = {show(str(settings.log_path))}: expected a "
+                        f'candump .log path, or "" for none ({problem})')
+    return problems
+
+
+def _log_problem(path: Path) -> str | None:
+    """Why a CAN log cannot be written at ``path``, or None."""
+    if path.is_dir():
+        return f"{path} is a folder"
+    if not path.parent.is_dir():
+        return f"its folder {path.parent} does not exist"
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        return f"{path} cannot be written"
+    return None
 
 
 def _read_joints(t: Table) -> dict[JointKind, dict | None]:

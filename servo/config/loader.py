@@ -8,7 +8,7 @@ from pathlib import Path
 
 from servo.errors import ConfigError
 
-from .can import read_can
+from .can import can_file_problems, read_can
 from .model import Config, ServoConfig
 from .reader import MISSING, Table
 from .scene import read_camera, read_instrument, read_markers, read_tracker
@@ -30,14 +30,24 @@ def load_config(path: str | Path | None = None) -> Config:
     """Read and validate a TOML config; the embedded default when ``path`` is None."""
     path = Path(path) if path is not None else default_config_path()
     try:
+        if not path.is_file():  # a FIFO would block the read, a folder fail it obscurely
+            what = "no such file" if not path.exists() else "not a regular file"
+            raise ConfigError([f"{path}: cannot read: {what}"])
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError([f"{path}: cannot read: {exc.strerror or exc}"]) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError([f"{path}: not UTF-8 text (byte {exc.start}: "
+                           f"{exc.object[exc.start:exc.start + 1]!r})"]) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError([f"{path}: not valid TOML: {exc}"]) from None
-    return parse_config(data, str(path))
+    config = parse_config(data, str(path))
+    problems = can_file_problems(config.can, str(path))  # the files it names, on disk
+    if problems:
+        raise ConfigError(problems)
+    return config
 
 
 def parse_config(data: dict, source: str = "<config>") -> Config:

@@ -133,3 +133,11 @@ def test_any_datagram_gets_one_verdict_and_never_raises(data):
             assert np.all(sample.tip_mm >= lo) and np.all(sample.tip_mm <= hi)
     finally:
         t.close()
+
+
+def test_a_port_in_use_is_said_so(teleop):
+    from drivers.teleop.base import TeleopError
+
+    port = teleop.address[1]
+    with pytest.raises(TeleopError, match=f"port {port} is in use"):
+        UdpTeleop(BOX, "127.0.0.1", port)

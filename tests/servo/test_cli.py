@@ -24,8 +24,25 @@ def test_check_config_reports_errors_with_exit_code_2(tmp_path, capsys):
     assert captured.out == ""  # nothing printed as if it had worked
     lines = captured.err.strip().splitlines()
     assert len(lines) == 2
-    assert lines[0].startswith(f"{bad}: camera.fx_px = nan: expected")
+    assert lines[0].startswith(f"endoservo: {bad}: camera.fx_px = nan: expected")
     assert "instruments[0].limits.bending_rad = [1.6, -1.6]" in lines[1]
+
+
+def test_a_config_that_is_not_utf8_a_fifo_or_a_folder_is_refused(tmp_path, capsys):
+    import os
+
+    odd = tmp_path / "odd.toml"
+    odd.write_bytes(b"\xff\xfe\x00bad")
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    for path, why in ((odd, "not UTF-8 text"), (fifo, "not a regular file"),
+                      (tmp_path, "not a regular file"), (tmp_path / "none.toml", "no such file")):
+        for command in (["check-config", str(path)], ["sim", "--config", str(path)],
+                        ["drives-sim", "--config", str(path)]):
+            assert main(command) == 2, command
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and err[0] == f"endoservo: {path}: cannot read: {why}" or \
+                err[0].startswith(f"endoservo: {path}: {why}"), err
 
 
 def test_bench_estimator_json_has_the_promised_figures():

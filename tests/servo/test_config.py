@@ -165,3 +165,46 @@ def test_every_shipped_config_loads(name):
     if name == "platform.toml":
         assert config.bus.interface == "socketcan" and config.can.log_path is not None
         assert max(config.servo.motion.max_velocity) <= 5.0
+
+
+def _file_errors(folder, eds=None, log=None):
+    """The errors of configs/sim.toml with ``[can] eds`` or ``log`` replaced, written in
+    ``folder`` (which a relative path is then relative to) and loaded."""
+    text = SIM_TOML.read_text()
+    if eds is not None:
+        text = text.replace('eds = "drives/endoservo_csp_drive.eds"', f"eds = {eds!r}")
+    else:
+        shipped = SIM_TOML.parent / "drives" / "endoservo_csp_drive.eds"
+        text = text.replace('eds = "drives/endoservo_csp_drive.eds"', f"eds = {str(shipped)!r}")
+    if log is not None:
+        text = text.replace('log = ""', f"log = {log!r}")
+    path = folder / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    return exc.value.errors
+
+
+@pytest.mark.parametrize("eds, expected", [
+    ("missing.eds", "no such file"), (".", "not a regular file"),
+    ("garbage.eds", "not an EDS"), ("/etc/passwd", "not an EDS"),
+    ("partial.eds", "missing (a CiA 402 drive in CSP needs them)")])
+def test_an_eds_that_cannot_set_up_the_drives_is_a_config_error(tmp_path, eds, expected):
+    (tmp_path / "garbage.eds").write_bytes(b"garbage\x00\n[[[")
+    (tmp_path / "partial.eds").write_text("[FileInfo]\nFileName=partial.eds\n")
+    errors = _file_errors(tmp_path, eds=eds)
+    assert len(errors) == 1 and "can.eds = " in errors[0] and expected in errors[0], errors
+
+
+@pytest.mark.parametrize("log, expected", [(".", "is a folder"),
+                                           ("nowhere/can.log", "does not exist")])
+def test_a_can_log_that_cannot_be_written_is_a_config_error(tmp_path, log, expected):
+    errors = _file_errors(tmp_path, log=log)
+    assert len(errors) == 1 and "can.log = " in errors[0] and expected in errors[0], errors
+
+
+def test_a_remote_channel_with_a_port_out_of_range_is_a_config_error():
+    data = _data()
+    data["can"].update(interface="remote", channel="ws://127.0.0.1:99999/")
+    errors = _errors(data)
+    assert len(errors) == 1 and "can.channel" in errors[0] and "1 to 65535" in errors[0]

@@ -246,3 +246,15 @@ def assert_same_run(a, b, config):
         np.testing.assert_allclose(getattr(log0, key), getattr(log1, key), rtol=0, atol=1e-4)
     count = np.array([1.0 / d.counts_per_unit for d in config.drives[:3]])
     assert np.all(np.abs(log0.motor - log1.motor) <= 1.01 * count)
+
+
+def test_a_udp_port_in_use_is_bad_input(tmp_path, capsys):
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        assert main(["sim", "--teleop", "udp", "--realtime", "--udp-port", str(port),
+                     "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"port {port} is in use" in err[0], err
