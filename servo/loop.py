@@ -32,6 +32,9 @@ class LoopStats:
     jitter_us: dict  # start minus deadline: median, p99, max
 
 
+MAX_DURATION_S = 3600.0  # the longest run: its per-cycle log is kept in memory (0.3 GB an hour)
+
+
 class FixedRateLoop:
     """``FixedRateLoop(period_s, clock).run(step, cycles)``; ``step(k, t)``, ``t`` the
     deadline in seconds from the loop's start, returns False to stop early."""

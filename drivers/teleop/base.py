@@ -7,6 +7,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+WORKSPACE_HALF_MM = 25.0  # the box around each start tip every teleop target is clamped to
+
+
+def workspace_around(homes: dict[str, np.ndarray], half_mm: float = WORKSPACE_HALF_MM
+                     ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each instrument's workspace box: ``half_mm`` around its start tip (C0, mm)."""
+    return {n: (np.asarray(h, float) - half_mm, np.asarray(h, float) + half_mm)
+            for n, h in homes.items()}
+
 
 class TeleopError(ValueError):
     """A teleop source that cannot be set up: a script that cannot be run, a port that

@@ -18,13 +18,17 @@ and overshoot over the steps.
 from __future__ import annotations
 
 import csv
+import logging
 import math
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .base import TeleopError, TeleopSample, TeleopSource
+
+log = logging.getLogger(__name__)
 
 BUILTINS = ("eight", "circle", "steps")
 
@@ -84,10 +88,12 @@ class Script:
             return a / 2
         return a * math.hypot(math.cos(u), math.cos(2 * u))
 
-    def table(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """Times (N,) and targets (N, 3) every ``dt``; the figure-eight's parameter is
-        integrated along the way so its path speed stays ``speed_mm_s``."""
-        times = np.arange(0.0, self.duration_s + dt, dt)
+    def table(self, dt: float, until_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Times (N,) and targets (N, 3) every ``dt``, up to the script's end (or
+        ``until_s``, if sooner); the figure-eight's parameter is integrated along the way so
+        its path speed stays ``speed_mm_s``."""
+        end = self.duration_s if until_s is None else min(self.duration_s, until_s)
+        times = np.arange(0.0, end + dt, dt)
         out = np.empty((times.size, 3))
         u = 0.0
         end_eight = self.hold_s + self._path_s
@@ -139,8 +145,9 @@ class CsvScript:
         w = np.clip(w, 0.0, 1.0)[:, None]
         return targets[k] * (1 - w) + targets[nxt] * w
 
-    def table(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        times = np.arange(0.0, max(self.duration_s, dt) + dt, dt)
+    def table(self, dt: float, until_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        end = self.duration_s if until_s is None else min(self.duration_s, until_s)
+        times = np.arange(0.0, max(end, dt) + dt, dt)
         return times, self.at(times)
 
 
@@ -220,21 +227,44 @@ def make_scripts(which: str, homes: dict[str, np.ndarray]) -> dict:
 
 class ScriptedTeleop(TeleopSource):
     """Samples of the scripts, issued at every poll (a master device at the loop's rate).
-    The figure-eight's phase is tabulated once, so a poll costs an interpolation."""
+    The figure-eight's phase is tabulated once, so a poll costs an interpolation; up to
+    ``until_s`` (the run's length) when given, the script's own length at most.
 
-    def __init__(self, scripts: dict[str, Script], dt: float) -> None:
+    ``workspace``: each instrument's box (lower, upper corner, mm, C0); a target outside is
+    clamped into it as a UDP target is, each clamped poll counted in ``counters`` and the
+    first one warned of."""
+
+    def __init__(self, scripts: dict[str, Script], dt: float, until_s: float | None = None,
+                 workspace: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
         self.scripts = scripts
+        self.counters: Counter = Counter()
         self._tables = {}
         for name, s in scripts.items():
-            times, targets = s.table(dt)
+            times, targets = s.table(dt, until_s)
+            clamped = np.zeros(len(times), bool)
+            if workspace is not None and name in workspace:
+                lo, hi = (np.asarray(c, float) for c in workspace[name])
+                inside = np.clip(targets, lo, hi)
+                clamped = np.any(inside != targets, axis=1)
+                targets = inside
             # the step and the last index as plain numbers: numpy scalars cost a poll more
-            self._tables[name] = (float(times[1] - times[0]), len(times) - 1, targets)
+            self._tables[name] = (float(times[1] - times[0]), len(times) - 1, targets,
+                                  clamped.tolist())
 
     def poll(self, t: float) -> dict[str, TeleopSample]:
         out = {}
-        for name, (step, last, targets) in self._tables.items():
-            out[name] = TeleopSample(t, targets[min(int(round(t / step)), last)], True)
+        for name, (step, last, targets, clamped) in self._tables.items():
+            k = min(int(round(t / step)), last)
+            if clamped[k]:
+                self._clamped(name, t)
+            out[name] = TeleopSample(t, targets[k], True)
         return out
+
+    def _clamped(self, name: str, t: float) -> None:
+        self.counters["clamped"] += 1
+        if self.counters["clamped"] == 1:
+            log.warning("teleop script: %s's target at %.3f s is outside its workspace; "
+                        "clamped into it (the polls clamped are counted)", name, t)
 
     @property
     def duration_s(self) -> float:

@@ -28,7 +28,7 @@ from collections import Counter
 import numpy as np
 
 from ..net import is_loopback
-from .base import TeleopError, TeleopSample, TeleopSource
+from .base import TeleopError, TeleopSample, TeleopSource, workspace_around
 
 __all__ = ["UdpTeleop"]
 
@@ -66,8 +66,7 @@ class UdpTeleop(TeleopSource):
     def around(cls, homes: dict[str, np.ndarray], half_width_mm: float, host: str = "127.0.0.1",
                port: int = 0) -> UdpTeleop:
         """Targets clamped to a cube of ``half_width_mm`` around each instrument's home tip."""
-        return cls({n: (np.asarray(h, float) - half_width_mm, np.asarray(h, float) + half_width_mm)
-                    for n, h in homes.items()}, host, port)
+        return cls(workspace_around(homes, half_width_mm), host, port)
 
     def close(self) -> None:
         self._sock.close()

@@ -22,6 +22,7 @@ from estimator.calibration.errors import CalibrationError
 from servo.app.parser import parser
 from servo.config import ConfigError, format_config, load_config
 from servo.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, InputError
+from servo.loop import MAX_DURATION_S
 
 log = logging.getLogger("endoservo")
 
@@ -93,7 +94,6 @@ def _fail(message: str) -> int:
     return EXIT_BAD_INPUT
 
 
-MAX_DURATION_S = 3600.0  # a run's per-cycle log is kept in memory: about 0.3 GB an hour
 
 
 def _duration_problem(seconds: float) -> str | None:

@@ -27,6 +27,7 @@ import numpy as np
 from drivers.camera import open_camera
 from drivers.can.bus import CanLog, connect_network, disconnect_network, open_bus
 from drivers.can.drive import DriveGroup
+from drivers.teleop.base import WORKSPACE_HALF_MM, workspace_around
 from drivers.teleop.scripted import ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
 from servo.clock import RealClock
@@ -166,7 +167,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             station.start(fb)
             homes = {n: m.tip(q) for n, m, q in zip(names, station.models, station.motors(fb),
                                                     strict=True)}
-            teleop = _teleop(teleop_kind, homes, udp_port, script, period)
+            teleop = _teleop(teleop_kind, homes, udp_port, script, period, duration_s)
             print(f"run: {len(group.drives)} drives enabled on {config.bus.interface} "
                   f"{config.bus.channel}; {config.servo.rate_hz:g} Hz; SIGINT stops",
                   flush=True)
@@ -235,13 +236,15 @@ def _interrupt_handler(stop: threading.Event):
     return interrupted
 
 
-def _teleop(kind: str, homes: dict, udp_port: int, script: str, period: float):
+def _teleop(kind: str, homes: dict, udp_port: int, script: str, period: float,
+            duration_s: float):
     """The master's commands: a UDP stream on the loopback, or a script."""
     if kind == "udp":
-        teleop = UdpTeleop.around(homes, 25.0, "127.0.0.1", udp_port)
+        teleop = UdpTeleop.around(homes, WORKSPACE_HALF_MM, "127.0.0.1", udp_port)
         print(f"run: teleop on udp://{teleop.address[0]}:{teleop.address[1]}", flush=True)
         return teleop
-    return ScriptedTeleop(make_scripts(script, homes), period)
+    return ScriptedTeleop(make_scripts(script, homes), period, until_s=duration_s,
+                          workspace=workspace_around(homes))
 
 
 def _report(config: Config, station: Station, group: DriveGroup, stats, feed, teleop,

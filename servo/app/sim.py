@@ -26,7 +26,7 @@ import numpy as np
 from drivers.can.load import bus_load_percent
 from drivers.sim.camera import FPS
 from drivers.sim.rig import InProcessRig
-from drivers.teleop.base import TeleopSource
+from drivers.teleop.base import WORKSPACE_HALF_MM, TeleopSource, workspace_around
 from drivers.teleop.scripted import CsvScript, ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
 from estimator import InstrumentModel
@@ -34,7 +34,7 @@ from servo.clock import RealClock, SimulatedClock
 from servo.config import Config, format_config
 from servo.errors import EXIT_FAULT, EXIT_OK, InputError
 from servo.law import LawKind
-from servo.loop import FixedRateLoop
+from servo.loop import MAX_DURATION_S, FixedRateLoop
 from servo.record.recording import RunRecording
 from servo.station import Station
 from servo.supervisor import ServoState
@@ -86,7 +86,6 @@ class SimInputError(InputError):
 
 
 UDP_DEFAULT_S = 20.0
-UDP_WORKSPACE_MM = 25.0  # the box around each start tip a UDP target is clamped to
 
 
 def start_homes(config: Config) -> dict[str, np.ndarray]:
@@ -97,19 +96,19 @@ def start_homes(config: Config) -> dict[str, np.ndarray]:
 
 def udp_teleop(homes: dict[str, np.ndarray], port: int = 0) -> UdpTeleop:
     """A master device on 127.0.0.1, its targets clamped around each home tip."""
-    return UdpTeleop.around(homes, UDP_WORKSPACE_MM, "127.0.0.1", port)
+    return UdpTeleop.around(homes, WORKSPACE_HALF_MM, "127.0.0.1", port)
 
 
 def recorded_scripts(closed: SimRun) -> dict[str, CsvScript]:
-    """The targets a run received, as scripts: a UDP run's report and its open-loop replay."""
+    """The targets a run received, as scripts: a UDP run's report and its open-loop replay.
+    An instrument never commanded has none: it held, and its open-loop run holds too."""
     t = closed.log.t
     out = {}
     for i, n in enumerate(closed.names):
         target = closed.log.target[:, i]
         heard = np.all(np.isfinite(target), axis=1)
-        if not heard.any():
-            raise SimInputError(f"no teleop target was received for {n}")
-        out[n] = CsvScript(t[heard], target[heard])
+        if heard.any():
+            out[n] = CsvScript(t[heard], target[heard])
     return out
 
 
@@ -177,13 +176,20 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     q0 = {n: start_pose(m) for n, m in zip(names, station.models, strict=True)}
     rng = np.random.default_rng(opts.seed)  # the frames' latencies
     shapes = true_shapes(config, opts.seed)  # the camera's too
+    if teleop is None:
+        homes = start_homes(config)
+        scripts = make_scripts(opts.script, homes)
+        length = max(s.duration_s for s in scripts.values())
+        if opts.duration_s is None and not length <= MAX_DURATION_S:
+            raise SimInputError(f"the script lasts {length:g} s, past the longest run "
+                                f"({MAX_DURATION_S:g} s): give --duration-s")
+        teleop = ScriptedTeleop(scripts, period, until_s=opts.duration_s,
+                                workspace=workspace_around(homes))
+    duration = opts.duration_s or getattr(teleop, "duration_s", UDP_DEFAULT_S)
     # started first: the workers' start-up overlaps the drives'
     sim_camera = (CameraProcess if opts.camera_process else LocalCamera)(
         config, opts.seed, recording is not None, opts.camera) if feedback \
         else contextlib.nullcontext()
-    if teleop is None:
-        teleop = ScriptedTeleop(make_scripts(opts.script, start_homes(config)), period)
-    duration = opts.duration_s or getattr(teleop, "duration_s", UDP_DEFAULT_S)
     cycles = int(round(duration / period))
     frames_rx = _Counter()
     log = SimLog.zeros(cycles, len(names))

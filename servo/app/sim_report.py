@@ -67,14 +67,15 @@ def report(config: Config, closed: SimRun, open_loop: SimRun | None) -> dict:
            "camera": closed.camera, "script": closed.script,
            "realtime": closed.realtime, "teleop": closed.teleop, "instruments": []}
     for i, name in enumerate(closed.names):
-        script = closed.scripts[name]
+        script = closed.scripts.get(name)  # None: never commanded (it held)
         true, target = closed.log.true[:, i], closed.log.target[:, i]
-        mask = _continuous(t, script) & np.all(np.isfinite(target), axis=1)
+        mask = np.zeros(len(t), bool) if script is None else \
+            _continuous(t, script) & np.all(np.isfinite(target), axis=1)
         err = true[mask] - target[mask]
         est = [e.tip - e.true_tip for e in closed.estimates if e.instrument == i and e.valid]
         all_est = [e for e in closed.estimates if e.instrument == i]
-        settling, overshoot = _steps(t, true, target, script)
-        entry = {"name": name, "tracking_rms_mm": _rms(err),
+        settling, overshoot = ([], []) if script is None else _steps(t, true, target, script)
+        entry = {"name": name, "commanded": script is not None, "tracking_rms_mm": _rms(err),
                  "max_tracking_error_mm": float(np.max(np.linalg.norm(err, axis=1)))
                  if err.size else math.nan,
                  "estimation_rms_mm": _rms(np.array(est).reshape(-1, 3)),
@@ -153,6 +154,9 @@ def print_summary(rep: dict) -> None:
     ok = lambda c: "ok" if c else "MISSED"  # noqa: E731
     print(f"\n{'target':<50}{'measured':>10}  status")
     for e in rep["instruments"]:
+        if not e.get("commanded", True):
+            print(f"{e['name'] + ': never commanded':<50}{'held':>10}  -")
+            continue
         r = e["tracking_rms_mm"]["3d"]
         ol = e.get("open_loop_rms_mm", {}).get("3d", math.nan)
         print(f"{e['name'] + ': tracking RMS <= 0.5 mm (3d)':<50}{r:>8.3f}mm  {ok(r <= 0.5)}")

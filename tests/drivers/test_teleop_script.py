@@ -105,3 +105,27 @@ def test_unreadable_csv_is_a_script_error(tmp_path):
     p.write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(ScriptError, match="cannot read"):
         load_csv(p, HOMES)
+
+
+def test_a_far_waypoint_is_tabulated_only_as_far_as_the_run(tmp_path):
+    p = _write(tmp_path, "time_s,instrument,dx_mm,dy_mm,dz_mm\n0,left,0,0,0\n1e9,left,4,0,0\n"
+                         "0,right,0,0,0\n")
+    teleop = ScriptedTeleop(load_csv(p, HOMES), 0.004, until_s=3.0)
+    assert teleop.duration_s == 1e9  # the script's own length
+    assert len(teleop._tables["left"][2]) <= 3.0 / 0.004 + 2  # the run's, not 1e9 s of it
+    np.testing.assert_allclose(teleop.poll(2.0)["left"].tip_mm, HOMES["left"], atol=1e-6)
+
+
+def test_a_target_outside_the_workspace_is_clamped_counted_and_warned(tmp_path, caplog):
+    from drivers.teleop.base import workspace_around
+
+    p = _write(tmp_path, "time_s,instrument,x_mm,y_mm,z_mm\n0,left,1000,5,35\n"
+                         "0,right,5,5,35\n")
+    teleop = ScriptedTeleop(load_csv(p, HOMES), 0.004, workspace=workspace_around(HOMES))
+    with caplog.at_level("WARNING"):
+        for k in range(10):
+            sample = teleop.poll(0.004 * k)
+    np.testing.assert_allclose(sample["left"].tip_mm, [HOMES["left"][0] + 25.0, 5.0, 35.0])
+    np.testing.assert_allclose(sample["right"].tip_mm, [5.0, 5.0, 35.0])
+    assert teleop.counters["clamped"] == 10
+    assert sum("outside its workspace" in r.message for r in caplog.records) == 1

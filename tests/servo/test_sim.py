@@ -9,6 +9,7 @@ import pytest
 from drivers.teleop.scripted import ScriptedTeleop, default_script
 from servo.app import sim
 from servo.app.cli import main
+from servo.supervisor import ServoState
 
 
 def test_default_script_speed_steps_and_workspace():
@@ -258,3 +259,61 @@ def test_a_udp_port_in_use_is_bad_input(tmp_path, capsys):
                      "--out", str(tmp_path / "s")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"port {port} is in use" in err[0], err
+
+
+def test_a_script_target_out_of_reach_is_clamped_and_reported(tmp_path, capsys):
+    script = tmp_path / "far.csv"
+    script.write_text("time_s,instrument,dx_mm,dy_mm,dz_mm\n0,left,1000,0,0\n0,right,0,0,0\n")
+    out = tmp_path / "s"
+    assert main(["sim", "--camera", "points", "--script", str(script), "--duration-s", "1",
+                 "--no-baseline", "--no-record", "--out", str(out)]) in (0, 3)
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["teleop"]["clamped"] > 200  # every cycle's left target
+    assert "outside its workspace" in capsys.readouterr().err
+
+
+def test_a_script_past_the_longest_run_needs_a_duration(tmp_path, capsys):
+    script = tmp_path / "long.csv"
+    script.write_text("time_s,instrument,dx_mm,dy_mm,dz_mm\n0,left,0,0,0\n7200,left,1,0,0\n"
+                      "0,right,0,0,0\n")
+    assert main(["sim", "--camera", "points", "--script", str(script), "--no-baseline",
+                 "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "past the longest run" in err[0], err
+    far = tmp_path / "far.csv"
+    far.write_text("time_s,instrument,dx_mm,dy_mm,dz_mm\n0,left,0,0,0\n1e9,left,1,0,0\n"
+                   "0,right,0,0,0\n")
+    assert main(["sim", "--camera", "points", "--script", str(far), "--duration-s", "1",
+                 "--no-baseline", "--no-record", "--out", str(tmp_path / "f")]) == 0
+
+
+def test_an_instrument_never_commanded_held_and_the_report_says_so(config, tmp_path):
+    import threading
+
+    from drivers.teleop.scripted import ScriptedTeleop
+
+    homes = sim.start_homes(config)
+    source = sim.udp_teleop(homes)
+    stop = threading.Event()
+    only_left = {"left": homes["left"]}
+    sender = threading.Thread(target=_stream, args=(source.address, only_left, stop),
+                              daemon=True)
+    opts = sim.SimOptions(duration_s=2.0, camera="points", realtime=True, teleop="udp", seed=3)
+    try:
+        sender.start()
+        closed = sim.run_once(config, opts, feedback=True, teleop=source)
+    finally:
+        stop.set()
+        sender.join()
+        source.close()
+    assert set(closed.scripts) == {"left"}
+    assert closed.controllers[1].supervisor.state is not ServoState.SERVOING  # it held
+    base = sim.run_once(config, sim.SimOptions(duration_s=2.0, camera="points", seed=3),
+                        feedback=False, teleop=ScriptedTeleop(closed.scripts, config.period_s))
+    rep = sim.report(config, closed, base)
+    left, right = rep["instruments"]
+    assert left["commanded"] and math.isfinite(left["tracking_rms_mm"]["3d"])
+    assert not right["commanded"] and math.isnan(right["tracking_rms_mm"]["3d"])
+    sim.write_outputs(tmp_path, rep, closed)
+    sim.print_summary(rep)
+    assert (tmp_path / "report.json").exists() and (tmp_path / "telemetry.csv").exists()
