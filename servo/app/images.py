@@ -13,6 +13,7 @@ import collections.abc
 import csv
 import logging
 import math
+import struct
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -150,6 +151,9 @@ def _fmt(values) -> list[str]:
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
+VIDEO_GIVE_UP_FRAMES = 300  # failed reads in a row that end a video (10 s at 30 fps)
+
+
 def open_frames(path: Path, size: tuple[int, int]) -> tuple[int, Iterator]:
     """(frame count, iterator of (index, image or error text)). ``size`` = (width, height)."""
     if path.is_dir():
@@ -160,6 +164,11 @@ def open_frames(path: Path, size: tuple[int, int]) -> tuple[int, Iterator]:
 
         def from_files():
             for k, f in enumerate(files):
+                header = header_size(f)  # a wrong size is refused before it is decoded
+                if header is not None and header != size:
+                    yield k, f"{f.name}: {header[0]}x{header[1]}, the camera is " \
+                             f"{size[0]}x{size[1]}"
+                    continue
                 image = cv2.imread(str(f), cv2.IMREAD_COLOR)
                 yield k, _check(image, size, f.name)
         return len(files), from_files()
@@ -173,15 +182,62 @@ def open_frames(path: Path, size: tuple[int, int]) -> tuple[int, Iterator]:
     if not ok:
         raise InputError(f"{path}: no readable frame (corrupt or empty video)")
 
-    def from_video():
-        k, image = 0, first
-        while image is not None:
+    return max(count, 1), _video_frames(cap, first, count, size, path)
+
+
+def _video_frames(cap, first: np.ndarray, count: int, size: tuple[int, int], path: Path):
+    """A video's frames as `open_frames` gives them. A corrupt stretch fails its reads and
+    OpenCV may read again after it: reads go on up to the count the container gives, each
+    failure before a good frame an invalid frame; a run of `VIDEO_GIVE_UP_FRAMES` failures
+    ends it (the count was too high), and fewer frames decoded than counted is warned of."""
+    k, image = 0, first
+    pending: list[int] = []  # failed reads not yet known to lie inside the video
+    decoded = 0
+    while True:
+        if image is None:
+            pending.append(k)
+        else:
+            for j in pending:
+                yield j, f"frame {j}: could not be decoded"
+            pending = []
+            decoded += 1
             yield k, _check(image, size, f"frame {k}")
-            ok, image = cap.read()
-            image = image if ok else None
-            k += 1
-        cap.release()
-    return max(count, 1), from_video()
+        k += 1
+        if len(pending) >= VIDEO_GIVE_UP_FRAMES:
+            break
+        ok, image = cap.read()
+        image = image if ok else None
+        if image is None and k >= count:
+            break
+    cap.release()
+    if count > 0 and decoded < count:
+        logging.getLogger("endoservo.estimate").warning(
+            "%s: %d frames decoded of the %d the video says it has", path, decoded, count)
+
+
+def header_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG's or a JPEG's header, without decoding the image; None
+    when the header does not say (another format, a broken file: the decoder judges)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(26)
+            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+                width, height = struct.unpack(">II", head[16:24])
+                return width, height
+            if head[:2] != b"\xff\xd8":
+                return None
+            f.seek(2)
+            while True:  # the JPEG's markers, up to the frame header (SOFn)
+                marker = f.read(2)
+                if len(marker) < 2 or marker[0] != 0xFF:
+                    return None
+                (length,) = struct.unpack(">H", f.read(2))
+                if 0xC0 <= marker[1] <= 0xCF and marker[1] not in (0xC4, 0xC8, 0xCC):
+                    height, width = struct.unpack(">xHH", f.read(5))
+                    return width, height
+                f.seek(length - 2, 1)
+    except (OSError, struct.error):
+        return None
 
 
 def _check(image, size, name):
@@ -254,6 +310,9 @@ class ImagePipeline:
 
 def estimate(config: Config, source: Path, method: str, out: Path, encoders: Path | None,
              video: Path | None, progress=None, log=print) -> int:
+    for flag, path in (("--out", out), ("--video", video)):  # before any work
+        if path is not None and (problem := _output_file_problem(path)):
+            raise InputError(f"{flag} {path}: {problem}")
     pipeline = ImagePipeline(config, method)
     size = (config.camera.width_px, config.camera.height_px)
     count, frames = open_frames(source, size)
@@ -262,6 +321,10 @@ def estimate(config: Config, source: Path, method: str, out: Path, encoders: Pat
         encoders = source / "encoders.csv"
     readings = read_encoders(encoders, names) if encoders else {}
     writer = None
+    if video is not None:
+        writer = cv2.VideoWriter(str(video), cv2.VideoWriter.fourcc(*"mp4v"), FPS, size)
+        if not writer.isOpened():
+            raise InputError(f"--video {video}: cannot be written (mp4v)")
     failed = 0
     with open(out, "w", newline="") as f:
         rows = csv.writer(f)
@@ -281,16 +344,22 @@ def estimate(config: Config, source: Path, method: str, out: Path, encoders: Pat
                 std = e.tip_std_mm
                 rows.writerow([k, f"{t:.6f}", n, int(e.valid), *_fmt(e.q), *_fmt(e.p_cam_tip),
                                *_fmt(std), f"{e.residual_px:.4f}", e.points_used])
-            if video is not None:
-                if writer is None:
-                    writer = cv2.VideoWriter(str(video), cv2.VideoWriter.fourcc(*"mp4v"), FPS,
-                                             size)
+            if writer is not None:
                 writer.write(annotate(image, pipeline, estimates))
             if progress:
                 progress(k + 1, count)
     if writer is not None:
         writer.release()
     return failed
+
+
+def _output_file_problem(path: Path) -> str | None:
+    """Why a file cannot be written at ``path`` (its folder is not made), or None."""
+    if path.is_dir():
+        return "is a folder; give a file's path"
+    if not path.parent.is_dir():
+        return f"its folder {path.parent} does not exist"
+    return None
 
 
 def annotate(image: np.ndarray, pipeline: ImagePipeline, estimates,

@@ -95,8 +95,12 @@ class Table:
         return value
 
     def table(self, key: str) -> Table:
-        return Table(self.raw(key, expected="a table"), self.key(key), self.source,
-                      self.errors)
+        """The sub-table ``key``. A missing one is said once: its own keys, read from an
+        empty table, go unreported (their errors to a list nobody reads)."""
+        value = self.raw(key, expected="a table")
+        if value is MISSING:
+            return Table({}, self.key(key), self.source, [])
+        return Table(value, self.key(key), self.source, self.errors)
 
     def finish(self) -> None:
         for key in sorted(set(self.data) - self.used):

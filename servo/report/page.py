@@ -57,6 +57,12 @@ def load_run(folder: Path) -> tuple[RunData, dict]:
     ``telemetry.mcap``."""
     folder = Path(folder)
     if not (folder / "report.json").is_file():
+        if (folder / "telemetry.mcap").is_file():  # a run that did not finish: its recording
+            from servo.record.telemetry import read_messages
+
+            _, complete = read_messages(folder / "telemetry.mcap", {"/joints/demand"})
+            return _load_mcap(folder / "telemetry.mcap"), {
+                "incomplete": True, "recording_complete": complete}
         raise ReportError(f"{folder}: no report.json (is this a folder written by "
                           "'endoservo sim' or 'endoservo run'?)")
     try:
@@ -68,6 +74,11 @@ def load_run(folder: Path) -> tuple[RunData, dict]:
     for name in ("telemetry.csv", "estimates.csv"):
         if not (folder / name).is_file():
             raise ReportError(f"{folder}: no {name} and no telemetry.mcap")
+    return _load_csvs(folder), rep
+
+
+def _load_csvs(folder: Path) -> RunData:
+    """A ``sim`` folder's per-cycle log and estimates, from its CSVs."""
     rows: dict[str, list] = {}
     try:
         with open(folder / "telemetry.csv", newline="") as f:
@@ -107,7 +118,7 @@ def load_run(folder: Path) -> tuple[RunData, dict]:
     for n, v in est.items():
         a = np.array(v, float).reshape(-1, 5)
         data.estimates[n] = (a[:, 0], a[:, 1].astype(bool), a[:, 2:])
-    return data, rep
+    return data
 
 
 def _load_mcap(path: Path) -> RunData:
@@ -250,7 +261,17 @@ def _fmt(v, digits=3, unit=""):
     return f"{v:.{digits}f}{(' ' + unit) if unit else ''}"
 
 
+def _incomplete(rep: dict) -> str:
+    if not rep.get("incomplete"):
+        return ""
+    cut = "" if rep.get("recording_complete") else ", read up to where it ends (cut short)"
+    return ('<p class="fault"><b>Incomplete run</b>: no report.json (the run did not finish); '
+            f"the plots are from telemetry.mcap{cut}.</p>")
+
+
 def _summary(rep: dict) -> str:
+    if rep.get("incomplete"):
+        return "Figures of a finished run are not available."
     e = html.escape
     if "sim_time_s" in rep:
         return (f'{_fmt(rep.get("sim_time_s"), 1)} s simulated in '
@@ -296,7 +317,7 @@ table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:3px 8px;te
 th{{background:#f3f3f3}}img{{max-width:100%;border:1px solid #ddd;margin:4px 0}}
 .fault{{color:#b00}}</style></head><body>
 <h1>endoservo run</h1>
-<p>{_summary(rep)}</p>
+{_incomplete(rep)}<p>{_summary(rep)}</p>
 {table}
 <p>Loop {_fmt(lp.get("rate_hz"), 0)} Hz, {lp.get("cycles", "-")} cycles,
 {lp.get("overruns", "-")} overruns, compute median

@@ -208,3 +208,13 @@ def test_a_remote_channel_with_a_port_out_of_range_is_a_config_error():
     data["can"].update(interface="remote", channel="ws://127.0.0.1:99999/")
     errors = _errors(data)
     assert len(errors) == 1 and "can.channel" in errors[0] and "1 to 65535" in errors[0]
+
+
+def test_a_missing_table_is_said_once():
+    assert _errors({}) == ["bad.toml: camera (missing): expected a table",
+                           "bad.toml: instruments (missing): expected an array of "
+                           "[[instruments]] tables"]
+    data = _data()
+    del data["instruments"][0]["exit"]
+    errors = _errors(data)
+    assert errors == ["bad.toml: instruments[0].exit (missing): expected a table"], errors

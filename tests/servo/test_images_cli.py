@@ -161,3 +161,55 @@ def test_markerless_frames_with_c_behind_the_other_instrument_carry_no_offset(co
     image = np.zeros((config.camera.height_px, config.camera.width_px, 3), np.uint8)
     pipeline.step(image, [np.array([10.0, 0.4, 0.6])] * 2, 0.0)
     assert calls == [False, True]
+
+
+def test_estimate_refuses_outputs_it_cannot_write_before_any_work(tmp_path, capsys):
+    out = tmp_path / "seq"
+    assert main(["render", "--out", str(out), "--frames", "2", "--seed", "1"]) == 0
+    capsys.readouterr()
+    for args, expected in (
+            (["--out", str(tmp_path / "missing" / "e.csv")], "does not exist"),
+            (["--out", str(tmp_path)], "is a folder"),
+            (["--out", str(tmp_path / "e.csv"), "--video", str(tmp_path / "no" / "v.mp4")],
+             "does not exist")):
+        assert main(["estimate", "--input", str(out), *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and expected in err[0], err
+    assert not (tmp_path / "e.csv").exists()
+
+
+def test_an_image_whose_header_says_the_wrong_size_is_not_decoded(tmp_path, capsys):
+    import struct
+    import zlib
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    ihdr = struct.pack(">IIBBBBB", 30000, 30000, 8, 2, 0, 0, 0)
+    chunk = struct.pack(">I", 13) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    (folder / "huge.png").write_bytes(b"\x89PNG\r\n\x1a\n" + chunk)  # no pixel data at all
+    est = tmp_path / "e.csv"
+    assert main(["estimate", "--input", str(tmp_path), "--out", str(est)]) == 0
+    assert "30000x30000, the camera is 720x576" in capsys.readouterr().err
+    from servo.app.images import header_size
+
+    assert header_size(folder / "huge.png") == (30000, 30000)
+
+
+def test_a_video_cut_short_is_estimated_as_far_as_it_reads_and_says_so(tmp_path, capsys):
+    config = load_config()
+    size = (config.camera.width_px, config.camera.height_px)
+    path = tmp_path / "v.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 30, size)
+    for k in range(18):
+        writer.write(np.full((size[1], size[0], 3), 10 * k, np.uint8))
+    writer.release()
+    data = path.read_bytes()
+    path.write_bytes(data[: int(0.6 * len(data))])
+    est = tmp_path / "e.csv"
+    assert main(["estimate", "--input", str(path), "--out", str(est)]) == 0
+    err = capsys.readouterr().err
+    assert "frames decoded of the 18 the video says it has" in err
+    with open(est) as f:
+        rows = list(csv.reader(f))[1:]
+    frames = {int(r[0]) for r in rows}
+    assert 5 <= len(frames) < 18

@@ -60,6 +60,8 @@ def test_a_recording_cut_anywhere_reads_up_to_the_cut(recording, tmp_path):
         assert messages == whole[:len(messages)]
         counts.append(len(messages))
     assert counts == sorted(counts) and counts[-1] > 0.5 * len(whole)
+    cut.write_bytes(data[: len(data) // 2])  # the command on a file cut in half: what it reads
+    assert main(["replay", str(cut)]) == 0
 
 
 def test_replay_refuses_what_it_cannot_use(tmp_path, capsys):

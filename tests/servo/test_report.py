@@ -79,3 +79,15 @@ def test_state_timeline_colours_each_state(tmp_path):
     row = img[30 + 10]
     early, late = row[90 + 100], row[90 + 700]
     assert tuple(early) == (170, 170, 170) and tuple(late) == (70, 170, 70)
+
+
+def test_a_killed_run_is_reported_from_its_recording_marked_incomplete(run_dir, tmp_path,
+                                                                        capsys):
+    killed = tmp_path / "killed"
+    killed.mkdir()
+    data = (run_dir / "telemetry.mcap").read_bytes()
+    (killed / "telemetry.mcap").write_bytes(data[: int(0.7 * len(data))])  # no report.json
+    assert main(["report", str(killed)]) == 0
+    page = (killed / "report.html").read_text()
+    assert "Incomplete run" in page and "cut short" in page
+    assert (killed / "tip_left.png").is_file()

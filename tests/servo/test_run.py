@@ -269,3 +269,11 @@ def test_a_camera_stamping_the_future_then_silent_holds_and_is_counted(hil, tmp_
     assert rep["camera"]["frames"] == 0 and rep["camera"]["frames_dropped_for_their_stamps"] > 20
     assert set(rep["states"].values()) == {"hold"}
     assert "capture stamp" in ran.stderr
+
+
+def test_drives_sim_exits_3_when_its_bus_server_dies(hil_parts):
+    _, server, proc = hil_parts
+    server.process.kill()
+    assert proc.wait(timeout=20) == 3
+    err = proc.stderr.read()
+    assert "CAN bus failed" in err and "internal error" not in err, err
