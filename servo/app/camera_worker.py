@@ -47,7 +47,8 @@ class WorkerFrame(NamedTuple):
 
 class WorkerDropped(NamedTuple):
     """A frame not estimated: its capture stamp lies ahead of the loop's clock, or before the
-    run (a source whose clock is not the machine's monotonic one, a negative latency)."""
+    run (a source whose clock is not the machine's monotonic one, a negative latency), or
+    its size is not the configured camera's."""
 
     frame: int
     why: str
@@ -148,6 +149,7 @@ def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, st
         return
     pipeline = ImagePipeline(config, "marker")
     jpeg = [int(cv2.IMWRITE_JPEG_QUALITY), 90]
+    size = (config.camera.width_px, config.camera.height_px)
     try:
         while not stop.is_set():
             try:
@@ -156,6 +158,11 @@ def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, st
                 out.put(WorkerFailure(str(exc)))
                 return
             if frame is None or origin.value < 0:
+                continue
+            height, width = frame.image.shape[:2]
+            if (width, height) != size:  # another camera's frames: no model of ours fits
+                out.put(WorkerDropped(frame.index, f"{width}x{height}, the camera is "
+                                                   f"{size[0]}x{size[1]}"))
                 continue
             capture = frame.capture_s - origin.value
             now = time.monotonic() - origin.value

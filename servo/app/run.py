@@ -36,10 +36,12 @@ from servo.errors import EXIT_FAULT, EXIT_OK
 from servo.loop import FixedRateLoop
 from servo.record.recording import RunRecording
 from servo.station import Station
+from servo.supervisor import ServoState
 
 from .camera_worker import CameraWorker, WorkerDropped, WorkerFailure, WorkerFrame
 from .realtime import freeze_heap, short_switch_interval
 
+SILENT_S = 1.0  # a camera that has given no frame this long is said to be silent
 FAULT_STOP_S = 0.1  # cycles after the first fault, the quick stop on the bus, before the end
 
 
@@ -54,19 +56,34 @@ class CameraFeed:
         self.worker = CameraWorker(config, spec, recorder is not None, latency_s)
         self.origin: float | None = None  # monotonic time of the loop's t = 0
         self.frames = self.estimates = self.valid = 0
-        self.dropped = 0  # frames whose capture stamps the loop could not place
+        self.dropped = 0  # frames whose capture stamps or size the loop could not use
+        self.silences = 0  # times the camera fell silent for SILENT_S
+        self._last_frame_t, self._silent = 0.0, False
         self.latency_s: list[float] = []
         self.error: str | None = None
 
     def exchange(self, station: Station, fb, t: float, now_s) -> None:
         """One cycle's share: the loop's clock tied to the worker's at the first (``now_s``:
         the loop's clock), the encoders' prediction and the targets written, the frames
-        done since the last cycle given to the station."""
+        done since the last cycle given to the station. A camera silent for `SILENT_S`
+        is said once per silence (the instruments hold on their stale estimates)."""
         if self.origin is None:
             self.set_origin(now_s() - t)
         self.remember(t, station.predicted(station.motors(fb)), station.last_targets)
-        for estimates, pixels, sigmas in self.drain():
+        frames = self.drain()
+        for estimates, pixels, sigmas in frames:
             station.on_frame(estimates, pixels, sigmas)
+        if frames:
+            if self._silent:
+                logging.getLogger("endoservo.run").warning("camera: frames again at %.2f s",
+                                                           t)
+            self._last_frame_t, self._silent = t, False
+        elif not self._silent and t - self._last_frame_t > SILENT_S:
+            self._silent = True
+            self.silences += 1
+            logging.getLogger("endoservo.run").warning(
+                "camera: no frame estimated for %.1f s (at %.2f s): the instruments hold",
+                t - self._last_frame_t, t)
 
     def set_origin(self, monotonic_s: float) -> None:
         self.origin = monotonic_s
@@ -119,7 +136,7 @@ class CameraFeed:
     def report(self) -> dict:
         lat = np.array(self.latency_s) * 1e3
         return {"source": self.spec, "frames": self.frames,
-                "frames_dropped_for_their_stamps": self.dropped,
+                "frames_dropped": self.dropped, "silences": self.silences,
                 "estimates_valid_fraction": self.valid / self.estimates if self.estimates
                 else None,
                 "latency_ms": {"median": float(np.median(lat)) if lat.size else None,
@@ -262,6 +279,10 @@ def _report(config: Config, station: Station, group: DriveGroup, stats, feed, te
         "missed_feedback": group.missed_feedback,
         "teleop": dict(getattr(teleop, "counters", {})),
         "states": {n: state.value for n, state in station.states.items()},
+        # why each one that holds holds (the supervisor's last word)
+        "hold_reasons": {n: c.supervisor.reason.value for n, c in
+                         zip(station.names, station.controllers, strict=True)
+                         if c.supervisor.state is ServoState.HOLD},
         "estimates_rejected_for_their_stamps": {
             n: c.rejected_stamps for n, c in zip(station.names, station.controllers,
                                                  strict=True)},

@@ -218,9 +218,14 @@ def test_run_stops_within_a_second_of_the_drives_dying(hil_parts, tmp_path):
     assert "feedback TPDOs missing" in err
 
 
-def test_a_camera_stamping_the_future_then_silent_holds_and_is_counted(hil, tmp_path):  # noqa: F811
-    """Stamps 1e6 s ahead for 2 s, then nothing: no frame is estimated (each dropped and
-    counted), so no estimate keeps the feedback fresh and both instruments hold."""
+@pytest.mark.parametrize("ahead_s, shape, said", [
+    (1e6, (576, 720), "capture stamp"),  # stamps 1e6 s ahead
+    (0.0, (240, 320), "320x240, the camera is 720x576")])  # another camera's frames
+def test_a_camera_that_cannot_be_used_then_silent_holds_and_says_why(hil, tmp_path,  # noqa: F811
+                                                                     ahead_s, shape, said):
+    """Unusable frames for 2 s, then nothing: no frame is estimated (each dropped and
+    counted), so no estimate keeps the feedback fresh, both instruments hold, and the run
+    says why."""
     import socket
     import threading
 
@@ -230,7 +235,7 @@ def test_a_camera_stamping_the_future_then_silent_holds_and_is_counted(hil, tmp_
 
     config, group, proc = hil
     path = next(p for p in tmp_path.iterdir() if p.suffix == ".toml")
-    jpeg = cv2.imencode(".jpg", np.zeros((576, 720, 3), np.uint8))[1].tobytes()
+    jpeg = cv2.imencode(".jpg", np.zeros((*shape, 3), np.uint8))[1].tobytes()
     listener = socket.create_server(("127.0.0.1", 0))
     port = listener.getsockname()[1]
     done = threading.Event()
@@ -246,7 +251,7 @@ def test_a_camera_stamping_the_future_then_silent_holds_and_is_counted(hil, tmp_
                     t_end = time.monotonic() + 2.0
                     k = 0
                     while time.monotonic() < t_end:
-                        conn.sendall(encode_frame(k, time.monotonic() + 1e6, jpeg))
+                        conn.sendall(encode_frame(k, time.monotonic() + ahead_s, jpeg))
                         k += 1
                         time.sleep(1 / 30)
                     done.wait(20)  # silent, the connection open
@@ -266,9 +271,11 @@ def test_a_camera_stamping_the_future_then_silent_holds_and_is_counted(hil, tmp_
         listener.close()
     assert ran.returncode == 0, ran.stderr[-2000:]
     rep = json.loads((out / "report.json").read_text())
-    assert rep["camera"]["frames"] == 0 and rep["camera"]["frames_dropped_for_their_stamps"] > 20
+    assert rep["camera"]["frames"] == 0 and rep["camera"]["frames_dropped"] > 20
     assert set(rep["states"].values()) == {"hold"}
-    assert "capture stamp" in ran.stderr
+    assert set(rep["hold_reasons"].values()) == {"no valid estimate yet"}
+    assert rep["camera"]["silences"] == 1
+    assert said in ran.stderr and "no frame estimated" in ran.stderr
 
 
 def test_drives_sim_exits_3_when_its_bus_server_dies(hil_parts):
