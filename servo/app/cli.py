@@ -218,6 +218,10 @@ def _bench(args, config) -> int:
         from servo.bench import can as bench_can
 
         return bench_can.main(config, args.json)
+    if args.what == "faults":
+        from servo.bench import faults as bench_faults
+
+        return bench_faults.main(config, args.json)
     if args.what == "images":
         from servo.bench import images as bench_images
 

@@ -32,7 +32,7 @@ from drivers.teleop.scripted import ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
 from servo.clock import RealClock
 from servo.config import Config, format_config
-from servo.errors import EXIT_FAULT, EXIT_OK
+from servo.errors import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
 from servo.loop import FixedRateLoop
 from servo.record.recording import RunRecording
 from servo.station import Station
@@ -150,7 +150,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     if teleop_kind == "script":  # a broken script is refused before any drive is enabled
         make_scripts(script, {g.name: np.zeros(3) for g in config.instruments})
     stop = threading.Event()
-    previous = signal.signal(signal.SIGINT, _interrupt_handler(stop))
+    handler = _interrupt_handler(stop)
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     clock = RealClock()
     period = config.period_s
     names = [g.name for g in config.instruments]
@@ -193,18 +194,22 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             freeze_heap()  # everything built so far lives for the whole run
             stats = FixedRateLoop(period, clock, capacity=cycles + 1).run(step, cycles)
         report = _report(config, station, group, stats, feed, teleop, step.tip_error)
+        report["interrupted"] = stop.is_set()
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             (out_dir / "report.json").write_text(json.dumps(report, indent=2))
         _print_summary(report)
-        return EXIT_FAULT if report["faults"] else EXIT_OK
+        if report["faults"]:
+            return EXIT_FAULT
+        return EXIT_INTERRUPTED if report["interrupted"] else EXIT_OK
     finally:
         realtime.close()
         for closer in (feed, teleop, recording, can_log):  # each one's own, if it was made
             if closer is not None and hasattr(closer, "close"):
                 closer.close()
         disconnect_network(network)
-        signal.signal(signal.SIGINT, previous)
+        for sig, before in previous.items():
+            signal.signal(sig, before)
 
 
 class _Step:
@@ -244,8 +249,8 @@ class _Step:
 
 
 def _interrupt_handler(stop: threading.Event):
-    """SIGINT: the first ends the loop (the drives are stopped as at its end), a second
-    interrupts whatever the program does."""
+    """SIGINT or SIGTERM: the first ends the loop (the drives are stopped as at its end; the
+    run exits 130 with its report), a second interrupts whatever the program does."""
     def interrupted(*_) -> None:
         if stop.is_set():
             raise KeyboardInterrupt

@@ -284,3 +284,29 @@ def test_drives_sim_exits_3_when_its_bus_server_dies(hil_parts):
     assert proc.wait(timeout=20) == 3
     err = proc.stderr.read()
     assert "CAN bus failed" in err and "internal error" not in err, err
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_run_stops_the_drives_and_reports_when_signalled(hil_parts, tmp_path, sig):
+    path, _, _ = hil_parts
+    out = tmp_path / "r"
+    runner = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "run", "--config",
+                               str(path), "--duration-s", "8", "--out", str(out)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert runner.stdout.readline().startswith("run: 6 drives enabled")
+        time.sleep(0.5)
+        runner.send_signal(sig)
+        sent = time.monotonic()
+        _, err = runner.communicate(timeout=30)
+        after_s = time.monotonic() - sent
+    finally:
+        if runner.poll() is None:
+            runner.kill()
+            runner.wait()
+    assert runner.returncode == 130, err[-2000:]
+    assert after_s < 2.0, after_s
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["interrupted"] and rep["faults"] == []
+    demand, complete = read_messages(out / "telemetry.mcap", {"/joints/demand"})
+    assert complete and 0 < len(demand) < 8 * 250
