@@ -9,16 +9,46 @@ yet is None, and the supervisor holds once the estimates grow old.
 
 from __future__ import annotations
 
+import struct
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CameraError", "CameraSource", "Frame", "open_camera"]
+__all__ = ["MAX_PIXELS", "CameraError", "CameraSource", "Frame", "image_size", "open_camera"]
+
+MAX_PIXELS = 8192 * 8192  # an image past this is refused before it is decoded
 
 
 class CameraError(RuntimeError):
     """A camera source that cannot deliver any more frames; the message says why."""
+
+
+def image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from the start of a PNG or a JPEG, without decoding it; None when the
+    bytes do not say (another format, a broken header: the decoder judges). A decoder
+    allocates what the header claims: 30000 x 30000 is 2.7 GB before a pixel is read."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
+        width, height = struct.unpack_from(">II", data, 16)
+        return width, height
+    if data[:2] != b"\xff\xd8":
+        return None
+    at = 2
+    while at + 4 <= len(data):  # the JPEG's markers, up to the frame header (SOFn)
+        if data[at] != 0xFF:
+            return None
+        marker = data[at + 1]
+        if marker == 0xFF:  # fill byte
+            at += 1
+            continue
+        (length,) = struct.unpack_from(">H", data, at + 2)
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if at + 9 > len(data):
+                return None
+            height, width = struct.unpack_from(">HH", data, at + 5)
+            return width, height
+        at += 2 + length
+    return None
 
 
 @dataclass(frozen=True, eq=False)

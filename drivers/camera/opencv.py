@@ -11,8 +11,9 @@ import time
 from pathlib import Path
 
 import cv2
+import numpy as np
 
-from .base import CameraError, CameraSource, Frame
+from .base import MAX_PIXELS, CameraError, CameraSource, Frame, image_size
 
 __all__ = ["OpenCvCamera"]
 
@@ -46,7 +47,14 @@ class OpenCvCamera(CameraSource):
             if self._index >= len(self._files):
                 raise CameraError(f"{self.source}: no more images")
             path = self._files[self._index]
-            image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            try:
+                data = path.read_bytes()
+            except OSError as exc:
+                raise CameraError(f"{path}: unreadable image ({exc.strerror or exc})") from None
+            size = image_size(data)
+            if size is not None and not 0 < size[0] * size[1] <= MAX_PIXELS:
+                raise CameraError(f"{path}: {size[0]}x{size[1]} pixels, past what is decoded")
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
             if image is None:
                 raise CameraError(f"{path}: unreadable image")
         else:

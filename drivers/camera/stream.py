@@ -30,7 +30,7 @@ import struct
 import cv2
 import numpy as np
 
-from .base import CameraError, CameraSource, Frame
+from .base import MAX_PIXELS, CameraError, CameraSource, Frame, image_size
 
 __all__ = ["HEADER", "MAGIC", "MAX_JPEG", "StreamCamera", "encode_frame"]
 
@@ -105,6 +105,10 @@ class StreamCamera(CameraSource):
             raise CameraError(f"{self.describe()}: frame {index} cut short")
         jpeg = bytes(self._buf[HEADER.size:HEADER.size + length])
         del self._buf[:HEADER.size + length]
+        size = image_size(jpeg)
+        if size is not None and not 0 < size[0] * size[1] <= MAX_PIXELS:
+            raise CameraError(f"{self.describe()}: frame {index} claims {size[0]}x{size[1]} "
+                              "pixels, past what is decoded")
         image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
         if image is None:
             raise CameraError(f"{self.describe()}: frame {index} is not a readable JPEG")

@@ -13,7 +13,6 @@ import collections.abc
 import csv
 import logging
 import math
-import struct
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from drivers.camera.base import image_size
 from drivers.sim.camera import FPS, EndoscopeRenderer, RenderSettings
 from drivers.sim.shape import ShapeMismatch, TrueShape  # noqa: F401  (re-exported)
 from estimator import InstrumentModel, Tracker, make_camera, solve_tip
@@ -216,27 +216,11 @@ def _video_frames(cap, first: np.ndarray, count: int, size: tuple[int, int], pat
 
 
 def header_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG's or a JPEG's header, without decoding the image; None
-    when the header does not say (another format, a broken file: the decoder judges)."""
+    """(width, height) from an image file's header without decoding it (`image_size`)."""
     try:
         with open(path, "rb") as f:
-            head = f.read(26)
-            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-                width, height = struct.unpack(">II", head[16:24])
-                return width, height
-            if head[:2] != b"\xff\xd8":
-                return None
-            f.seek(2)
-            while True:  # the JPEG's markers, up to the frame header (SOFn)
-                marker = f.read(2)
-                if len(marker) < 2 or marker[0] != 0xFF:
-                    return None
-                (length,) = struct.unpack(">H", f.read(2))
-                if 0xC0 <= marker[1] <= 0xCF and marker[1] not in (0xC4, 0xC8, 0xCC):
-                    height, width = struct.unpack(">xHH", f.read(5))
-                    return width, height
-                f.seek(length - 2, 1)
-    except (OSError, struct.error):
+            return image_size(f.read(1 << 16))  # the frame header comes early
+    except OSError:
         return None
 
 
