@@ -56,7 +56,14 @@ class _Format(logging.Formatter):
 
 
 class _Handler(logging.StreamHandler):
-    """The program's own handler on the root logger (set up again, it replaces itself)."""
+    """The program's own handler on the root logger (set up again, it replaces itself); a
+    message never lands on a progress bar's line."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        from .images import end_bar_line
+
+        end_bar_line()
+        super().emit(record)
 
 
 def setup_logging(verbose: bool = False, quiet: bool = False) -> None:

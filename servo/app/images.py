@@ -397,7 +397,19 @@ def progress_bar(label: str):
             state["last"] = pct
             bar = "#" * (pct // 4) + "." * (25 - pct // 4)
             sys.stderr.write(f"\r{label} [{bar}] {done}/{total}")
+            BAR_LINE["open"] = done < total
             if done >= total:
                 sys.stderr.write("\n")
             sys.stderr.flush()
     return show
+
+
+# whether a progress bar is drawn on stderr's current line: a message ends that line first
+BAR_LINE = {"open": False}
+
+
+def end_bar_line() -> None:
+    """Before a message on stderr: the bar's line ended, so the message starts its own."""
+    if BAR_LINE["open"]:
+        sys.stderr.write("\n")
+        BAR_LINE["open"] = False

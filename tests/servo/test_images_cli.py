@@ -213,3 +213,20 @@ def test_a_video_cut_short_is_estimated_as_far_as_it_reads_and_says_so(tmp_path,
         rows = list(csv.reader(f))[1:]
     frames = {int(r[0]) for r in rows}
     assert 5 <= len(frames) < 18
+
+
+def test_a_warning_never_lands_on_the_progress_bars_line(capsys):
+    import logging
+
+    from servo.app.cli import setup_logging
+    from servo.app.images import progress_bar
+
+    setup_logging()
+    show = progress_bar("estimate")
+    show(3, 10)
+    logging.getLogger("endoservo.estimate").warning("frame 3: unreadable")
+    show(10, 10)
+    err = capsys.readouterr().err
+    lines = err.split("\n")
+    assert any(line.startswith("endoservo: warning: frame 3") for line in lines), err
+    assert not any("] 3/10endoservo" in line for line in lines)
