@@ -47,12 +47,11 @@ from .config import CanSettings, DriveSpec
 from .errors import CanError, DriveFault, DriveSetupError, FaultKind, SetpointRefused
 from .protocols import TimesPeers
 from .setup import configure, load_od
-from .supervision import BusWatcher, describe_emcy
+from .supervision import BusWatcher, check_drive, describe_emcy
 
 log = logging.getLogger(__name__)
 
 _ENABLE_OPERATION = cia402.Command.ENABLE_OPERATION.value
-_FAULT_STATES = frozenset((State.FAULT, State.FAULT_REACTION_ACTIVE))
 
 # what `BusWatcher.drain` reports, as faults
 _WATCHED = {"bus_off": FaultKind.BUS_OFF, "error": FaultKind.BUS_ERROR,
@@ -332,31 +331,6 @@ class DriveGroup:
         if bus_state is can.BusState.ERROR:
             fault(FaultKind.BUS_OFF, 0, "interface reports bus state ERROR")
 
-    def _drive_faults(self, d: _Drive, now: float, started: bool, heartbeat: bool,
-                      fault: Callable[..., None]) -> None:
-        """One drive's feedback this cycle: its TPDO missing, its state, mode, heartbeat."""
-        s, n = self.settings, d.node_id
-        if d.received:
-            d.missed_run = 0
-        elif d.tpdo is not None:
-            d.missed_run += 1
-            d.missed_total += 1
-            if d.missed_run >= s.max_missed_feedback:
-                fault(FaultKind.FEEDBACK_MISSING, n,
-                      f"{d.missed_run} cycles in a row without TPDO 0x{d.tpdo[0]:03X}")
-        state = d.state
-        if state in _FAULT_STATES:
-            fault(FaultKind.DRIVE_FAULT, n, f"statusword 0x{d.statusword:04X} ({state.label})")
-        if started and d.mode != MODE_CSP and d.ever_received:
-            fault(FaultKind.MODE_CHANGED, n, f"mode display {d.mode}")
-        if heartbeat:
-            last = d.last_heartbeat_s
-            if last != last:  # NaN: supervision starts with the first cycle
-                d.last_heartbeat_s = now
-            elif (now - last) * 1000.0 > s.heartbeat_timeout_ms:
-                fault(FaultKind.HEARTBEAT_LOST, n,
-                      f"no heartbeat for {(now - last) * 1000:.0f} ms")
-
     def _supervise(self, now: float) -> list[DriveFault]:
         new: list[DriveFault] = []
         s = self.settings
@@ -371,7 +345,7 @@ class DriveGroup:
         started = self._started
         heartbeat = started and s.heartbeat_period_ms > 0
         for d in self.drives:
-            self._drive_faults(d, now, started, heartbeat, fault)
+            check_drive(d, self.settings, now, started, heartbeat, fault)
         if new:
             for f in new:
                 log.error("%s", f)

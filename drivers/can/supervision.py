@@ -11,9 +11,14 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 
 import can
 from canopen.emcy import EmcyError
+
+from .cia402 import MODE_CSP, State
+from .config import CanSettings
+from .errors import FaultKind
 
 # SocketCAN error classes in the error frame's identifier (linux/can/error.h)
 CAN_ERR_BUSOFF = 0x40
@@ -50,6 +55,36 @@ def describe_error_frame(msg: can.Message) -> tuple[bool, str]:
 # costs no CPU, and is reported at most once per FAILURE_REPORT_S.
 FAILURE_PAUSE_S = 0.05
 FAILURE_REPORT_S = 1.0
+
+
+_FAULT_STATES = frozenset((State.FAULT, State.FAULT_REACTION_ACTIVE))
+
+
+def check_drive(d, settings: CanSettings, now: float, started: bool, heartbeat: bool,
+                fault: Callable[..., None]) -> None:
+    """One drive's feedback this cycle (``d``: the group's state of it): its TPDO missing
+    for `max_missed_feedback` cycles, a fault state, a mode other than CSP, a heartbeat
+    older than the timeout; each through ``fault(kind, node, detail)``."""
+    n = d.node_id
+    if d.received:
+        d.missed_run = 0
+    elif d.tpdo is not None:
+        d.missed_run += 1
+        d.missed_total += 1
+        if d.missed_run >= settings.max_missed_feedback:
+            fault(FaultKind.FEEDBACK_MISSING, n,
+                  f"{d.missed_run} cycles in a row without TPDO 0x{d.tpdo[0]:03X}")
+    state = d.state
+    if state in _FAULT_STATES:
+        fault(FaultKind.DRIVE_FAULT, n, f"statusword 0x{d.statusword:04X} ({state.label})")
+    if started and d.mode != MODE_CSP and d.ever_received:
+        fault(FaultKind.MODE_CHANGED, n, f"mode display {d.mode}")
+    if heartbeat:
+        last = d.last_heartbeat_s
+        if last != last:  # NaN: supervision starts with the first cycle
+            d.last_heartbeat_s = now
+        elif (now - last) * 1000.0 > settings.heartbeat_timeout_ms:
+            fault(FaultKind.HEARTBEAT_LOST, n, f"no heartbeat for {(now - last) * 1000:.0f} ms")
 
 
 class BusWatcher(can.Listener):
