@@ -163,23 +163,15 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     realtime.enter_context(short_switch_interval())  # the CAN and telemetry threads
     network = connect_network(open_bus(config.bus))
     group = DriveGroup(network, list(config.drives), config.can, clock=clock.now)
-    teleop = recording = recorder = can_log = feed = None
+    teleop = recording = can_log = feed = None
     try:
-        if out_dir is not None:
-            # written by a process of its own: its encoding never holds the interpreter
-            # against the loop
-            recording = RunRecording(out_dir, names, format_config(config),
-                                     {"command": "run", "config": config.source,
-                                      "teleop": teleop_kind, "script": script,
-                                      "camera": camera_spec}, fps=0.0)
-            recorder = recording.mcap
         if config.can.log_path is not None:
             # a listening bus of its own: on the remote bus it doubles this process's receive
             # work, so it is on only when the config asks (drives-sim --log is the other way)
             can_log = CanLog(config.bus, config.can.log_path)
         if camera_spec != "off":
-            feed = CameraFeed(config, camera_spec, names, recorder, camera_latency_s)
-        station = Station(config, feedback=feed is not None, recorder=recorder)
+            feed = CameraFeed(config, camera_spec, names, None, camera_latency_s)
+        station = Station(config, feedback=feed is not None)
         with group:
             fb = group.start()
             station.start(fb)
@@ -189,6 +181,17 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             print(f"run: {len(group.drives)} drives enabled on {config.bus.interface} "
                   f"{config.bus.channel}; {config.servo.rate_hz:g} Hz; SIGINT stops",
                   flush=True)
+            if out_dir is not None:
+                # written by a process of its own: its encoding never holds the interpreter
+                # against the loop. Made now (10 ms) so that its clock starts with the loop's:
+                # a cycle's stamp in the file is the wall time it ran at
+                recording = RunRecording(out_dir, names, format_config(config),
+                                         {"command": "run", "config": config.source,
+                                          "teleop": teleop_kind, "script": script,
+                                          "camera": camera_spec}, fps=0.0)
+                station.recorder = recording.mcap
+                if feed is not None:
+                    feed.recorder = recording.mcap
             step = _Step(station, group, fb, teleop, feed, clock, stop)
             cycles = int(round(duration_s / period))
             freeze_heap()  # everything built so far lives for the whole run
