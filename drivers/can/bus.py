@@ -1,13 +1,23 @@
 """The CAN bus from config, passed to python-can.
 
-``interface`` is python-can's name: ``virtual`` (in-process mock bus), ``socketcan``
-(``vcan0``, ``can0`` on a Linux host), ``remote`` (python-can-remote: a server on
-127.0.0.1 shares one bus between processes, where the kernel has no SocketCAN).
+``interface`` is any name python-can knows (`INTERFACES`): ``virtual`` (in-process mock
+bus), ``socketcan`` (``vcan0``, ``can0`` on a Linux host), ``pcan``, ``kvaser``, ``ixxat``,
+…, ``remote`` (python-can-remote: a server on 127.0.0.1 shares one bus between processes),
+``udp_multicast`` (python-can's CAN over UDP multicast between processes, no server), each
+with its own options (``[can.options]``, passed to ``can.Bus`` as they are).
+
+Only the loopback is reached unless ``allow_non_loopback``: a remote channel must name a
+loopback host, a ``socketcand`` host must be one, and a ``udp_multicast`` bus (whose python-
+can code would send on the default multicast interface, the LAN) is kept to 127.0.0.1: it
+sends there and joins its group there only.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import logging
+import socket
+import struct
 import subprocess
 import sys
 import time
@@ -19,7 +29,9 @@ import can
 from ..net import is_loopback
 from .errors import CanError
 
-INTERFACES = ("virtual", "socketcan", "remote")
+INTERFACES = tuple(sorted(can.VALID_INTERFACES))  # python-can's names, its plugins' too
+# set by their own keys, never by [can.options]
+RESERVED_OPTIONS = ("interface", "channel", "bitrate", "receive_own_messages")
 
 
 @dataclass(frozen=True)
@@ -31,6 +43,34 @@ class BusConfig:
     channel: str = "endoservo"
     bitrate: int = 1_000_000
     allow_non_loopback: bool = False
+    options: tuple[tuple[str, object], ...] = ()  # the interface's own keyword arguments
+
+    def network_problem(self) -> str | None:
+        """Why this bus would reach beyond the loopback without ``allow_non_loopback``, or
+        why its address is not one; None when it is fine."""
+        options = dict(self.options)
+        if self.interface == "remote":
+            try:
+                self.remote_address()
+            except CanError as exc:
+                return str(exc)
+        elif self.interface == "udp_multicast":
+            try:
+                group = ipaddress.ip_address(self.channel)
+            except ValueError:
+                return f"udp_multicast channel {self.channel!r}: expected a multicast group " \
+                       "address such as 239.74.163.2"
+            if not group.is_multicast:
+                return f"udp_multicast channel {self.channel}: not a multicast address"
+            if group.version != 4 and not self.allow_non_loopback:
+                return f"udp_multicast group {self.channel}: only an IPv4 group is kept to " \
+                       "the loopback; set can.allow_non_loopback = true to use it"
+        elif self.interface == "socketcand":
+            host = str(options.get("host", ""))
+            if not self.allow_non_loopback and not is_loopback(host):
+                return f"socketcand host {host!r} is not a loopback address; set " \
+                       "can.allow_non_loopback = true to use it"
+        return None
 
     def remote_address(self) -> tuple[str, int]:
         """Host and port of a remote channel, checked to be loopback unless allowed."""
@@ -54,18 +94,42 @@ def open_bus(config: BusConfig, receive_own_messages: bool = False) -> can.BusAB
     if config.interface not in INTERFACES:
         raise CanError(f"unknown CAN interface {config.interface!r}; expected one of "
                        f"{', '.join(INTERFACES)}")
-    kwargs = {"interface": config.interface, "channel": config.channel}
+    if (problem := config.network_problem()) is not None:
+        raise CanError(problem)
+    kwargs: dict = {"interface": config.interface, "channel": config.channel,
+                    **dict(config.options)}
     if config.interface == "remote":
-        config.remote_address()
         kwargs["bitrate"] = config.bitrate
-    elif config.interface == "virtual":
-        kwargs["receive_own_messages"] = receive_own_messages
-    else:
+    elif config.interface != "udp_multicast":  # (which cannot receive its own)
         kwargs["receive_own_messages"] = receive_own_messages
     try:
-        return can.Bus(**kwargs)
-    except (OSError, can.CanError, ValueError) as exc:
+        bus = can.Bus(**kwargs)
+    except (OSError, can.CanError, ValueError, TypeError, ImportError) as exc:
         raise CanError(f"cannot open CAN bus {config.interface}:{config.channel}: {exc}") \
+            from None
+    if config.interface == "udp_multicast" and not config.allow_non_loopback:
+        _keep_to_loopback(bus, config.channel)
+    return bus
+
+
+def _keep_to_loopback(bus: can.BusABC, group: str) -> None:
+    """Send a udp_multicast bus's frames on 127.0.0.1 and receive its group there only
+    (python-can joins and sends on the default interface: the LAN)."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if not isinstance(sock, socket.socket) or sock.family != socket.AF_INET:
+        bus.shutdown()
+        raise CanError("udp_multicast: this python-can's bus cannot be kept to the loopback "
+                       "(its socket is not where it was); set can.allow_non_loopback = true "
+                       "to use it as it is")
+    lo, g = socket.inet_aton("127.0.0.1"), socket.inet_aton(group)
+    try:
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, lo)
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP,
+                        g + struct.pack("@I", socket.INADDR_ANY))
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, g + lo)
+    except OSError as exc:
+        bus.shutdown()
+        raise CanError(f"udp_multicast {group}: cannot keep it to the loopback: {exc}") \
             from None
 
 

@@ -6,7 +6,8 @@
 - Per-cycle cost for the configured drives: the controller's own time per cycle (encode,
   transmit, SYNC, TPDO decode, supervision; the wait for the drives excluded) and the round
   trip (the whole `cycle()` call), in process on the virtual bus and across processes over
-  python-can-remote on 127.0.0.1 (server and ``drives-sim`` started here).
+  python-can-remote and over python-can's udp_multicast, both on 127.0.0.1 (the server and
+  ``drives-sim`` started here), side by side in one run.
 - The same cycles on the simulation's direct bus, which says how long the simulated drives
   took inside each send (`DirectBus.peer_s`): the controller's share without the virtual
   bus's own costs (a deep copy of every frame, and the wake-up of its receiving thread,
@@ -19,6 +20,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -112,14 +114,25 @@ class BenchFault(RuntimeError):
 REMOTE_HEARTBEAT_TIMEOUT_MS = 500.0
 
 
-def _remote(config: Config, cycles: int) -> tuple[np.ndarray, np.ndarray]:
-    bus = BusConfig("remote", f"ws://127.0.0.1:{_free_port()}/", config.bus.bitrate)
+MULTICAST_GROUP = "239.74.163.2"
+
+
+def _cross_process(config: Config, cycles: int, transport: str
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The group's cycles against drives-sim in another process, over ``transport``:
+    "remote" (python-can-remote, its server started here) or "udp_multicast"."""
+    if transport == "remote":
+        bus = BusConfig("remote", f"ws://127.0.0.1:{_free_port()}/", config.bus.bitrate)
+    else:
+        bus = BusConfig("udp_multicast", MULTICAST_GROUP, config.bus.bitrate,
+                        options=(("port", _free_port()),))
     can_settings = dataclasses.replace(
         config.can, heartbeat_timeout_ms=max(config.can.heartbeat_timeout_ms,
                                              REMOTE_HEARTBEAT_TIMEOUT_MS))
     config = dataclasses.replace(config, can=can_settings)
     remote_config = dataclasses.replace(config, bus=bus)
-    with tempfile.TemporaryDirectory() as tmp, RemoteServer(bus):
+    server = RemoteServer(bus) if transport == "remote" else contextlib.nullcontext()
+    with tempfile.TemporaryDirectory() as tmp, server:
         path = Path(tmp) / "hil.toml"
         path.write_text(format_config(remote_config))
         proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
@@ -152,16 +165,18 @@ def run(config: Config, cycles: int = 2000, log=print) -> dict:
     with InProcessRig(list(config.drives), config.can, config.sim, direct=True) as rig:
         cost_d, trip_d = _measure(rig.group, cycles)
     log(f"  across processes, python-can-remote on 127.0.0.1: {cycles // 2} cycles ...")
-    cost_r, trip_r = _remote(config, cycles // 2)
+    cost_r, trip_r = _cross_process(config, cycles // 2, "remote")
+    log(f"  across processes, udp_multicast on 127.0.0.1: {cycles // 2} cycles ...")
+    cost_m, trip_m = _cross_process(config, cycles // 2, "udp_multicast")
     return {
         "drives": len(config.drives),
         "bitrate": config.bus.bitrate,
         "default_rate_hz": config.servo.rate_hz,
         "bus_load_percent": loads,
         "cycle_us": {"virtual": _stats(cost_v), "remote": _stats(cost_r),
-                     "direct": _stats(cost_d)},
+                     "udp_multicast": _stats(cost_m), "direct": _stats(cost_d)},
         "round_trip_us": {"virtual": _stats(trip_v), "remote": _stats(trip_r),
-                          "direct": _stats(trip_d)},
+                          "udp_multicast": _stats(trip_m), "direct": _stats(trip_d)},
         "reference_us": {"before": before, "after": after},
         "virtual_over_reference": float(np.median(cost_v)) / (0.5 * (before + after)),
         "codec_us": codec,
@@ -176,7 +191,7 @@ def print_table(r: dict) -> None:
         f"{k + ' Hz':>10}" for k in r["bus_load_percent"]))
     print(f"{'':<40}" + "".join(f"{v:9.1f}%" for v in r["bus_load_percent"].values()))
     print(f"\n{'per cycle [us]':<40}{'median':>10}{'p99':>10}")
-    for where in ("virtual", "remote", "direct"):
+    for where in ("virtual", "remote", "udp_multicast", "direct"):
         c, t = r["cycle_us"][where], r["round_trip_us"][where]
         print(f"{'controller cost, ' + where:<40}{c['median']:10.1f}{c['p99']:10.1f}")
         print(f"{'round trip incl. drives, ' + where:<40}{t['median']:10.1f}{t['p99']:10.1f}")

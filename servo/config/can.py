@@ -4,12 +4,12 @@ and the node ids: one `DriveSpec` per joint of every instrument."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from pathlib import Path
 
-from drivers.can.bus import INTERFACES, BusConfig
+from drivers.can.bus import INTERFACES, RESERVED_OPTIONS, BusConfig
 from drivers.can.config import CanSettings, DriveSpec, JointKind
-from drivers.can.errors import CanError
 from drivers.can.setup import eds_problem
 
 from .keys import Key, build, field_default, read_keys
@@ -30,10 +30,13 @@ JOINT_UNITS = {JointKind.INSERTION: "mm", JointKind.ROLL: "rad", JointKind.BENDI
 EDS_DEFAULT = "drives/endoservo_csp_drive.eds"
 
 CAN_KEYS = (
-    Key("interface", "", 'python-can interface: `"virtual"` (in-process), `"socketcan"`, '
-        '`"remote"` (python-can-remote)', "bus.interface", kind="choice", choices=INTERFACES),
-    Key("channel", "", 'virtual: a name; socketcan: `"vcan0"`, `"can0"`; remote: '
-        '`"ws://127.0.0.1:PORT/"`', "bus.channel", kind="string"),
+    Key("interface", "", 'any python-can interface: `"virtual"` (in-process), '
+        '`"udp_multicast"` (between processes, no server), `"remote"` (python-can-remote), '
+        '`"socketcan"`, `"pcan"`, `"kvaser"`, `"ixxat"`, …; its own options in '
+        '`[can.options]`', "bus.interface", kind="choice", choices=INTERFACES, shown=None),
+    Key("channel", "", 'virtual: a name; udp_multicast: an IPv4 multicast group such as '
+        '`"239.74.163.2"` (its port in `[can.options] port`); socketcan: `"vcan0"`, `"can0"`; '
+        'remote: `"ws://127.0.0.1:PORT/"`', "bus.channel", kind="string"),
     Key("bitrate", "bit/s", "bus bitrate (the bus-load figures use it)", "bus.bitrate",
         kind="integer", lo=10_000, hi=1_000_000),
     Key("allow_non_loopback", "", "a remote channel must name a loopback host unless this is "
@@ -113,23 +116,21 @@ def read_can(t: Table, source: Path, instruments, names: list[str],
         t.error("log", log_path, 'a candump .log path, or "" for none')
         log_path = None
     joints = _read_joints(t)
+    options = _read_options(t)
     nt = t.table("nodes") if "nodes" in t.data else None
     t.finish()
     node_ids, nodes_ok = _read_nodes(t, nt, instruments, names)
     transmissions = {kind: j for kind, j in joints.items() if j is not None}
-    if v is None or log_path is None or len(transmissions) != len(joints):
+    if v is None or log_path is None or len(transmissions) != len(joints) or options is None:
         return None
     if not nodes_ok:
         return None
     section = build(base, tuple(k for k in CAN_KEYS if k.attr and k.attr[:4] in ("bus.", "can.")),
                     v)
-    bus = section["bus"]
-    if bus.interface == "remote":
-        try:
-            bus.remote_address()
-        except CanError as exc:
-            t.error("channel", bus.channel, f"a loopback ws://HOST:PORT/ address ({exc})")
-            return None
+    bus = dataclasses.replace(section["bus"], options=options)
+    if (problem := bus.network_problem()) is not None:
+        t.error("channel", bus.channel, f"an address the bus may use ({problem})")
+        return None
     folder = source.parent if source.suffix else Path.cwd()
     settings = dataclasses.replace(
         section["can"], eds_path=(folder / v["eds"]).resolve(),
@@ -169,6 +170,26 @@ def _log_problem(path: Path) -> str | None:
     if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
         return f"{path} cannot be written"
     return None
+
+
+def _read_options(t: Table) -> tuple[tuple[str, object], ...] | None:
+    """``[can.options]``: the interface's own keyword arguments, as python-can takes them
+    (numbers, strings, true or false); None when one is not."""
+    if "options" not in t.data:
+        return ()
+    ot = t.table("options")
+    out = []
+    for key, value in ot.data.items():
+        ot.used.add(key)
+        if key in RESERVED_OPTIONS:
+            ot.error(key, value, f"no value here: it is [can] {key}'s")
+        elif not isinstance(value, bool | int | float | str) or (
+                isinstance(value, float) and not math.isfinite(value)):
+            ot.error(key, value, "a number, a string, or true or false (passed to can.Bus)")
+        else:
+            out.append((key, value))
+    ot.finish()
+    return tuple(out) if len(out) == len(ot.data) else None
 
 
 def _read_joints(t: Table) -> dict[JointKind, dict | None]:

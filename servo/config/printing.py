@@ -75,6 +75,9 @@ def _format_can(config: Config) -> list[str]:
     keys = CAN_KEYS if config.drives else tuple(k for k in CAN_KEYS
                                                 if not (k.attr or "").startswith("drive."))
     lines = ["", "[can]", *format_keys(keys, view, extra)]
+    if config.bus.options:
+        lines += ["", "[can.options]",
+                  *(f"{k} = {toml_value(v)}" for k, v in config.bus.options)]
     for kind, d in first.items():
         lines += ["", f"[can.joints.{kind.value}]", *format_keys(JOINT_KEYS[kind], d),
                   f"# {d.counts_per_unit:.6g} counts per {JOINT_UNITS[kind]}"]

@@ -536,3 +536,25 @@ def test_the_direct_bus_gives_each_kind_of_receiver_what_it_may_keep(caplog):
     assert all(m.is_rx and m.channel == channel for m in plain.frames)
     assert read[0][0] is msg and read[0][1] == channel
     assert sender._peers == () and not direct_bus._channels[channel]
+
+
+def test_a_udp_multicast_bus_stays_on_the_loopback():
+    import socket
+
+    import can
+
+    from drivers.can.bus import BusConfig, open_bus
+
+    config = BusConfig("udp_multicast", "239.74.163.2", options=(("port", 43197),))
+    a, b = open_bus(config), open_bus(config)
+    try:
+        for bus in (a, b):  # sends on 127.0.0.1, as python-can alone would not
+            sock = bus._multicast._socket
+            assert socket.inet_ntoa(sock.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF,
+                                                    4)) == "127.0.0.1"
+        a.send(can.Message(arbitration_id=0x181, data=b"\x01\x02", is_extended_id=False))
+        got = b.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x181 and bytes(got.data) == b"\x01\x02"
+    finally:
+        a.shutdown()
+        b.shutdown()

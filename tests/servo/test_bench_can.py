@@ -31,7 +31,7 @@ def test_bench_can_json_has_the_promised_figures():
     r = json.loads(proc.stdout)
     assert r["default_rate_hz"] == 250.0
     assert set(r["bus_load_percent"]) == {"250", "500", "1000"}
-    for where in ("virtual", "remote", "direct"):
+    for where in ("virtual", "remote", "udp_multicast", "direct"):
         c = r["cycle_us"][where]
         assert 0 < c["median"] <= c["p99"]
         assert r["round_trip_us"][where]["median"] >= c["median"]

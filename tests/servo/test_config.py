@@ -218,3 +218,32 @@ def test_a_missing_table_is_said_once():
     del data["instruments"][0]["exit"]
     errors = _errors(data)
     assert errors == ["bad.toml: instruments[0].exit (missing): expected a table"], errors
+
+
+def test_any_python_can_interface_with_its_own_options():
+    data = _data()
+    data["can"].update(interface="udp_multicast", channel="239.74.163.2")
+    data["can"]["options"] = {"port": 43199, "hop_limit": 1}
+    config = parse_config(data, "ok.toml")
+    assert config.bus.interface == "udp_multicast"
+    assert dict(config.bus.options) == {"port": 43199, "hop_limit": 1}
+    again = parse_config(tomllib.loads(format_config(config)), "printed")
+    assert again.bus == config.bus
+    data["can"].update(interface="pcan", channel="PCAN_USBBUS1")
+    data["can"]["options"] = {}
+    assert parse_config(data, "ok.toml").bus.interface == "pcan"
+
+
+@pytest.mark.parametrize("can, expected", [
+    ({"interface": "udp_multicast", "channel": "10.0.0.1"}, "not a multicast address"),
+    ({"interface": "udp_multicast", "channel": "ff02::1"}, "only an IPv4 group"),
+    ({"interface": "socketcand", "channel": "can0", "options": {"host": "192.0.2.7"}},
+     "not a loopback address"),
+    ({"options": {"channel": "x"}}, "it is [can] channel's"),
+    ({"options": {"port": [1, 2]}}, "a number, a string, or true or false"),
+    ({"interface": "carrier_pigeon"}, "expected one of")])
+def test_a_bus_that_would_leave_the_loopback_or_is_malformed_is_refused(can, expected):
+    data = _data()
+    data["can"].update(can)
+    errors = _errors(data)
+    assert len(errors) == 1 and expected in errors[0], errors

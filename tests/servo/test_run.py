@@ -310,3 +310,34 @@ def test_run_stops_the_drives_and_reports_when_signalled(hil_parts, tmp_path, si
     assert rep["interrupted"] and rep["faults"] == []
     demand, complete = read_messages(out / "telemetry.mcap", {"/joints/demand"})
     assert complete and 0 < len(demand) < 8 * 250
+
+
+def test_run_over_udp_multicast_between_processes(tmp_path, no_gc_pauses):
+    """The other cross-process transport: python-can's udp_multicast, kept to 127.0.0.1,
+    no server; drives-sim and run find each other by the group and the port."""
+    import random
+
+    path, _ = hil_config(tmp_path, heartbeat_timeout_ms=500.0)
+    text = path.read_text().replace('interface = "remote"', 'interface = "udp_multicast"')
+    text = re.sub(r'channel = "ws://127\.0\.0\.1:\d+/"', 'channel = "239.74.163.2"', text)
+    text += f"\n[can.options]\nport = {random.randint(40000, 60000)}\n"
+    path.write_text(text)
+    drives = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim", "--config",
+                               str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True)
+    try:
+        assert drives.stdout.readline().startswith("drives-sim: 6 drives")
+        out = tmp_path / "r"
+        ran = subprocess.run([sys.executable, "-m", "servo.app.cli", "run", "--config",
+                              str(path), "--duration-s", "3", "--out", str(out)],
+                             capture_output=True, text=True, timeout=60)
+        assert ran.returncode == 0, ran.stderr[-2000:]
+        rep = json.loads((out / "report.json").read_text())
+        assert rep["faults"] == [] and rep["loop"]["cycles"] == 750
+        assert set(rep["states"].values()) == {"servoing"}
+    finally:
+        drives.send_signal(signal.SIGINT)
+        try:
+            drives.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            drives.kill()
