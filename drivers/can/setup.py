@@ -16,8 +16,8 @@ from .cia402 import MODE_CSP
 from .config import CanSettings, DriveSpec
 from .errors import DriveSetupError
 
-__all__ = ["RPDO_OBJECTS", "TPDO_OBJECTS", "configure", "eds_problem", "load_od", "map_pdo",
-           "sdo"]
+__all__ = ["RPDO_OBJECTS", "TPDO_OBJECTS", "check_mapping", "configure", "eds_problem",
+           "load_od", "map_pdo", "sdo", "sdo_sub"]
 
 RPDO_OBJECTS = (0x6040, 0x607A)  # controlword, target position
 TPDO_OBJECTS = (0x6041, 0x6064, 0x6061)  # statusword, position actual, mode display
@@ -58,9 +58,11 @@ def configure(network: canopen.Network, d, settings: CanSettings, on_tpdo) -> No
         raise DriveSetupError(f"{label}: PDOs are configured in NMT PRE-OPERATIONAL, the "
                               f"node is {d.node.nmt.state}")
     d.rpdo = map_pdo(network, d, d.node.rpdo[1], 0x200, RPDO_OBJECTS)
+    check_mapping(d, settings, 0x1400, 0x1600, d.rpdo[0], RPDO_OBJECTS)
     d.rpdo_message = can.Message(arbitration_id=d.rpdo[0], is_extended_id=False,
                                  data=bytes(d.rpdo[1].size))
     d.tpdo = map_pdo(network, d, d.node.tpdo[1], 0x180, TPDO_OBJECTS)
+    check_mapping(d, settings, 0x1800, 0x1A00, d.tpdo[0], TPDO_OBJECTS)
     network.subscribe(d.tpdo[0], on_tpdo)
     sdo(d, settings, 0x6060, MODE_CSP)
     shown = sdo(d, settings, 0x6061)
@@ -92,6 +94,44 @@ def map_pdo(network: canopen.Network, d, pdo, base: int, objects) -> tuple[int, 
     # our own decoder replaces canopen's per-variable one on the cyclic path
     network.unsubscribe(pdo.cob_id, pdo.on_message)
     return pdo.cob_id, struct.Struct(fmt)
+
+def check_mapping(d, settings: CanSettings, comm: int, mapping: int, cob_id: int,
+                  objects) -> None:
+    """Read the PDO's communication and mapping parameters back from the drive and check
+    they are what was written: its COB-ID valid and ours, synchronous on every SYNC, the
+    objects in order with their lengths. A drive with a fixed or partial mapping, or one
+    that takes the writes and keeps its own, is refused here, not misread every cycle."""
+    label, od = d.spec.label, d.node.object_dictionary
+
+    def fail(what: str) -> None:
+        raise DriveSetupError(f"{label}: PDO 0x{comm:04X}/0x{mapping:04X} read back: {what}")
+
+    cob = sdo_sub(d, settings, comm, 1)
+    if cob & 0x80000000 or cob & 0x7FF != cob_id:
+        fail(f"COB-ID 0x{cob:08X}, written 0x{cob_id:03X} (valid)")
+    if (kind := sdo_sub(d, settings, comm, 2)) != 1:
+        fail(f"transmission type {kind}, written 1 (every SYNC)")
+    if (count := sdo_sub(d, settings, mapping, 0)) != len(objects):
+        fail(f"{count} objects mapped, written {len(objects)}")
+    for k, index in enumerate(objects, start=1):
+        entry = sdo_sub(d, settings, mapping, k)
+        bits = len(od[index])  # the object's size in bits, as the EDS gives it
+        if entry >> 16 != index or (entry >> 8) & 0xFF != 0 or entry & 0xFF != bits:
+            fail(f"entry {k} is 0x{entry:08X}, written 0x{index:04X}00{bits:02X}")
+
+
+def sdo_sub(d, settings: CanSettings, index: int, subindex: int) -> int:
+    """SDO read of one subindex of a record, with the node and object named."""
+    try:
+        return d.node.sdo[index][subindex].raw
+    except SdoCommunicationError:
+        raise DriveSetupError(
+            f"{d.spec.label}: no answer to SDO read of 0x{index:04X} sub {subindex} within "
+            f"{settings.sdo_timeout_s:g} s") from None
+    except SdoAbortedError as exc:
+        raise DriveSetupError(f"{d.spec.label}: SDO read of 0x{index:04X} sub {subindex} "
+                              f"refused: {exc}") from None
+
 
 def sdo(d, settings: CanSettings, index: int, value: int | None = None) -> int:
     """SDO read (value None) or write of a variable, with the node and object named."""

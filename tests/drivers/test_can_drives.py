@@ -1,5 +1,6 @@
 import dataclasses
 import math
+import re
 import struct
 import time
 
@@ -558,3 +559,20 @@ def test_a_udp_multicast_bus_stays_on_the_loopback():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+@pytest.mark.parametrize("index, sub, kept, said", [
+    (0x1A00, 2, 0x60620020, "entry 2 is 0x60620020, written 0x60640020"),  # its own object
+    (0x1A00, 0, 2, "2 objects mapped, written 3"),  # a shorter, fixed mapping
+    (0x1800, 2, 0xFE, "transmission type 254, written 1"),  # event-driven, not on SYNC
+    (0x1400, 1, 0x80000205, "COB-ID 0x80000205")])  # left invalid
+def test_a_drive_that_keeps_its_own_pdo_mapping_is_refused(rig, index, sub, kept, said):
+    """The mapping is read back after it is written: a drive that takes the writes and
+    keeps its own would be misread every cycle."""
+    node = rig.bank.drive(5).node
+    node.add_read_callback(lambda **asked: kept if (asked["index"], asked["subindex"]) ==
+                           (index, sub) else None)
+    with pytest.raises(DriveSetupError, match=rf"node 5 \(right roll\): PDO .* read back: "
+                                              rf"{re.escape(said)}"):
+        rig.group.start()
+    assert all(d.state is State.SWITCH_ON_DISABLED for d in rig.bank.drives)
