@@ -229,6 +229,10 @@ def _bench(args, config) -> int:
         from servo.bench import faults as bench_faults
 
         return bench_faults.main(config, args.json)
+    if args.what == "hil":
+        from servo.bench import hil as bench_hil
+
+        return bench_hil.main(config, args.json)
     if args.what == "images":
         from servo.bench import images as bench_images
 

@@ -51,7 +51,7 @@ def parser() -> argparse.ArgumentParser:
     check.add_argument("file", help="TOML config file")
     bench = sub.add_parser("bench", help="benchmarks that print their figures")
     bench.add_argument("what", choices=["estimator", "can", "images", "servo", "calibration",
-                                        "faults"])
+                                        "faults", "hil"])
     bench.add_argument("--config", default=None,
                        help="TOML config (default: the embedded configs/sim.toml)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")

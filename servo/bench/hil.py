@@ -1,0 +1,145 @@
+"""``endoservo bench hil``: the real-time path soaked, ``run`` against ``drives-sim`` across
+processes for `SOAK_S` of wall time per case, as the platform's targets are stated.
+
+Cases: each cross-process transport (python-can-remote, python-can's udp_multicast, both on
+127.0.0.1) with the simulated endoscope streamed to ``run`` at 250 Hz, and without the
+camera at 500 Hz (the stretch figure). The heartbeat timeout is the config's own. Each
+row: faults, overruns (share of the cycles), cycle compute median and p99, start jitter p99,
+the camera's frames and valid fraction; against the targets of the real-time path (0
+faults, overruns <= 0.5 %, compute median <= 1 ms, jitter p99 <= 1 ms).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from drivers.can.bus import BusConfig, RemoteServer
+from servo.config import Config, format_config
+from servo.errors import EXIT_FAULT, EXIT_OK
+
+__all__ = ["CASES", "Soak", "main", "soak"]
+
+SOAK_S = 60.0
+MULTICAST_GROUP = "239.74.163.2"
+TARGETS = {"overruns_percent": 0.5, "compute_median_us": 1000.0, "jitter_p99_us": 1000.0}
+
+
+@dataclass(frozen=True)
+class Soak:
+    transport: str  # "remote" or "udp_multicast"
+    camera: bool
+    rate_hz: float
+
+
+CASES = (Soak("remote", True, 250.0), Soak("udp_multicast", True, 250.0),
+         Soak("remote", False, 500.0), Soak("udp_multicast", False, 500.0))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _config_for(config: Config, case: Soak) -> Config:
+    if case.transport == "remote":
+        bus = BusConfig("remote", f"ws://127.0.0.1:{_free_port()}/", config.bus.bitrate)
+    else:
+        bus = BusConfig("udp_multicast", MULTICAST_GROUP, config.bus.bitrate,
+                        options=(("port", _free_port()),))
+    servo = dataclasses.replace(config.servo, rate_hz=case.rate_hz)
+    return dataclasses.replace(config, bus=bus, servo=servo)
+
+
+def soak(config: Config, case: Soak, duration_s: float = SOAK_S) -> dict:
+    """One case: the pair started, ``run`` for ``duration_s``, its report read."""
+    config = _config_for(config, case)
+    with tempfile.TemporaryDirectory() as tmp:
+        path, out = Path(tmp) / "hil.toml", Path(tmp) / "run"
+        path.write_text(format_config(config))
+        server = RemoteServer(config.bus) if case.transport == "remote" else \
+            contextlib.nullcontext()
+        with server:
+            cam = ["--camera-port", "0"] if case.camera else []
+            drives = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
+                                       "--config", str(path), *cam],
+                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                      text=True)
+            try:
+                assert drives.stdout is not None  # stdout=PIPE
+                line = drives.stdout.readline()
+                if not line.startswith("drives-sim:"):
+                    raise RuntimeError(f"drives-sim did not start: {line!r}")
+                found = re.search(r"camera on (stream://127\.0\.0\.1:\d+)", line)
+                camera = ["--camera", found.group(1)] if found else []
+                ran = subprocess.run([sys.executable, "-m", "servo.app.cli", "run",
+                                      "--config", str(path), "--duration-s", str(duration_s),
+                                      "--out", str(out), *camera],
+                                     capture_output=True, text=True,
+                                     timeout=duration_s * 4 + 60)
+            finally:
+                drives.terminate()
+                try:
+                    drives.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    drives.kill()
+        rep = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() \
+            else {}
+    loop = rep.get("loop", {})
+    cycles = loop.get("cycles", 0)
+    cam = rep.get("camera") or {}
+    return {"transport": case.transport, "camera": case.camera, "rate_hz": case.rate_hz,
+            "exit": ran.returncode, "faults": len(rep.get("faults", [])), "cycles": cycles,
+            "overruns_percent": 100.0 * loop.get("overruns", 0) / max(cycles, 1),
+            "compute_median_us": loop.get("cycle_compute_us", {}).get("median", float("nan")),
+            "compute_p99_us": loop.get("cycle_compute_us", {}).get("p99", float("nan")),
+            "jitter_p99_us": loop.get("jitter_us", {}).get("p99", float("nan")),
+            "camera_frames": cam.get("frames"),
+            "camera_valid": cam.get("estimates_valid_fraction"),
+            "first_fault": (rep.get("faults") or [""])[0]}
+
+
+def _meets(row: dict) -> bool:
+    return row["exit"] == 0 and row["faults"] == 0 and all(
+        row[k] <= v for k, v in TARGETS.items())
+
+
+def print_table(rows: list[dict], duration_s: float) -> None:
+    print(f"\n{duration_s:g} s per case, run against drives-sim on 127.0.0.1")
+    print(f"{'transport':<15}{'camera':>8}{'Hz':>6}{'faults':>8}{'overruns':>10}"
+          f"{'compute med':>13}{'p99':>9}{'jitter p99':>12}{'frames':>8}  targets")
+    for r in rows:
+        frames = "-" if r["camera_frames"] is None else str(r["camera_frames"])
+        print(f"{r['transport']:<15}{'yes' if r['camera'] else 'no':>8}{r['rate_hz']:>6.0f}"
+              f"{r['faults']:>8}{r['overruns_percent']:>9.2f}%{r['compute_median_us']:>11.0f}us"
+              f"{r['compute_p99_us']:>7.0f}us{r['jitter_p99_us']:>10.0f}us{frames:>8}  "
+              f"{'met' if _meets(r) else 'MISSED'}")
+        if r["first_fault"]:
+            print(f"  first fault: {r['first_fault']}")
+    print(f"\ntargets: 0 faults, overruns <= {TARGETS['overruns_percent']:g} %, compute median "
+          f"<= {TARGETS['compute_median_us']:g} us, start jitter p99 <= "
+          f"{TARGETS['jitter_p99_us']:g} us")
+
+
+def main(config: Config, as_json: bool, duration_s: float = SOAK_S) -> int:
+    log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
+    log(f"endoservo bench hil: {len(CASES)} cases of {duration_s:g} s, config {config.source}")
+    rows = []
+    for case in CASES:
+        log(f"  {case.transport}, camera {'on' if case.camera else 'off'}, "
+            f"{case.rate_hz:g} Hz ...")
+        rows.append(soak(config, case, duration_s))
+    if as_json:
+        print(json.dumps(rows, indent=2))
+    else:
+        print_table(rows, duration_s)
+    return EXIT_OK if all(r["exit"] in (0, 3) for r in rows) else EXIT_FAULT
