@@ -96,6 +96,8 @@ class SimulatedDrive:
         self.network = None
         self.silent = False
         self.heartbeat_enabled = True
+        self.wall_heartbeat = False  # True: beat on the wall clock (`beat_if_due`), not SYNCs
+        self._next_beat_s = 0.0
         self.dropped_tpdos = 0
 
     # -- bus ---------------------------------------------------------------------------
@@ -260,7 +262,19 @@ class SimulatedDrive:
         else:
             self._following_error_s = 0.0
 
+    def beat_if_due(self, now_s: float) -> None:
+        """With ``wall_heartbeat``: the heartbeat when its producer time has passed on the
+        wall clock, as a real drive's (called often, from a thread of the bank's)."""
+        period_ms = self._param(0x1017)
+        if self.silent or not self.heartbeat_enabled or period_ms <= 0 or self.network is None:
+            return
+        if now_s >= self._next_beat_s:
+            self._next_beat_s = max(self._next_beat_s + period_ms / 1000.0, now_s)
+            self.network.send_message(0x700 + self.id, bytes([self.node.nmt._state]))
+
     def _heartbeat(self) -> None:
+        if self.wall_heartbeat:
+            return
         every = self._heartbeat_every
         if every is None:  # after a write: from the producer time, 0 for none
             period_ms = self._param(0x1017)

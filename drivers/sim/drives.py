@@ -9,7 +9,10 @@ joint values, which the camera renderer draws.
 from __future__ import annotations
 
 import functools
+import logging
 import math
+import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -21,6 +24,8 @@ from drivers.can.config import DriveSpec
 from .drive import SimulatedDrive
 from .motor import MotorParams
 from .transmission import JointTransmission, TransmissionState, default_transmissions
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -75,6 +80,36 @@ class DriveBank:
         network.subscribe(0x80, self._on_sync)
         self.sync_count = 0
         self._joints_of: dict[str, list] = {}
+
+    def beat_on_the_wall_clock(self, tick_s: float = 0.005) -> None:
+        """The drives' heartbeats on the wall clock from now on, from a thread of the
+        bank's, as real drives beat; by default they are counted in SYNCs, so that a
+        lockstep simulation is the same run after run. Across processes (drives-sim) a
+        SYNC-counted heartbeat would come late whenever the controller's cycles do, and the
+        controller would see a drive silent that is only waiting for its SYNC."""
+        for d in self.drives:
+            d.wall_heartbeat = True
+        self._beating = threading.Event()
+
+        def beat() -> None:
+            while not self._beating.wait(tick_s):
+                now = time.monotonic()
+                for d in self.drives:
+                    try:
+                        d.beat_if_due(now)
+                    except Exception as exc:  # noqa: BLE001 - a bus that is gone: stop
+                        log.warning("drives-sim: heartbeat not sent (%s); no more", exc)
+                        return
+
+        self._beat_thread = threading.Thread(target=beat, name="endoservo-heartbeat",
+                                             daemon=True)
+        self._beat_thread.start()
+
+    def stop_beating(self) -> None:
+        beating = getattr(self, "_beating", None)
+        if beating is not None:
+            beating.set()
+            self._beat_thread.join(2.0)
 
     def _follow(self, k: int) -> None:
         self.joints[k].update(self.drives[k].motor.position / self.specs[k].counts_per_unit,

@@ -95,7 +95,7 @@ def main(config: Config, start_server: bool, log_path=None, camera_port: int | N
         if config.bus.interface != "remote":
             raise CanError("--start-server needs can.interface = \"remote\"")
         server = RemoteServer(config.bus).start()
-    can_log = network = camera = None
+    can_log = network = camera = bank = None
     try:
         network = connect_network(open_bus(config.bus))
         # the instruments start where `sim` starts them: bent toward the optical axis, the
@@ -107,6 +107,7 @@ def main(config: Config, start_server: bool, log_path=None, camera_port: int | N
         starts = {g.name: start_pose(InstrumentModel(g)) for g in config.instruments}
         bank = DriveBank(network, list(config.drives), config.can.eds_path, config.sim,
                          config.period_s, starts)
+        bank.beat_on_the_wall_clock()  # as real drives: late SYNCs are the loop's fault
         can_log = CanLog(config.bus, log_path) if log_path else None
         nodes = ", ".join(str(d.node_id) for d in config.drives)
         if camera_port is not None:
@@ -129,6 +130,8 @@ def main(config: Config, start_server: bool, log_path=None, camera_port: int | N
         print(f"drives-sim: stopped after {bank.sync_count} SYNCs", flush=True)
         return EXIT_OK
     finally:
+        if bank is not None:
+            bank.stop_beating()
         if camera is not None:
             camera.close()
         if can_log is not None:

@@ -576,3 +576,24 @@ def test_a_drive_that_keeps_its_own_pdo_mapping_is_refused(rig, index, sub, kept
                                               rf"{re.escape(said)}"):
         rig.group.start()
     assert all(d.state is State.SWITCH_ON_DISABLED for d in rig.bank.drives)
+
+
+def test_drives_sim_beats_on_the_wall_clock_without_syncs(rig):
+    """Across processes the simulated drives beat as real ones do, on their own clock: no
+    SYNC for 0.5 s, and each drive still beats every 50 ms (0x1017)."""
+    rig.group.start()
+    tap = rig.tap()
+    rig.bank.beat_on_the_wall_clock()
+    try:
+        t_end = time.monotonic() + 0.5
+        beats: dict[int, list[float]] = {}
+        while (left := t_end - time.monotonic()) > 0:
+            msg = tap.recv(left)
+            if msg is not None and 0x701 <= msg.arbitration_id <= 0x77F:
+                beats.setdefault(msg.arbitration_id - 0x700, []).append(msg.timestamp)
+    finally:
+        rig.bank.stop_beating()
+    assert set(beats) == {d.id for d in rig.bank.drives}
+    for times in beats.values():
+        assert 8 <= len(times) <= 12, times  # 0.5 s at 50 ms
+        assert max(np.diff(times)) < 0.1
