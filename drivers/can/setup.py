@@ -17,7 +17,7 @@ from .config import CanSettings, DriveSpec
 from .errors import DriveSetupError
 
 __all__ = ["RPDO_OBJECTS", "TPDO_OBJECTS", "check_mapping", "configure", "eds_problem",
-           "load_od", "map_pdo", "sdo", "sdo_sub"]
+           "load_od", "map_pdo", "sdo"]
 
 RPDO_OBJECTS = (0x6040, 0x607A)  # controlword, target position
 TPDO_OBJECTS = (0x6041, 0x6064, 0x6061)  # statusword, position actual, mode display
@@ -106,41 +106,33 @@ def check_mapping(d, settings: CanSettings, comm: int, mapping: int, cob_id: int
     def fail(what: str) -> None:
         raise DriveSetupError(f"{label}: PDO 0x{comm:04X}/0x{mapping:04X} read back: {what}")
 
-    cob = sdo_sub(d, settings, comm, 1)
+    cob = sdo(d, settings, comm, subindex=1)
     if cob & 0x80000000 or cob & 0x7FF != cob_id:
         fail(f"COB-ID 0x{cob:08X}, written 0x{cob_id:03X} (valid)")
-    if (kind := sdo_sub(d, settings, comm, 2)) != 1:
+    if (kind := sdo(d, settings, comm, subindex=2)) != 1:
         fail(f"transmission type {kind}, written 1 (every SYNC)")
-    if (count := sdo_sub(d, settings, mapping, 0)) != len(objects):
+    if (count := sdo(d, settings, mapping, subindex=0)) != len(objects):
         fail(f"{count} objects mapped, written {len(objects)}")
     for k, index in enumerate(objects, start=1):
-        entry = sdo_sub(d, settings, mapping, k)
+        entry = sdo(d, settings, mapping, subindex=k)
         bits = len(od[index])  # the object's size in bits, as the EDS gives it
         if entry >> 16 != index or (entry >> 8) & 0xFF != 0 or entry & 0xFF != bits:
             fail(f"entry {k} is 0x{entry:08X}, written 0x{index:04X}00{bits:02X}")
 
 
-def sdo_sub(d, settings: CanSettings, index: int, subindex: int) -> int:
-    """SDO read of one subindex of a record, with the node and object named."""
-    try:
-        return d.node.sdo[index][subindex].raw
-    except SdoCommunicationError:
-        raise DriveSetupError(
-            f"{d.spec.label}: no answer to SDO read of 0x{index:04X} sub {subindex} within "
-            f"{settings.sdo_timeout_s:g} s") from None
-    except SdoAbortedError as exc:
-        raise DriveSetupError(f"{d.spec.label}: SDO read of 0x{index:04X} sub {subindex} "
-                              f"refused: {exc}") from None
-
-
-def sdo(d, settings: CanSettings, index: int, value: int | None = None) -> int:
-    """SDO read (value None) or write of a variable, with the node and object named."""
+def sdo(d, settings: CanSettings, index: int, value: int | None = None,
+        subindex: int | None = None) -> int:
+    """SDO read (value None) or write of a variable, or of one ``subindex`` of a record,
+    with the node and object named."""
     name = d.node.object_dictionary[index].name
+    if subindex is not None:
+        name += f" sub {subindex}"
     op = "read" if value is None else "write"
     try:
+        var = d.node.sdo[index] if subindex is None else d.node.sdo[index][subindex]
         if value is None:
-            return d.node.sdo[index].raw
-        d.node.sdo[index].raw = value
+            return var.raw
+        var.raw = value
         return value
     except SdoCommunicationError:
         raise DriveSetupError(

@@ -20,26 +20,23 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
-import socket
-import subprocess
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
-from drivers.can.bus import BusConfig, RemoteServer, connect_network, open_bus
+from drivers.can.bus import connect_network, open_bus
 from drivers.can.drive import DriveGroup
 from drivers.can.load import bus_load_percent
 from drivers.sim.rig import InProcessRig
 from servo.app.reference import reference_us
-from servo.config import Config, format_config
+from servo.config import Config, load_config
 from servo.errors import EXIT_FAULT
+
+from .pair import drives_sim
 
 RATES_HZ = (250, 500, 1000)
 TARGET_LOAD_PERCENT = 60.0
@@ -99,12 +96,6 @@ def _codec_baseline(group: DriveGroup, repeats: int = 2000) -> dict:
     return out
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class BenchFault(RuntimeError):
     """A drive fault stopped the measurement: its figures would not be a clean run's."""
 
@@ -114,43 +105,21 @@ class BenchFault(RuntimeError):
 REMOTE_HEARTBEAT_TIMEOUT_MS = 500.0
 
 
-MULTICAST_GROUP = "239.74.163.2"
-
-
 def _cross_process(config: Config, cycles: int, transport: str
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The group's cycles against drives-sim in another process, over ``transport``:
     "remote" (python-can-remote, its server started here) or "udp_multicast"."""
-    if transport == "remote":
-        bus = BusConfig("remote", f"ws://127.0.0.1:{_free_port()}/", config.bus.bitrate)
-    else:
-        bus = BusConfig("udp_multicast", MULTICAST_GROUP, config.bus.bitrate,
-                        options=(("port", _free_port()),))
-    can_settings = dataclasses.replace(
-        config.can, heartbeat_timeout_ms=max(config.can.heartbeat_timeout_ms,
-                                             REMOTE_HEARTBEAT_TIMEOUT_MS))
-    config = dataclasses.replace(config, can=can_settings)
-    remote_config = dataclasses.replace(config, bus=bus)
-    server = RemoteServer(bus) if transport == "remote" else contextlib.nullcontext()
-    with tempfile.TemporaryDirectory() as tmp, server:
-        path = Path(tmp) / "hil.toml"
-        path.write_text(format_config(remote_config))
-        proc = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
-                                 "--config", str(path)], stdout=subprocess.PIPE, text=True)
-        assert proc.stdout is not None  # stdout=PIPE
+    can = dataclasses.replace(config.can, heartbeat_timeout_ms=max(
+        config.can.heartbeat_timeout_ms, REMOTE_HEARTBEAT_TIMEOUT_MS))
+    with drives_sim(dataclasses.replace(config, can=can), transport) as pair:
+        hil = load_config(pair.path)
+        network = connect_network(open_bus(hil.bus))
+        group = DriveGroup(network, list(hil.drives), hil.can, clock=time.monotonic)
         try:
-            if not proc.stdout.readline().startswith("drives-sim:"):
-                raise RuntimeError("drives-sim did not start")
-            network = connect_network(open_bus(bus))
-            group = DriveGroup(network, list(config.drives), config.can, clock=time.monotonic)
-            try:
-                return _measure(group, cycles)
-            finally:
-                group.close()
-                network.disconnect()
+            return _measure(group, cycles)
         finally:
-            proc.terminate()
-            proc.wait(timeout=10)
+            group.close()
+            network.disconnect()
 
 
 def run(config: Config, cycles: int = 2000, log=print) -> dict:

@@ -29,9 +29,10 @@ import cv2
 import numpy as np
 
 from drivers.camera.stream import encode_frame
-from drivers.can.bus import BusConfig, RemoteServer
-from servo.config import Config, format_config
+from servo.config import Config
 from servo.errors import EXIT_BAD_INPUT, EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
+
+from .pair import drives_sim
 
 __all__ = ["CASES", "Case", "main", "run_case"]
 
@@ -68,12 +69,6 @@ CASES = (
     Case("SIGINT", inject="SIGINT", exit=(EXIT_INTERRUPTED,)),
     Case("SIGTERM", inject="SIGTERM", exit=(EXIT_INTERRUPTED,)),
 )
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class _Camera:
@@ -114,33 +109,24 @@ class _Camera:
 
 
 def _config_for(config: Config, case: Case) -> Config:
-    bus = BusConfig("remote", f"ws://127.0.0.1:{_free_port()}/", config.bus.bitrate)
     can = dataclasses.replace(config.can, heartbeat_timeout_ms=max(
         config.can.heartbeat_timeout_ms, HEARTBEAT_TIMEOUT_MS))
     sim = dataclasses.replace(config.sim, drop_tpdo_probability=case.drop)
-    return dataclasses.replace(config, bus=bus, can=can, sim=sim)
+    return dataclasses.replace(config, can=can, sim=sim)
 
 
 def run_case(config: Config, case: Case) -> dict:
     """One row of the matrix (see the module's note)."""
     config = _config_for(config, case)
     size = (config.camera.width_px, config.camera.height_px)
-    with tempfile.TemporaryDirectory() as tmp:
-        path, out = Path(tmp) / "hil.toml", Path(tmp) / "run"
-        path.write_text(format_config(config))
-        server = RemoteServer(config.bus).start()
-        camera = _Camera(case.camera, size) if case.camera != "none" else None
-        drives = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
-                                   "--config", str(path)], stdout=subprocess.PIPE,
-                                  stderr=subprocess.DEVNULL, text=True)
-        runner = None
-        try:
-            assert drives.stdout is not None  # stdout=PIPE
-            if not drives.stdout.readline().startswith("drives-sim:"):
-                raise RuntimeError("drives-sim did not start")
+    camera = _Camera(case.camera, size) if case.camera != "none" else None
+    runner = None
+    try:
+        with drives_sim(config, "remote") as pair, tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "run"
             cam = ["--camera", f"stream://127.0.0.1:{camera.port}"] if camera else []
             runner = subprocess.Popen(
-                [sys.executable, "-m", "servo.app.cli", "run", "--config", str(path),
+                [sys.executable, "-m", "servo.app.cli", "run", "--config", str(pair.path),
                  "--duration-s", str(RUN_S), "--out", str(out), *cam],
                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             assert runner.stdout is not None
@@ -151,22 +137,21 @@ def run_case(config: Config, case: Case) -> dict:
             if not started:
                 pass
             elif case.inject == "kill drives":
-                drives.kill()
-            elif case.inject == "kill server" and server.process is not None:
-                server.process.kill()
+                pair.drives.kill()
+            elif case.inject == "kill server" and pair.server is not None \
+                    and pair.server.process is not None:
+                pair.server.process.kill()
             elif case.inject in ("SIGINT", "SIGTERM"):
                 runner.send_signal(getattr(signal, case.inject))
             _, err = runner.communicate(timeout=60)
             after_s = time.monotonic() - injected
-        finally:
-            for p in (runner, drives):
-                if p is not None and p.poll() is None:
-                    p.kill()
-                    p.wait()
-            if camera is not None:
-                camera.close()
-            server.stop()
-        return _row(case, runner.returncode, after_s, out, injected_wall, err, started)
+            return _row(case, runner.returncode, after_s, out, injected_wall, err, started)
+    finally:
+        if runner is not None and runner.poll() is None:
+            runner.kill()
+            runner.wait()
+        if camera is not None:
+            camera.close()
 
 
 def _row(case: Case, code: int, after_s: float, out: Path, injected_wall: float,

@@ -11,25 +11,23 @@ faults, overruns <= 0.5 %, compute median <= 1 ms, jitter p99 <= 1 ms).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import re
-import socket
 import subprocess
 import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from drivers.can.bus import BusConfig, RemoteServer
-from servo.config import Config, format_config
+from servo.config import Config
 from servo.errors import EXIT_FAULT, EXIT_OK
+
+from .pair import drives_sim
 
 __all__ = ["CASES", "Soak", "main", "soak"]
 
 SOAK_S = 60.0
-MULTICAST_GROUP = "239.74.163.2"
 TARGETS = {"overruns_percent": 0.5, "compute_median_us": 1000.0, "jitter_p99_us": 1000.0}
 
 
@@ -44,54 +42,19 @@ CASES = (Soak("remote", True, 250.0), Soak("udp_multicast", True, 250.0),
          Soak("remote", False, 500.0), Soak("udp_multicast", False, 500.0))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _config_for(config: Config, case: Soak) -> Config:
-    if case.transport == "remote":
-        bus = BusConfig("remote", f"ws://127.0.0.1:{_free_port()}/", config.bus.bitrate)
-    else:
-        bus = BusConfig("udp_multicast", MULTICAST_GROUP, config.bus.bitrate,
-                        options=(("port", _free_port()),))
-    servo = dataclasses.replace(config.servo, rate_hz=case.rate_hz)
-    return dataclasses.replace(config, bus=bus, servo=servo)
-
-
 def soak(config: Config, case: Soak, duration_s: float = SOAK_S) -> dict:
     """One case: the pair started, ``run`` for ``duration_s``, its report read."""
-    config = _config_for(config, case)
-    with tempfile.TemporaryDirectory() as tmp:
-        path, out = Path(tmp) / "hil.toml", Path(tmp) / "run"
-        path.write_text(format_config(config))
-        server = RemoteServer(config.bus) if case.transport == "remote" else \
-            contextlib.nullcontext()
-        with server:
-            cam = ["--camera-port", "0"] if case.camera else []
-            drives = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
-                                       "--config", str(path), *cam],
-                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                                      text=True)
-            try:
-                assert drives.stdout is not None  # stdout=PIPE
-                line = drives.stdout.readline()
-                if not line.startswith("drives-sim:"):
-                    raise RuntimeError(f"drives-sim did not start: {line!r}")
-                found = re.search(r"camera on (stream://127\.0\.0\.1:\d+)", line)
-                camera = ["--camera", found.group(1)] if found else []
-                ran = subprocess.run([sys.executable, "-m", "servo.app.cli", "run",
-                                      "--config", str(path), "--duration-s", str(duration_s),
-                                      "--out", str(out), *camera],
-                                     capture_output=True, text=True,
-                                     timeout=duration_s * 4 + 60)
-            finally:
-                drives.terminate()
-                try:
-                    drives.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    drives.kill()
+    config = dataclasses.replace(config, servo=dataclasses.replace(config.servo,
+                                                                   rate_hz=case.rate_hz))
+    with drives_sim(config, case.transport, camera=case.camera) as pair, \
+            tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        found = re.search(r"camera on (stream://127\.0\.0\.1:\d+)", pair.first_line)
+        camera = ["--camera", found.group(1)] if found else []
+        ran = subprocess.run([sys.executable, "-m", "servo.app.cli", "run", "--config",
+                              str(pair.path), "--duration-s", str(duration_s), "--out",
+                              str(out), *camera], capture_output=True, text=True,
+                             timeout=duration_s * 4 + 60)
         rep = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() \
             else {}
     loop = rep.get("loop", {})
