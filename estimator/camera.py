@@ -222,27 +222,34 @@ def _first_turning_point(profile, r_stop: float) -> float:
     return float(r[bad[0]]) if bad.size else r_stop
 
 
-def _pinhole(x, y, k1, k2, k3, p1, p2):
+def _pinhole(x, y, k1, k2, k3, p1, p2, jacobian: bool = True):
     """OpenCV's pinhole distortion at normalised (x, y), plain floats or arrays alike:
     ``(xd, yd, d00, d01, d11)``, the distorted point and ``d(xd, yd)/d(x, y)`` (symmetric:
-    ``d10 = d01``). The one definition every map of `PinholeCamera` uses."""
+    ``d10 = d01``); ``(xd, yd)`` alone without ``jacobian``. The one definition every map
+    of `PinholeCamera` uses."""
     r2 = x * x + y * y
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
     xy = x * y
-    return (x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x),
-            y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy,
-            radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x,
+    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy
+    if not jacobian:
+        return xd, yd
+    dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+    return (xd, yd, radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x,
             2.0 * xy * dradial + 2.0 * p1 * x + 2.0 * p2 * y,
             radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x)
 
 
-def _kannala_brandt(t, k1, k2, k3, k4):
-    """The fisheye's ``theta_d(theta)`` and its derivative, plain floats or arrays alike: the
-    one definition every map of `FisheyeCamera` uses."""
+def _kb_theta_d(t, k1, k2, k3, k4):
+    """The fisheye's ``theta_d(theta)``, plain floats or arrays alike."""
     t2 = t * t
-    return (t * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))),
-            1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4))))
+    return t * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+
+def _kb_theta_d_prime(t, k1, k2, k3, k4):
+    """``d theta_d / d theta``, plain floats or arrays alike."""
+    t2 = t * t
+    return 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
 
 
 class PinholeCamera(CameraModel):
@@ -262,7 +269,8 @@ class PinholeCamera(CameraModel):
         # radius 5 is a field angle of 78.7 deg, past any pinhole lens; 2e-3 steps, 5 deg apart
         r = np.linspace(0.0, 5.0, 2501)[1:]
         k1, k2, k3 = self.k1, self.k2, self.k3
-        limit = _first_turning_point(lambda s: _pinhole(s, 0.0, k1, k2, k3, 0.0, 0.0)[0],
+        limit = _first_turning_point(lambda s: _pinhole(s, 0.0, k1, k2, k3, 0.0, 0.0,
+                                                        jacobian=False)[0],
                                      100.0)
         angles = np.linspace(0.0, 2 * np.pi, 72, endpoint=False)
         x = r[None, :] * np.cos(angles)[:, None]
@@ -275,8 +283,7 @@ class PinholeCamera(CameraModel):
         return limit
 
     def _distort(self, x, y):
-        xd, yd, *_ = _pinhole(x, y, *self._terms)
-        return xd, yd
+        return _pinhole(x, y, *self._terms, jacobian=False)
 
     def _distort_jacobian(self, x, y):
         _, _, d00, d01, d11 = _pinhole(x, y, *self._terms)
@@ -340,10 +347,10 @@ class FisheyeCamera(CameraModel):
         super().__init__(intrinsics)
 
     def _theta_d(self, t):
-        return _kannala_brandt(t, *self.k)[0]
+        return _kb_theta_d(t, *self.k)
 
     def _theta_d_prime(self, t):
-        return _kannala_brandt(t, *self.k)[1]
+        return _kb_theta_d_prime(t, *self.k)
 
     def _max_radius(self) -> float:
         theta_max = _first_turning_point(self._theta_d, math.pi / 2 - 1e-6)
@@ -379,7 +386,8 @@ class FisheyeCamera(CameraModel):
         if r < 1e-8:
             scale, dscale = 1.0, 2.0 * (self.k[0] - 1.0 / 3.0)
         else:
-            td, tdp = _kannala_brandt(math.atan(r), *self.k)
+            t = math.atan(r)
+            td, tdp = _kb_theta_d(t, *self.k), _kb_theta_d_prime(t, *self.k)
             scale = td / r
             dscale = (tdp / (1.0 + r * r) * r - td) / (r**3)
         xy = dscale * x * y
@@ -407,8 +415,7 @@ class FisheyeCamera(CameraModel):
         t = min(td, self.theta_max)
         f = fp = math.nan
         for _ in range(_NEWTON_ITERATIONS):
-            f, fp = _kannala_brandt(t, *k)
-            f -= td
+            f, fp = _kb_theta_d(t, *k) - td, _kb_theta_d_prime(t, *k)
             t -= f / fp
             if abs(f) < 1e-15:
                 break
