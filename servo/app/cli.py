@@ -20,6 +20,7 @@ from drivers.can.errors import CanError
 from drivers.teleop.base import TeleopError
 from estimator.calibration.errors import CalibrationError
 from servo.app.parser import parser
+from servo.app.progress import end_bar_line, progress_bar
 from servo.config import ConfigError, format_config, load_config
 from servo.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, InputError
 from servo.loop import MAX_DURATION_S
@@ -60,8 +61,6 @@ class _Handler(logging.StreamHandler):
     message never lands on a progress bar's line."""
 
     def emit(self, record: logging.LogRecord) -> None:
-        from .images import end_bar_line
-
         end_bar_line()
         super().emit(record)
 
@@ -158,7 +157,6 @@ def _check_config(args) -> int:
 def _replay(args) -> int:
     import json
 
-    from .images import progress_bar
     from .replay import print_result, replay
 
     result = replay(Path(args.file), load_config(args.config) if args.config
@@ -181,7 +179,6 @@ def _sim(args, config) -> int:
     from servo.app import sim
     from servo.law import LawKind
 
-    from .images import progress_bar
 
     if args.duration_s is not None and (problem := _duration_problem(args.duration_s)):
         return _fail(problem)
@@ -304,14 +301,14 @@ def _images(args, config) -> int:
             raise images.InputError("--frames must be >= 1")
         out = Path(args.out)
         images.render_dir(config, out, frames, args.seed, not args.no_markers,
-                          images.progress_bar("render"))
+                          progress_bar("render"))
         print(f"rendered {frames} frames to {out / 'frames'}; truth in "
               f"{out / 'truth.csv'}, encoder readings in {out / 'encoders.csv'}")
         return EXIT_OK
     failed = images.estimate(config, Path(args.input), args.method, Path(args.out),
                              Path(args.encoders) if args.encoders else None,
                              Path(args.video) if args.video else None,
-                             images.progress_bar("estimate"),
+                             progress_bar("estimate"),
                              log=lambda *a, **k: print(*a, **k))
     print(f"estimates in {args.out}" + (f"; {failed} frames could not be read" if failed
                                          else ""))

@@ -219,7 +219,7 @@ def test_a_warning_never_lands_on_the_progress_bars_line(capsys):
     import logging
 
     from servo.app.cli import setup_logging
-    from servo.app.images import progress_bar
+    from servo.app.progress import progress_bar
 
     setup_logging()
     show = progress_bar("estimate")
