@@ -45,7 +45,7 @@ def serve(conn, status, out_dir: str, names: list[str], config_text: str, metada
             status.send(("error", traceback.format_exc(limit=4).strip().splitlines()[-1]))
     finally:
         if writer is not None:
-            writer.abandon()
+            writer.close(strict=False)
 
 
 def _batches(conn, hold: bool, hold_max_bytes: int):
@@ -139,24 +139,16 @@ class _Writer:
         self.video.write(view)
         self.frames += 1
 
-    def close(self, _: Close | None = None) -> None:
-        """Finish every file (a failure here is the run's to hear)."""
-        mcap, log, video = self.mcap, self.log, self.video
+    def close(self, _: Close | None = None, strict: bool = True) -> None:
+        """Finish every file: at `Close` a failure is the run's to hear (``strict``); after
+        a failure, or when the run is gone, what can be finished is."""
+        closers = [f for f in (self.mcap and self.mcap.close, self.log and self.log.close,
+                               self.video and self.video.release) if f]
         self.mcap = self.log = self.video = None
-        if mcap is not None:
-            mcap.close()
-        if log is not None:
-            log.close()
-        if video is not None:
-            video.release()
-        self.closed = True
-
-    def abandon(self) -> None:
-        """Finish what can be finished, after a failure or the run's end."""
-        for closer in (self.mcap.close if self.mcap is not None else None,
-                       self.log.close if self.log is not None else None,
-                       self.video.release if self.video is not None else None):
-            if closer is not None:
+        for closer in closers:
+            if strict:
+                closer()
+            else:
                 with contextlib.suppress(Exception):
                     closer()
-        self.mcap = self.log = self.video = None
+        self.closed = True

@@ -58,11 +58,8 @@ def load_run(folder: Path) -> tuple[RunData, dict]:
     folder = Path(folder)
     if not (folder / "report.json").is_file():
         if (folder / "telemetry.mcap").is_file():  # a run that did not finish: its recording
-            from servo.record.telemetry import read_messages
-
-            _, complete = read_messages(folder / "telemetry.mcap", {"/joints/demand"})
-            return _load_mcap(folder / "telemetry.mcap"), {
-                "incomplete": True, "recording_complete": complete}
+            data, complete = _load_mcap(folder / "telemetry.mcap")
+            return data, {"incomplete": True, "recording_complete": complete}
         raise ReportError(f"{folder}: no report.json (is this a folder written by "
                           "'endoservo sim' or 'endoservo run'?)")
     try:
@@ -70,7 +67,7 @@ def load_run(folder: Path) -> tuple[RunData, dict]:
     except json.JSONDecodeError as exc:
         raise ReportError(f"{folder / 'report.json'}: not JSON ({exc})") from None
     if not (folder / "telemetry.csv").is_file() and (folder / "telemetry.mcap").is_file():
-        return _load_mcap(folder / "telemetry.mcap"), rep
+        return _load_mcap(folder / "telemetry.mcap")[0], rep
     for name in ("telemetry.csv", "estimates.csv"):
         if not (folder / name).is_file():
             raise ReportError(f"{folder}: no {name} and no telemetry.mcap")
@@ -121,14 +118,14 @@ def _load_csvs(folder: Path) -> RunData:
     return data
 
 
-def _load_mcap(path: Path) -> RunData:
+def _load_mcap(path: Path) -> tuple[RunData, bool]:
     """A recording's per-cycle joints, targets and states and its estimates. What only a
     simulation knows (the true tip, the true joints) is NaN unless it was recorded."""
     from servo.record.cdr import CdrReader
     from servo.record.telemetry import metadata, read_messages
 
     meta = metadata(path) or {}
-    messages, _ = read_messages(path)
+    messages, complete = read_messages(path)
     if "start_ns" not in meta or not messages:
         raise ReportError(f"{path}: not a recording of this program, or empty")
     start = int(meta["start_ns"])
@@ -182,7 +179,7 @@ def _load_mcap(path: Path) -> RunData:
         a = np.array([(t, v, *tip) for t, v, tip in estimates.get(name, [])],
                      float).reshape(-1, 5)
         d.estimates[name] = (a[:, 0], a[:, 1].astype(bool), a[:, 2:])
-    return d
+    return d, complete
 
 
 def plots(folder: Path, d: RunData) -> list[Path]:
