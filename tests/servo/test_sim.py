@@ -139,23 +139,29 @@ def _stream(address, homes, stop, offset=(2.0, -1.0, 0.0)):
             time.sleep(0.005)
 
 
-def test_sim_servos_to_a_udp_master_and_replays_it_for_the_baseline(config):
+def _udp_run(config, sent: dict, duration_s: float):
+    """A real-time points sim whose master streams to the instruments in ``sent`` only."""
     import threading
 
-    from drivers.teleop.scripted import ScriptedTeleop
-
-    homes = sim.start_homes(config)
-    source = sim.udp_teleop(homes)
+    source = sim.udp_teleop(sim.start_homes(config))
     stop = threading.Event()
-    sender = threading.Thread(target=_stream, args=(source.address, homes, stop), daemon=True)
-    opts = sim.SimOptions(duration_s=3.0, camera="points", realtime=True, teleop="udp", seed=3)
+    sender = threading.Thread(target=_stream, args=(source.address, sent, stop), daemon=True)
+    opts = sim.SimOptions(duration_s=duration_s, camera="points", realtime=True,
+                          teleop="udp", seed=3)
     try:
         sender.start()
-        closed = sim.run_once(config, opts, feedback=True, teleop=source)
+        return sim.run_once(config, opts, feedback=True, teleop=source)
     finally:
         stop.set()
         sender.join()
         source.close()
+
+
+def test_sim_servos_to_a_udp_master_and_replays_it_for_the_baseline(config):
+    from drivers.teleop.scripted import ScriptedTeleop
+
+    homes = sim.start_homes(config)
+    closed = _udp_run(config, homes, 3.0)
     assert closed.teleop["accepted"] > 200 and closed.faults == []
     target = closed.log.target
     heard = np.all(np.isfinite(target), axis=(1, 2))
@@ -288,24 +294,9 @@ def test_a_script_past_the_longest_run_needs_a_duration(tmp_path, capsys):
 
 
 def test_an_instrument_never_commanded_held_and_the_report_says_so(config, tmp_path):
-    import threading
-
     from drivers.teleop.scripted import ScriptedTeleop
 
-    homes = sim.start_homes(config)
-    source = sim.udp_teleop(homes)
-    stop = threading.Event()
-    only_left = {"left": homes["left"]}
-    sender = threading.Thread(target=_stream, args=(source.address, only_left, stop),
-                              daemon=True)
-    opts = sim.SimOptions(duration_s=2.0, camera="points", realtime=True, teleop="udp", seed=3)
-    try:
-        sender.start()
-        closed = sim.run_once(config, opts, feedback=True, teleop=source)
-    finally:
-        stop.set()
-        sender.join()
-        source.close()
+    closed = _udp_run(config, {"left": sim.start_homes(config)["left"]}, 2.0)
     assert set(closed.scripts) == {"left"}
     assert closed.controllers[1].supervisor.state is not ServoState.SERVOING  # it held
     base = sim.run_once(config, sim.SimOptions(duration_s=2.0, camera="points", seed=3),
