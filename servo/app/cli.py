@@ -139,7 +139,7 @@ def _main(args) -> int:
                 args.what not in ("estimator", "images"):
             return _fail(f"--frames applies to bench estimator and bench images, not to "
                          f"bench {args.what}")
-        config = load_config(args.config)
+        config = load_config(args.config, drives=_drives_up(args))
         return _WITH_CONFIG[args.command](args, config)
     except ConfigError as exc:
         for line in exc.errors:
@@ -149,8 +149,14 @@ def _main(args) -> int:
         return _fail(str(exc))
 
 
+def _drives_up(args) -> bool:
+    """Whether the command brings the drives up (and so needs the EDS and the CAN log)."""
+    return args.command in ("sim", "run", "drives-sim") or (
+        args.command == "bench" and args.what in ("servo", "can", "faults", "hil"))
+
+
 def _check_config(args) -> int:
-    print(format_config(load_config(args.file)), end="")
+    print(format_config(load_config(args.file, drives=True)), end="")
     return EXIT_OK
 
 

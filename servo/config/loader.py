@@ -26,8 +26,11 @@ def default_config_path() -> Path:
     return Path(sys.prefix) / "share" / "endoservo" / "configs" / "sim.toml"
 
 
-def load_config(path: str | Path | None = None) -> Config:
-    """Read and validate a TOML config; the embedded default when ``path`` is None."""
+def load_config(path: str | Path | None = None, drives: bool = False) -> Config:
+    """Read and validate a TOML config; the embedded default when ``path`` is None. With
+    ``drives`` (a command that brings the drives up), the files ``[can]`` names are checked
+    too: the EDS read, the CAN log's place writable. Commands on images alone do not need
+    them, and a config for a camera may name an EDS that is not there."""
     path = Path(path) if path is not None else default_config_path()
     try:
         if not path.is_file():  # a FIFO would block the read, a folder fail it obscurely
@@ -44,7 +47,7 @@ def load_config(path: str | Path | None = None) -> Config:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError([f"{path}: not valid TOML: {exc}"]) from None
     config = parse_config(data, str(path))
-    problems = can_file_problems(config.can, str(path))  # the files it names, on disk
+    problems = can_file_problems(config.can, str(path)) if drives else []
     if problems:
         raise ConfigError(problems)
     return config

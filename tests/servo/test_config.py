@@ -181,7 +181,7 @@ def _file_errors(folder, eds=None, log=None):
     path = folder / "bad.toml"
     path.write_text(text)
     with pytest.raises(ConfigError) as exc:
-        load_config(path)
+        load_config(path, drives=True)
     return exc.value.errors
 
 
@@ -247,3 +247,15 @@ def test_a_bus_that_would_leave_the_loopback_or_is_malformed_is_refused(can, exp
     data["can"].update(can)
     errors = _errors(data)
     assert len(errors) == 1 and expected in errors[0], errors
+
+
+def test_a_config_for_images_alone_needs_no_eds(tmp_path):
+    """estimate, render, calibrate read the camera and the instruments: an EDS that is not
+    there (a camera's config, sent without the drives) is only the drive commands' business."""
+    text = SIM_TOML.read_text().replace('eds = "drives/endoservo_csp_drive.eds"',
+                                        'eds = "nowhere/drive.eds"')
+    path = tmp_path / "camera.toml"
+    path.write_text(text)
+    assert load_config(path).camera.model == "fisheye"
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config(path, drives=True)
