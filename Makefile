@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: sim test lint bench figures config-docs clean
+.PHONY: sim test fuzz lint bench figures config-docs clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,6 +21,13 @@ test: $(STAMP)
 	$(BIN)/ruff check servo drivers estimator tests docs/examples
 	$(BIN)/python -m mypy
 	$(BIN)/python -m pytest -q
+
+# The property tests on fresh random draws, FUZZ_ROUNDS times (the suite's draw is fixed).
+FUZZ_ROUNDS ?= 10
+fuzz: $(STAMP)
+	for i in $$(seq $(FUZZ_ROUNDS)); do \
+		HYPOTHESIS_PROFILE=explore $(BIN)/python -m pytest -q -x $$(grep -rl '@given' tests) \
+			|| exit 1; done
 
 bench: $(STAMP)
 	$(BIN)/endoservo bench estimator

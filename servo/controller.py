@@ -99,6 +99,11 @@ class InstrumentController:
         self.rejected_stamps = 0  # estimates whose capture time the loop has no state for
         self._servoing = False
 
+    @property
+    def smoothing_failures(self) -> int:
+        """Cycles ruckig could not plan (braked instead), both smoothers together."""
+        return self.smoother.failures + self.crossing.failures
+
     def on_estimate(self, estimate: PoseEstimate, pixels: np.ndarray,
                     sigma_px: np.ndarray | None = None) -> None:
         """A processed frame: correct the law with the points the tracker used, compared

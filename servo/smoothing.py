@@ -6,6 +6,10 @@ limit. Two things ruckig (community) does not do are done here: the reference is
 into the joint range with its margin before ruckig sees it (ruckig ignores position
 limits), and the output is clamped again, its velocity zeroed at a limit, so no setpoint
 ever leaves the range.
+
+Ruckig's own calculation fails, rarely, on states it should solve (a target a few
+microradians ahead of a decelerating joint, for one). Such a cycle brakes instead, within
+the same limits, and is counted in ``failures``; the next cycle plans from the braked state.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from ruckig import (
     OutputParameter,
     Result,
     Ruckig,
+    RuckigError,
     Synchronization,
 )
 
@@ -83,6 +88,7 @@ class JointSmoother:
         self._in.synchronization = Synchronization.No
         self.reset(q0)
         self.clamped = 0
+        self.failures = 0  # cycles ruckig could not plan, braked instead
 
     def clip(self, q: np.ndarray) -> np.ndarray:
         """``q`` inside the joint range with its margin."""
@@ -156,7 +162,7 @@ class JointSmoother:
         self._in.control_interface = ControlInterface.Position
         self._in.target_position = target
         self._in.target_velocity = vel
-        return self._advance(target)
+        return self._advance()
 
     def brake(self) -> np.ndarray:
         """The next setpoint of a stop: velocity to zero within the acceleration and jerk
@@ -168,12 +174,26 @@ class JointSmoother:
         self._in.control_interface = ControlInterface.Velocity
         self._in.target_velocity = [0.0, 0.0, 0.0]
         self._in.target_acceleration = [0.0, 0.0, 0.0]
-        return self._advance(self._p)
+        return self._advance()
 
-    def _advance(self, target: list[float]) -> list[float]:
-        result = self._otg.update(self._in, self._out)
-        if result not in (Result.Working, Result.Finished):
-            raise RuntimeError(f"ruckig: {result} for target {target}")
+    def _update(self) -> bool:
+        try:
+            result = self._otg.update(self._in, self._out)
+        except RuckigError:
+            return False
+        return result in (Result.Working, Result.Finished)
+
+    def _advance(self) -> list[float]:
+        if not self._update():
+            self.failures += 1
+            # this cycle brakes (ruckig's velocity interface, the same limits); if even
+            # that fails, the setpoint stays where it is, at rest
+            self._in.control_interface = ControlInterface.Velocity
+            self._in.target_velocity = [0.0, 0.0, 0.0]
+            self._in.target_acceleration = [0.0, 0.0, 0.0]
+            if not self._update():
+                self.reset(np.array(self._p))
+                return self._p
         out, lo, hi = self._out, self._lo_t, self._hi_t
         p, v = out.new_position, out.new_velocity
         if not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]):

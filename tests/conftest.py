@@ -4,16 +4,25 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from drivers.sim.rig import InProcessRig
 from estimator import CameraIntrinsics, InstrumentModel, make_camera
 from servo.config import load_config
+
+# The property tests draw the same examples on every run ("repeatable", the default), so a
+# red suite is the code's doing and reproduces; `make fuzz` ("explore") draws new ones on
+# each of its rounds, to look for what the fixed draw misses.
+settings.register_profile("repeatable", derandomize=True, print_blob=True)
+settings.register_profile("explore", derandomize=False, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_TOML = ROOT / "configs" / "sim.toml"

@@ -86,6 +86,7 @@ def report(config: Config, closed: SimRun, open_loop: SimRun | None) -> dict:
                  "overshoot_percent": max(overshoot) if overshoot else math.nan,
                  "roll_scaled_cycles": closed.controllers[i].roll_scaled,
                  "model_carried_frames": closed.controllers[i].confirmed_only,
+                 "smoothing_failures": closed.controllers[i].smoothing_failures,
                  "unreachable_targets": closed.controllers[i].law.unreachable}
         if open_loop is not None:
             ot = open_loop.log.true[:, i]

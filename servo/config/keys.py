@@ -188,11 +188,16 @@ def build(base: Any, keys: tuple[Key, ...], values: dict[str, Any]) -> Any:
     return base
 
 
+# TOML basic strings: the quote, the backslash and every control character escaped
+_TOML_ESCAPES = {chr(c): f"\\u{c:04X}" for c in [*range(0x20), 0x7F]} | {
+    "\\": "\\\\", '"': '\\"', "\t": "\\t", "\n": "\\n", "\r": "\\r"}
+
+
 def toml_value(value: Any, scaled: bool = False) -> str:
     if isinstance(value, bool):
         return str(value).lower()
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return '"' + "".join(_TOML_ESCAPES.get(ch, ch) for ch in value) + '"'
     if isinstance(value, list | tuple):
         return "[" + ", ".join(toml_value(v, scaled) for v in value) + "]"
     if isinstance(value, float) and scaled:

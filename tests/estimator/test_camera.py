@@ -186,6 +186,7 @@ def test_a_pixel_undistorts_the_same_by_both_paths(camera, u, v):
     got = camera.undistort_point(u, v)
     assert (got is not None) == bool(ok[0])
     if got is not None:
-        np.testing.assert_allclose(got[:2], n[0], rtol=0, atol=1e-11)
+        # (near a fisheye's 90 deg the normalised coordinates reach hundreds: relative there)
+        np.testing.assert_allclose(got[:2], n[0], rtol=1e-12, atol=1e-11)
         D = camera.distortion_jacobian(n)[0]
         np.testing.assert_allclose(np.reshape(got[2:], (2, 2)), D, rtol=1e-9, atol=1e-9)

@@ -40,3 +40,40 @@ def test_a_broken_reference_holds():
     for _ in range(50):
         p = s.step(np.array([np.nan, 0.0, 0.3]))
     np.testing.assert_allclose(p, [15.0, 0.0, 0.3], atol=1e-9)
+
+
+def test_a_state_ruckig_cannot_plan_brakes_that_cycle_and_is_counted():
+    # ruckig 0.19 raises "error in step 1" on this state (roll decelerating, its target a
+    # tenth of a milliradian ahead); found by the random-target safety test
+    import ruckig
+
+    limits = MotionLimits()
+    state = ([5.5, -0.01928581527690279, 1.55], [0.0, 0.02367737407493623, 0.0],
+             [0.0, -3.077348374957873, 0.0])
+    target = [5.5, -0.01916435358225111, 1.55]
+    otg, inp, out = ruckig.Ruckig(3, 0.004), ruckig.InputParameter(3), \
+        ruckig.OutputParameter(3)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = state
+    inp.target_position = target
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = (
+        list(limits.max_velocity), list(limits.max_acceleration), list(limits.max_jerk))
+    inp.synchronization = ruckig.Synchronization.No
+    try:
+        otg.update(inp, out)
+        ruckig_fails = False
+    except ruckig.RuckigError:
+        ruckig_fails = True
+
+    s = JointSmoother(limits, 0.004, np.array(state[0]))
+    s._in.current_position, s._in.current_velocity, s._in.current_acceleration = state
+    s._p, s._v = list(state[0]), list(state[1])
+    p = s.step(np.array(target))
+    assert s.failures == (1 if ruckig_fails else 0)
+    # the braking cycle: within the acceleration limit, slower, no jump
+    dv = abs(s.velocity[1] - state[1][1])
+    assert dv <= limits.max_acceleration[1] * 0.004 + 1e-12
+    assert abs(s.velocity[1]) <= abs(state[1][1])
+    assert abs(p[1] - state[0][1]) < 1e-3
+    for _ in range(500):  # and it goes on to the target
+        p = s.step(np.array(target))
+    assert np.allclose(p, target, atol=1e-9)
