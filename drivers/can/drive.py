@@ -7,6 +7,9 @@ written and its display read back; NMT operational; then the 402 sequence to OPE
 ENABLED, one hop per cycle with the target held at the actual position.
 
 Each cycle (`DriveGroup.cycle`): one RPDO per drive, one SYNC, then the SYNC-driven TPDOs.
+A real-time loop splits it (`send`, then `collect` at its next cycle): the drives answer
+while the loop sleeps, the same feedback the next cycle would have used, without the round
+trip in the cycle's time.
 
 canopen's traps, and what is done instead:
 
@@ -122,6 +125,11 @@ class DriveGroup:
         self._decode_s = 0.0
         self._waiting = 0  # TPDOs still to come in this cycle
         self.last_cost_s = math.nan  # controller time of the last cycle, without the wait
+        # from the last SYNC sent to its last TPDO in (NaN while one is missing)
+        self.round_trip_s = math.nan
+        self._pending = False  # a SYNC sent, its feedback not collected
+        self._sync_sent = 0.0  # perf_counter at that SYNC
+        self._send_cost_s = 0.0
         self.send_failures = 0  # cycles whose frames the bus refused
         self._send_error: str | None = None  # this cycle's, for supervision
         self._bus_checked: object = None  # the bus last checked for `TimesPeers`
@@ -216,29 +224,50 @@ class DriveGroup:
                                       f"range [{s.lower:g}, {s.upper:g}]; nothing sent")
 
     def cycle(self, targets: Sequence[float] | np.ndarray) -> Feedback:
-        """Send each drive its target (joint units), one SYNC, and collect the feedback.
+        """Send each drive its target (joint units), one SYNC, and collect the feedback:
+        `send` then `collect`.
 
         Targets are checked against the joint ranges before anything is sent. In fault the
         targets are ignored: every drive is quick-stopped with its target held.
         """
+        self.send(targets)
+        return self.collect()
+
+    def send(self, targets: Sequence[float] | np.ndarray) -> None:
+        """The first half of `cycle`: the targets and the SYNC sent, not waited on. The
+        TPDOs that SYNC asks for come in while the caller does something else (a real-time
+        loop: its sleep to the next deadline); `collect` takes them."""
         # plain floats: numpy scalars make every comparison and conversion below slower
         targets = targets.tolist() if isinstance(targets, np.ndarray) else list(targets)
         self.check_setpoints(targets)
         if not self.faulted:
             for d, value in zip(self.drives, targets, strict=True):
                 d.target = d.spec.to_counts(value)
-        return self._exchange(hold=False)
+        self._send(hold=False)
+
+    @property
+    def pending(self) -> bool:
+        """A SYNC was sent whose feedback is not collected yet."""
+        return self._pending
 
     def _exchange(self, hold: bool) -> Feedback:
         """One RPDO per drive, SYNC, wait for the TPDOs, supervise."""
-        faults: list[DriveFault] = []
-        t_start = time.perf_counter()
+        self._send(hold)
+        return self.collect()
+
+    def _send(self, hold: bool) -> None:
+        """One RPDO per drive and the SYNC. A SYNC still uncollected is collected first:
+        every SYNC's feedback is supervised."""
+        if self._pending:
+            self.collect()
+        t_start = self._sync_sent = time.perf_counter()
         with self._lock:
             for d in self.drives:
                 d.received = False
             self._waiting = len(self.drives)
             self._all_in.clear()
             self._decode_s = 0.0
+            self.round_trip_s = math.nan
         peer_s = 0.0
         try:
             bus = self.network.bus
@@ -264,6 +293,7 @@ class DriveGroup:
                     msg = d.rpdo_message
                     msg.data = d.rpdo[1].pack(d.controlword, d.target)
                     bus.send(msg)
+                self._sync_sent = time.perf_counter()
                 bus.send(self._sync)
             if peer0 is not None:
                 peer_s = bus.peer_s - peer0
@@ -272,17 +302,24 @@ class DriveGroup:
             # it: counted
             self.send_failures += 1
             self._send_error = self._send_error or f"send failed: {exc}"
-        t_sent = time.perf_counter()
-        self._all_in.wait(self.settings.feedback_timeout_ms / 1000.0)
+        self._pending = True
+        self._send_cost_s = time.perf_counter() - t_start - peer_s
+
+    def collect(self) -> Feedback:
+        """The second half of `cycle`: wait for the last SYNC's TPDOs, up to the feedback
+        timeout counted from the SYNC (already over when they came during the caller's own
+        wait), then supervise: the feedback, with this cycle's new faults."""
+        waited = time.perf_counter() - self._sync_sent
+        self._all_in.wait(max(0.0, self.settings.feedback_timeout_ms / 1000.0 - waited))
         t_back = time.perf_counter()
+        self._pending = False
         self._cycle += 1
         now = self._clock()
-        faults += self._supervise(now)
+        faults = self._supervise(now)
         fb = self._feedback(now, faults)
         # the feedback's decoding happened in the peers' time on a direct bus, in the wait
         # on a threaded one: added either way
-        self.last_cost_s = (t_sent - t_start - peer_s) + (time.perf_counter() - t_back) \
-            + self._decode_s
+        self.last_cost_s = self._send_cost_s + (time.perf_counter() - t_back) + self._decode_s
         return fb
 
     def _on_tpdo(self, d: _Drive, data: bytes) -> None:
@@ -297,6 +334,7 @@ class DriveGroup:
                 d.received = d.ever_received = True
                 self._waiting -= 1
                 if self._waiting == 0:
+                    self.round_trip_s = t0 - self._sync_sent
                     self._all_in.set()
             self._decode_s += time.perf_counter() - t0
 

@@ -19,6 +19,7 @@ import json
 import logging
 import signal
 import threading
+from array import array
 from pathlib import Path
 from typing import Any
 
@@ -196,7 +197,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             cycles = int(round(duration_s / period))
             freeze_heap()  # everything built so far lives for the whole run
             stats = FixedRateLoop(period, clock, capacity=cycles + 1).run(step, cycles)
-        report = _report(config, station, group, stats, feed, teleop, step.tip_error)
+            step.finish()
+        report = _report(config, station, group, stats, feed, teleop, step)
         report["interrupted"] = stop.is_set()
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -216,21 +218,27 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
 
 
 class _Step:
-    """One cycle of ``run``: the camera's frames in, the teleop polled, the station's step,
-    the drives' cycle, their feedback supervised. It ends the loop on SIGINT, and
+    """One cycle of ``run``: the feedback of the last cycle's SYNC collected (it came during
+    the sleep) and supervised, the camera's frames in, the teleop polled, the station's step,
+    the setpoints and the next SYNC sent, not waited on. It ends the loop on SIGINT, and
     `FAULT_STOP_S` after the first fault (the drives get the quick stop meanwhile; the
-    group's close confirms it, or finds the drives gone)."""
+    group's close confirms it, or finds the drives gone); `finish` collects the last SYNC's
+    feedback after the loop."""
 
     def __init__(self, station: Station, group: DriveGroup, fb, teleop, feed, clock,
                  stop: threading.Event) -> None:
         self.station, self.group, self.fb = station, group, fb
         self.teleop, self.feed, self.clock, self.stop = teleop, feed, clock, stop
         self.tip_error: list[float] = []  # the model's tip against the target, each cycle
+        self.round_trip_s = array("d")  # SYNC to the last TPDO, each cycle (NaN: missed)
         self.faulted_at: float | None = None  # the first fault, on the loop's clock
+        self._sent_t = 0.0  # the run's time of the cycle whose SYNC is pending
         self._log = logging.getLogger("endoservo.run")
 
     def __call__(self, k: int, t: float) -> bool:
         station = self.station
+        if self.group.pending:
+            self._collect()
         if self.feed is not None:
             self.feed.exchange(station, self.fb, t, self.clock.now)
         samples = self.teleop.poll(t)
@@ -239,9 +247,8 @@ class _Step:
                                        cycle.targets, strict=True):
             if n in samples:
                 self.tip_error.append(float(np.linalg.norm(m.tip(motor) - target)))
-        self.fb = self.group.cycle(cycle.setpoints)
-        for f in station.on_feedback(t, self.fb):
-            self._log.error("run: FAULT %s", f)
+        self.group.send(cycle.setpoints)
+        self._sent_t = t
         if station.faults:
             now = self.clock.now()
             if self.faulted_at is None:
@@ -249,6 +256,17 @@ class _Step:
             if now - self.faulted_at >= FAULT_STOP_S:
                 return False
         return not self.stop.is_set()
+
+    def finish(self) -> None:
+        """The last cycle's feedback, supervised like every other."""
+        if self.group.pending:
+            self._collect()
+
+    def _collect(self) -> None:
+        self.fb = self.group.collect()
+        self.round_trip_s.append(self.group.round_trip_s)
+        for f in self.station.on_feedback(self._sent_t, self.fb):
+            self._log.error("run: FAULT %s", f)
 
 
 def _interrupt_handler(stop: threading.Event):
@@ -273,15 +291,24 @@ def _teleop(kind: str, homes: dict, udp_port: int, script: str, period: float,
 
 
 def _report(config: Config, station: Station, group: DriveGroup, stats, feed, teleop,
-            tip_error: list[float]) -> dict[str, Any]:
+            step: _Step) -> dict[str, Any]:
     """``report.json`` of a run."""
+    tip_error = step.tip_error
+    trip = np.frombuffer(step.round_trip_s, dtype=float) * 1e6
+    trip = trip[np.isfinite(trip)]
     return {
         "bus": f"{config.bus.interface}:{config.bus.channel}",
         "camera_feedback": feed is not None,
         "camera": feed.report() if feed is not None else None,
         "loop": {"rate_hz": stats.rate_hz, "cycles": stats.cycles,
                  "overruns": stats.overruns, "cycle_compute_us": stats.compute_us,
-                 "jitter_us": stats.jitter_us},
+                 "jitter_us": stats.jitter_us,
+                 # SYNC sent to the last TPDO in: it runs while the loop sleeps, outside the
+                 # cycle's compute
+                 "feedback_round_trip_us": {
+                     "median": float(np.median(trip)) if trip.size else None,
+                     "p99": float(np.percentile(trip, 99)) if trip.size else None,
+                     "max": float(trip.max()) if trip.size else None}},
         "model_tip_vs_target_mm": {
             "median": float(np.median(tip_error)) if tip_error else None},
         "missed_feedback": group.missed_feedback,
@@ -294,6 +321,9 @@ def _report(config: Config, station: Station, group: DriveGroup, stats, feed, te
         "estimates_rejected_for_their_stamps": {
             n: c.rejected_stamps for n, c in zip(station.names, station.controllers,
                                                  strict=True)},
+        # cycles ruckig could not plan, braked instead
+        "smoothing_failures": {n: c.smoothing_failures for n, c in
+                               zip(station.names, station.controllers, strict=True)},
         "faults": [str(f) for f in station.faults]}
 
 
@@ -302,4 +332,9 @@ def _print_summary(report: dict[str, Any]) -> None:
     print(f"run: {lp['cycles']} cycles at {lp['rate_hz']:g} Hz, {lp['overruns']} overruns,"
           f" jitter median {lp['jitter_us']['median']:.0f} us (p99 "
           f"{lp['jitter_us']['p99']:.0f}); compute median "
-          f"{lp['cycle_compute_us']['median']:.0f} us; faults: {len(report['faults'])}")
+          f"{lp['cycle_compute_us']['median']:.0f} us; feedback round trip median "
+          f"{_us(lp['feedback_round_trip_us']['median'])}; faults: {len(report['faults'])}")
+
+
+def _us(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f} us"

@@ -55,13 +55,13 @@ class _Tap:
                         ("on_feedback", t_feedback)):
             monkeypatch.setattr(Station, name, f)
         self.sent: list[np.ndarray] = []  # what went to the drives, cycle by cycle
-        cycle = DriveGroup.cycle
+        send = DriveGroup.send  # (`cycle` sends through it)
 
-        def t_cycle(group, targets):
+        def t_send(group, targets):
             self.sent.append(np.array(targets, copy=True))
-            return cycle(group, targets)
+            return send(group, targets)
 
-        monkeypatch.setattr(DriveGroup, "cycle", t_cycle)
+        monkeypatch.setattr(DriveGroup, "send", t_send)
 
     def check_sent(self) -> None:
         """The drives got the station's setpoints, as they were, every cycle."""
