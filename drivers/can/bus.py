@@ -14,6 +14,7 @@ sends there and joins its group there only.
 
 from __future__ import annotations
 
+import collections
 import ipaddress
 import logging
 import socket
@@ -107,9 +108,52 @@ def open_bus(config: BusConfig, receive_own_messages: bool = False) -> can.BusAB
     except (OSError, can.CanError, ValueError, TypeError, ImportError) as exc:
         raise CanError(f"cannot open CAN bus {config.interface}:{config.channel}: {exc}") \
             from None
-    if config.interface == "udp_multicast" and not config.allow_non_loopback:
-        _keep_to_loopback(bus, config.channel)
+    if config.interface == "udp_multicast":
+        if not config.allow_non_loopback:
+            _keep_to_loopback(bus, config.channel)
+        _drop_own_echoes(bus)
     return bus
+
+
+class _OwnEchoes:
+    """A udp_multicast bus's own datagrams, dropped where they come back to it.
+
+    Every member of the group gets every datagram, its sender too (python-can's bus does not
+    filter them: ``receive_own_messages`` is not implemented). The controller's own RPDOs and
+    SYNC came back to its receive thread, each unpacked and dispatched for nothing, and that
+    thread took the interpreter from the loop for them in the middle of its sends. The
+    datagrams a bus sent (its bytes: each carries its own timestamp) are remembered, the last
+    `KEEP`, and the first copy of each that comes back is dropped before it is unpacked."""
+
+    KEEP = 256
+
+    def __init__(self, multicast) -> None:
+        self._send, self._recv = multicast.send, multicast.recv
+        self._order: collections.deque[bytes] = collections.deque()
+        self._sent: set[bytes] = set()
+        self.dropped = 0
+        multicast.send, multicast.recv = self.send, self.recv
+
+    def send(self, data: bytes, timeout: float | None = None) -> None:
+        if len(self._order) >= self.KEEP:
+            self._sent.discard(self._order.popleft())
+        self._order.append(data)
+        self._sent.add(data)
+        self._send(data, timeout)
+
+    def recv(self, timeout: float | None = None):
+        got = self._recv(timeout)
+        if got is not None and got[0] in self._sent:
+            self._sent.discard(got[0])
+            self.dropped += 1
+            return None  # python-can's recv waits on for the time left
+        return got
+
+
+def _drop_own_echoes(bus: can.BusABC) -> None:
+    multicast = getattr(bus, "_multicast", None)
+    if callable(getattr(multicast, "send", None)) and callable(getattr(multicast, "recv", None)):
+        bus.own_echoes = _OwnEchoes(multicast)  # type: ignore[attr-defined]
 
 
 def _keep_to_loopback(bus: can.BusABC, group: str) -> None:

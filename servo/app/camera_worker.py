@@ -135,6 +135,10 @@ def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, st
     """The worker process: frames in, estimates out, until ``stop`` or a camera error."""
     import cv2
 
+    from servo.realtime import behind_the_loop
+
+    behind_the_loop()
+
     from drivers.camera import CameraError, open_camera
 
     from .images import ImagePipeline, annotate

@@ -19,6 +19,7 @@ import json
 import logging
 import signal
 import threading
+import time
 from array import array
 from pathlib import Path
 from typing import Any
@@ -35,15 +36,20 @@ from servo.clock import RealClock
 from servo.config import Config, format_config
 from servo.errors import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
 from servo.loop import FixedRateLoop
+from servo.realtime import freeze_heap, realtime_priority, short_switch_interval
 from servo.record.recording import RunRecording
 from servo.station import Station
 from servo.supervisor import ServoState
 
 from .camera_worker import CameraWorker, WorkerDropped, WorkerFailure, WorkerFrame
-from .realtime import freeze_heap, short_switch_interval
 
 SILENT_S = 1.0  # a camera that has given no frame this long is said to be silent
 FAULT_STOP_S = 0.1  # cycles after the first fault, the quick stop on the bus, before the end
+# a cycle's parts, as the report times them: the last SYNC's feedback collected and
+# supervised, the camera's results taken and the prediction given, the teleop polled, the
+# station's step, the setpoints and the SYNC sent
+PHASES = ("feedback", "camera", "teleop", "station", "send")
+TIP_EVERY = 10  # cycles between the samples of the model's tip against the target
 
 
 class CameraFeed:
@@ -161,6 +167,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     if camera_spec != "off":
         open_camera(camera_spec).close()
     realtime = contextlib.ExitStack()
+    # before any thread is made: they inherit it
+    scheduling = realtime_priority(config.servo.realtime_priority, "run")
     realtime.enter_context(short_switch_interval())  # the CAN and telemetry threads
     network = connect_network(open_bus(config.bus))
     group = DriveGroup(network, list(config.drives), config.can, clock=clock.now)
@@ -200,6 +208,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             step.finish()
         report = _report(config, station, group, stats, feed, teleop, step)
         report["interrupted"] = stop.is_set()
+        report["loop"]["scheduling"] = scheduling
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             (out_dir / "report.json").write_text(json.dumps(report, indent=2))
@@ -229,26 +238,43 @@ class _Step:
                  stop: threading.Event) -> None:
         self.station, self.group, self.fb = station, group, fb
         self.teleop, self.feed, self.clock, self.stop = teleop, feed, clock, stop
-        self.tip_error: list[float] = []  # the model's tip against the target, each cycle
+        # each instrument's motors and target, every `TIP_EVERY` cycles while commanded
+        self.tip_pairs = tuple(array("d") for _ in station.names)
         self.round_trip_s = array("d")  # SYNC to the last TPDO, each cycle (NaN: missed)
+        # each cycle's time in its parts, `PHASES`
+        self.phases_s = tuple(array("d") for _ in PHASES)
         self.faulted_at: float | None = None  # the first fault, on the loop's clock
         self._sent_t = 0.0  # the run's time of the cycle whose SYNC is pending
         self._log = logging.getLogger("endoservo.run")
 
     def __call__(self, k: int, t: float) -> bool:
-        station = self.station
+        station, clock = self.station, time.perf_counter
+        t0 = clock()
         if self.group.pending:
             self._collect()
+        t1 = clock()
         if self.feed is not None:
             self.feed.exchange(station, self.fb, t, self.clock.now)
+        t2 = clock()
         samples = self.teleop.poll(t)
+        t3 = clock()
         cycle = station.step(t, samples, self.fb)
-        for n, m, motor, target in zip(station.names, station.models, cycle.motor,
-                                       cycle.targets, strict=True):
-            if n in samples:
-                self.tip_error.append(float(np.linalg.norm(m.tip(motor) - target)))
+        if k % TIP_EVERY == 0:  # the report's model tip against the target, from these
+            for i, (n, motor, target) in enumerate(zip(station.names, cycle.motor,
+                                                       cycle.targets, strict=True)):
+                if n in samples:
+                    self.tip_pairs[i].extend(motor)
+                    self.tip_pairs[i].extend(target)
+        t4 = clock()
         self.group.send(cycle.setpoints)
         self._sent_t = t
+        t5 = clock()
+        phases = self.phases_s
+        phases[0].append(t1 - t0)
+        phases[1].append(t2 - t1)
+        phases[2].append(t3 - t2)
+        phases[3].append(t4 - t3)
+        phases[4].append(t5 - t4)
         if station.faults:
             now = self.clock.now()
             if self.faulted_at is None:
@@ -293,7 +319,9 @@ def _teleop(kind: str, homes: dict, udp_port: int, script: str, period: float,
 def _report(config: Config, station: Station, group: DriveGroup, stats, feed, teleop,
             step: _Step) -> dict[str, Any]:
     """``report.json`` of a run."""
-    tip_error = step.tip_error
+    tip_error = [float(np.linalg.norm(m.tip(pair[:3]) - pair[3:]))
+                 for m, pairs in zip(station.models, step.tip_pairs, strict=True)
+                 for pair in np.frombuffer(pairs, dtype=float).reshape(-1, 6)]
     trip = np.frombuffer(step.round_trip_s, dtype=float) * 1e6
     trip = trip[np.isfinite(trip)]
     return {
@@ -308,7 +336,11 @@ def _report(config: Config, station: Station, group: DriveGroup, stats, feed, te
                  "feedback_round_trip_us": {
                      "median": float(np.median(trip)) if trip.size else None,
                      "p99": float(np.percentile(trip, 99)) if trip.size else None,
-                     "max": float(trip.max()) if trip.size else None}},
+                     "max": float(trip.max()) if trip.size else None},
+                 # the cycle's compute in its parts (`PHASES`), median and p99
+                 "phases_us": {name: _summary(values) for name, values in
+                               zip(PHASES, step.phases_s, strict=True)}},
+        # sampled every TIP_EVERY cycles, after the run
         "model_tip_vs_target_mm": {
             "median": float(np.median(tip_error)) if tip_error else None},
         "missed_feedback": group.missed_feedback,
@@ -334,6 +366,13 @@ def _print_summary(report: dict[str, Any]) -> None:
           f"{lp['jitter_us']['p99']:.0f}); compute median "
           f"{lp['cycle_compute_us']['median']:.0f} us; feedback round trip median "
           f"{_us(lp['feedback_round_trip_us']['median'])}; faults: {len(report['faults'])}")
+
+
+def _summary(values_s: array) -> dict[str, float | None]:
+    v = np.frombuffer(values_s, dtype=float) * 1e6
+    if not v.size:
+        return {"median": None, "p99": None}
+    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
 
 
 def _us(value: float | None) -> str:

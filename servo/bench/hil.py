@@ -66,9 +66,17 @@ def soak(config: Config, case: Soak, duration_s: float = SOAK_S) -> dict:
             "compute_median_us": loop.get("cycle_compute_us", {}).get("median", float("nan")),
             "compute_p99_us": loop.get("cycle_compute_us", {}).get("p99", float("nan")),
             "jitter_p99_us": loop.get("jitter_us", {}).get("p99", float("nan")),
+            "round_trip_median_us": _or_nan(loop.get("feedback_round_trip_us", {})
+                                            .get("median")),
+            "round_trip_p99_us": _or_nan(loop.get("feedback_round_trip_us", {}).get("p99")),
+            "missed_feedback": rep.get("missed_feedback"),
             "camera_frames": cam.get("frames"),
             "camera_valid": cam.get("estimates_valid_fraction"),
             "first_fault": (rep.get("faults") or [""])[0]}
+
+
+def _or_nan(value: float | None) -> float:
+    return float("nan") if value is None else float(value)
 
 
 def _meets(row: dict) -> bool:

@@ -26,6 +26,9 @@ class ServoConfig:
     motion: MotionLimits  # velocity, acceleration, jerk, margins (the range: the instrument's)
     supervisor: SupervisorSettings
     rate_hz: float = 250.0
+    # SCHED_FIFO at this priority for run's and drives-sim's processes; 0: the system's
+    # ordinary scheduling
+    realtime_priority: int = 0
 
 
 @dataclass(frozen=True)

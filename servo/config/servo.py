@@ -25,6 +25,12 @@ SERVO_KEYS = (
     Key("rate_hz", "Hz", "the control rate: the loop's cycle, the SYNC on the bus and one "
         "setpoint per drive; earlier releases' `[can] cycle_rate_hz` is refused with a line "
         "naming this key", "rate_hz", lo=1, hi=2000),
+    Key("realtime_priority", "", "1–98: `run` and `drives-sim` run their processes "
+        "(the loop, the CAN receive threads) under SCHED_FIFO at this priority, their side "
+        "processes (the camera's estimator, the recording, the simulated endoscope) at the "
+        "ordinary one behind them; needs CAP_SYS_NICE or an rtprio limit, else a warning "
+        "and the ordinary scheduling. 0: the ordinary scheduling",
+        "realtime_priority", kind="integer", lo=0, hi=98),
     Key("law", "", '`"ibvs"`: the image error of A, B, C through the image Jacobian; `"tip"`: '
         "the tip error through the 3×3 tip Jacobian", "law.kind", kind="choice",
         choices=tuple(k.value for k in LawKind)),

@@ -26,6 +26,9 @@ def serve(conn, status, out_dir: str, names: list[str], config_text: str, metada
     """The writer process: batches in, files out, until `Close` (or the run is gone). When
     ``hold``, the batches are kept as they came until the release (or the pipe's end, or
     ``hold_max_bytes``), then written in order."""
+    from servo.realtime import behind_the_loop
+
+    behind_the_loop()
     writer = None
     try:
         writer = _Writer(Path(out_dir), names, config_text, metadata, fps, start_ns)
