@@ -51,13 +51,17 @@ def freeze_heap() -> None:
     gc.freeze()
 
 
-def realtime_priority(priority: int, who: str) -> str:
-    """This process under SCHED_FIFO at ``priority`` (1-98; 0: left as it is). Returns how
-    it is scheduled, for the report; a refusal of the system is a warning, not an error:
-    the run goes on at the ordinary priority (its supervision does not depend on timing it
-    cannot get, only its overruns do)."""
+@contextlib.contextmanager
+def realtime_priority(priority: int, who: str) -> Iterator[str]:
+    """This process under SCHED_FIFO at ``priority`` (1-98; 0: left as it is) while the
+    context lasts, its scheduling before restored at the end. Yields how it is scheduled,
+    for the report. A refusal of the system is a warning, not an error: the run goes on at
+    the ordinary priority (its supervision does not depend on timing it cannot get, only
+    its overruns do)."""
     if priority <= 0:
-        return "ordinary"
+        yield "ordinary"
+        return
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
         # (the processes it starts begin at the ordinary scheduling: SCHED_RESET_ON_FORK)
         os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
@@ -67,8 +71,13 @@ def realtime_priority(priority: int, who: str) -> str:
         logging.getLogger("endoservo.realtime").warning(
             "%s: SCHED_FIFO priority %d refused (%s; it needs CAP_SYS_NICE or an rtprio "
             "limit): the ordinary scheduling", who, priority, why)
-        return f"ordinary (SCHED_FIFO {priority} refused: {why})"
-    return f"SCHED_FIFO {priority}"
+        yield f"ordinary (SCHED_FIFO {priority} refused: {why})"
+        return
+    try:
+        yield f"SCHED_FIFO {priority}"
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, before[0], before[1])
 
 
 def behind_the_loop() -> None:

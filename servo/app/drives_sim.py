@@ -35,7 +35,12 @@ def main(config: Config, start_server: bool, log_path=None, camera_port: int | N
         signal.signal(sig, lambda *_: stop.set())
     # before any thread is made (they inherit it); the server's process starts at the
     # ordinary one
-    realtime_priority(config.servo.realtime_priority, "drives-sim")
+    with realtime_priority(config.servo.realtime_priority, "drives-sim"):
+        return _serve(config, stop, start_server, log_path, camera_port, truth_path)
+
+
+def _serve(config: Config, stop: threading.Event, start_server: bool, log_path,
+           camera_port: int | None, truth_path) -> int:
     server = None
     if start_server:
         if config.bus.interface != "remote":

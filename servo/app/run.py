@@ -168,7 +168,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
         open_camera(camera_spec).close()
     realtime = contextlib.ExitStack()
     # before any thread is made: they inherit it
-    scheduling = realtime_priority(config.servo.realtime_priority, "run")
+    scheduling = realtime.enter_context(realtime_priority(config.servo.realtime_priority,
+                                                          "run"))
     realtime.enter_context(short_switch_interval())  # the CAN and telemetry threads
     network = connect_network(open_bus(config.bus))
     group = DriveGroup(network, list(config.drives), config.can, clock=clock.now)

@@ -561,6 +561,61 @@ def test_a_udp_multicast_bus_stays_on_the_loopback():
         b.shutdown()
 
 
+def test_a_udp_multicast_bus_does_not_hear_its_own_frames_as_a_can_controller_would_not():
+    import can
+
+    from drivers.can.bus import BusConfig, open_bus
+
+    config = BusConfig("udp_multicast", "239.74.163.2", options=(("port", 43198),))
+    a, b = open_bus(config), open_bus(config)
+    try:
+        for k in range(3):
+            a.send(can.Message(arbitration_id=0x200 + k, data=bytes([k]), is_extended_id=False))
+        b.send(can.Message(arbitration_id=0x181, data=b"\x07", is_extended_id=False))
+        heard_by_a = [a.recv(0.3) for _ in range(2)]
+        heard_by_b = [b.recv(0.3) for _ in range(4)]
+        # a hears b's frame and nothing of its own; b hears a's three and not its own
+        assert [m.arbitration_id for m in heard_by_a if m is not None] == [0x181]
+        assert [m.arbitration_id for m in heard_by_b if m is not None] == [0x200, 0x201, 0x202]
+        assert a.own_echoes.dropped == 3 and b.own_echoes.dropped == 1
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_split_cycle_collects_the_same_feedback_after_the_callers_wait(make_rig, config):
+    # the real-time loop's way: send, sleep to the next deadline, collect
+    rig = make_rig(direct=False)  # the threaded virtual bus: the answers come meanwhile
+    fb = rig.group.start()
+    for _ in range(20):
+        rig.group.send(fb.positions + 0.01)
+        assert rig.group.pending
+        time.sleep(config.can.period_s)
+        t0 = time.perf_counter()
+        fb = rig.group.collect()
+        waited = time.perf_counter() - t0
+        assert not rig.group.pending and fb.fresh.all() and not fb.faults
+        assert 0 < rig.group.round_trip_s < config.can.period_s + 0.05
+        assert waited < 0.002  # it had come: nothing left to wait for
+    # a drive that stays silent: the wait ends at the feedback timeout counted from the SYNC,
+    # the caller's own wait included
+    rig.bank.drive(6).drop_tpdo_probability = 1.0
+    rig.group.send(fb.positions)
+    time.sleep(0.010)
+    t0 = time.perf_counter()
+    fb = rig.group.collect()
+    waited = time.perf_counter() - t0
+    timeout = config.can.feedback_timeout_ms / 1000.0
+    assert not fb.fresh[-1] and fb.fresh[:-1].all() and math.isnan(rig.group.round_trip_s)
+    assert timeout - 0.010 - 0.003 < waited < timeout - 0.010 + 0.010
+    # and a SYNC left uncollected is collected (supervised) before the next one is sent
+    rig.group.send(fb.positions)
+    missed = rig.group.missed_feedback
+    rig.group.send(fb.positions)
+    assert rig.group.missed_feedback == missed + 1
+    rig.group.collect()
+
+
 @pytest.mark.parametrize("index, sub, kept, said", [
     (0x1A00, 2, 0x60620020, "entry 2 is 0x60620020, written 0x60640020"),  # its own object
     (0x1A00, 0, 2, "2 objects mapped, written 3"),  # a shorter, fixed mapping

@@ -2,6 +2,7 @@
 drives in `endoservo drives-sim`, the drive client here, paced by the wall clock."""
 
 import math
+import re
 import signal
 import socket
 import subprocess
@@ -24,16 +25,30 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def hil_config(tmp_path, heartbeat_timeout_ms: float | None = None):
-    """configs/hil.toml on a free loopback port, written to ``tmp_path``: (path, config);
-    with ``heartbeat_timeout_ms`` the heartbeat timeout replaced."""
+def hil_config(tmp_path, heartbeat_timeout_ms: float | None = None,
+               transport: str = "remote", realtime_priority: int = 0):
+    """configs/hil.toml on a free loopback port of ``transport`` ("remote": a
+    python-can-remote server's channel; "udp_multicast": hil.toml's own group), written to
+    ``tmp_path``: (path, config); with ``heartbeat_timeout_ms`` the heartbeat timeout
+    replaced. ``realtime_priority``: 0 here unless a test asks (the tests are about the
+    path, and a test calling ``run`` in its own process would keep the policy's threads)."""
     text = (ROOT / "configs" / "hil.toml").read_text()
     if heartbeat_timeout_ms is not None:
         text = text.replace("heartbeat_timeout_ms = 125.0",
                             f"heartbeat_timeout_ms = {heartbeat_timeout_ms}")
     eds = (ROOT / "configs" / "drives" / "endoservo_csp_drive.eds").as_posix()
-    text = text.replace("ws://127.0.0.1:54701/", f"ws://127.0.0.1:{_free_port()}/")
     text = text.replace('eds = "drives/endoservo_csp_drive.eds"', f'eds = "{eds}"')
+    text, n = re.subn(r"(?m)^realtime_priority = \d+", f"realtime_priority = {realtime_priority}",
+                      text)
+    assert n == 1
+    port = _free_port()
+    if transport == "remote":
+        text, n = re.subn(r'(?m)^interface = "udp_multicast"(.*)\nchannel = "[^"]*"',
+                          f'interface = "remote"\\1\nchannel = "ws://127.0.0.1:{port}/"', text)
+        text = re.sub(r"(?m)^\[can\.options\].*\nport = \d+.*\n", "", text)
+    else:
+        text, n = re.subn(r"(?m)^port = 43113", f"port = {port}", text)
+    assert n == 1, "configs/hil.toml's [can] is not as this fixture expects"
     path = tmp_path / "hil.toml"
     path.write_text(text)
     return path, load_config(path)

@@ -259,3 +259,11 @@ def test_a_config_for_images_alone_needs_no_eds(tmp_path):
     assert load_config(path).camera.model == "fisheye"
     with pytest.raises(ConfigError, match="no such file"):
         load_config(path, drives=True)
+
+
+@pytest.mark.parametrize("value", [99, -1, 2.5, True, "20"])
+def test_a_realtime_priority_outside_0_to_98_is_a_config_error(value):
+    data = _data()
+    data["servo"]["realtime_priority"] = value
+    assert _errors(data) == [f"bad.toml: servo.realtime_priority = {value!r}: expected an "
+                             "integer in [0, 98]"]

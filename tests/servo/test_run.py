@@ -37,6 +37,17 @@ def test_run_follows_the_script_in_real_time(hil, tmp_path, host_stalls):  # noq
                                                                     host_stalls.intervals)
     assert rep["loop"]["cycles"] == 750
     assert rep["loop"]["jitter_us"]["median"] < 1000  # real time, on its deadlines
+    # the cycle's parts, each timed, within its compute; the round trip outside it (it ran
+    # while the loop slept), and the scheduling the config asked for (the fixture: none)
+    loop = rep["loop"]
+    parts = loop["phases_us"]
+    assert set(parts) == {"feedback", "camera", "teleop", "station", "send"}
+    assert all(0 <= p["median"] <= p["p99"] for p in parts.values())
+    assert sum(p["median"] for p in parts.values()) <= 1.2 * loop["cycle_compute_us"]["p99"]
+    assert parts["camera"]["median"] < 5  # no camera: nothing but the check
+    assert 0 < loop["feedback_round_trip_us"]["median"] <= loop["feedback_round_trip_us"]["p99"]
+    assert loop["scheduling"] == "ordinary"
+    assert rep["smoothing_failures"] == {"left": 0, "right": 0}
     assert rep["model_tip_vs_target_mm"]["median"] < 0.5
     assert set(rep["states"].values()) == {"servoing"}
     # the telemetry of the real-time path (a CAN log only when the config asks for one)
@@ -315,13 +326,7 @@ def test_run_stops_the_drives_and_reports_when_signalled(hil_parts, tmp_path, si
 def test_run_over_udp_multicast_between_processes(tmp_path, no_gc_pauses):
     """The other cross-process transport: python-can's udp_multicast, kept to 127.0.0.1,
     no server; drives-sim and run find each other by the group and the port."""
-    import random
-
-    path, _ = hil_config(tmp_path, heartbeat_timeout_ms=500.0)
-    text = path.read_text().replace('interface = "remote"', 'interface = "udp_multicast"')
-    text = re.sub(r'channel = "ws://127\.0\.0\.1:\d+/"', 'channel = "239.74.163.2"', text)
-    text += f"\n[can.options]\nport = {random.randint(40000, 60000)}\n"
-    path.write_text(text)
+    path, _ = hil_config(tmp_path, heartbeat_timeout_ms=500.0, transport="udp_multicast")
     drives = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim", "--config",
                                str(path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True)
