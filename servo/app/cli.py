@@ -21,7 +21,7 @@ from drivers.teleop.base import TeleopError
 from estimator.calibration.errors import CalibrationError
 from servo.app.parser import parser
 from servo.app.progress import end_bar_line, progress_bar
-from servo.config import ConfigError, format_config, load_config
+from servo.config import ConfigError, default_config_path, format_config, load_config
 from servo.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, InputError
 from servo.loop import MAX_DURATION_S
 
@@ -139,6 +139,10 @@ def _main(args) -> int:
                 args.what not in ("estimator", "images"):
             return _fail(f"--frames applies to bench estimator and bench images, not to "
                          f"bench {args.what}")
+        if args.command == "bench" and args.what == "hil" and args.config is None:
+            # its targets are the shipped HIL config's (its transport, its priority)
+            hil = default_config_path().with_name("hil.toml")
+            args.config = str(hil) if hil.is_file() else None
         config = load_config(args.config, drives=_drives_up(args))
         return _WITH_CONFIG[args.command](args, config)
     except ConfigError as exc:

@@ -5,8 +5,10 @@ Cases: each cross-process transport (python-can-remote, python-can's udp_multica
 127.0.0.1) with the simulated endoscope streamed to ``run`` at 250 Hz, and without the
 camera at 500 Hz (the stretch figure). The heartbeat timeout is the config's own. Each
 row: faults, overruns (share of the cycles), cycle compute median and p99, start jitter p99,
-the camera's frames and valid fraction; against the targets of the real-time path (0
-faults, overruns <= 0.5 %, compute median <= 1 ms, jitter p99 <= 1 ms).
+the camera's frames and valid fraction, the drives' round trip (SYNC to the last TPDO,
+outside the cycle's compute); against the targets of the real-time path (0 faults, overruns
+<= 0.5 %, compute median <= 1 ms, jitter p99 <= 1 ms). Without ``--config`` the shipped
+``configs/hil.toml`` (its ``realtime_priority`` included), the bus replaced by each case's.
 """
 
 from __future__ import annotations
@@ -70,6 +72,7 @@ def soak(config: Config, case: Soak, duration_s: float = SOAK_S) -> dict:
                                             .get("median")),
             "round_trip_p99_us": _or_nan(loop.get("feedback_round_trip_us", {}).get("p99")),
             "missed_feedback": rep.get("missed_feedback"),
+            "scheduling": loop.get("scheduling", "-"),
             "camera_frames": cam.get("frames"),
             "camera_valid": cam.get("estimates_valid_fraction"),
             "first_fault": (rep.get("faults") or [""])[0]}
@@ -85,15 +88,18 @@ def _meets(row: dict) -> bool:
 
 
 def print_table(rows: list[dict], duration_s: float) -> None:
-    print(f"\n{duration_s:g} s per case, run against drives-sim on 127.0.0.1")
+    print(f"\n{duration_s:g} s per case, run against drives-sim on 127.0.0.1; scheduling: "
+          f"{rows[0]['scheduling'] if rows else '-'}")
     print(f"{'transport':<15}{'camera':>8}{'Hz':>6}{'faults':>8}{'overruns':>10}"
-          f"{'compute med':>13}{'p99':>9}{'jitter p99':>12}{'frames':>8}  targets")
+          f"{'compute med':>13}{'p99':>9}{'jitter p99':>12}{'round trip':>12}{'p99':>9}"
+          f"{'frames':>8}  targets")
     for r in rows:
         frames = "-" if r["camera_frames"] is None else str(r["camera_frames"])
         print(f"{r['transport']:<15}{'yes' if r['camera'] else 'no':>8}{r['rate_hz']:>6.0f}"
               f"{r['faults']:>8}{r['overruns_percent']:>9.2f}%{r['compute_median_us']:>11.0f}us"
-              f"{r['compute_p99_us']:>7.0f}us{r['jitter_p99_us']:>10.0f}us{frames:>8}  "
-              f"{'met' if _meets(r) else 'MISSED'}")
+              f"{r['compute_p99_us']:>7.0f}us{r['jitter_p99_us']:>10.0f}us"
+              f"{r['round_trip_median_us']:>10.0f}us{r['round_trip_p99_us']:>7.0f}us"
+              f"{frames:>8}  {'met' if _meets(r) else 'MISSED'}")
         if r["first_fault"]:
             print(f"  first fault: {r['first_fault']}")
     print(f"\ntargets: 0 faults, overruns <= {TARGETS['overruns_percent']:g} %, compute median "
