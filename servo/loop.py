@@ -46,13 +46,14 @@ class FixedRateLoop:
         self.clock = clock
         self._compute = np.zeros(capacity)
         self._jitter = np.zeros(capacity)
+        self.start = float("nan")  # the clock's time of the first deadline (t = 0)
         self.cycles = 0
         self.overruns = 0
         self.skipped = 0
 
     def run(self, step: Callable[[int, float], bool], cycles: int) -> LoopStats:
         period, clock = self.period_s, self.clock
-        start = clock.now()
+        start = self.start = clock.now()
         k = 0
         while self.cycles < cycles:
             due = start + k * period

@@ -205,11 +205,14 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             step = _Step(station, group, fb, teleop, feed, clock, stop)
             cycles = int(round(duration_s / period))
             freeze_heap()  # everything built so far lives for the whole run
-            stats = FixedRateLoop(period, clock, capacity=cycles + 1).run(step, cycles)
+            loop = FixedRateLoop(period, clock, capacity=cycles + 1)
+            stats = loop.run(step, cycles)
             step.finish()
         report = _report(config, station, group, stats, feed, teleop, step)
         report["interrupted"] = stop.is_set()
         report["loop"]["scheduling"] = scheduling
+        # the monotonic time of t = 0: a camera's capture stamps in the run's time
+        report["loop"]["origin_monotonic_s"] = loop.start
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             (out_dir / "report.json").write_text(json.dumps(report, indent=2))

@@ -32,7 +32,9 @@ def _rms(e: np.ndarray) -> dict:
             "3d": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))}
 
 
-def _continuous(t: np.ndarray, script) -> np.ndarray:
+def steady_part(t: np.ndarray, script) -> np.ndarray:
+    """Where tracking is scored: after the script's hold and a second more, and not in the
+    `EXCLUDE_AFTER_STEP_S` after a step of the target."""
     mask = t >= script.hold_s + 1.0
     for ts, _ in script.step_events:
         mask &= ~((t >= ts) & (t < ts + EXCLUDE_AFTER_STEP_S))
@@ -70,7 +72,7 @@ def report(config: Config, closed: SimRun, open_loop: SimRun | None) -> dict:
         script = closed.scripts.get(name)  # None: never commanded (it held)
         true, target = closed.log.true[:, i], closed.log.target[:, i]
         mask = np.zeros(len(t), bool) if script is None else \
-            _continuous(t, script) & np.all(np.isfinite(target), axis=1)
+            steady_part(t, script) & np.all(np.isfinite(target), axis=1)
         err = true[mask] - target[mask]
         est = [e.tip - e.true_tip for e in closed.estimates if e.instrument == i and e.valid]
         all_est = [e for e in closed.estimates if e.instrument == i]

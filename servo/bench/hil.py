@@ -26,10 +26,12 @@ from servo.config import Config
 from servo.errors import EXIT_FAULT, EXIT_OK
 
 from .pair import drives_sim
+from .tracking import hil_tracking, lockstep_tracking
 
 __all__ = ["CASES", "Soak", "main", "soak"]
 
 SOAK_S = 60.0
+TRACKING_RATIO = 1.2  # over HIL within 20 % of the lockstep simulation's tracking
 TARGETS = {"overruns_percent": 0.5, "compute_median_us": 1000.0, "jitter_p99_us": 1000.0}
 
 
@@ -48,17 +50,29 @@ def soak(config: Config, case: Soak, duration_s: float = SOAK_S) -> dict:
     """One case: the pair started, ``run`` for ``duration_s``, its report read."""
     config = dataclasses.replace(config, servo=dataclasses.replace(config.servo,
                                                                    rate_hz=case.rate_hz))
-    with drives_sim(config, case.transport, camera=case.camera) as pair, \
-            tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "run"
-        found = re.search(r"camera on (stream://127\.0\.0\.1:\d+)", pair.first_line)
-        camera = ["--camera", found.group(1)] if found else []
-        ran = subprocess.run([sys.executable, "-m", "servo.app.cli", "run", "--config",
-                              str(pair.path), "--duration-s", str(duration_s), "--out",
-                              str(out), *camera], capture_output=True, text=True,
-                             timeout=duration_s * 4 + 60)
-        rep = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() \
-            else {}
+    with tempfile.TemporaryDirectory() as tmp:
+        truth = Path(tmp) / "truth.csv"
+        with drives_sim(config, case.transport, camera=case.camera, truth=truth) as pair:
+            ran, rep = _run(pair, Path(tmp) / "run", duration_s)
+        tracking = hil_tracking(Path(tmp) / "run", truth, config) \
+            if case.camera and ran.returncode == 0 and truth.is_file() else {}
+    return _row(case, ran, rep, tracking)
+
+
+def _run(pair, out: Path, duration_s: float) -> tuple[subprocess.CompletedProcess, dict]:
+    """``run`` against the pair (on its camera when it streams one): its exit, its report."""
+    found = re.search(r"camera on (stream://127\.0\.0\.1:\d+)", pair.first_line)
+    camera = ["--camera", found.group(1)] if found else []
+    ran = subprocess.run([sys.executable, "-m", "servo.app.cli", "run", "--config",
+                          str(pair.path), "--duration-s", str(duration_s), "--out", str(out),
+                          *camera], capture_output=True, text=True,
+                         timeout=duration_s * 4 + 60)
+    report = out / "report.json"
+    return ran, json.loads(report.read_text()) if report.is_file() else {}
+
+
+def _row(case: Soak, ran: subprocess.CompletedProcess, rep: dict,
+         tracking: dict[str, float]) -> dict:
     loop = rep.get("loop", {})
     cycles = loop.get("cycles", 0)
     cam = rep.get("camera") or {}
@@ -75,7 +89,8 @@ def soak(config: Config, case: Soak, duration_s: float = SOAK_S) -> dict:
             "scheduling": loop.get("scheduling", "-"),
             "camera_frames": cam.get("frames"),
             "camera_valid": cam.get("estimates_valid_fraction"),
-            "first_fault": (rep.get("faults") or [""])[0]}
+            "first_fault": (rep.get("faults") or [""])[0],
+            "tracking_rms_mm": tracking}
 
 
 def _or_nan(value: float | None) -> float:
@@ -107,6 +122,25 @@ def print_table(rows: list[dict], duration_s: float) -> None:
           f"{TARGETS['jitter_p99_us']:g} us")
 
 
+def print_tracking(rows: list[dict], lockstep: dict[str, float], duration_s: float) -> None:
+    names = list(lockstep)
+    print(f"\ntip tracking RMS 3d [mm], script eight, {duration_s:g} s, the camera closing the "
+          f"loop ({', '.join(names)}):")
+    print(f"  lockstep simulation: {' / '.join(f'{lockstep[n]:.3f}' for n in names)}")
+    for r in rows:
+        if not r["camera"]:
+            continue
+        got = r["tracking_rms_mm"]
+        if not got:
+            print(f"  over HIL, {r['transport']}: no figure (the run failed)")
+            continue
+        ratio = max(got[n] / lockstep[n] for n in names)
+        print(f"  over HIL, {r['transport']}: "
+              f"{' / '.join(f'{got[n]:.3f}' for n in names)}  (worst {ratio:.2f}x the "
+              f"lockstep's; target <= {TRACKING_RATIO:g}x)  "
+              f"{'met' if ratio <= TRACKING_RATIO else 'MISSED'}")
+
+
 def main(config: Config, as_json: bool, duration_s: float = SOAK_S) -> int:
     log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
     log(f"endoservo bench hil: {len(CASES)} cases of {duration_s:g} s, config {config.source}")
@@ -115,8 +149,11 @@ def main(config: Config, as_json: bool, duration_s: float = SOAK_S) -> int:
         log(f"  {case.transport}, camera {'on' if case.camera else 'off'}, "
             f"{case.rate_hz:g} Hz ...")
         rows.append(soak(config, case, duration_s))
+    log(f"  the lockstep simulation of the same config and script, {duration_s:g} s ...")
+    lockstep = lockstep_tracking(config, duration_s)
     if as_json:
-        print(json.dumps(rows, indent=2))
+        print(json.dumps({"cases": rows, "lockstep_tracking_rms_mm": lockstep}, indent=2))
     else:
         print_table(rows, duration_s)
+        print_tracking(rows, lockstep, duration_s)
     return EXIT_OK if all(r["exit"] in (0, 3) for r in rows) else EXIT_FAULT

@@ -53,11 +53,12 @@ class Pair:
 
 
 @contextlib.contextmanager
-def drives_sim(config: Config, transport: str, camera: bool = False) -> Iterator[Pair]:
+def drives_sim(config: Config, transport: str, camera: bool = False,
+               truth: Path | None = None) -> Iterator[Pair]:
     """``config`` on a fresh `loopback_bus`, written to a temporary file (``Pair.path``,
     for ``run`` too), the remote server started when the transport needs one, and
-    drives-sim running on it (streaming its camera with ``camera``); all stopped on
-    leaving."""
+    drives-sim running on it (streaming its camera with ``camera``, each frame's true tips
+    written to ``truth``); all stopped on leaving."""
     config = dataclasses.replace(config, bus=loopback_bus(transport, config.bus.bitrate))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "hil.toml"
@@ -65,7 +66,8 @@ def drives_sim(config: Config, transport: str, camera: bool = False) -> Iterator
         server = RemoteServer(config.bus).start() if transport == "remote" else None
         drives = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "drives-sim",
                                    "--config", str(path),
-                                   *(["--camera-port", "0"] if camera else [])],
+                                   *(["--camera-port", "0"] if camera else []),
+                                   *(["--truth", str(truth)] if camera and truth else [])],
                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                   text=True)
         try:
