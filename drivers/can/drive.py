@@ -32,11 +32,9 @@ from __future__ import annotations
 
 import logging
 import math
-import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import can
 import canopen
@@ -48,6 +46,7 @@ from .bus import add_listener
 from .cia402 import MODE_CSP, State
 from .config import CanSettings, DriveSpec
 from .errors import CanError, DriveFault, DriveSetupError, FaultKind, SetpointRefused
+from .feedback import Feedback, NodeState
 from .protocols import TimesPeers
 from .setup import configure, load_od
 from .supervision import BusWatcher, check_drive, describe_emcy
@@ -59,48 +58,6 @@ _ENABLE_OPERATION = cia402.Command.ENABLE_OPERATION.value
 # what `BusWatcher.drain` reports, as faults
 _WATCHED = {"bus_off": FaultKind.BUS_OFF, "error": FaultKind.BUS_ERROR,
             "failed": FaultKind.BUS_FAILED}
-
-
-@dataclass(frozen=True, eq=False)
-class Feedback:
-    """One cycle's feedback, drives in the group's order.
-
-    ``positions`` joint units (mm / rad), the last received value for a drive whose TPDO is
-    missing (``fresh`` False); ``faults`` new this cycle; ``faulted`` the group's state.
-    """
-
-    cycle: int
-    time_s: float
-    positions: np.ndarray
-    states: tuple[State | None, ...]
-    fresh: np.ndarray
-    faults: tuple[DriveFault, ...]
-    faulted: bool
-
-
-class _Drive:
-    """Runtime state of one node; written by the notifier thread under the group's lock."""
-
-    def __init__(self, spec: DriveSpec, node: BaseNode402) -> None:
-        self.spec = spec
-        self.node = node
-        self.node_id = spec.node_id
-        self.counts_per_unit = spec.counts_per_unit  # joint = counts / this (spec.to_joint)
-        self.rpdo: tuple[int, struct.Struct] | None = None
-        self.rpdo_message: can.Message | None = None
-        self.tpdo: tuple[int, struct.Struct] | None = None
-        self.controlword = 0
-        self.target = 0
-        self.position = 0
-        self.statusword = 0
-        self.state: State | None = None  # decoded with each TPDO
-        self.mode = 0
-        self.received = False
-        self.ever_received = False
-        self.missed_run = 0
-        self.missed_total = 0
-        self.last_heartbeat_s = math.nan
-        self.in_fault = False
 
 
 class DriveGroup:
@@ -116,10 +73,10 @@ class DriveGroup:
         self._all_in = threading.Event()
         self._cycle = 0
         self._clock = clock or (lambda: self._cycle * settings.period_s)
-        self.drives: list[_Drive] = []
+        self.drives: list[NodeState] = []
         self.faults: list[DriveFault] = []
         self.faulted = False
-        self._emcy: list[tuple[_Drive, int, int]] = []
+        self._emcy: list[tuple[NodeState, int, int]] = []
         self._reported: set[tuple[FaultKind, int]] = set()
         self._started = False
         self._decode_s = 0.0
@@ -144,7 +101,7 @@ class DriveGroup:
             node = BaseNode402(spec.node_id, load_od(settings, spec))
             network.add_node(node)
             node.sdo.RESPONSE_TIMEOUT = settings.sdo_timeout_s
-            drive = _Drive(spec, node)
+            drive = NodeState(spec, node)
             node.emcy.add_callback(lambda err, d=drive: self._on_emcy(d, err))
             node.nmt.add_heartbeat_callback(lambda state, d=drive: self._on_heartbeat(d))
             self.drives.append(drive)
@@ -322,7 +279,7 @@ class DriveGroup:
         self.last_cost_s = self._send_cost_s + (time.perf_counter() - t_back) + self._decode_s
         return fb
 
-    def _on_tpdo(self, d: _Drive, data: bytes) -> None:
+    def _on_tpdo(self, d: NodeState, data: bytes) -> None:
         t0 = time.perf_counter()
         if d.tpdo is None or len(data) != d.tpdo[1].size:
             return
@@ -338,10 +295,10 @@ class DriveGroup:
                     self._all_in.set()
             self._decode_s += time.perf_counter() - t0
 
-    def _on_heartbeat(self, d: _Drive) -> None:
+    def _on_heartbeat(self, d: NodeState) -> None:
         d.last_heartbeat_s = self._clock()
 
-    def _on_emcy(self, d: _Drive, err) -> None:
+    def _on_emcy(self, d: NodeState, err) -> None:
         if err.code != 0:  # 0x0000 is "error reset"
             with self._lock:
                 self._emcy.append((d, err.code, err.register))
