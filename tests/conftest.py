@@ -25,7 +25,8 @@ settings.register_profile("explore", derandomize=False, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 ROOT = Path(__file__).resolve().parents[1]
-SIM_TOML = ROOT / "configs" / "sim.toml"
+SIM_TOML = ROOT / "configs" / "sim.toml"  # the realistic world: the model does not match it
+IDEAL_TOML = ROOT / "configs" / "sim-ideal.toml"  # the world exactly as the model has it
 
 
 class HostStalls:
@@ -71,6 +72,13 @@ def host_stalls():
 @pytest.fixture(scope="session")
 def config():
     return load_config(SIM_TOML)
+
+
+@pytest.fixture(scope="session")
+def ideal_config():
+    """For the tests of a mechanism in the exact world: the camera as calibrated, the
+    instrument at constant curvature on its configured exit (the same for every seed)."""
+    return load_config(IDEAL_TOML)
 
 
 @pytest.fixture

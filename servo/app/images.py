@@ -23,6 +23,7 @@ import numpy as np
 
 from drivers.camera.base import image_size
 from drivers.sim.camera import FPS, EndoscopeRenderer, RenderSettings
+from drivers.sim.camera_error import true_intrinsics
 from drivers.sim.shape import ShapeMismatch, TrueShape  # noqa: F401  (re-exported)
 from estimator import InstrumentModel, Tracker, make_camera, solve_tip
 from estimator.camera import CameraIntrinsics
@@ -103,12 +104,19 @@ def make_renderer(config: Config, seed: int, markers: bool = True,
                   mismatch: ShapeMismatch | None = None,
                   camera: CameraIntrinsics | None = None,
                   settings: RenderSettings | None = None) -> EndoscopeRenderer:
+    """The simulated endoscope of ``seed``: the true shapes through ``camera``, by default
+    the world's (the config's with its ``[sim.camera]`` error, `true_camera`)."""
     shapes = true_shapes(config, seed, mismatch)
     settings = settings or RenderSettings()
     if not markers:
         settings = RenderSettings(**{**settings.__dict__, "markers": False})
-    return EndoscopeRenderer(make_camera(camera or config.camera), shapes, list(config.markers),
-                             settings, seed)
+    return EndoscopeRenderer(make_camera(camera or true_camera(config, seed)), shapes,
+                             list(config.markers), settings, seed)
+
+
+def true_camera(config: Config, seed: int) -> CameraIntrinsics:
+    """The camera the simulated world of ``seed`` has (the estimator has ``config.camera``)."""
+    return true_intrinsics(config.camera, config.camera_error, seed)
 
 
 def render_dir(config: Config, out: Path, frames: int, seed: int, markers: bool = True,

@@ -153,7 +153,7 @@ class _Frames:
         self.station.on_frame(frame.estimates, frame.pixels, frame.sigmas)
         for i, e in enumerate(frame.estimates):
             self.rows.append(EstimateRow(capture, i, e.valid, e.p_cam_tip.copy(),
-                                         frame.true_tips[i]))
+                                         frame.true_tips[i], e.cov_tip.copy()))
             if recording is not None:
                 recording.mcap.estimate(now, i, e, motor_q[i], frame.pixels[i],
                                         frame.sigmas[i])

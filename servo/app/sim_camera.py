@@ -117,9 +117,10 @@ class _Points:
     def __init__(self, config, seed: int) -> None:
         from estimator import InstrumentModel, Tracker, make_camera
 
-        from .images import true_shapes
+        from .images import true_camera, true_shapes
 
-        self.camera = make_camera(config.camera)
+        self.camera = make_camera(config.camera)  # the estimator's: the calibrated one
+        self.world_camera = make_camera(true_camera(config, seed))  # the renderer's
         self.shapes = true_shapes(config, seed)  # the renderer's too
         self.trackers = [Tracker(InstrumentModel(g), self.camera, config.tracker)
                          for g in config.instruments]
@@ -128,7 +129,7 @@ class _Points:
 
     def frame(self, c: Capture) -> FrameResult:
         c = c.arrays()
-        camera, sigma = self.camera, self.sigma
+        camera, sigma = self.world_camera, self.sigma
         estimates, pixels, tips = [], [], []
         latency = 0.0
         for shape, tracker, q, prior in zip(self.shapes, self.trackers, c.true_q, c.prior,

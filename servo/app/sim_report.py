@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from estimator.consistency import consistency
 from servo.config import Config
 from servo.report.page import write_report
 from servo.supervisor import ServoState
@@ -74,13 +75,17 @@ def report(config: Config, closed: SimRun, open_loop: SimRun | None) -> dict:
         mask = np.zeros(len(t), bool) if script is None else \
             steady_part(t, script) & np.all(np.isfinite(target), axis=1)
         err = true[mask] - target[mask]
-        est = [e.tip - e.true_tip for e in closed.estimates if e.instrument == i and e.valid]
+        valid = [e for e in closed.estimates if e.instrument == i and e.valid]
+        est = [e.tip - e.true_tip for e in valid]
         all_est = [e for e in closed.estimates if e.instrument == i]
         settling, overshoot = ([], []) if script is None else _steps(t, true, target, script)
         entry = {"name": name, "commanded": script is not None, "tracking_rms_mm": _rms(err),
                  "max_tracking_error_mm": float(np.max(np.linalg.norm(err, axis=1)))
                  if err.size else math.nan,
                  "estimation_rms_mm": _rms(np.array(est).reshape(-1, 3)),
+                 # the reported covariance against the errors (estimator.consistency)
+                 "estimate_consistency": consistency(np.array(est).reshape(-1, 3),
+                                                     np.array([e.cov_tip for e in valid])),
                  "estimate_valid_fraction": float(np.mean([e.valid for e in all_est]))
                  if all_est else math.nan,
                  "settling_time_s": max(settling) if settling else math.nan,
@@ -147,6 +152,14 @@ def print_summary(rep: dict) -> None:
               f"{e['estimation_rms_mm']['3d']:>15.3f}{e['max_tracking_error_mm']:>9.2f}"
               f"{100 * e['estimate_valid_fraction']:>7.1f}%{e['settling_time_s']:>10.2f}"
               f"{e['overshoot_percent']:>10.1f}%")
+    print(f"\n{'estimate vs its covariance':<28}{'NEES mean':>10}{'> 95 %':>8}"
+          "   within 2 sigma x / y / z")
+    for e in rep["instruments"]:
+        c = e["estimate_consistency"]
+        w = c["within_2_sigma"]
+        print(f"{e['name']:<28}{c['nees_mean']:>10.2f}{100 * c['beyond_95_percent']:>7.1f}%   "
+              + " / ".join(f"{100 * w[a]:.0f} %" for a in "xyz"))
+    print(f"{'  consistent':<28}{3.0:>10.2f}{5.0:>7.1f}%   95 / 95 / 95 %")
     lp = rep["loop"]
     print(f"\nloop {lp['rate_hz']:.0f} Hz, {lp['cycles']} cycles, {lp['overruns']} overruns, "
           f"compute median {lp['cycle_compute_us']['median']:.0f} us (p99 "

@@ -19,6 +19,7 @@ class EstimateRow(NamedTuple):
     valid: bool
     tip: np.ndarray
     true_tip: np.ndarray
+    cov_tip: np.ndarray  # the estimate's reported covariance (3, 3), mm^2
 
 
 @dataclass

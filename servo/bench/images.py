@@ -35,6 +35,7 @@ from scipy.stats import mannwhitneyu
 from estimator import InstrumentModel, make_camera
 from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraIntrinsics
+from estimator.consistency import WITHIN_2_SIGMA, consistency
 from servo.app.images import ImagePipeline, make_renderer, make_sequence
 from servo.app.images import ShapeMismatch as _ShapeMismatch
 from servo.app.reference import reference_us
@@ -45,7 +46,6 @@ PAPER_MM = {"marker": {"x": 1.1, "y": 1.7, "z": 1.5}, "markerless": {"x": 1.5, "
 TARGET_MM = {"marker": 0.5, "markerless": 1.0}
 TARGET_VALID, TARGET_LATENCY_MS = 0.98, 4.0
 AXES = ("x", "y", "z")
-CHI2_3_95 = 7.815  # chi-square, 3 degrees of freedom, 95 %
 
 
 def _sequences(config: Config) -> dict:
@@ -69,29 +69,6 @@ def _render(config, spec, seed, frames, seq, markers: bool):
         render_ms.append((time.perf_counter() - t0) * 1e3)
         rendered.append((image, truths))
     return rendered, render_ms
-
-
-def normalised_error(err: np.ndarray, cov: np.ndarray) -> float:
-    """``err^T cov^-1 err``: chi-square with 3 degrees of freedom when the reported
-    covariance is the error's own (inf for a singular one)."""
-    try:
-        return float(err @ np.linalg.solve(cov, err))
-    except np.linalg.LinAlgError:
-        return float("inf")
-
-
-def consistency(errors: np.ndarray, nees: np.ndarray, spread: np.ndarray) -> dict:
-    """How far the reported tip covariance can be trusted, over the valid estimates: the
-    normalised error's mean (3 when consistent) and median (2.37), the share beyond the
-    chi-square 95 % bound (5 %), and the RMS error over the RMS reported spread
-    ``sqrt(trace cov)`` (1). Above those the estimator claims more than it delivers."""
-    if not len(nees):
-        return {"nees_mean": float("nan"), "nees_median": float("nan"),
-                "beyond_95_percent": float("nan"), "error_over_spread": float("nan")}
-    return {"nees_mean": float(np.mean(nees)), "nees_median": float(np.median(nees)),
-            "beyond_95_percent": float(np.mean(nees > CHI2_3_95)),
-            "error_over_spread": float(np.sqrt(np.mean(np.sum(errors ** 2, axis=1))
-                                               / np.mean(spread)))}
 
 
 def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
@@ -119,7 +96,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                       if bound else dict.fromkeys(AXES, float("nan")))
     for method in methods:
         pipeline = ImagePipeline(estimator_config or config, method, spec["estimator_camera"])
-        errors, latency, valid_all, wrong, nees, spread = [], [], [], 0, [], []
+        errors, latency, valid_all, wrong, covs = [], [], [], 0, []
         unseen_end = 0  # marker-less: invalid where all markers show, the tip's end unseen
         by_frame = np.full((frames, len(models), 3), np.nan)
         frames_in = rendered if method == "marker" else [
@@ -139,8 +116,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                     errors.append(err)
                     by_frame[k, i] = err
                     wrong += int(np.linalg.norm(err) > 5.0)
-                    nees.append(normalised_error(err, e.cov_tip))
-                    spread.append(float(np.trace(e.cov_tip)))
+                    covs.append(e.cov_tip)
         errors = np.array(errors).reshape(-1, 3)
         out["methods"][method] = {
             "rms_mm": dict(zip(AXES, np.sqrt(np.mean(errors ** 2, axis=0)).tolist(),
@@ -152,7 +128,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
             "invalid_all_visible": int(len(valid_all) - sum(valid_all)),
             "invalid_tip_end_unseen": unseen_end if method == "markerless" else None,
             "wrong_frames": wrong,
-            "consistency": consistency(errors, np.array(nees), np.array(spread)),
+            "consistency": consistency(errors, np.array(covs)),
             "latency_ms": {"median": float(np.median(latency)),
                            "p99": float(np.percentile(latency, 99))},
         }
@@ -207,13 +183,16 @@ def print_table(r: dict) -> None:
     for method, v in PAPER_MM.items():
         print(f"{'paper (phantom), ' + method:<36}" + "".join(f"{v[a]:8.1f}" for a in AXES))
     print(f"\n{'reported tip covariance, valid estimates':<44}{'NEES mean':>10}{'median':>8}"
-          f"{'> 95 %':>8}{'error/spread':>14}")
+          f"{'> 95 %':>8}{'error/spread':>14}   within 2 sigma x / y / z")
     for name, seq in r["sequences"].items():
         for method in ("marker", "markerless"):
             c = seq[method]["consistency"]
+            w = c["within_2_sigma"]
             print(f"{name + ', ' + method:<44}{c['nees_mean']:10.2f}{c['nees_median']:8.2f}"
-                  f"{100 * c['beyond_95_percent']:7.1f}%{c['error_over_spread']:14.2f}")
-    print(f"{'  consistent':<44}{3.0:10.2f}{2.37:8.2f}{5.0:7.1f}%{1.0:14.2f}")
+                  f"{100 * c['beyond_95_percent']:7.1f}%{c['error_over_spread']:14.2f}   "
+                  + " / ".join(f"{100 * w[a]:.0f} %" for a in AXES))
+    print(f"{'  consistent':<44}{3.0:10.2f}{2.37:8.2f}{5.0:7.1f}%{1.0:14.2f}   "
+          + " / ".join(f"{100 * WITHIN_2_SIGMA:.0f} %" for _ in AXES))
     for name, seq in r["sequences"].items():
         mw = seq["mann_whitney"]
         verdict = "differ" if mw["significant_at_0.05"] else "do not differ"

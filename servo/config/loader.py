@@ -13,7 +13,7 @@ from .model import Config, ServoConfig
 from .reader import MISSING, Table
 from .scene import read_camera, read_instrument, read_markers, read_tracker
 from .servo import read_servo
-from .sim import read_shape, read_sim
+from .sim import read_camera_error, read_shape, read_sim
 
 __all__ = ["default_config_path", "load_config", "parse_config"]
 
@@ -79,6 +79,8 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     sim_table = Table(top.raw("sim", default={}), "sim", source, errors)
     shape = read_shape(sim_table.table("shape") if "shape" in sim_table.data else
                        Table({}, "sim.shape", source, errors))
+    camera_error = read_camera_error(sim_table.table("camera") if "camera" in sim_table.data
+                                     else Table({}, "sim.camera", source, errors))
     sim = read_sim(sim_table)
     markers = read_markers(Table(top.raw("markers", default={}), "markers", source, errors),
                            raw if isinstance(raw, list) else [])
@@ -88,11 +90,13 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
         errors.append(f"{source}: instruments: names {names}: expected unique names")
     valid = tuple(g for g in instruments if g is not None)
     if errors or camera is None or tracker is None or can_parts is None or sim is None or \
-            markers is None or shape is None or servo is None or len(valid) != len(instruments):
+            markers is None or shape is None or servo is None or camera_error is None or \
+            len(valid) != len(instruments):
         # every reader that returns None has said why; the second line only guards that
         raise ConfigError(errors or [f"{source}: not a valid config (no reason given)"])
     bus, can_settings, drives = can_parts
     return Config(source=source, camera=camera, instruments=valid,
                   tracker=tracker[0], pixel_sigma_px=tracker[1], bus=bus, can=can_settings,
-                  drives=drives, sim=sim, markers=markers, shape=shape, servo=servo)
+                  drives=drives, sim=sim, markers=markers, shape=shape, servo=servo,
+                  camera_error=camera_error)
 

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from drivers.can.bus import BusConfig
 from drivers.can.config import CanSettings, DriveSpec
+from drivers.sim.camera_error import CameraMismatch
 from drivers.sim.drives import SimSettings
 from drivers.sim.shape import ShapeMismatch
 from estimator import CameraIntrinsics, InstrumentGeometry, TrackerSettings
@@ -47,6 +48,7 @@ class Config:
     markers: tuple[MarkerSet, ...]  # per instrument
     shape: ShapeMismatch
     servo: ServoConfig
+    camera_error: CameraMismatch = CameraMismatch()  # the simulated world's camera
 
     @property
     def period_s(self) -> float:

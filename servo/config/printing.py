@@ -15,7 +15,7 @@ from .keys import format_keys, toml_value
 from .model import Config
 from .scene import CAMERA_KEYS, INSTRUMENT_KEYS, MARKERS_KEYS, TRACKER_KEYS
 from .servo import SERVO_KEYS
-from .sim import SHAPE_KEYS, SIM_KEYS
+from .sim import CAMERA_ERROR_KEYS, SHAPE_KEYS, SIM_KEYS
 
 __all__ = ["format_config"]
 
@@ -47,6 +47,7 @@ def format_config(config: Config) -> str:
                   f"bending_rad = {[lo[2], hi[2]]!r}"]
     lines += _format_can(config)
     lines += ["", "[sim.shape]", *format_keys(SHAPE_KEYS, config.shape),
+              "", "[sim.camera]", *format_keys(CAMERA_ERROR_KEYS, config.camera_error),
               "", "[sim]", *format_keys(SIM_KEYS, config.sim)]
     lines += _format_markers(config)
     lines += ["", "[servo]", *format_keys(SERVO_KEYS, config.servo)]

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from drivers.can.config import JointKind
+from drivers.sim.camera_error import CameraMismatch
 from drivers.sim.drives import SimSettings
 from drivers.sim.shape import ShapeMismatch
 from estimator.markers import default_markers
@@ -21,7 +22,7 @@ from .keys import markdown_table, toml_value
 from .model import ServoConfig
 from .scene import CAMERA_KEYS, INSTRUMENT_KEYS, MARKERS_KEYS, TRACKER_KEYS, default_tracker
 from .servo import SERVO_KEYS, default_servo
-from .sim import SHAPE_KEYS, SIM_KEYS
+from .sim import CAMERA_ERROR_KEYS, SHAPE_KEYS, SIM_KEYS
 
 __all__ = ["BLOCK", "joints_table", "render", "tables"]
 
@@ -60,6 +61,7 @@ def tables() -> dict[str, str]:
         "can.joints": joints_table(),
         "sim": markdown_table(SIM_KEYS, SimSettings()),
         "sim.shape": markdown_table(SHAPE_KEYS, ShapeMismatch()),
+        "sim.camera": markdown_table(CAMERA_ERROR_KEYS, CameraMismatch()),
         "markers": markdown_table(MARKERS_KEYS, default_markers()),
         "servo": markdown_table(SERVO_KEYS, default_servo()),
     }

@@ -1,16 +1,19 @@
-"""``[sim]`` and ``[sim.shape]``: the simulated plant and the true shape's mismatch."""
+"""``[sim]``, ``[sim.shape]`` and ``[sim.camera]``: the simulated plant, the true shape's
+mismatch and the true camera's."""
 
 from __future__ import annotations
 
 import math
 
+from drivers.sim.camera_error import CameraMismatch
 from drivers.sim.drives import SimSettings
 from drivers.sim.shape import ShapeMismatch
 
 from .keys import Key, build, read_keys
 from .reader import Table
 
-__all__ = ["SHAPE_KEYS", "SIM_KEYS", "read_shape", "read_sim"]
+__all__ = ["CAMERA_ERROR_KEYS", "SHAPE_KEYS", "SIM_KEYS", "read_camera_error", "read_shape",
+           "read_sim"]
 
 _DEG = math.pi / 180.0
 
@@ -50,12 +53,29 @@ SHAPE_KEYS = (
 )
 
 
+CAMERA_ERROR_KEYS = (
+    Key("focal_error", "fraction", "the true focal lengths are the configured ones times "
+        "1 ± this (the sign drawn per seed): the calibration's error", "focal_error", lo=0,
+        hi=0.2),
+    Key("centre_error_px", "px", "the true principal point is this far from the configured "
+        "one (the direction drawn per seed)", "centre_error_px", lo=0, hi=50),
+)
+
+
 def read_sim(t: Table) -> SimSettings | None:
     t.used.add("shape")
+    t.used.add("camera")
     base = SimSettings()
     values = read_keys(t, SIM_KEYS, base)
     t.finish()
     return None if values is None else build(base, SIM_KEYS, values)
+
+
+def read_camera_error(t: Table) -> CameraMismatch | None:
+    base = CameraMismatch()
+    values = read_keys(t, CAMERA_ERROR_KEYS, base)
+    t.finish()
+    return None if values is None else build(base, CAMERA_ERROR_KEYS, values)
 
 
 def read_shape(t: Table) -> ShapeMismatch | None:

@@ -132,8 +132,8 @@ def test_approach_leaves_half_the_backlash_each_way():
 
 
 @pytest.fixture(scope="module")
-def exit_views(config):
-    return render_exit_views(config, seed=1)
+def exit_views(ideal_config):  # the exact world: what is recovered is known exactly
+    return render_exit_views(ideal_config, seed=1)
 
 
 def perturbed(config, seed=5):
@@ -149,7 +149,8 @@ def angle_deg(R):
     return math.degrees(math.acos(float(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
-def test_exits_and_backlash_are_recovered(config, exit_views):
+def test_exits_and_backlash_are_recovered(ideal_config, exit_views):
+    config = ideal_config
     images, readings, true, sides = exit_views
     start = perturbed(config)
     results = calibrate_exits(make_camera(config.camera), list(start.instruments),
@@ -185,7 +186,8 @@ def test_exits_and_backlash_are_recovered(config, exit_views):
         assert np.linalg.norm(moved[:3, 3]) < 0.04 and angle_deg(moved[:3, :3]) < 0.06
 
 
-def test_exit_calibration_predicts_the_bands_from_a_finer_view(config, exit_views):
+def test_exit_calibration_predicts_the_bands_from_a_finer_view(ideal_config, exit_views):
+    config = ideal_config
     """On the calibration stills, at the true joints, the finer predicted view the exit
     calibration uses puts the detected axis points closer to the true ones than tracking's
     coarse view (seed 1: 1.56 px RMS coarse, 0.91 px fine)."""
@@ -249,7 +251,8 @@ def test_a_section_of_varying_curvature_gets_its_effective_bending_length(config
         assert errors["auto"] < 0.5 * errors["fixed"]
 
 
-def test_from_one_side_the_exit_is_the_encoders_view(config, exit_views):
+def test_from_one_side_the_exit_is_the_encoders_view(ideal_config, exit_views):
+    config = ideal_config
     """One side only: the insertion and roll half-backlash move the exit along and about its
     own axis, exactly; the bending half-backlash is the fitted bending offset."""
     from estimator.se3 import rot_z, transform

@@ -9,13 +9,23 @@ from estimator.detect import MarkerDetector
 from servo.app.images import make_renderer, make_sequence
 
 
-@pytest.fixture(scope="module")
-def scene(config):
+def _scene(config):
     seq = make_sequence(config, 90, seed=2)
     renderer = make_renderer(config, seed=2)
     frames = [renderer.render([q[k] for q in seq.q_true], k) for k in range(0, 90, 3)]
     models = [InstrumentModel(g) for g in config.instruments]
     return seq, frames, models
+
+
+@pytest.fixture(scope="module")
+def scene(config):
+    return _scene(config)
+
+
+@pytest.fixture(scope="module")
+def ideal_scene(ideal_config):
+    """The scene in the exact world: the model's predictions are where the bands are."""
+    return _scene(ideal_config)
 
 
 def _detector(config, models):
@@ -110,10 +120,12 @@ def test_a_band_behind_the_other_instrument_is_predicted_hidden(config):
     assert np.all(np.isfinite(alone[0][0]))
 
 
-def test_a_band_half_under_the_other_instrument_is_flagged_with_its_coverer(config):
+def test_a_band_half_under_the_other_instrument_is_flagged_with_its_coverer(ideal_config):
     """The left instrument's tip band half out from under the right one's tube (the truth
     has it hidden, less than half in view): the prediction names the right instrument as
-    what cuts it; its middle band, in the clear, is cut by nothing."""
+    what cuts it; its middle band, in the clear, is cut by nothing. (The exact world: the
+    pose is chosen for where the model puts the bands.)"""
+    config = ideal_config
     models = [InstrumentModel(g) for g in config.instruments]
     qs = [np.array([5.0, 0.5207, 0.9437]), np.array([5.0, 2.4974, 0.9182])]
     _, truths = make_renderer(config, seed=0).render(qs, 0)
@@ -160,10 +172,13 @@ def test_the_reported_noise_grows_with_the_visible_side_correction(config, scene
     assert np.median(pairs[big, 1]) > np.median(pairs[~big, 1])
 
 
-def test_a_blob_larger_than_the_band_can_show_is_reported_less_certain(config, scene):
+def test_a_blob_larger_than_the_band_can_show_is_reported_less_certain(ideal_config,
+                                                                       ideal_scene):
     """Something of the band's colour joined to its blob (another instrument's band where
-    they cross): the centroid moves, and the reported noise grows to cover the move."""
-    _, frames, models = scene
+    they cross): the centroid moves, and the reported noise grows to cover the move. (The
+    exact world: the patch is placed from the model's prediction.)"""
+    config = ideal_config
+    _, frames, models = ideal_scene
     det = _detector(config, models)
     assert det._excess(100.0, 100.0, 10.0) == 0.0
     assert det._excess(det.settings.area_tolerance * 100.0, 100.0, 10.0) == 0.0

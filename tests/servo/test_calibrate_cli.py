@@ -9,6 +9,7 @@ import pytest
 
 from servo.app.cli import main
 from servo.config import default_config_path, parse_config
+from tests.conftest import IDEAL_TOML
 
 
 def merged(section_file, *keys):
@@ -67,14 +68,18 @@ def test_camera_calibration_refuses_and_writes_nothing(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def exit_dir(tmp_path_factory):
+    """Exit views of the exact world (the true exits are the configured ones)."""
     out = tmp_path_factory.mktemp("exit")
-    assert main(["render", "exit", "--out", str(out), "--seed", "2"]) == 0
+    assert main(["render", "exit", "--config", str(IDEAL_TOML), "--out", str(out), "--seed",
+                 "2"]) == 0
     return out
 
 
-def test_exit_calibration_writes_usable_instruments(exit_dir, tmp_path, capsys, config):
+def test_exit_calibration_writes_usable_instruments(exit_dir, tmp_path, capsys, ideal_config):
+    config = ideal_config
     out = tmp_path / "exit.toml"
-    code = main(["calibrate", "exit", "--images", str(exit_dir), "--joints",
+    code = main(["calibrate", "exit", "--config", str(IDEAL_TOML), "--images", str(exit_dir),
+                 "--joints",
                  str(exit_dir / "joints.csv"), "--out", str(out)])
     text = capsys.readouterr().out
     assert code == 0, text

@@ -155,7 +155,7 @@ def test_defaults_fill_the_optional_tracker_section():
     assert config.pixel_sigma_px == 0.5 and config.tracker.max_iterations == 20
 
 
-@pytest.mark.parametrize("name", ["sim.toml", "hil.toml", "platform.toml"])
+@pytest.mark.parametrize("name", ["sim.toml", "sim-ideal.toml", "hil.toml", "platform.toml"])
 def test_every_shipped_config_loads(name):
     from pathlib import Path
 

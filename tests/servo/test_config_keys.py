@@ -12,7 +12,7 @@ from servo.config.keys import REQUIRED, Key, default_of, get_path, set_path
 from servo.config.reference import BLOCK, render, tables
 from servo.config.scene import CAMERA_KEYS, INSTRUMENT_KEYS, MARKERS_KEYS, TRACKER_KEYS
 from servo.config.servo import SERVO_KEYS
-from servo.config.sim import SHAPE_KEYS, SIM_KEYS
+from servo.config.sim import CAMERA_ERROR_KEYS, SHAPE_KEYS, SIM_KEYS
 from tests.conftest import SIM_TOML
 
 README = Path(__file__).resolve().parents[2] / "configs" / "README.md"
@@ -22,6 +22,7 @@ SECTIONS = [(("camera",), CAMERA_KEYS), (("tracker",), TRACKER_KEYS),
             (("instruments", 0), INSTRUMENT_KEYS), (("can",), CAN_KEYS),
             (("can", "joints", "insertion"), JOINT_KEYS[next(iter(JOINT_KEYS))]),
             (("sim",), SIM_KEYS), (("sim", "shape"), SHAPE_KEYS),
+            (("sim", "camera"), CAMERA_ERROR_KEYS),
             (("markers",), MARKERS_KEYS), (("servo",), SERVO_KEYS)]
 CASES = [(where, key) for where, keys in SECTIONS for key in keys if key.kind != "custom"]
 

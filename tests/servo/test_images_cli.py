@@ -129,18 +129,23 @@ def test_markerless_estimate_on_frames_without_bands(tmp_path):
 
 
 def test_consistency_of_a_covariance_that_matches_its_errors():
-    from servo.bench.images import consistency, normalised_error
+    from estimator.consistency import consistency, normalised_error
 
     rng = np.random.default_rng(3)
     cov = np.diag([0.04, 0.09, 0.25])
     errors = rng.multivariate_normal(np.zeros(3), cov, 4000)
-    nees = np.array([normalised_error(e, cov) for e in errors])
-    c = consistency(errors, nees, np.full(len(errors), np.trace(cov)))
+    covs = np.repeat(cov[None], len(errors), axis=0)
+    c = consistency(errors, covs)
     assert abs(c["nees_mean"] - 3.0) < 0.2 and abs(c["beyond_95_percent"] - 0.05) < 0.015
     assert abs(c["error_over_spread"] - 1.0) < 0.05
-    # a covariance claiming half the spread it has is caught
-    half = consistency(errors, 4.0 * nees, np.full(len(errors), np.trace(cov) / 4.0))
+    assert all(abs(w - 0.954) < 0.015 for w in c["within_2_sigma"].values())
+    # a covariance claiming half the spread it has is caught, on every figure
+    half = consistency(errors, covs / 4.0)
     assert half["nees_mean"] > 10.0 and half["error_over_spread"] > 1.9
+    assert all(abs(w - 0.683) < 0.02 for w in half["within_2_sigma"].values())
+    # and a bias the covariance does not own, on its axis alone
+    biased = consistency(errors + [0.0, 0.6, 0.0], covs)
+    assert biased["within_2_sigma"]["y"] < 0.7 and biased["within_2_sigma"]["x"] > 0.94
     assert normalised_error(np.ones(3), np.zeros((3, 3))) == float("inf")
 
 

@@ -31,7 +31,8 @@ def test_default_script_speed_steps_and_workspace():
     np.testing.assert_allclose(end, eight_end, atol=1e-9)  # the steps go out and back
 
 
-def test_closed_loop_beats_open_loop_in_simulation(config, tmp_path):
+def test_closed_loop_beats_open_loop_in_simulation(ideal_config, tmp_path):
+    config = ideal_config  # the mechanism; the realistic world is the accuracy work's
     opts = sim.SimOptions(duration_s=8.0, camera="points", seed=1)
     closed = sim.run_once(config, opts, feedback=True)
     open_loop = sim.run_once(config, opts, feedback=False)
@@ -40,6 +41,10 @@ def test_closed_loop_beats_open_loop_in_simulation(config, tmp_path):
         assert e["estimate_valid_fraction"] > 0.95
         assert e["tracking_rms_mm"]["3d"] < 0.8 * e["open_loop_rms_mm"]["3d"]
         assert e["estimation_rms_mm"]["3d"] < 0.3
+        # in the exact world the reported covariance is the error's own (chi-square, 3 dof)
+        c = e["estimate_consistency"]
+        assert 2.3 < c["nees_mean"] < 3.7, c
+        assert min(c["within_2_sigma"].values()) > 0.88, c
     assert rep["loop"]["cycles"] == 2000 and rep["faults"] == []
     # nothing past a joint limit, whatever the targets
     for i, g in enumerate(config.instruments):
@@ -157,7 +162,8 @@ def _udp_run(config, sent: dict, duration_s: float):
         source.close()
 
 
-def test_sim_servos_to_a_udp_master_and_replays_it_for_the_baseline(config):
+def test_sim_servos_to_a_udp_master_and_replays_it_for_the_baseline(ideal_config):
+    config = ideal_config
     from drivers.teleop.scripted import ScriptedTeleop
 
     homes = sim.start_homes(config)

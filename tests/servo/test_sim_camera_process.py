@@ -64,9 +64,11 @@ def test_the_worker_process_gives_what_the_local_camera_gives_bit_for_bit(config
     assert any(e.valid for r in worker for e in r.estimates)
 
 
-def test_the_points_camera_in_its_worker_gives_what_it_gives_locally(config):
+def test_the_points_camera_in_its_worker_gives_what_it_gives_locally(ideal_config):
     """True projections plus noise, and the tracker: the same in either process, and the
-    noise its own stream of the seed (another seed, other pixels)."""
+    noise its own stream of the seed (another seed, other pixels; in the exact world, the
+    same world for every seed, so the difference is the noise alone)."""
+    config = ideal_config
     captures = _captures(config, 3)
     results = {}
     for kind, seed in ((LocalCamera, 3), (CameraProcess, 3), (LocalCamera, 4)):
