@@ -85,12 +85,14 @@ def test_image_benchmark_figures(config):
     assert all(0.0 < r["crlb_mm"][a] < min(0.15, m["rms_mm"][a]) for a in "xyz")
 
 
-def test_image_benchmark_json_has_the_promised_keys(config):
+def test_image_benchmark_json_has_the_promised_keys(config, capsys):
     import json
 
-    from servo.bench.images import run
+    from servo.bench.images import print_table, run
 
     r = json.loads(json.dumps(run(config, seed=1, log=lambda *a: None, frames=8)))
+    print_table(r)  # and its table prints the consistency, within 2 sigma per axis
+    assert "within 2 sigma x / y / z" in capsys.readouterr().out
     assert r["render_ms"]["median"] > 0
     for name in ("ideal", "realistic"):
         for method in ("marker", "markerless"):
@@ -101,7 +103,8 @@ def test_image_benchmark_json_has_the_promised_keys(config):
             ref = 0.5e-3 * (r["reference_us"]["before"] + r["reference_us"]["after"])
             assert m["latency_over_reference"] == pytest.approx(m["latency_ms"]["median"] / ref)
             assert set(m["consistency"]) == {"nees_mean", "nees_median", "beyond_95_percent",
-                                             "error_over_spread"}
+                                             "error_over_spread", "within_2_sigma"}
+            assert set(m["consistency"]["within_2_sigma"]) == {"x", "y", "z"}
             assert 0 <= m["invalid_all_visible"] <= m["all_visible_frames"]
             if method == "markerless":  # why they were invalid: the tip's end unseen or not
                 assert 0 <= m["invalid_tip_end_unseen"] <= m["invalid_all_visible"]
