@@ -20,7 +20,7 @@ from drivers.can.errors import CanError
 from drivers.teleop.base import TeleopError
 from estimator.calibration.errors import CalibrationError
 from servo.app.parser import parser
-from servo.app.progress import end_bar_line, progress_bar
+from servo.app.progress import message_line, progress_bar
 from servo.config import ConfigError, default_config_path, format_config, load_config
 from servo.errors import EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, InputError
 from servo.loop import MAX_DURATION_S
@@ -61,8 +61,8 @@ class _Handler(logging.StreamHandler):
     message never lands on a progress bar's line."""
 
     def emit(self, record: logging.LogRecord) -> None:
-        end_bar_line()
-        super().emit(record)
+        with message_line():
+            super().emit(record)
 
 
 def setup_logging(verbose: bool = False, quiet: bool = False) -> None:

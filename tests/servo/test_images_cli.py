@@ -237,4 +237,57 @@ def test_a_warning_never_lands_on_the_progress_bars_line(capsys):
     err = capsys.readouterr().err
     lines = err.split("\n")
     assert any(line.startswith("endoservo: warning: frame 3") for line in lines), err
-    assert not any("] 3/10endoservo" in line for line in lines)
+    assert not any("3/10endoservo" in line or "\r" in line for line in lines)
+
+
+def test_off_a_terminal_progress_is_a_few_plain_lines(capsys):
+    from servo.app.cli import setup_logging
+    from servo.app.progress import progress_bar
+
+    setup_logging()
+    show = progress_bar("sim")
+    for k in range(1001):
+        show(k, 1000)
+    show(1000, 1000)  # said once
+    lines = capsys.readouterr().err.splitlines()
+    assert [ln.split(" (")[0] for ln in lines] == [f"sim: {k}/1000" for k in range(0, 1001, 100)]
+    assert lines[-1].startswith("sim: 1000/1000 (100 %), ") and lines[-1].endswith(" s")
+    assert not any("\r" in ln for ln in lines)
+
+
+def test_on_a_terminal_the_bar_steps_aside_for_a_message(monkeypatch):
+    import io
+    import logging
+
+    from servo.app.cli import setup_logging
+    from servo.app.progress import progress_bar
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    term = Terminal()
+    monkeypatch.setattr("sys.stderr", term)
+    setup_logging()
+    show = progress_bar("render")
+    show(0, 50)
+    show(20, 50)
+    logging.getLogger("endoservo.render").warning("frame 20: no markers")
+    show(50, 50)
+    out = term.getvalue()
+    assert "\r" in out and "render" in out and "50/50" in out  # tqdm's bar, redrawn
+    # the warning on a line of its own: cleared bar before it, a newline after it
+    before, after = out.split("endoservo: warning: frame 20: no markers")
+    assert after.startswith("\n") and "20/50" not in before.rsplit("\r", 1)[-1]
+
+
+def test_quiet_draws_no_progress(capsys):
+    from servo.app.cli import setup_logging
+    from servo.app.progress import progress_bar
+
+    setup_logging(quiet=True)
+    show = progress_bar("sim")
+    for k in range(11):
+        show(k, 10)
+    assert capsys.readouterr().err == ""
+    setup_logging()
