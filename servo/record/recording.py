@@ -7,11 +7,10 @@ would still hold the interpreter lock against the loop. So `RunRecording` only b
 it is given, as plain values (one `records` type per kind; CAN frames packed, one run per
 channel, joining the batch when it is sent; a camera frame as its JPEG), and sends each batch
 to a spawned process (`writer`) that owns the files and writes them with `Recorder` and
-`CandumpLog` (candump -L lines, as python-can writes and reads them, straight from the packed
-frames). Batches go at
-least every `BATCH_PERIOD_S` of wall time; the process flushes the MCAP file every 0.5 s, so
-a crash loses little, and a run that dies leaves the writer to finish the files from what it
-received.
+`FrameLog` (python-can's candump -L writer, the frames made again from the packed ones).
+Batches go at least every `BATCH_PERIOD_S` of wall time; the process flushes the MCAP file
+every 0.5 s, so a crash loses little, and a run that dies leaves the writer to finish the
+files from what it received.
 
 A lockstep simulation's files are read only when it is over, while the writer's work,
 on the other core, still slows the loop: on a two-core machine, any busy process did (one

@@ -38,7 +38,6 @@ import struct
 import time
 from pathlib import Path
 
-import can
 import cv2
 import numpy as np
 from mcap.exceptions import McapError
@@ -48,7 +47,7 @@ from mcap.writer import CompressionType, Writer
 from servo.errors import WorkerError
 from servo.record.cdr import SCHEMAS, CdrWriter, JointStateTemplate, PointStampedTemplate
 
-__all__ = ["JOINTS", "CanLogListener", "Recorder", "attachment", "metadata",
+__all__ = ["JOINTS", "Recorder", "attachment", "metadata",
            "read_messages"]
 
 JOINTS = ("insertion", "roll", "bending")
@@ -332,23 +331,3 @@ def attachment(path: Path, name: str) -> bytes | None:
         except _CUT:
             return None
     return None
-
-
-class CanLogListener(can.Listener):
-    """python-can's candump ``.log`` writer, each frame stamped with the run's clock
-    (``clock()`` seconds from ``start_ns``), so ``python -m can.player`` replays the run at
-    its own pace even when the simulation ran faster than real time."""
-
-    def __init__(self, path: Path, clock, start_ns: int) -> None:
-        self._logger = can.Logger(str(path))
-        self._clock = clock
-        self._start_s = start_ns / 1e9
-
-    def on_message_received(self, msg: can.Message) -> None:
-        # the frame is this listener's own copy (each receiving bus gets one): restamped in
-        # place rather than copied, since it is called for every frame of every cycle
-        msg.timestamp = self._start_s + self._clock()
-        self._logger.on_message_received(msg)
-
-    def stop(self) -> None:
-        self._logger.stop()

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .candump import CandumpLog
+from .candump import FrameLog
 from .records import Annotated, CanFrames, Channel, Close, Cycle, Estimate, Event, Image, State
 
 __all__ = ["RELEASE", "serve"]
@@ -85,7 +85,7 @@ class _Writer:
         self.out, self.fps = out, fps
         self.mcap: Recorder | None = Recorder(out / "telemetry.mcap", names, config_text,
                                               metadata, start_ns=start_ns)
-        self.log: CandumpLog | None = None
+        self.log: FrameLog | None = None
         self.video: Any = None  # cv2.VideoWriter, at the first annotated frame
         self.channel: str | None = None
         self.frames = 0  # of the video
@@ -122,7 +122,7 @@ class _Writer:
 
     def can_frames(self, r: CanFrames) -> None:
         if self.log is None:  # a run that records no frames writes no log
-            self.log = CandumpLog(self.out / "can.log")
+            self.log = FrameLog(self.out / "can.log")
         self.log.write(r.data, self.channel)
 
     def annotated(self, r: Annotated) -> None:

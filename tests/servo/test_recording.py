@@ -141,10 +141,11 @@ def test_frames_from_a_notifier_thread_are_all_logged_with_their_channel(tmp_pat
 
 
 def test_the_can_log_is_what_python_can_writes_for_the_same_frames(tmp_path):
-    """Formatted from the packed frames, byte for byte python-can's own candump writer:
+    """Written from the packed frames, byte for byte what python-can's candump writer makes of
+    the messages themselves:
     standard, extended, remote and error frames, sent and received, an empty one, a stamp
     earlier than the first, and channels named, numbered and absent."""
-    from servo.record.candump import FRAME, CandumpLog, frame_flags
+    from servo.record.candump import FRAME, FrameLog, frame_flags
 
     frames = [
         (can.Message(timestamp=10.5, arbitration_id=0x181, data=bytes([1, 2, 0xAB]),
@@ -158,7 +159,7 @@ def test_the_can_log_is_what_python_can_writes_for_the_same_frames(tmp_path):
         (can.Message(timestamp=12.0, arbitration_id=0x80, data=b"", is_extended_id=False,
                      is_rx=True), 3)]
     reference = can.Logger(str(tmp_path / "reference.log"))
-    ours = CandumpLog(tmp_path / "ours.log")
+    ours = FrameLog(tmp_path / "ours.log")
     for msg, channel in frames:
         reference.on_message_received(can.Message(
             timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
