@@ -5,13 +5,15 @@ instrument: supervisor state, teleop target, true tip, motor and demanded joints
 joints), ``estimates.csv`` (per frame and instrument) and, when the camera was rendered,
 ``annotated.mp4``. From those alone this writes, per instrument, ``tip_NAME.png`` (the tip
 per axis: target, actual, estimate; and the tracking error), ``joints_NAME.png`` (each
-joint's demand, motor and true value), ``states.png`` (the supervisor's state over time),
+joint's demand, motor and true value; both with the supervisor's HOLD and FAULT shaded),
+each also as SVG,
 ``view.png`` (a frame of the annotated video) and ``report.html``. ``sim`` calls it on its
 own output, so what ``report`` regenerates is exactly what ``sim`` wrote.
 """
 
 from __future__ import annotations
 
+import base64
 import csv
 import html
 import json
@@ -23,7 +25,7 @@ import cv2
 import numpy as np
 
 from servo.errors import InputError
-from servo.report.plots import line_plot, state_timeline
+from servo.report.plots import save, shaded_intervals, sheet, with_gaps
 from servo.supervisor import ServoState
 
 __all__ = ["ReportError", "RunData", "load_run", "write_report"]
@@ -182,42 +184,46 @@ def _load_mcap(path: Path) -> tuple[RunData, bool]:
     return d, complete
 
 
+ESTIMATE_GAP_S = 0.1  # estimates further apart than this (3 frames at 30 fps) are not joined
+
+
 def plots(folder: Path, d: RunData) -> list[Path]:
+    """The run's plots (PNG and SVG each, `servo.report.plots`); the PNGs returned."""
     written = []
     for i, name in enumerate(d.names):
         et, ev, exyz = d.estimates.get(name, (np.zeros(0), np.zeros(0, bool), np.zeros((0, 3))))
+        shaded = shaded_intervals(d.t, d.state[:, i], STATES)
         panels = []
         for axis, label in enumerate("xyz"):
-            panels.append(line_plot(None, f"{name} tip {label}", d.t, {
+            panels.append((f"tip {label}", "mm", {
                 "target": (d.t, d.target[:, i, axis]),
                 "actual": (d.t, d.tip[:, i, axis]),
-                "estimate": (et[ev], exyz[ev, axis])}, "mm"))
+                "estimate": with_gaps(et[ev], exyz[ev, axis], ESTIMATE_GAP_S)}))
         if np.isfinite(d.tip[:, i]).any():
             error = np.linalg.norm(d.tip[:, i] - d.target[:, i], axis=1)
-            panels.append(line_plot(None, f"{name} tracking error |actual - target|", d.t,
-                                    {"error 3d": (d.t, error)}, "mm"))
+            panels.append(("tracking error |actual - target|", "mm",
+                           {"error 3d": (d.t, error)}))
         else:  # no truth (a real-time run): the camera's view of the error
             target = np.stack([np.interp(et[ev], d.t, d.target[:, i, a]) for a in range(3)],
                               axis=1) if ev.any() else np.zeros((0, 3))
             error = np.linalg.norm(exyz[ev] - target, axis=1)
-            panels.append(line_plot(None, f"{name} tracking error |estimate - target| (no "
-                                    "truth on this path)", d.t,
-                                    {"error 3d": (et[ev], error)}, "mm"))
-        written.append(_sheet(folder / f"tip_{name}.png", panels))
-        panels = [line_plot(None, f"{name} {joint}", d.t, {
+            panels.append(("tracking error |estimate - target| (no truth on this path)", "mm",
+                           {"error 3d": with_gaps(et[ev], error, ESTIMATE_GAP_S)}))
+        written.append(save(sheet(f"{name}: the tip", panels, shaded),
+                            folder / f"tip_{name}.png")[0])
+        panels = [(joint, unit, {
             "demand": (d.t, d.setpoint[:, i, j]), "motor": (d.t, d.motor[:, i, j]),
-            "true (after backlash)": (d.t, d.true_q[:, i, j])}, unit)
+            "true (after backlash)": (d.t, d.true_q[:, i, j])})
             for j, (joint, unit) in enumerate(JOINT_LABELS)]
-        written.append(_sheet(folder / f"joints_{name}.png", panels))
-    path = folder / "states.png"
-    cv2.imwrite(str(path), state_timeline(d.t, d.state, d.names, STATES))
-    written.append(path)
+        written.append(save(sheet(f"{name}: the joints", panels, shaded),
+                            folder / f"joints_{name}.png")[0])
     return written
 
 
-def _sheet(path: Path, panels: list[np.ndarray]) -> Path:
-    cv2.imwrite(str(path), np.vstack(panels))
-    return path
+def _data_uri(png: Path) -> str:
+    """The picture inside the page (``data:image/png;base64,...``): the page is one file that
+    can be mailed as it is."""
+    return "data:image/png;base64," + base64.b64encode(png.read_bytes()).decode("ascii")
 
 
 def view_still(folder: Path) -> Path | None:
@@ -322,6 +328,6 @@ th{{background:#f3f3f3}}img{{max-width:100%;border:1px solid #ddd;margin:4px 0}}
 <p class="{"fault" if faults else ""}">Faults: {e("; ".join(faults)) if faults else "none"}.</p>
 <p>Files: {", ".join(f'<a href="{e(n)}">{e(n)}</a>' for n in links)}.
 Open <code>telemetry.mcap</code> in Foxglove or PlotJuggler.</p>
-{"".join(f'<img src="{e(p.name)}" alt="{e(p.stem)}">' for p in figs)}
+{"".join(f'<img src="{_data_uri(p)}" alt="{e(p.stem)}" title="{e(p.name)}">' for p in figs)}
 </body></html>
 """

@@ -1,112 +1,122 @@
-"""PNG plots of a run, drawn with OpenCV (no plotting library among the dependencies)."""
+"""The run's plots, drawn with matplotlib (Agg), each as PNG and SVG.
+
+Per instrument a tip sheet (target, actual and estimate per axis, then the tracking error)
+and a joint sheet (demand, motor and true value per joint), the supervisor's HOLD and FAULT
+intervals shaded on every panel. A curve breaks where
+there is no data: an estimate is drawn only across frames that follow each other, so a
+stretch without a valid estimate shows as a gap, never as a line. Ticks are matplotlib's
+round ones; every axis says its unit. The files are the same bytes for the same run (no
+date in them, SVG ids from a fixed salt), so ``report`` makes again exactly what ``sim``
+wrote.
+"""
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
-import cv2
-import numpy as np
+import matplotlib
 
-COLOURS = [(40, 40, 40), (30, 120, 230), (40, 170, 40), (200, 60, 60), (160, 60, 160)]
+matplotlib.use("Agg")  # files only: no display, no GUI toolkit
 
+import matplotlib.pyplot as plt  # noqa: E402  (after the backend is chosen)
+import numpy as np  # noqa: E402
 
-def line_plot(path: Path | None, title: str, x: np.ndarray, series: dict[str, tuple[
-              np.ndarray, np.ndarray]], ylabel: str, size: tuple[int, int] = (900, 320)
-              ) -> np.ndarray:
-    """``series``: label -> (x, y); drawn in one panel with axes, ticks and a legend.
-    Returns the image (H, W, 3), and writes it to ``path`` when one is given."""
-    w, h = size
-    left, right, top, bottom = 70, 20, 30, 40
-    img = np.full((h, w, 3), 255, np.uint8)
-    xs = np.concatenate([s[0] for s in series.values()] + [x])
-    ys = np.concatenate([s[1][np.isfinite(s[1])] for s in series.values()])
-    if ys.size == 0:
-        ys = np.array([0.0, 1.0])
-    x0, x1 = float(np.nanmin(xs)), float(np.nanmax(xs))
-    y0, y1 = float(ys.min()), float(ys.max())
-    pad = 0.05 * (y1 - y0 or 1.0)
-    y0, y1 = y0 - pad, y1 + pad
+__all__ = ["MOST_POINTS", "Series", "decimated", "save", "sheet", "shaded_intervals",
+           "with_gaps"]
 
-    def px(xv, yv):
-        u = left + (xv - x0) / max(x1 - x0, 1e-9) * (w - left - right)
-        v = top + (y1 - yv) / max(y1 - y0, 1e-9) * (h - top - bottom)
-        return np.stack([u, v], axis=-1)
+MOST_POINTS = 1500  # per curve: the panels are 900 px wide
 
-    cv2.rectangle(img, (left, top), (w - right, h - bottom), (180, 180, 180), 1)
-    for k in range(5):
-        yv = y0 + (y1 - y0) * k / 4
-        v = int(px(np.array([x0]), np.array([yv]))[0, 1])
-        cv2.line(img, (left, v), (w - right, v), (230, 230, 230), 1)
-        cv2.putText(img, f"{yv:.2f}", (5, v + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1)
-    for xv in time_ticks(x0, x1):
-        u = int(px(np.array([xv]), np.array([y0]))[0, 0])
-        cv2.putText(img, f"{xv:g}", (u - 8, h - bottom + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.38,
-                    (90, 90, 90), 1)
-    for i, (label, (sx, sy)) in enumerate(series.items()):
-        ok = np.isfinite(sy)
-        pts = np.round(px(sx[ok], sy[ok])).astype(np.int32)
-        colour = COLOURS[i % len(COLOURS)]
-        if len(pts) > 1:
-            cv2.polylines(img, [pts], False, colour, 1, cv2.LINE_AA)
-        cv2.putText(img, label, (left + 10 + 150 * i, top - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    colour, 1, cv2.LINE_AA)
-    cv2.putText(img, f"{title}   [{ylabel}]   time [s]", (left, h - 8),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-    if path is not None:
-        cv2.imwrite(str(path), img)
-    return img
+# SVG text as text (smaller, and a third quicker to write than glyph paths)
+plt.rcParams.update({"svg.hashsalt": "endoservo", "svg.fonttype": "none", "figure.dpi": 100,
+                     "font.size": 9, "axes.grid": True, "grid.color": "0.9",
+                     "axes.axisbelow": True})
+
+# the supervisor states shaded on the time plots, and their colours
+SHADED = {"hold": ("#f4b183", "HOLD"), "fault": ("#e06666", "FAULT")}
+LINE_COLOURS = ("#303030", "#1f77d0", "#2ca02c", "#c03c3c")
+METADATA = {"png": {"Software": None}, "svg": {"Date": None, "Creator": None}}
+
+Series = tuple[np.ndarray, np.ndarray]  # (time s, value): one curve
 
 
-def time_ticks(x0: float, x1: float, most: int = 8) -> np.ndarray:
-    """Round tick values (1, 2 or 5 times a power of ten apart) across [x0, x1]."""
-    span = max(x1 - x0, 1e-9)
-    step = 10.0 ** math.floor(math.log10(span / most))
-    for m in (1, 2, 5, 10):
-        if span / (m * step) <= most:
-            step *= m
-            break
-    return np.arange(math.ceil(x0 / step) * step, x1 + 1e-9, step)
+def with_gaps(t: np.ndarray, y: np.ndarray, gap_s: float) -> Series:
+    """``(t, y)`` with a NaN put between samples more than ``gap_s`` apart, so the curve
+    breaks there instead of joining them."""
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    if t.size < 2:
+        return t, y
+    cut = np.flatnonzero(np.diff(t) > gap_s) + 1
+    return np.insert(t, cut, np.nan), np.insert(y, cut, np.nan)
 
 
-STATE_COLOURS = {"disabled": (170, 170, 170), "enabling": (60, 200, 230),
-                 "hold": (40, 150, 240), "servoing": (70, 170, 70), "fault": (50, 50, 220)}
+def decimated(t: np.ndarray, y: np.ndarray, most: int = MOST_POINTS) -> Series:
+    """At most about ``most`` samples of ``(t, y)``: every k-th, and NaN for a stretch of k
+    that holds a NaN, so that no gap is lost."""
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    k = -(-len(t) // most)
+    if k <= 1:
+        return t, y
+    n = len(t) // k * k
+    gaps = np.isnan(y[:n]).reshape(-1, k).any(axis=1)
+    ty, yy = t[:n:k], np.where(gaps, np.nan, y[:n:k])
+    if n < len(t):  # the last samples, as they are
+        ty, yy = np.concatenate([ty, t[n:][-1:]]), np.concatenate([yy, y[n:][-1:]])
+    return ty, yy
 
 
-def state_timeline(t: np.ndarray, codes: np.ndarray, names: list[str], states: list[str],
-                   width: int = 900) -> np.ndarray:
-    """One band per instrument, coloured by its state over time ``t`` (K,); ``codes`` (K, I)
-    index ``states``; a legend below."""
-    left, right, band = 90, 20, 28
-    h = 40 + band * len(names) + 50
-    img = np.full((h, width, 3), 255, np.uint8)
-    x0, x1 = float(t[0]), float(t[-1]) if len(t) > 1 else float(t[0]) + 1.0
-    scale = (width - left - right) / max(x1 - x0, 1e-9)
-    for i, name in enumerate(names):
-        y = 30 + band * i
-        cv2.putText(img, name, (8, y + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
-                    cv2.LINE_AA)
-        change = np.flatnonzero(np.diff(codes[:, i])) + 1
-        starts = np.concatenate([[0], change])
-        ends = np.concatenate([change, [len(t) - 1]])
-        for a, b in zip(starts, ends, strict=True):
-            code = int(codes[a, i])
-            colour = STATE_COLOURS.get(states[code] if 0 <= code < len(states) else "",
-                                       (0, 0, 0))
-            u0 = int(left + (t[a] - x0) * scale)
-            u1 = max(int(left + (t[b] - x0) * scale), u0 + 1)
-            cv2.rectangle(img, (u0, y), (u1, y + band - 6), colour, -1)
-    for xv in time_ticks(x0, x1):
-        u = int(left + (xv - x0) * scale)
-        cv2.putText(img, f"{xv:g}", (u - 8, 30 + band * len(names) + 12),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.38, (90, 90, 90), 1)
-    x = left
-    for name in states:
-        y = h - 14
-        cv2.rectangle(img, (x, y - 10), (x + 14, y), STATE_COLOURS.get(name, (0, 0, 0)), -1)
-        cv2.putText(img, name, (x + 18, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1,
-                    cv2.LINE_AA)
-        x += 30 + 9 * len(name)
-    cv2.putText(img, "supervisor state   time [s]", (left, 18), cv2.FONT_HERSHEY_SIMPLEX,
-                0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    return img
+def shaded_intervals(t: np.ndarray, codes: np.ndarray, states: list[str]
+                     ) -> list[tuple[float, float, str]]:
+    """The ``(start, end, state)`` stretches of ``t`` (K,) where ``codes`` (K,) (indices
+    into ``states``) is a `SHADED` state."""
+    out: list[tuple[float, float, str]] = []
+    if not len(t):
+        return out
+    change = np.flatnonzero(np.diff(codes)) + 1
+    starts, ends = np.concatenate([[0], change]), np.concatenate([change, [len(t) - 1]])
+    for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+        code = int(codes[a])
+        name = states[code] if 0 <= code < len(states) else ""
+        if name in SHADED:
+            out.append((float(t[a]), float(t[b]), name))
+    return out
+
+
+def sheet(title: str, panels: list[tuple[str, str, dict[str, Series]]],
+          shaded: list[tuple[float, float, str]]):
+    """A figure of stacked panels sharing the time axis: each ``(title, unit, {label:
+    series})``, the ``shaded`` intervals behind every one, a legend per panel."""
+    fig, axes = plt.subplots(len(panels), 1, sharex=True, squeeze=False,
+                             figsize=(9.0, 2.3 * len(panels) + 0.4))
+    for ax, (name, unit, series) in zip(axes[:, 0], panels, strict=True):
+        seen = set()
+        for start, end, state in shaded:
+            colour, label = SHADED[state]
+            ax.axvspan(start, end, color=colour, alpha=0.35, lw=0,
+                       label=None if state in seen else label)
+            seen.add(state)
+        for k, (label, (x, y)) in enumerate(series.items()):
+            x, y = decimated(x, y)
+            ax.plot(x, y, color=LINE_COLOURS[k % len(LINE_COLOURS)], lw=1.0, label=label)
+        ax.set_title(name, loc="left")
+        ax.set_ylabel(unit)
+        if ax is axes[0, 0] or list(series) != list(panels[0][2]):
+            # one legend for the panels that share their curves' names (each costs a
+            # redraw of its text twice a figure)
+            ax.legend(loc="upper right", fontsize=8, ncols=5, frameon=False)
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.suptitle(title, x=0.01, ha="left")
+    # fixed margins, in inches: matplotlib's tight layout measured every label again and
+    # took a third of the plotting time
+    h = fig.get_figheight()
+    fig.subplots_adjust(left=0.08, right=0.985, top=1 - 0.62 / h, bottom=0.45 / h,
+                        hspace=0.42 * len(panels) / max(h, 1.0))
+    return fig
+
+
+def save(fig, png: Path) -> list[Path]:
+    """``fig`` as ``png`` and as the SVG beside it; the figure is closed."""
+    svg = png.with_suffix(".svg")
+    fig.savefig(png, metadata=METADATA["png"])
+    fig.savefig(svg, metadata=METADATA["svg"])
+    plt.close(fig)
+    return [png, svg]

@@ -1,7 +1,6 @@
 """``endoservo report``: plots and HTML regenerated from a run folder's files alone."""
 
 import json
-import math
 
 import cv2
 import numpy as np
@@ -9,7 +8,7 @@ import pytest
 
 from servo.app.cli import main
 from servo.report.page import ReportError, load_run, write_report
-from servo.report.plots import state_timeline, time_ticks
+from servo.report.plots import shaded_intervals, with_gaps
 
 
 @pytest.fixture(scope="module")
@@ -21,22 +20,30 @@ def run_dir(tmp_path_factory):
 
 def test_report_regenerates_every_figure_and_the_summary(run_dir, capsys):
     made = ["tip_left.png", "tip_right.png", "joints_left.png", "joints_right.png",
-            "states.png", "view.png", "report.html"]
+            "tip_left.svg", "joints_right.svg", "view.png",
+            "report.html"]
     before = {n: (run_dir / n).read_bytes() for n in made}
     for n in made:
         (run_dir / n).unlink()
     assert main(["report", str(run_dir)]) == 0
     assert "report.html" in capsys.readouterr().out
-    for n in made:
+    for n in made:  # the same bytes: nothing in them but the run
         assert (run_dir / n).read_bytes() == before[n] or n in ("view.png",), n
     sheet = cv2.imread(str(run_dir / "joints_left.png"))
-    assert sheet.shape == (3 * 320, 900, 3)  # insertion, roll, bending
+    assert sheet.shape[1] == 900 and sheet.shape[0] > 3 * 200  # insertion, roll, bending
+    svg = (run_dir / "tip_left.svg").read_text()
+    assert svg.startswith("<?xml") and "tip z" in svg and "tracking error" in svg
     page = (run_dir / "report.html").read_text()
     rep = json.loads((run_dir / "report.json").read_text())
     left = rep["instruments"][0]
     assert f"<td>left</td><td>{left['tracking_rms_mm']['3d']:.3f}</td>" in page
-    for n in made[:-1]:
-        assert f'src="{n}"' in page
+    # one file to mail: every picture inside it, none by reference
+    import base64
+
+    for n in ("tip_left.png", "joints_right.png", "view.png"):
+        inline = "data:image/png;base64," + base64.b64encode((run_dir / n).read_bytes()).decode()
+        assert f'src="{inline}"' in page, n
+    assert 'src="tip_left.png"' not in page
     assert 'href="telemetry.mcap"' in page and 'href="can.log"' in page
 
 
@@ -63,22 +70,22 @@ def test_report_refuses_what_is_not_a_run(tmp_path, capsys):
         write_report(tmp_path)
 
 
-def test_time_ticks_are_round_and_cover_the_span():
-    assert time_ticks(0, 8).tolist() == list(range(9))
-    assert time_ticks(0, 23.2).tolist() == [0, 5, 10, 15, 20]
-    ticks = time_ticks(0.5, 1.7)
-    assert math.isclose(ticks[0], 0.6) and math.isclose(ticks[-1], 1.6)
+def test_a_curve_breaks_where_there_is_no_data():
+    t = np.array([0.0, 0.033, 0.066, 0.5, 0.533, 2.0])
+    x, y = with_gaps(t, np.arange(6.0), 0.1)
+    # a NaN wherever the next sample is more than 0.1 s later: three pieces, none joined
+    assert np.isnan(x).sum() == 2 and np.isnan(y).sum() == 2
+    pieces = [p for p in np.split(y, np.flatnonzero(np.isnan(y))) if np.isfinite(p).any()]
+    assert [p[np.isfinite(p)].tolist() for p in pieces] == [[0, 1, 2], [3, 4], [5]]
 
 
-def test_state_timeline_colours_each_state(tmp_path):
-    t = np.linspace(0, 10, 101)
-    codes = np.zeros((101, 1), int)
-    codes[50:] = 3  # servoing from 5 s
-    img = state_timeline(t, codes, ["left"], ["disabled", "enabling", "hold", "servoing",
-                                              "fault"])
-    row = img[30 + 10]
-    early, late = row[90 + 100], row[90 + 700]
-    assert tuple(early) == (170, 170, 170) and tuple(late) == (70, 170, 70)
+def test_hold_and_fault_are_the_shaded_stretches():
+    states = ["disabled", "enabling", "hold", "servoing", "fault"]
+    t = np.arange(10.0)
+    codes = np.array([0, 1, 2, 2, 3, 3, 2, 3, 4, 4])
+    assert shaded_intervals(t, codes, states) == [(2.0, 4.0, "hold"), (6.0, 7.0, "hold"),
+                                                  (8.0, 9.0, "fault")]
+    assert shaded_intervals(t, np.full(10, 3), states) == []
 
 
 def test_a_killed_run_is_reported_from_its_recording_marked_incomplete(run_dir, tmp_path,
@@ -91,3 +98,18 @@ def test_a_killed_run_is_reported_from_its_recording_marked_incomplete(run_dir, 
     page = (killed / "report.html").read_text()
     assert "Incomplete run" in page and "cut short" in page
     assert (killed / "tip_left.png").is_file()
+
+
+def test_a_long_curve_is_drawn_from_fewer_points_and_keeps_every_gap():
+    from servo.report.plots import decimated
+
+    t = np.arange(6000) * 0.004
+    y = np.sin(t)
+    y[2001] = np.nan  # one sample without data
+    x, yd = decimated(t, y, most=1500)
+    assert len(x) <= 1501 and x[0] == 0.0 and x[-1] <= t[-1]
+    assert np.isnan(yd).sum() == 1 and abs(x[np.isnan(yd)][0] - 2000 * 0.004) < 0.02
+    finite = np.isfinite(yd)
+    np.testing.assert_allclose(yd[finite], np.sin(x[finite]))
+    short_t, short_y = decimated(t[:100], y[:100])
+    assert short_t is not None and len(short_t) == 100

@@ -141,7 +141,7 @@ def test_run_closes_the_loop_on_the_streamed_camera(hil_camera, tmp_path):
 
     page = write_report(out).read_text()
     assert "Real time on remote:" in page and "% valid" in page
-    for n in ("tip_left.png", "joints_right.png", "states.png"):
+    for n in ("tip_left.png", "joints_right.png", "tip_left.svg"):
         assert (out / n).is_file()
     data, _ = load_run(out)
     assert abs(len(data.t) - 1250) <= 1 and np.isnan(data.tip).all()
