@@ -139,9 +139,9 @@ def test_quiet_and_verbose_and_internal_errors(tmp_path, capsys, monkeypatch):
     import logging
 
     assert main(["render", "--out", str(tmp_path / "a"), "--frames", "2", "-q"]) == 0
-    assert "render [" not in capsys.readouterr().err  # no progress bar when quiet
+    assert "render:" not in capsys.readouterr().err  # no progress when quiet
     assert main(["render", "--out", str(tmp_path / "b"), "--frames", "2"]) == 0
-    assert "render [" in capsys.readouterr().err
+    assert "render: 2/2 (100 %)" in capsys.readouterr().err  # (not a terminal: lines)
     from servo.app import images
 
     def broken(*a, **k):

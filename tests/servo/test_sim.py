@@ -80,7 +80,9 @@ def test_sim_command_writes_the_report(tmp_path, capsys):
 
     for name in ("left", "right"):
         sheet = cv2.imread(str(out / f"tip_{name}.png"))
-        assert sheet is not None and sheet.shape[0] == 4 * 320  # x, y, z and the error
+        # x, y, z and the error, 2.3 in (230 px) a panel
+        assert sheet is not None and sheet.shape[:2] == (4 * 230 + 40, 900)
+        assert (out / f"tip_{name}.svg").is_file()
     printed = capsys.readouterr().out
     assert "closed-loop simulation" in printed and "a fixed reference work took" in printed
     assert rep["recorded"] and "--no-record times the simulation alone" in printed
