@@ -343,7 +343,7 @@ class DriveGroup:
             check_drive(d, self.settings, now, started, heartbeat, fault)
         if new:
             for f in new:
-                log.error("%s", f)
+                log.error("FAULT %s", f)
             self.faults.extend(new)
             self.faulted = True
         return new

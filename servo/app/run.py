@@ -295,8 +295,7 @@ class _Step:
     def _collect(self) -> None:
         self.fb = self.group.collect()
         self.round_trip_s.append(self.group.round_trip_s)
-        for f in self.station.on_feedback(self._sent_t, self.fb):
-            self._log.error("run: FAULT %s", f)
+        self.station.on_feedback(self._sent_t, self.fb)  # (the group has logged each)
 
 
 def _interrupt_handler(stop: threading.Event):

@@ -69,6 +69,9 @@ def test_run_reports_a_fault_when_the_drives_die(hil, tmp_path):  # noqa: F811
     out, err = runner.communicate(timeout=30)
     assert runner.returncode == 3
     assert "FAULT" in err and "feedback TPDOs missing" in err
+    said = [re.search(r"node \d+: feedback TPDOs missing.*", ln).group(0)
+            for ln in err.splitlines() if "feedback TPDOs missing" in ln]
+    assert said and len(said) == len(set(said)), said  # each fault said once
     logs, _ = read_messages(tmp_path / "r" / "telemetry.mcap", {"/rosout"})
     assert any(b"feedback TPDOs missing" in data for _, _, data, _ in logs)
 
