@@ -325,8 +325,6 @@ def _report(config: Config, station: Station, group: DriveGroup, stats, feed, te
     tip_error = [float(np.linalg.norm(m.tip(pair[:3]) - pair[3:]))
                  for m, pairs in zip(station.models, step.tip_pairs, strict=True)
                  for pair in np.frombuffer(pairs, dtype=float).reshape(-1, 6)]
-    trip = np.frombuffer(step.round_trip_s, dtype=float) * 1e6
-    trip = trip[np.isfinite(trip)]
     return {
         "bus": f"{config.bus.interface}:{config.bus.channel}",
         "camera_feedback": feed is not None,
@@ -336,11 +334,8 @@ def _report(config: Config, station: Station, group: DriveGroup, stats, feed, te
                  "jitter_us": stats.jitter_us,
                  # SYNC sent to the last TPDO in: it runs while the loop sleeps, outside the
                  # cycle's compute
-                 "feedback_round_trip_us": {
-                     "median": float(np.median(trip)) if trip.size else None,
-                     "p99": float(np.percentile(trip, 99)) if trip.size else None,
-                     "max": float(trip.max()) if trip.size else None},
-                 # the cycle's compute in its parts (`PHASES`), median and p99
+                 "feedback_round_trip_us": _summary(step.round_trip_s),
+                 # the cycle's compute in its parts (`PHASES`)
                  "phases_us": {name: _summary(values) for name, values in
                                zip(PHASES, step.phases_s, strict=True)}},
         # sampled every TIP_EVERY cycles, after the run
@@ -372,10 +367,14 @@ def _print_summary(report: dict[str, Any]) -> None:
 
 
 def _summary(values_s: array) -> dict[str, float | None]:
+    """Median, p99 and max in microseconds of the finite values (None where there are
+    none: a missed TPDO's round trip is NaN)."""
     v = np.frombuffer(values_s, dtype=float) * 1e6
+    v = v[np.isfinite(v)]
     if not v.size:
-        return {"median": None, "p99": None}
-    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
+        return {"median": None, "p99": None, "max": None}
+    return {"median": float(np.median(v)), "p99": float(np.percentile(v, 99)),
+            "max": float(v.max())}
 
 
 def _us(value: float | None) -> str:

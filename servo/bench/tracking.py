@@ -14,32 +14,14 @@ the other at every cycle.
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
 
 import numpy as np
 
 from drivers.teleop.scripted import make_scripts
 from servo.config import Config
-from servo.record.cdr import CdrReader
-from servo.record.telemetry import metadata, read_messages
 
 __all__ = ["hil_tracking", "lockstep_tracking"]
-
-
-def _targets(mcap: Path, names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Each instrument's teleop targets: (run times (n,), points (n, 3))."""
-    start_ns = int((metadata(mcap) or {})["start_ns"])
-    topics = {f"/{n}/teleop_target": n for n in names}
-    got: dict[str, tuple[list, list]] = {n: ([], []) for n in names}
-    for topic, log_ns, data, _ in read_messages(mcap, set(topics))[0]:
-        r = CdrReader(data)
-        r.int32(), r.uint32(), r.string()  # header: stamp, frame id
-        point = [r.float64(), r.float64(), r.float64()]
-        t, p = got[topics[topic]]
-        t.append((log_ns - start_ns) / 1e9)
-        p.append(point)
-    return {n: (np.array(t), np.array(p).reshape(-1, 3)) for n, (t, p) in got.items()}
 
 
 def _truth(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -57,27 +39,29 @@ def hil_tracking(run_dir: Path, truth_csv: Path, config: Config, script: str = "
                  ) -> dict[str, float]:
     """Each instrument's tip tracking RMS, 3d [mm], over a ``run --out run_dir`` against
     drives-sim's ``--truth truth_csv``: at each frame, the true tip against the target the
-    loop held at the frame's capture (the last one it had: targets are held a cycle)."""
-    names = [g.name for g in config.instruments]
-    report = json.loads((run_dir / "report.json").read_text())
-    origin = float(report["loop"]["origin_monotonic_s"])
+    loop held at the frame's capture (the last one it had: targets are held a cycle). The
+    run's targets are read as the report reads them (`servo.report.page.load_run`)."""
     from servo.app.sim_report import steady_part
+    from servo.report.page import load_run
 
-    scripts = make_scripts(script, {n: np.zeros(3) for n in names})
-    targets, truth = _targets(run_dir / "telemetry.mcap", names), _truth(truth_csv)
+    data, report = load_run(run_dir)
+    origin = float(report["loop"]["origin_monotonic_s"])
+    scripts = make_scripts(script, {g.name: np.zeros(3) for g in config.instruments})
+    truth = _truth(truth_csv)
     out = {}
-    for n in names:
-        tt, target = targets[n]
+    for i, n in enumerate(data.names):
+        heard = np.all(np.isfinite(data.target[:, i]), axis=1)
+        tt, target = data.t[heard], data.target[heard, i]
         tc, true = truth.get(n, (np.zeros(0), np.zeros((0, 3))))
         t = tc - origin  # the frames' capture times, in the run's time
         keep = steady_part(t, scripts[n]) & (t <= tt[-1] if tt.size else
                                              np.zeros(t.size, bool))
-        if not keep.any():
+        j = np.searchsorted(tt, t[keep], side="right") - 1
+        ok = j >= 0
+        if not ok.any():
             out[n] = float("nan")
             continue
-        i = np.searchsorted(tt, t[keep], side="right") - 1
-        ok = i >= 0
-        err = true[keep][ok] - target[i[ok]]
+        err = true[keep][ok] - target[j[ok]]
         out[n] = float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))))
     return out
 
