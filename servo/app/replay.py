@@ -20,7 +20,7 @@ import numpy as np
 
 from servo.config import Config, ConfigError, parse_config
 from servo.errors import InputError
-from servo.record.cdr import CdrReader
+from servo.record.cdr import decode
 from servo.record.telemetry import attachment, metadata, read_messages
 
 from .images import ImagePipeline
@@ -55,11 +55,11 @@ def _recorded(path: Path, names: list[str]):
     recorded: dict[str, dict[float, dict]] = {n: {} for n in names}
     for topic, _, data, _ in messages:
         if topic == "/camera/image":
-            r = CdrReader(data)
-            stamp_ns, _ = r.header()
-            if r.string() != "jpeg":
+            image = decode("sensor_msgs/msg/CompressedImage", data)
+            if image.format != "jpeg":
                 continue
-            frames.append((stamp_ns, r.octets()))
+            stamp = image.header.stamp
+            frames.append((stamp.sec * 1_000_000_000 + stamp.nanosec, bytes(image.data)))
         else:
             e = json.loads(data)
             recorded[topic.split("/")[1]][round(e["capture_time_s"], 6)] = e

@@ -1,24 +1,33 @@
-"""ROS 2 messages in CDR (the ``cdr`` encoding of MCAP's ``ros2`` profile), written by hand.
+"""ROS 2 messages in CDR (the ``cdr`` encoding of MCAP's ``ros2`` profile), encoded and decoded
+by ``mcap-ros2-support``, from their ``ros2msg`` schema texts.
 
-Only the few message types the telemetry records, each with its ``ros2msg`` schema text
-(the definition, then every type it uses after a line of ``=``, as ``ros2 bag`` stores it):
-the viewers (Foxglove, PlotJuggler) decode them from that text. Encoding: the 4-byte
-encapsulation header ``00 01 00 00`` (plain CDR, little endian), then the fields, each
-primitive aligned to its own size counted from the end of that header; strings as a uint32
-length including the terminating NUL; sequences as a uint32 count, then the elements.
+`SCHEMAS` holds the definitions of the few types the telemetry records, each as ``ros2 bag``
+stores it (the definition, then every type it uses after a line of ``=``): the viewers
+(Foxglove, PlotJuggler) decode the messages from that text, and so does the library here.
+`encode` and `decode` take and give a message as the library does (nested dicts in,
+attribute objects out).
 
-`JointStateTemplate` and `PointStampedTemplate` precompute the byte layout of a message whose
-names and frame never change, so a per-cycle message is one copy and two ``pack_into``
-calls.
+`Template` is for the messages that go every cycle. The library builds a message from a
+dict field by field: 24 µs a ``sensor_msgs/msg/JointState`` of six joints, 10 µs a
+``geometry_msgs/msg/PointStamped``, measured on this project's machine; a cycle records two of
+the one and up to four of the other (70 µs, 17 s of a 60 s run's writer at 250 Hz). A
+template asks the library once, for a message with marker values where the stamp and the
+numbers go, and then only copies those bytes and packs the new values in the markers'
+places: 1.0 and 0.8 µs. Its output is the library's, byte for byte (a test holds it).
 """
 
 from __future__ import annotations
 
+import functools
 import struct
+from collections.abc import Callable, Sequence
+from typing import Any
 
-import numpy as np
+# the library's own encoder and decoder factories (its Writer and DecoderFactory use them)
+from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 
-__all__ = ["CdrReader", "CdrWriter", "JointStateTemplate", "PointStampedTemplate", "SCHEMAS"]
+__all__ = ["SCHEMAS", "Template", "decode", "encode", "header", "joint_state_template",
+           "point_template", "stamp"]
 
 _SEP = "=" * 80 + "\n"
 _TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
@@ -48,174 +57,103 @@ SCHEMAS = {
 }
 
 
-class CdrWriter:
-    """Little-endian plain CDR into a growing buffer."""
-
-    def __init__(self) -> None:
-        self.buf = bytearray(b"\x00\x01\x00\x00")
-
-    def _align(self, n: int) -> None:
-        pad = (-(len(self.buf) - 4)) % n
-        self.buf += b"\x00" * pad
-
-    def uint8(self, v: int) -> CdrWriter:
-        self.buf += struct.pack("<B", v)
-        return self
-
-    def int32(self, v: int) -> CdrWriter:
-        self._align(4)
-        self.buf += struct.pack("<i", v)
-        return self
-
-    def uint32(self, v: int) -> CdrWriter:
-        self._align(4)
-        self.buf += struct.pack("<I", v)
-        return self
-
-    def float64(self, v: float) -> CdrWriter:
-        self._align(8)
-        self.buf += struct.pack("<d", v)
-        return self
-
-    def float64s(self, values, sequence: bool = True) -> CdrWriter:
-        values = np.asarray(values, dtype="<f8").ravel()
-        if sequence:
-            self.uint32(len(values))
-        if len(values):
-            self._align(8)
-            self.buf += values.tobytes()
-        return self
-
-    def string(self, s: str) -> CdrWriter:
-        data = s.encode() + b"\x00"
-        self.uint32(len(data))
-        self.buf += data
-        return self
-
-    def strings(self, items: list[str]) -> CdrWriter:
-        self.uint32(len(items))
-        for s in items:
-            self.string(s)
-        return self
-
-    def octets(self, data: bytes) -> CdrWriter:
-        self.uint32(len(data))
-        self.buf += data
-        return self
-
-    def stamp(self, time_ns: int) -> CdrWriter:
-        return self.int32(time_ns // 1_000_000_000).uint32(time_ns % 1_000_000_000)
-
-    def header(self, time_ns: int, frame_id: str) -> CdrWriter:
-        return self.stamp(time_ns).string(frame_id)
-
-    def bytes(self) -> bytes:
-        return bytes(self.buf)
+@functools.cache
+def _encoder(type_: str) -> Callable[[Any], bytes]:
+    return serialize_dynamic(type_, _schema(type_))[type_]
 
 
-class CdrReader:
-    """The inverse of `CdrWriter`, for the types the replay reads back."""
-
-    def __init__(self, data: bytes) -> None:
-        if data[:2] != b"\x00\x01":
-            raise ValueError(f"not little-endian plain CDR (encapsulation {data[:4].hex()})")
-        self.data, self.pos = memoryview(data), 4
-
-    def _align(self, n: int) -> None:
-        self.pos += (-(self.pos - 4)) % n
-
-    def _take(self, fmt: str, size: int, align: int):
-        self._align(align)
-        if self.pos + size > len(self.data):
-            raise ValueError("CDR message shorter than its fields")
-        value = struct.unpack_from(fmt, self.data, self.pos)[0]
-        self.pos += size
-        return value
-
-    def uint8(self) -> int:
-        return self._take("<B", 1, 1)
-
-    def int32(self) -> int:
-        return self._take("<i", 4, 4)
-
-    def uint32(self) -> int:
-        return self._take("<I", 4, 4)
-
-    def float64(self) -> float:
-        return self._take("<d", 8, 8)
-
-    def float64s(self, count: int | None = None) -> np.ndarray:
-        n = self.uint32() if count is None else count
-        if n == 0:
-            return np.zeros(0)
-        self._align(8)
-        end = self.pos + 8 * n
-        if end > len(self.data):
-            raise ValueError("CDR sequence runs past the message")
-        out = np.frombuffer(self.data[self.pos:end], dtype="<f8").copy()
-        self.pos = end
-        return out
-
-    def string(self) -> str:
-        n = self.uint32()
-        raw = bytes(self.data[self.pos:self.pos + n])
-        if len(raw) != n or not raw.endswith(b"\x00"):
-            raise ValueError("CDR string without its terminating NUL")
-        self.pos += n
-        return raw[:-1].decode()
-
-    def strings(self) -> list[str]:
-        return [self.string() for _ in range(self.uint32())]
-
-    def octets(self) -> bytes:
-        n = self.uint32()
-        raw = bytes(self.data[self.pos:self.pos + n])
-        if len(raw) != n:
-            raise ValueError("CDR byte sequence runs past the message")
-        self.pos += n
-        return raw
-
-    def header(self) -> tuple[int, str]:
-        sec, nsec = self.int32(), self.uint32()
-        return sec * 1_000_000_000 + nsec, self.string()
+@functools.cache
+def _decoder(type_: str) -> Callable[[bytes], Any]:
+    return generate_dynamic(type_, _schema(type_))[type_]
 
 
-class JointStateTemplate:
-    """``sensor_msgs/msg/JointState`` with fixed ``names``, ``frame_id``, positions only:
-    ``encode(time_ns, positions)`` fills a copy of the precomputed bytes."""
+def _schema(type_: str) -> str:
+    try:
+        return SCHEMAS[type_]
+    except KeyError:
+        raise ValueError(f"{type_}: not one of the recorded types {sorted(SCHEMAS)}") from None
 
-    def __init__(self, names: list[str], frame_id: str = "") -> None:
-        w = CdrWriter().header(0, frame_id).strings(names)
-        w.uint32(len(names))
-        w._align(8)
-        self._positions_at = len(w.buf)
-        w.buf += b"\x00" * (8 * len(names))
-        w.uint32(0).uint32(0)  # velocity, effort: empty
-        self._template = bytes(w.buf)
-        self._values = struct.Struct(f"<{len(names)}d")
-        self._stamp = struct.Struct("<iI")
 
-    def encode(self, time_ns: int, positions) -> bytes:
-        buf = bytearray(self._template)
-        self._stamp.pack_into(buf, 4, time_ns // 1_000_000_000, time_ns % 1_000_000_000)
-        self._values.pack_into(buf, self._positions_at, *positions)
+def encode(type_: str, message: dict) -> bytes:
+    """``message`` (a dict of the type's fields; a missing one is its default) in CDR."""
+    return _encoder(type_)(message)
+
+
+def decode(type_: str, data: bytes) -> Any:
+    """A CDR message of ``type_``: its fields as attributes. A message that is not one of
+    that type (short, wrong encapsulation) raises ValueError."""
+    if data[:2] not in (b"\x00\x01", b"\x00\x00"):
+        raise ValueError(f"{type_}: not plain CDR (encapsulation {bytes(data[:4]).hex()})")
+    try:
+        return _decoder(type_)(data)
+    except (struct.error, IndexError, UnicodeDecodeError, ValueError) as e:
+        raise ValueError(f"{type_}: a message that does not decode ({e})") from None
+
+
+def stamp(time_ns: int) -> dict:
+    """``builtin_interfaces/Time`` of a time in ns."""
+    sec, nanosec = divmod(int(time_ns), 1_000_000_000)
+    return {"sec": sec, "nanosec": nanosec}
+
+
+def header(time_ns: int, frame_id: str) -> dict:
+    """``std_msgs/Header``."""
+    return {"stamp": stamp(time_ns), "frame_id": frame_id}
+
+
+# Marker values a template's sample message carries where its variable fields go: a stamp
+# and float64s that no fixed field of the recorded types holds (`Template` checks that each
+# occurs exactly once).
+_MARK_SEC, _MARK_NANOSEC = 0x5E0D_A7A1, 0x3A5E_17C3
+_STAMP = struct.Struct("<iI")
+
+
+def _mark_value(k: int) -> float:
+    return struct.unpack("<d", struct.pack("<Q", 0x7FF9_D15E_A5E0_0000 + k))[0]  # quiet NaNs
+
+
+class Template:
+    """A message of ``type_`` whose fields never change but for its header's stamp and
+    ``count`` float64 values, contiguous: ``build(stamp, values)`` gives the message dict
+    (markers in, see above), and `encode` the library's bytes for any stamp and values."""
+
+    def __init__(self, type_: str, count: int,
+                 build: Callable[[dict, list[float]], dict]) -> None:
+        marks = [_mark_value(k) for k in range(count)]
+        sample = encode(type_, build({"sec": _MARK_SEC, "nanosec": _MARK_NANOSEC}, marks))
+        self._stamp_at = _only(sample, _STAMP.pack(_MARK_SEC, _MARK_NANOSEC), "stamp")
+        at = [_only(sample, struct.pack("<d", m), f"value {k}") for k, m in enumerate(marks)]
+        if at != list(range(at[0] if at else 0, (at[0] if at else 0) + 8 * count, 8)):
+            raise ValueError(f"{type_}: the template's values are not contiguous ({at})")
+        self._values_at = at[0] if at else 0
+        self._values = struct.Struct(f"<{count}d")
+        self._bytes = sample
+        self.type = type_
+
+    def encode(self, time_ns: int, values: Sequence[float]) -> bytes:
+        buf = bytearray(self._bytes)
+        _STAMP.pack_into(buf, self._stamp_at, *divmod(time_ns, 1_000_000_000))
+        self._values.pack_into(buf, self._values_at, *values)
         return bytes(buf)
 
 
-class PointStampedTemplate:
-    """``geometry_msgs/msg/PointStamped`` with a fixed ``frame_id``: one copy, one pack."""
+def _only(data: bytes, pattern: bytes, what: str) -> int:
+    at = data.find(pattern)
+    if at < 0 or data.find(pattern, at + 1) >= 0:
+        raise ValueError(f"the template's {what} marker is not found exactly once")
+    return at
 
-    def __init__(self, frame_id: str) -> None:
-        w = CdrWriter().header(0, frame_id)
-        w._align(8)
-        self._at = len(w.buf)
-        w.buf += b"\x00" * 24
-        self._template = bytes(w.buf)
-        self._stamp = struct.Struct("<iI")
-        self._xyz = struct.Struct("<3d")
 
-    def encode(self, time_ns: int, p) -> bytes:
-        buf = bytearray(self._template)
-        self._stamp.pack_into(buf, 4, time_ns // 1_000_000_000, time_ns % 1_000_000_000)
-        self._xyz.pack_into(buf, self._at, float(p[0]), float(p[1]), float(p[2]))
-        return bytes(buf)
+def joint_state_template(names: Sequence[str], frame_id: str = "") -> Template:
+    """``sensor_msgs/msg/JointState`` of fixed ``names``, positions only."""
+    names = list(names)
+    return Template("sensor_msgs/msg/JointState", len(names), lambda t, v: {
+        "header": {"stamp": t, "frame_id": frame_id}, "name": names, "position": v,
+        "velocity": [], "effort": []})
+
+
+def point_template(frame_id: str) -> Template:
+    """``geometry_msgs/msg/PointStamped`` in a fixed frame."""
+    return Template("geometry_msgs/msg/PointStamped", 3, lambda t, v: {
+        "header": {"stamp": t, "frame_id": frame_id},
+        "point": {"x": v[0], "y": v[1], "z": v[2]}})

@@ -45,7 +45,7 @@ from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
 from servo.errors import WorkerError
-from servo.record.cdr import SCHEMAS, CdrWriter, JointStateTemplate, PointStampedTemplate
+from servo.record.cdr import SCHEMAS, encode, header, joint_state_template, point_template, stamp
 
 __all__ = ["JOINTS", "Recorder", "attachment", "metadata",
            "read_messages"]
@@ -107,8 +107,8 @@ class Recorder:
         self._estimate = [channel(f"/{n}/estimate", "endoservo.Estimate") for n in self.names]
         self._state = [channel(f"/{n}/supervisor", "std_msgs/msg/String") for n in self.names]
         joint_names = [f"{n}/{j}" for n in self.names for j in JOINTS]
-        self._joints = JointStateTemplate(joint_names)
-        self._point = PointStampedTemplate("camera")
+        self._joints = joint_state_template(joint_names)
+        self._point = point_template("camera")
         self._last_state: list[str | None] = [None] * len(self.names)
         self._seq = 0
         if config_text:
@@ -201,7 +201,8 @@ class Recorder:
 
     def _write_state(self, t_s, i, state, before, why) -> None:
         ns = self._ns(t_s)
-        self._writer.add_message(self._state[i], ns, CdrWriter().string(state).bytes(), ns,
+        self._writer.add_message(self._state[i], ns,
+                                 encode("std_msgs/msg/String", {"data": state}), ns,
                                  self._next())
         if before is not None:
             level = "error" if state == "fault" else "info"
@@ -210,8 +211,8 @@ class Recorder:
 
     def _write_event(self, t_s, level, name, text) -> None:
         ns = self._ns(t_s)
-        msg = (CdrWriter().stamp(ns).uint8(_LEVEL[level]).string(name).string(text)
-               .string("").string("").uint32(0).bytes())
+        msg = encode("rcl_interfaces/msg/Log", {"stamp": stamp(ns), "level": _LEVEL[level],
+                                                "name": name, "msg": text})
         self._writer.add_message(self._log, ns, msg, ns, self._next())
 
     def _write_image(self, t_s, image, annotated) -> None:
@@ -222,7 +223,8 @@ class Recorder:
 
     def _write_jpeg(self, t_s, jpeg: bytes, annotated) -> None:
         ns = self._ns(t_s)
-        msg = CdrWriter().header(ns, "camera").string("jpeg").octets(jpeg).bytes()
+        msg = encode("sensor_msgs/msg/CompressedImage",
+                     {"header": header(ns, "camera"), "format": "jpeg", "data": jpeg})
         channel = self._annotated if annotated else self._image
         self._writer.add_message(channel, ns, msg, ns, self._next())
 
@@ -232,9 +234,12 @@ class Recorder:
         cov = np.zeros((6, 6))
         cov[:3, :3] = cov_tip
         cov[3:, 3:] = np.eye(3) * 1e6  # orientation: not estimated
-        pose = (CdrWriter().header(capture, "camera").float64s(tip, sequence=False)
-                .float64s([0.0, 0.0, 0.0, 1.0], sequence=False)
-                .float64s(cov.ravel(), sequence=False).bytes())
+        x, y, z = (float(v) for v in np.ravel(tip))
+        pose = encode("geometry_msgs/msg/PoseWithCovarianceStamped", {
+            "header": header(capture, "camera"),
+            "pose": {"pose": {"position": {"x": x, "y": y, "z": z},
+                              "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                     "covariance": cov.ravel().tolist()}})
         self._writer.add_message(self._tip[i], ns, pose, capture, self._next())
         record = {"capture_time_s": capture_s, "frame": frame, "valid": valid,
                   "reason": reason,

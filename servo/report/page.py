@@ -123,7 +123,7 @@ def _load_csvs(folder: Path) -> RunData:
 def _load_mcap(path: Path) -> tuple[RunData, bool]:
     """A recording's per-cycle joints, targets and states and its estimates. What only a
     simulation knows (the true tip, the true joints) is NaN unless it was recorded."""
-    from servo.record.cdr import CdrReader
+    from servo.record.cdr import decode
     from servo.record.telemetry import metadata, read_messages
 
     meta = metadata(path) or {}
@@ -139,17 +139,17 @@ def _load_mcap(path: Path) -> tuple[RunData, bool]:
     estimates: dict[str, list] = {}
     for topic, ns, data, _ in messages:
         if topic in ("/joints/demand", "/joints/actual"):
-            r = CdrReader(data)
-            r.header()
-            joint_names = r.strings()
-            (demand if topic.endswith("demand") else actual).append((ns, r.float64s()))
+            joints = decode("sensor_msgs/msg/JointState", data)
+            joint_names = joints.name
+            (demand if topic.endswith("demand") else actual).append(
+                (ns, np.array(joints.position)))
             names = names or list(dict.fromkeys(n.split("/")[0] for n in joint_names))
         elif topic.endswith(("/teleop_target", "/tip_true")):
-            r = CdrReader(data)
-            r.header()
-            points.setdefault(topic, {})[ns] = r.float64s(3)
+            p = decode("geometry_msgs/msg/PointStamped", data).point
+            points.setdefault(topic, {})[ns] = np.array([p.x, p.y, p.z])
         elif topic.endswith("/supervisor"):
-            states.setdefault(topic.split("/")[1], []).append((ns, CdrReader(data).string()))
+            state = decode("std_msgs/msg/String", data).data
+            states.setdefault(topic.split("/")[1], []).append((ns, state))
         elif topic.endswith("/estimate"):
             e = json.loads(data)
             estimates.setdefault(topic.split("/")[1], []).append(

@@ -1,5 +1,6 @@
 """Telemetry: CDR the ROS 2 decoder reads, MCAP that survives a crash, the CAN log, the video."""
 
+import math
 import os
 import re
 import signal
@@ -15,7 +16,14 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from servo.app.cli import main
-from servo.record.cdr import SCHEMAS, CdrReader, CdrWriter, JointStateTemplate, PointStampedTemplate
+from servo.record.cdr import (
+    Template,
+    decode,
+    encode,
+    header,
+    joint_state_template,
+    point_template,
+)
 from servo.record.telemetry import Recorder, attachment, read_messages
 
 
@@ -67,33 +75,38 @@ def test_every_message_decodes_with_the_ros2_reference_decoder(tmp_path):
     assert attachment(path, "config.toml") == b"x = 1\n"
 
 
-def test_pose_with_covariance_and_templates_match_the_generic_encoder():
-    from mcap.records import Schema
+def test_the_per_cycle_templates_give_the_library_encoders_bytes():
+    names = ["a/insertion", "a/roll", "a/bending", "b/insertion", "b/roll", "b/bending"]
+    joints, point = joint_state_template(names), point_template("camera")
+    rng = np.random.default_rng(4)
+    for ns in (0, 9, 7_000_000_123, 1_766_000_000_123_456_789, 2**31 * 10**9 - 1):
+        q = rng.normal(size=6).tolist()
+        assert joints.encode(ns, q) == encode("sensor_msgs/msg/JointState", {
+            "header": header(ns, ""), "name": names, "position": q})
+        p = (rng.normal(size=3) * 50).tolist()
+        assert point.encode(ns, p) == encode("geometry_msgs/msg/PointStamped", {
+            "header": header(ns, "camera"), "point": dict(zip("xyz", p, strict=True))})
+    # a NaN or an infinity goes through as the library writes it
+    odd = [math.nan, math.inf, -0.0, 1e-300, -math.inf, 3.0]
+    assert joints.encode(5, odd) == encode("sensor_msgs/msg/JointState", {
+        "header": header(5, ""), "name": names, "position": odd})
 
-    cov = np.arange(36.0)
-    w = (CdrWriter().header(5, "camera").float64s([1.0, 2.0, 3.0], sequence=False)
-         .float64s([0.0, 0.0, 0.0, 1.0], sequence=False).float64s(cov, sequence=False))
-    name = "geometry_msgs/msg/PoseWithCovarianceStamped"
-    decode = DecoderFactory().decoder_for("cdr", Schema(id=1, name=name, encoding="ros2msg",
-                                                        data=SCHEMAS[name].encode()))
-    msg = decode(w.bytes())
-    assert (msg.pose.pose.position.x, msg.pose.pose.orientation.w) == (1.0, 1.0)
-    np.testing.assert_array_equal(msg.pose.covariance, cov)
-    # the per-cycle templates give the generic encoder's bytes exactly
-    names = ["a/insertion", "a/roll", "a/bending"]
-    generic = (CdrWriter().header(7_000_000_123, "").strings(names)
-               .float64s([1.0, 2.0, 3.0]).float64s([]).float64s([]).bytes())
-    assert JointStateTemplate(names).encode(7_000_000_123, [1.0, 2.0, 3.0]) == generic
-    point = CdrWriter().header(9, "camera").float64s([4.0, 5.0, 6.0], sequence=False).bytes()
-    assert PointStampedTemplate("camera").encode(9, [4.0, 5.0, 6.0]) == point
-    r = CdrReader(point)
-    assert r.header() == (9, "camera") and list(r.float64s(3)) == [4.0, 5.0, 6.0]
-    short = CdrReader(point[:-4])
-    short.header()
-    with pytest.raises(ValueError, match="runs past"):
-        short.float64s(3)
-    with pytest.raises(ValueError, match="not little-endian plain CDR"):
-        CdrReader(b"\x00\x00\x00\x00")
+
+def test_a_message_that_is_not_its_type_is_refused():
+    point = point_template("camera").encode(9, [4.0, 5.0, 6.0])
+    msg = decode("geometry_msgs/msg/PointStamped", point)
+    assert (msg.header.stamp.nanosec, msg.header.frame_id, msg.point.z) == (9, "camera", 6.0)
+    with pytest.raises(ValueError, match="does not decode"):
+        decode("geometry_msgs/msg/PointStamped", point[:-4])
+    with pytest.raises(ValueError, match="not plain CDR"):
+        decode("geometry_msgs/msg/PointStamped", b"\x01\x00\x00\x00" + point[4:])
+    with pytest.raises(ValueError, match="not one of the recorded types"):
+        encode("geometry_msgs/msg/Twist", {})
+    with pytest.raises(ValueError, match="not found exactly once"):
+        # a fixed field that holds a marker's bytes: the template cannot tell them apart
+        Template("geometry_msgs/msg/PointStamped", 2, lambda t, v: {
+            "header": {"stamp": t, "frame_id": ""}, "point": {"x": v[0], "y": v[1],
+                                                              "z": v[1]}})
 
 
 def test_a_killed_run_leaves_its_writer_to_finish_the_recording(tmp_path):
