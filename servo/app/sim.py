@@ -36,13 +36,14 @@ from servo.errors import EXIT_FAULT, EXIT_OK, InputError
 from servo.law import LawKind
 from servo.loop import MAX_DURATION_S, FixedRateLoop
 from servo.record.recording import RunRecording
+from servo.report.page import draw_logs
 from servo.station import Station
 from servo.supervisor import ServoState
 
 from .images import true_shapes
 from .reference import reference_us
 from .sim_camera import CameraProcess, Capture, LocalCamera
-from .sim_report import print_summary, report, write_outputs
+from .sim_report import print_summary, report, write_logs, write_outputs
 from .sim_run import EstimateRow, SimLog, SimRun
 
 
@@ -278,6 +279,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         recording = RunRecording(out_dir, [g.name for g in config.instruments],
                                  format_config(config), meta, FPS, hold=not opts.realtime)
     reference: list[float] = []  # the reference work's time before and after a lockstep run
+    images = None
     try:
         if opts.teleop == "udp":
             if not opts.realtime:
@@ -302,6 +304,11 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
             if recording is not None:
                 recording.release()
             open_loop = run_once(config, opts, feedback=False) if opts.baseline else None
+        if out_dir is not None and recording is not None:
+            # the plots need the closed loop only: drawn here while the recording's writer,
+            # in its own process, finishes what it held (the longer of the two)
+            write_logs(out_dir, closed)
+            images = draw_logs(out_dir)
     finally:
         if recording is not None:
             recording.close()
@@ -312,7 +319,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         rep["reference_us"] = {"before": reference[0], "after": reference[1]}
     rep["recorded"] = recording is not None
     if out_dir is not None:
-        write_outputs(out_dir, rep, closed)
+        write_outputs(out_dir, rep, closed, images)
     print_summary(rep)
     if out_dir is not None:
         recorded = ("telemetry.mcap (Foxglove, PlotJuggler), can.log (candump), "

@@ -19,7 +19,7 @@ from servo.supervisor import ServoState
 
 from .sim_run import SimRun
 
-__all__ = ["print_summary", "report", "write_outputs"]
+__all__ = ["print_summary", "report", "write_logs", "write_outputs"]
 
 SETTLE_MM = 0.5
 EXCLUDE_AFTER_STEP_S = 1.0
@@ -112,9 +112,20 @@ def report(config: Config, closed: SimRun, open_loop: SimRun | None) -> dict:
     return out
 
 
-def write_outputs(out_dir: Path, rep: dict, closed: SimRun) -> None:
+def write_outputs(out_dir: Path, rep: dict, closed: SimRun,
+                  images: list[Path] | None = None) -> None:
+    """``report.json``, the logs (unless `write_logs` wrote them before ``images`` were
+    drawn from them) and the report."""
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "report.json").write_text(json.dumps(rep, indent=2))
+    if images is None:
+        write_logs(out_dir, closed)
+    write_report(out_dir, images)
+
+
+def write_logs(out_dir: Path, closed: SimRun) -> None:
+    """``telemetry.csv`` and ``estimates.csv``: the closed loop's, all the plots need."""
+    out_dir.mkdir(parents=True, exist_ok=True)
     log = closed.log
     states = list(ServoState)
     with open(out_dir / "telemetry.csv", "w", newline="") as f:
@@ -138,7 +149,6 @@ def write_outputs(out_dir: Path, rep: dict, closed: SimRun) -> None:
         for e in closed.estimates:
             w.writerow([f"{e.capture_s:.4f}", closed.names[e.instrument], int(e.valid),
                         *(f"{v:.4f}" for v in e.tip), *(f"{v:.4f}" for v in e.true_tip)])
-    write_report(out_dir)
 
 
 def print_summary(rep: dict) -> None:

@@ -28,7 +28,7 @@ from servo.errors import InputError
 from servo.report.plots import save, shaded_intervals, sheet, with_gaps
 from servo.supervisor import ServoState
 
-__all__ = ["ReportError", "RunData", "load_run", "write_report"]
+__all__ = ["ReportError", "RunData", "draw_logs", "load_run", "write_report"]
 
 JOINT_LABELS = (("insertion", "mm"), ("roll", "rad"), ("bending", "rad"))
 
@@ -64,16 +64,20 @@ def load_run(folder: Path) -> tuple[RunData, dict]:
             return data, {"incomplete": True, "recording_complete": complete}
         raise ReportError(f"{folder}: no report.json (is this a folder written by "
                           "'endoservo sim' or 'endoservo run'?)")
-    try:
-        rep = json.loads((folder / "report.json").read_text())
-    except json.JSONDecodeError as exc:
-        raise ReportError(f"{folder / 'report.json'}: not JSON ({exc})") from None
+    rep = _figures(folder)
     if not (folder / "telemetry.csv").is_file() and (folder / "telemetry.mcap").is_file():
         return _load_mcap(folder / "telemetry.mcap")[0], rep
     for name in ("telemetry.csv", "estimates.csv"):
         if not (folder / name).is_file():
             raise ReportError(f"{folder}: no {name} and no telemetry.mcap")
     return _load_csvs(folder), rep
+
+
+def _figures(folder: Path) -> dict:
+    try:
+        return json.loads((folder / "report.json").read_text())
+    except json.JSONDecodeError as exc:
+        raise ReportError(f"{folder / 'report.json'}: not JSON ({exc})") from None
 
 
 def _load_csvs(folder: Path) -> RunData:
@@ -243,11 +247,21 @@ def view_still(folder: Path) -> Path | None:
     return path
 
 
-def write_report(folder: Path) -> Path:
-    """Plots, the still and ``report.html`` in ``folder``; returns the HTML's path."""
+def draw_logs(folder: Path) -> list[Path]:
+    """`plots` of a ``sim`` folder's ``telemetry.csv`` and ``estimates.csv`` (``sim`` draws
+    them while its recording's writer finishes, then `write_report` with them)."""
+    return plots(Path(folder), _load_csvs(Path(folder)))
+
+
+def write_report(folder: Path, images: list[Path] | None = None) -> Path:
+    """Plots, the still and ``report.html`` in ``folder``; returns the HTML's path.
+    ``images``: the plots, drawn already (`draw_logs`)."""
     folder = Path(folder)
-    data, rep = load_run(folder)
-    images = plots(folder, data)
+    if images is None:
+        data, rep = load_run(folder)
+        images = plots(folder, data)
+    else:
+        rep = _figures(folder)
     still = view_still(folder)
     path = folder / "report.html"
     path.write_text(_html(folder, rep, images, still))

@@ -1,6 +1,12 @@
 """``endoservo report``: plots and HTML regenerated from a run folder's files alone."""
 
+import html
 import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -113,3 +119,71 @@ def test_a_long_curve_is_drawn_from_fewer_points_and_keeps_every_gap():
     np.testing.assert_allclose(yd[finite], np.sin(x[finite]))
     short_t, short_y = decimated(t[:100], y[:100])
     assert short_t is not None and len(short_t) == 100
+
+
+# -- the report in a real browser ----------------------------------------------------------
+# Debian's chromium, headless: `apt-get install chromium` (CI installs it and sets
+# ENDOSERVO_BROWSER=required, so that a missing browser fails there instead of skipping).
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+_CHECK = """<script>
+addEventListener("load", () => {
+  const images = [...document.images].map(i => ({alt: i.alt, complete: i.complete,
+                                                  width: i.naturalWidth, height: i.naturalHeight}));
+  const table = document.querySelector("table");
+  const rows = table ? [...table.rows].map(r => [...r.cells].map(c => c.textContent)) : null;
+  const fetched = performance.getEntriesByType("resource").map(r => r.name);
+  const out = document.createElement("pre");
+  out.id = "browser-check";
+  out.textContent = JSON.stringify({images, rows, fetched, title: document.title});
+  document.body.appendChild(out);
+});
+</script>"""
+
+
+def _in_chromium(page: Path, work: Path) -> dict:
+    """What headless Chromium made of ``page``: its images as decoded, the figures table's
+    cells, what it fetched. The page is opened as it is, with a script added at the end that
+    writes those into the DOM once everything has loaded; the DOM is read back."""
+    if CHROMIUM is None:
+        if os.environ.get("ENDOSERVO_BROWSER") == "required":
+            pytest.fail("ENDOSERVO_BROWSER=required but no chromium on PATH")
+        pytest.skip("no chromium on PATH (Debian: apt-get install chromium)")
+    checked = work / "checked.html"
+    checked.write_text(page.read_text().replace("</body>", _CHECK + "</body>"))
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+           "--no-first-run", "--disable-background-networking", "--disable-component-update",
+           "--disable-sync", f"--user-data-dir={work / 'profile'}",
+           "--virtual-time-budget=10000", "--dump-dom", checked.as_uri()]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    found = re.search(r'<pre id="browser-check">(.*?)</pre>', done.stdout, re.S)
+    assert found, f"chromium gave no result (exit {done.returncode}): {done.stderr[-800:]}"
+    return json.loads(html.unescape(found.group(1)))
+
+
+def test_the_report_opens_in_a_browser_every_picture_decoded(run_dir, tmp_path):
+    seen = _in_chromium(run_dir / "report.html", tmp_path)
+    assert seen["title"] == "endoservo run"
+    names = [i["alt"] for i in seen["images"]]
+    assert names == ["view", "tip_left", "joints_left", "tip_right", "joints_right"]
+    for image in seen["images"]:
+        png = cv2.imread(str(run_dir / f"{image['alt']}.png"))
+        # decoded by the browser, at the size the file has
+        assert image["complete"] and (image["height"], image["width"]) == png.shape[:2], image
+    assert seen["fetched"] == []  # one file: nothing loaded from beside it
+    rows = seen["rows"]
+    assert rows[0][:3] == ["instrument", "tracking RMS 3d [mm]", "open loop 3d [mm]"]
+    rep = json.loads((run_dir / "report.json").read_text())
+    for row, x in zip(rows[1:], rep["instruments"], strict=True):
+        assert row[0] == x["name"] and float(row[1]) == pytest.approx(
+            x["tracking_rms_mm"]["3d"], abs=5e-4)
+
+
+def test_the_browser_check_sees_a_broken_picture(run_dir, tmp_path):
+    """The check above can fail: a picture whose data is cut is not decoded."""
+    page = (run_dir / "report.html").read_text()
+    start = page.index("data:image/png;base64,") + len("data:image/png;base64,")
+    broken = tmp_path / "broken.html"
+    broken.write_text(page[:start] + page[start + 4000:])
+    seen = _in_chromium(broken, tmp_path)
+    assert seen["images"][0]["width"] == 0
+    assert all(i["width"] > 0 for i in seen["images"][1:])
