@@ -192,12 +192,16 @@ def _sim(args, config) -> int:
 
     if args.duration_s is not None and (problem := _duration_problem(args.duration_s)):
         return _fail(problem)
+    from servo.record.candump import can_log_problem
+
+    if (problem := can_log_problem(args.can_log)) is not None:
+        return _fail(f"--can-log {args.can_log}: {problem}")
     opts = sim.SimOptions(duration_s=args.duration_s, realtime=args.realtime,
                           law=LawKind(args.law), camera=args.camera,
                           baseline=not args.no_baseline, seed=args.seed,
                           script=args.script, teleop=args.teleop,
                           udp_port=args.udp_port, bus=args.bus,
-                          record=not args.no_record)
+                          record=not args.no_record, can_log=args.can_log)
     return sim.main(config, opts, Path(args.out), progress_bar("sim"))
 
 

@@ -77,6 +77,9 @@ def parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-record", action="store_true",
                      help="skip telemetry.mcap, can.log and annotated.mp4 (the report, CSVs "
                           "and plots are still written): a faster run")
+    sim.add_argument("--can-log", default="can.log", metavar="NAME",
+                     help="the CAN log's file name in --out; its extension picks python-can's "
+                          "writer: .log (candump -L), .asc, .blf, .csv, .trc, .txt")
     sim.add_argument("--bus", choices=["direct", "virtual"], default="direct",
                      help="the simulated drives' CAN bus: direct (synchronous, default) or "
                           "python-can's threaded virtual bus; same frames, same results")

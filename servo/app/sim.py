@@ -60,6 +60,7 @@ class SimOptions:
     udp_port: int = 0  # 0: any free port
     bus: str = "direct"  # the drives' bus: "direct" (synchronous) or python-can's "virtual"
     record: bool = True  # with an output folder: telemetry.mcap, can.log, annotated.mp4
+    can_log: str = "can.log"  # its extension picks python-can's writer (CAN_LOG_FORMATS)
     camera_process: bool = True  # render and estimate in a process of their own
 
 
@@ -277,7 +278,8 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         # lockstep: the writer holds the batches until the closed loop is done (its work
         # would slow the loop), and writes them while the open-loop run goes on
         recording = RunRecording(out_dir, [g.name for g in config.instruments],
-                                 format_config(config), meta, FPS, hold=not opts.realtime)
+                                 format_config(config), meta, FPS, hold=not opts.realtime,
+                                 can_log=opts.can_log)
     reference: list[float] = []  # the reference work's time before and after a lockstep run
     images = None
     try:
@@ -322,7 +324,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         write_outputs(out_dir, rep, closed, images)
     print_summary(rep)
     if out_dir is not None:
-        recorded = ("telemetry.mcap (Foxglove, PlotJuggler), can.log (candump), "
+        recorded = (f"telemetry.mcap (Foxglove, PlotJuggler), {opts.can_log} (CAN), "
                     + ("annotated.mp4, " if recording.video_frames else "")) \
             if recording is not None else ""
         print(f"\nin {out_dir}: report.html, report.json, {recorded}telemetry.csv, "

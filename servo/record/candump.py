@@ -8,7 +8,11 @@ from pathlib import Path
 
 import can
 
-__all__ = ["FRAME", "FrameLog", "frame_flags"]
+__all__ = ["CAN_LOG_FORMATS", "FRAME", "FrameLog", "can_log_problem", "frame_flags"]
+
+# python-can's writers by extension (`can.Logger`), those that need nothing more installed
+CAN_LOG_FORMATS = {".log": "candump -L", ".asc": "Vector ASC", ".blf": "Vector BLF",
+                   ".csv": "python-can CSV", ".trc": "PEAK TRC", ".txt": "plain text"}
 
 
 # a CAN frame in a batch: stamp, identifier, flags (extended, remote, error, received),
@@ -22,6 +26,17 @@ def frame_flags(msg: can.Message) -> int:
     `_RX`)."""
     return (msg.is_extended_id | msg.is_remote_frame << 1 | msg.is_error_frame << 2
             | msg.is_rx << 3)
+
+
+def can_log_problem(name: str) -> str | None:
+    """Why ``name`` is not a CAN log's file name in a run's folder, or None."""
+    path = Path(name)
+    if path.name != name or name in ("", ".", ".."):
+        return "a file name in the output folder, no folders"
+    if path.suffix.lower() not in CAN_LOG_FORMATS:
+        return ("its extension picks python-can's writer: one of "
+                + ", ".join(f"{k} ({v})" for k, v in CAN_LOG_FORMATS.items()))
+    return None
 
 
 class FrameLog:

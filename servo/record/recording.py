@@ -41,7 +41,7 @@ import numpy as np
 
 from servo.errors import WorkerError
 
-from .candump import FRAME, frame_flags
+from .candump import FRAME, can_log_problem, frame_flags
 from .records import (
     Annotated,
     CanFrames,
@@ -146,15 +146,17 @@ class _CanLog(can.Listener):
 
 class RunRecording:
     """Everything a run writes as it goes, in ``out_dir``: ``telemetry.mcap`` and, when
-    given CAN frames (``can``, the simulation's), ``can.log``, and with annotated frames,
-    ``annotated.mp4`` (mp4v).
+    given CAN frames (``can``, the simulation's), ``can_log`` (python-can's writer for its
+    extension, `CAN_LOG_FORMATS`), and with annotated frames, ``annotated.mp4`` (mp4v).
     ``mcap`` takes the telemetry calls, ``can`` is the bus listener, ``time_s`` the run's
     clock for the CAN stamps. ``hold``: the writer writes nothing until `release` (up to
     ``hold_max_bytes`` of batches), for a lockstep run (see the module's note)."""
 
     def __init__(self, out_dir: Path, names: list[str], config_text: str, metadata: dict,
                  fps: float, start_ns: int | None = None, hold: bool = False,
-                 hold_max_bytes: int = HOLD_MAX_BYTES) -> None:
+                 hold_max_bytes: int = HOLD_MAX_BYTES, can_log: str = "can.log") -> None:
+        if (problem := can_log_problem(can_log)) is not None:
+            raise ValueError(f"can_log = {can_log!r}: {problem}")
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.start_ns = time.time_ns() if start_ns is None else start_ns
@@ -164,7 +166,7 @@ class RunRecording:
         self._process = ctx.Process(
             target=serve, name="endoservo-recording", daemon=True,
             args=(data_in, status_out, str(self.out_dir), list(names), config_text,
-                  dict(metadata), fps, self.start_ns, hold, int(hold_max_bytes)))
+                  dict(metadata), fps, self.start_ns, hold, int(hold_max_bytes), can_log))
         self._process.start()
         data_in.close()
         status_out.close()

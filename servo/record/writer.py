@@ -22,7 +22,8 @@ RELEASE = b"release"  # on the pipe: write what is held (a batch is a pickle: b"
 
 
 def serve(conn, status, out_dir: str, names: list[str], config_text: str, metadata: dict,
-          fps: float, start_ns: int, hold: bool, hold_max_bytes: int) -> None:
+          fps: float, start_ns: int, hold: bool, hold_max_bytes: int,
+          can_log: str = "can.log") -> None:
     """The writer process: batches in, files out, until `Close` (or the run is gone). When
     ``hold``, the batches are kept as they came until the release (or the pipe's end, or
     ``hold_max_bytes``), then written in order."""
@@ -31,7 +32,7 @@ def serve(conn, status, out_dir: str, names: list[str], config_text: str, metada
     behind_the_loop()
     writer = None
     try:
-        writer = _Writer(Path(out_dir), names, config_text, metadata, fps, start_ns)
+        writer = _Writer(Path(out_dir), names, config_text, metadata, fps, start_ns, can_log)
         cpu0 = time.process_time()  # the writing's own, after the start-up
         status.send(("ready", None))
         for data in _batches(conn, hold, hold_max_bytes):
@@ -79,10 +80,10 @@ class _Writer:
     """The files of a recording, one handler per kind of record."""
 
     def __init__(self, out: Path, names: list[str], config_text: str, metadata: dict,
-                 fps: float, start_ns: int) -> None:
+                 fps: float, start_ns: int, can_log: str = "can.log") -> None:
         from servo.record.telemetry import Recorder
 
-        self.out, self.fps = out, fps
+        self.out, self.fps, self.can_log = out, fps, can_log
         self.mcap: Recorder | None = Recorder(out / "telemetry.mcap", names, config_text,
                                               metadata, start_ns=start_ns)
         self.log: FrameLog | None = None
@@ -122,7 +123,7 @@ class _Writer:
 
     def can_frames(self, r: CanFrames) -> None:
         if self.log is None:  # a run that records no frames writes no log
-            self.log = FrameLog(self.out / "can.log")
+            self.log = FrameLog(self.out / self.can_log)
         self.log.write(r.data, self.channel)
 
     def annotated(self, r: Annotated) -> None:

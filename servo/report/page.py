@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from servo.errors import InputError
+from servo.record.candump import CAN_LOG_FORMATS
 from servo.report.plots import save, shaded_intervals, sheet, with_gaps
 from servo.supervisor import ServoState
 
@@ -324,7 +325,8 @@ def _html(folder: Path, rep: dict, images: list[Path], still: Path | None) -> st
     can_text = (f'; CAN {_fmt(can.get("bus_load_percent"), 1)} % load, '
                 f'{can.get("errors", "-")} error frames') if can else ""
     faults = rep.get("faults", [])
-    links = [n for n in ("telemetry.mcap", "can.log", "annotated.mp4", "report.json",
+    logs = sorted(p.name for p in folder.glob("can.*") if p.suffix in CAN_LOG_FORMATS)
+    links = [n for n in ("telemetry.mcap", *logs, "annotated.mp4", "report.json",
                          "telemetry.csv", "estimates.csv") if (folder / n).is_file()]
     figs = ([still] if still else []) + images
     return f"""<!doctype html>

@@ -316,3 +316,26 @@ def test_an_instrument_never_commanded_held_and_the_report_says_so(config, tmp_p
     sim.write_outputs(tmp_path, rep, closed)
     sim.print_summary(rep)
     assert (tmp_path / "report.json").exists() and (tmp_path / "telemetry.csv").exists()
+
+
+def test_the_can_log_is_written_in_the_format_its_name_asks_for(tmp_path, capsys):
+    """--can-log can.blf: python-can's BLF writer; read back by python-can's reader, the
+    same frames as the candump log of the same run."""
+    import can
+
+    runs = {}
+    for name in ("can.log", "can.blf"):
+        out = tmp_path / name
+        assert main(["sim", "--camera", "points", "--duration-s", "1", "--no-baseline",
+                     "--can-log", name, "--out", str(out)]) == 0
+        assert not (out / ("can.log" if name == "can.blf" else "can.blf")).exists()
+        assert name in (out / "report.html").read_text()
+        runs[name] = [(m.arbitration_id, bytes(m.data), m.is_rx)
+                      for m in can.LogReader(str(out / name))]
+    assert len(runs["can.log"]) > 13 * 240  # a SYNC, six RPDOs, six TPDOs a cycle
+    assert runs["can.blf"] == runs["can.log"]
+    for bad in ("can.mp4", "logs/can.log", ""):
+        capsys.readouterr()
+        assert main(["sim", "--camera", "points", "--duration-s", "1", "--can-log", bad,
+                     "--out", str(tmp_path / "bad")]) == 2
+        assert "--can-log" in capsys.readouterr().err
