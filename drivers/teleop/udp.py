@@ -29,6 +29,7 @@ import numpy as np
 
 from ..net import is_loopback
 from .base import TeleopError, TeleopSample, TeleopSource, workspace_around
+from .gate import CommandGate
 
 __all__ = ["UdpTeleop"]
 
@@ -45,12 +46,10 @@ class UdpTeleop(TeleopSource):
                               "needs allow_non_loopback")
         if not 0 <= port <= 65535:
             raise TeleopError(f"teleop port {port}: expected 0 (any free one) to 65535")
-        self.workspace = {n: (np.asarray(lo, float), np.asarray(hi, float))
-                          for n, (lo, hi) in instruments.items()}
+        self._gate = CommandGate(instruments)
+        self.workspace = self._gate.workspace
         self.max_per_poll = max_per_poll
-        self.counters: Counter = Counter()
-        self._last: dict[str, TeleopSample] = {}
-        self._seq: dict[str, int] = {}
+        self.counters: Counter = self._gate.counters
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
         try:
@@ -87,7 +86,7 @@ class UdpTeleop(TeleopSource):
                 if self.counters["rejected_by_error"] == 1:
                     log.exception("teleop: a datagram failed its checks (dropped; the next "
                                   "ones are counted, not logged)")
-        return dict(self._last)
+        return dict(self._gate.last)
 
     def _drain(self) -> int:
         n = 0
@@ -117,33 +116,11 @@ class UdpTeleop(TeleopSource):
                 and isinstance(enable, bool) and (tip is None) != (velocity is None)):
             self.counters["malformed"] += 1
             return
-        if name not in self.workspace:
-            self.counters["unknown_instrument"] += 1
-            return
         vector = _vector(tip if tip is not None else velocity)
         if vector is None:
             self.counters["malformed"] += 1
             return
-        if not np.all(np.isfinite(vector)):
-            self.counters["non_finite"] += 1
-            return
-        if seq <= self._seq.get(name, -1):
-            self.counters["out_of_order"] += 1
-            return
-        self._seq[name] = seq
-        if tip is None:  # a velocity command moves the last target
-            last = self._last.get(name)
-            if last is None:
-                self.counters["velocity_without_target"] += 1
-                return
-            vector = last.tip_mm + vector * max(0.0, t - last.time_s)
-        lo, hi = self.workspace[name]
-        clamped = np.clip(vector, lo, hi)
-        if not np.array_equal(clamped, vector):
-            self.counters["clamped"] += 1
-        self.counters["accepted"] += 1
-        self._last[name] = TeleopSample(t, clamped, enable)
-
+        self._gate.offer(t, name, seq, enable, vector, velocity=tip is None)
 
 def _vector(value) -> np.ndarray | None:
     """Three numbers as floats (NaN for a non-finite one); None for anything else,

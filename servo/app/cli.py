@@ -164,6 +164,13 @@ def _check_config(args) -> int:
     return EXIT_OK
 
 
+def _ros2_config(args, config) -> int:
+    from drivers.ros2.peer import cyclone_config
+
+    print(cyclone_config(config.ros2.allow_network))
+    return EXIT_OK
+
+
 def _replay(args) -> int:
     import json
 
@@ -201,7 +208,8 @@ def _sim(args, config) -> int:
                           baseline=not args.no_baseline, seed=args.seed,
                           script=args.script, teleop=args.teleop,
                           udp_port=args.udp_port, bus=args.bus,
-                          record=not args.no_record, can_log=args.can_log)
+                          record=not args.no_record, can_log=args.can_log,
+                          ros2=args.ros2 or args.teleop == "ros2")
     return sim.main(config, opts, Path(args.out), progress_bar("sim"))
 
 
@@ -332,7 +340,7 @@ def _images(args, config) -> int:
 # the commands by name: those that read no config, and those given the loaded one
 _WITHOUT_CONFIG = {"check-config": _check_config, "replay": _replay, "report": _report}
 _WITH_CONFIG = {"render": _images, "estimate": _images, "sim": _sim, "run": _run,
-                "drives-sim": _drives_sim, "bench": _bench}
+                "drives-sim": _drives_sim, "bench": _bench, "ros2-config": _ros2_config}
 
 
 if __name__ == "__main__":

@@ -49,6 +49,10 @@ def parser() -> argparse.ArgumentParser:
     sub.add_parser = _with_parents(sub.add_parser, common)  # type: ignore[method-assign]
     check = sub.add_parser("check-config", help="validate a config and print it resolved")
     check.add_argument("file", help="TOML config file")
+    ros2 = sub.add_parser("ros2-config", help="the Cyclone DDS configuration of the ROS 2 "
+                          "peer, for a node on this machine: CYCLONEDDS_URI=$(endoservo "
+                          "ros2-config)")
+    ros2.add_argument("--config", default=None)
     bench = sub.add_parser("bench", help="benchmarks that print their figures")
     bench.add_argument("what", choices=["estimator", "can", "images", "servo", "calibration",
                                         "faults", "hil"])
@@ -71,8 +75,11 @@ def parser() -> argparse.ArgumentParser:
                      help="skip the open-loop run (camera feedback off)")
     sim.add_argument("--seed", type=_seed, default=0)
     sim.add_argument("--script", default="eight", help=SCRIPT_HELP)
-    sim.add_argument("--teleop", choices=["script", "udp"], default="script",
-                     help="udp: JSON datagrams on 127.0.0.1 (needs --realtime)")
+    sim.add_argument("--teleop", choices=["script", "udp", "ros2"], default="script",
+                     help="udp: JSON datagrams on 127.0.0.1; ros2: /NAME/tip_command over DDS "
+                          "(implies --ros2); both need --realtime")
+    sim.add_argument("--ros2", action="store_true",
+                     help="a ROS 2 peer over DDS ([ros2] in the config; needs --realtime)")
     sim.add_argument("--udp-port", type=_port, default=0, help="0: any free port")
     sim.add_argument("--no-record", action="store_true",
                      help="skip telemetry.mcap, can.log and annotated.mp4 (the report, CSVs "
@@ -87,7 +94,10 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--config", default=None, help="e.g. configs/hil.toml")
     run.add_argument("--duration-s", type=float, default=30.0)
     run.add_argument("--out", default="out/run")
-    run.add_argument("--teleop", choices=["script", "udp"], default="script")
+    run.add_argument("--teleop", choices=["script", "udp", "ros2"], default="script",
+                     help="ros2: /NAME/tip_command over DDS (implies --ros2)")
+    run.add_argument("--ros2", action="store_true",
+                     help="a ROS 2 peer over DDS ([ros2] in the config)")
     run.add_argument("--udp-port", type=_port, default=0, help="0: any free port")
     run.add_argument("--script", default="eight", help=SCRIPT_HELP + " (with --teleop script)")
     run.add_argument("--camera", default="off",

@@ -24,6 +24,7 @@ import can
 import numpy as np
 
 from drivers.can.load import bus_load_percent
+from drivers.ros2.link import Ros2Link, Ros2Teleop
 from drivers.sim.camera import FPS
 from drivers.sim.rig import InProcessRig
 from drivers.teleop.base import WORKSPACE_HALF_MM, TeleopSource, workspace_around
@@ -36,6 +37,8 @@ from servo.errors import EXIT_FAULT, EXIT_OK, InputError
 from servo.law import LawKind
 from servo.loop import MAX_DURATION_S, FixedRateLoop
 from servo.record.recording import RunRecording
+from servo.record.tee import tee
+from servo.record.telemetry import JOINTS
 from servo.report.page import draw_logs
 from servo.station import Station
 from servo.supervisor import ServoState
@@ -61,6 +64,7 @@ class SimOptions:
     bus: str = "direct"  # the drives' bus: "direct" (synchronous) or python-can's "virtual"
     record: bool = True  # with an output folder: telemetry.mcap, can.log, annotated.mp4
     can_log: str = "can.log"  # its extension picks python-can's writer (CAN_LOG_FORMATS)
+    ros2: bool = False  # a ROS 2 peer over DDS (needs realtime)
     camera_process: bool = True  # render and estimate in a process of their own
 
 
@@ -120,9 +124,9 @@ class _Frames:
     (1-2 frame periods, drawn from ``rng``) is over, kept beside the truth and recorded."""
 
     def __init__(self, camera, station: Station, rig: InProcessRig, rng: np.random.Generator,
-                 recording: RunRecording | None) -> None:
+                 recording: RunRecording | None, telemetry=None) -> None:
         self.camera, self.station, self.rig = camera, station, rig
-        self.rng, self.recording = rng, recording
+        self.rng, self.recording, self.telemetry = rng, recording, telemetry
         self.rows: list[EstimateRow] = []
         self.latency_s: list[float] = []
         self._queue: list[tuple[float, float, list]] = []  # (release, capture time, encoders)
@@ -148,32 +152,32 @@ class _Frames:
 
     def _deliver(self, capture: float, motor_q: list, now: float) -> None:
         frame = self.camera.result()
-        recording = self.recording
+        recording, telemetry = self.recording, self.telemetry
         self.latency_s.append(frame.latency_s)
-        if recording is not None and frame.image_jpeg is not None:
-            recording.mcap.image_jpeg(capture, frame.image_jpeg)
+        if telemetry is not None and frame.image_jpeg is not None:
+            telemetry.image_jpeg(capture, frame.image_jpeg)
         self.station.on_frame(frame.estimates, frame.pixels, frame.sigmas)
         for i, e in enumerate(frame.estimates):
             self.rows.append(EstimateRow(capture, i, e.valid, e.p_cam_tip.copy(),
                                          frame.true_tips[i], e.cov_tip.copy()))
-            if recording is not None:
-                recording.mcap.estimate(now, i, e, motor_q[i], frame.pixels[i],
-                                        frame.sigmas[i])
+            if telemetry is not None:
+                telemetry.estimate(now, i, e, motor_q[i], frame.pixels[i], frame.sigmas[i])
         if recording is not None and frame.view_jpeg is not None:
             recording.annotated_jpeg(now, frame.view_jpeg)
 
 
 def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
              events=None, teleop: TeleopSource | None = None,
-             recording: RunRecording | None = None) -> SimRun:
+             recording: RunRecording | None = None, ros2: Ros2Link | None = None) -> SimRun:
     """One run. ``events(k, t, rig, controllers)``, when given, is called at the start of
     every cycle: scripted incidents (a drive fault, an occlusion) for tests and studies.
     ``teleop``: a source other than ``opts.script`` (a UDP stream, a recorded run). An
     instrument not heard from yet holds; its target is logged as NaN. ``recording``: the
-    run's telemetry, CAN log and annotated video, written as it goes."""
+    run's telemetry, CAN log and annotated video, written as it goes; ``ros2``: the ROS 2
+    peer, given the same telemetry."""
     period = config.period_s
-    station = Station(config, feedback, law=opts.law,
-                      recorder=recording.mcap if recording is not None else None)
+    telemetry = tee(recording.mcap if recording is not None else None, ros2)
+    station = Station(config, feedback, law=opts.law, recorder=telemetry)
     names = station.names
     q0 = {n: start_pose(m) for n, m in zip(names, station.models, strict=True)}
     rng = np.random.default_rng(opts.seed)  # the frames' latencies
@@ -190,7 +194,8 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     duration = opts.duration_s or getattr(teleop, "duration_s", UDP_DEFAULT_S)
     # started first: the workers' start-up overlaps the drives'
     sim_camera = (CameraProcess if opts.camera_process else LocalCamera)(
-        config, opts.seed, recording is not None, opts.camera) if feedback \
+        config, opts.seed, recording is not None or ros2 is not None, opts.camera) \
+        if feedback \
         else contextlib.nullcontext()
     cycles = int(round(duration / period))
     frames_rx = _Counter()
@@ -209,7 +214,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             sim_camera.wait_ready()  # its start-up, like the drives', is not the sim's time
         if recording is not None:  # nor the writer's
             recording.wait_ready()
-        frames = _Frames(sim_camera, station, rig, rng, recording)
+        frames = _Frames(sim_camera, station, rig, rng, recording, telemetry)
         wall0 = time.perf_counter()
 
         def step(k: int, t: float) -> bool:
@@ -225,7 +230,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             # the true tips (simulation only) at a quarter of the rate, into the recording:
             # for plots, and the recording stays within its share of the cycle
             true_tips = None
-            if recording is not None and k % 4 == 0:
+            if telemetry is not None and k % 4 == 0:
                 true_tips = [shape.tip(q) for shape, q in zip(shapes, true_q, strict=True)]
                 log.true[k] = true_tips
             cycle = station.step(t, teleop.poll(t), fb, true_tips)
@@ -270,6 +275,10 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
 
 
 def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:
+    for needs, what in ((opts.teleop == "udp", "--teleop udp"), (opts.ros2, "--ros2")):
+        if needs and not opts.realtime:
+            raise SimInputError(f"{what} needs --realtime: a master device and ROS 2 peers "
+                                "work in wall-clock time")
     recording = None
     if out_dir is not None and opts.record:
         meta = {"command": "sim", "seed": opts.seed, "script": opts.script,
@@ -282,16 +291,29 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
                                  can_log=opts.can_log)
     reference: list[float] = []  # the reference work's time before and after a lockstep run
     images = None
+    link = None
     try:
-        if opts.teleop == "udp":
-            if not opts.realtime:
-                raise SimInputError("--teleop udp needs --realtime: a master device streams "
-                                    "in wall-clock time")
-            source = udp_teleop(start_homes(config), opts.udp_port)
-            print(f"sim: teleop on udp://{source.address[0]}:{source.address[1]}", flush=True)
+        if opts.ros2:
+            # the peer's stamps are the recording's (wall-clock epoch at the start)
+            link = Ros2Link([g.name for g in config.instruments], JOINTS, config.ros2,
+                            recording.start_ns if recording is not None else time.time_ns(),
+                            sim=True)
+            print(f"sim: a ROS 2 peer on DDS domain {config.ros2.domain_id} "
+                  f"({'any interface' if config.ros2.allow_network else 'loopback only'})",
+                  flush=True)
+        if opts.teleop in ("udp", "ros2"):
+            if opts.teleop == "udp":
+                udp = udp_teleop(start_homes(config), opts.udp_port)
+                print(f"sim: teleop on udp://{udp.address[0]}:{udp.address[1]}", flush=True)
+                source: UdpTeleop | Ros2Teleop = udp
+            else:
+                assert link is not None
+                source = Ros2Teleop(link, workspace_around(start_homes(config)))
+                print("sim: teleop on /NAME/tip_command, /NAME/tip_velocity, /NAME/enable",
+                      flush=True)
             try:
                 closed = run_once(config, opts, feedback=True, progress=progress,
-                                  teleop=source, recording=recording)
+                                  teleop=source, recording=recording, ros2=link)
             finally:
                 source.close()
             replay = ScriptedTeleop(closed.scripts, config.period_s)
@@ -301,7 +323,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         else:
             reference.append(reference_us())
             closed = run_once(config, opts, feedback=True, progress=progress,
-                              recording=recording)
+                              recording=recording, ros2=link)
             reference.append(reference_us())
             if recording is not None:
                 recording.release()
@@ -312,9 +334,14 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
             write_logs(out_dir, closed)
             images = draw_logs(out_dir)
     finally:
+        if link is not None:
+            link.close()
         if recording is not None:
             recording.close()
     rep = report(config, closed, open_loop)
+    if link is not None:
+        rep["ros2"] = {"domain_id": config.ros2.domain_id, **dict(link.counters),
+                       "error": link.error}
     if reference and not opts.realtime:
         # how fast this machine was, around the timed run: its real-time factor read beside
         # the reference work (`reference.reference_us`, as the benchmarks print it)

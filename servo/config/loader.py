@@ -11,6 +11,7 @@ from servo.errors import ConfigError
 from .can import can_file_problems, read_can
 from .model import Config, ServoConfig
 from .reader import MISSING, Table
+from .ros2 import read_ros2
 from .scene import read_camera, read_instrument, read_markers, read_tracker
 from .servo import read_servo
 from .sim import read_camera_error, read_shape, read_sim
@@ -82,6 +83,7 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     camera_error = read_camera_error(sim_table.table("camera") if "camera" in sim_table.data
                                      else Table({}, "sim.camera", source, errors))
     sim = read_sim(sim_table)
+    ros2 = read_ros2(Table(top.raw("ros2", default={}), "ros2", source, errors))
     markers = read_markers(Table(top.raw("markers", default={}), "markers", source, errors),
                            raw if isinstance(raw, list) else [])
     top.finish()
@@ -91,6 +93,7 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     valid = tuple(g for g in instruments if g is not None)
     if errors or camera is None or tracker is None or can_parts is None or sim is None or \
             markers is None or shape is None or servo is None or camera_error is None or \
+            ros2 is None or \
             len(valid) != len(instruments):
         # every reader that returns None has said why; the second line only guards that
         raise ConfigError(errors or [f"{source}: not a valid config (no reason given)"])
@@ -98,5 +101,5 @@ def parse_config(data: dict, source: str = "<config>") -> Config:
     return Config(source=source, camera=camera, instruments=valid,
                   tracker=tracker[0], pixel_sigma_px=tracker[1], bus=bus, can=can_settings,
                   drives=drives, sim=sim, markers=markers, shape=shape, servo=servo,
-                  camera_error=camera_error)
+                  camera_error=camera_error, ros2=ros2)
 

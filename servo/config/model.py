@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from drivers.can.bus import BusConfig
 from drivers.can.config import CanSettings, DriveSpec
+from drivers.ros2.peer import Ros2Settings
 from drivers.sim.camera_error import CameraMismatch
 from drivers.sim.drives import SimSettings
 from drivers.sim.shape import ShapeMismatch
@@ -49,6 +50,7 @@ class Config:
     shape: ShapeMismatch
     servo: ServoConfig
     camera_error: CameraMismatch = CameraMismatch()  # the simulated world's camera
+    ros2: Ros2Settings = Ros2Settings()  # --ros2: the DDS peer
 
     @property
     def period_s(self) -> float:

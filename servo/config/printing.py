@@ -13,6 +13,7 @@ from estimator.camera import make_camera
 from .can import CAN_KEYS, JOINT_KEYS, JOINT_UNITS
 from .keys import format_keys, toml_value
 from .model import Config
+from .ros2 import ROS2_KEYS
 from .scene import CAMERA_KEYS, INSTRUMENT_KEYS, MARKERS_KEYS, TRACKER_KEYS
 from .servo import SERVO_KEYS
 from .sim import CAMERA_ERROR_KEYS, SHAPE_KEYS, SIM_KEYS
@@ -51,6 +52,7 @@ def format_config(config: Config) -> str:
               "", "[sim]", *format_keys(SIM_KEYS, config.sim)]
     lines += _format_markers(config)
     lines += ["", "[servo]", *format_keys(SERVO_KEYS, config.servo)]
+    lines += ["", "[ros2]", *format_keys(ROS2_KEYS, config.ros2)]
     return "\n".join(lines) + "\n"
 
 

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from drivers.can.config import JointKind
+from drivers.ros2.peer import Ros2Settings
 from drivers.sim.camera_error import CameraMismatch
 from drivers.sim.drives import SimSettings
 from drivers.sim.shape import ShapeMismatch
@@ -20,6 +21,7 @@ from estimator.markers import default_markers
 from .can import CAN_KEYS, JOINT_KEYS, default_can
 from .keys import markdown_table, toml_value
 from .model import ServoConfig
+from .ros2 import ROS2_KEYS
 from .scene import CAMERA_KEYS, INSTRUMENT_KEYS, MARKERS_KEYS, TRACKER_KEYS, default_tracker
 from .servo import SERVO_KEYS, default_servo
 from .sim import CAMERA_ERROR_KEYS, SHAPE_KEYS, SIM_KEYS
@@ -64,6 +66,7 @@ def tables() -> dict[str, str]:
         "sim.camera": markdown_table(CAMERA_ERROR_KEYS, CameraMismatch()),
         "markers": markdown_table(MARKERS_KEYS, default_markers()),
         "servo": markdown_table(SERVO_KEYS, default_servo()),
+        "ros2": markdown_table(ROS2_KEYS, Ros2Settings()),
     }
 
 

@@ -1,0 +1,227 @@
+"""The process that is the controller's ROS 2 peer: it owns the DDS participant (Cyclone
+DDS), publishes what the loop sends it and forwards the master's commands to the loop.
+
+The loop and this process talk over a pair of connected ``AF_UNIX`` ``SOCK_SEQPACKET``
+sockets, one pickled tuple a packet; the loop's end never blocks (`link`). Here every
+publish (Cyclone's Python serialiser: about 25 µs a JointState) and every ``take`` is off
+the loop's interpreter.
+
+Topics, under ROS 2's naming (``rt/`` prefix on the wire, `messages` for the types) and its
+QoS (sensor data best effort, keep last; commands and states reliable):
+
+========================================  ==============================================
+``/joints/actual``, ``/joints/demand``    sensor_msgs/JointState (m, rad), every
+                                          ``joints_every`` cycles
+``/NAME/estimate/tip``                    geometry_msgs/PoseWithCovarianceStamped (m, m²),
+                                          each valid estimate, at its capture time
+``/NAME/supervisor``                      std_msgs/String, on change (reliable, the last
+                                          kept for a late subscriber)
+``/NAME/tip_true``                        geometry_msgs/PointStamped (simulation only)
+``/camera/image/compressed``              sensor_msgs/CompressedImage (JPEG)
+``/NAME/tip_command`` (in)                geometry_msgs/PointStamped, m, the camera frame
+``/NAME/tip_velocity`` (in)               geometry_msgs/TwistStamped, m/s (linear)
+``/NAME/enable`` (in)                     std_msgs/Bool, the deadman
+========================================  ==============================================
+
+Discovery stays on the loopback interface unless ``allow_network`` (`cyclone_config`): a
+node on the same machine must use the same configuration (``CYCLONEDDS_URI``, the XML
+`cyclone_config` gives).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import pickle
+import select
+import socket
+import traceback
+from dataclasses import dataclass
+
+__all__ = ["CAMERA_FRAME", "Ros2Settings", "cyclone_config", "serve"]
+
+CAMERA_FRAME = "endoscope_optical"  # the endoscope camera's optical frame (x right, y down)
+POLL_S = 0.001  # how often the commands' readers are looked at
+TAKE_MAX = 32  # samples taken from a command reader at a time
+
+
+@dataclass(frozen=True)
+class Ros2Settings:
+    domain_id: int = 0
+    allow_network: bool = False  # discovery and data beyond the loopback interface
+    joints_every: int = 1  # /joints/* every this many cycles
+    images: bool = True  # /camera/image/compressed
+
+
+def cyclone_config(allow_network: bool) -> str:
+    """Cyclone DDS's configuration: the loopback interface only, discovery by unicast to the
+    local participants (the loopback has no multicast); with ``allow_network``, Cyclone's
+    own choice of interface and multicast discovery."""
+    if allow_network:
+        return ("<CycloneDDS><Domain Id=\"any\"><General><AllowMulticast>default"
+                "</AllowMulticast></General></Domain></CycloneDDS>")
+    return ("<CycloneDDS><Domain Id=\"any\"><General><Interfaces>"
+            "<NetworkInterface address=\"127.0.0.1\"/></Interfaces>"
+            "<AllowMulticast>false</AllowMulticast></General>"
+            "<Discovery><ParticipantIndex>auto</ParticipantIndex>"
+            "<MaxAutoParticipantIndex>20</MaxAutoParticipantIndex>"
+            "<Peers><Peer Address=\"127.0.0.1\"/></Peers></Discovery>"
+            "</Domain></CycloneDDS>")
+
+
+def serve(sock: socket.socket, settings: Ros2Settings, names: list[str],
+          joint_names: list[str], sim: bool) -> None:
+    """The peer process: until the loop's socket closes."""
+    try:
+        peer = _Peer(settings, names, joint_names, sim)
+    except Exception as exc:  # noqa: BLE001 - the loop is told why, in one line
+        _send(sock, ("error", f"{type(exc).__name__}: {exc}"))
+        return
+    _send(sock, ("ready", peer.describe()))
+    try:
+        peer.run(sock)
+    except Exception:  # noqa: BLE001
+        _send(sock, ("error", traceback.format_exc(limit=3).strip().splitlines()[-1]))
+
+
+def _send(sock: socket.socket, item: tuple) -> bool:
+    try:
+        sock.send(pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL))
+        return True
+    except (BlockingIOError, OSError):
+        return False
+
+
+class _Peer:
+    def __init__(self, settings: Ros2Settings, names: list[str], joint_names: list[str],
+                 sim: bool) -> None:
+        from cyclonedds.domain import Domain, DomainParticipant
+        from cyclonedds.pub import DataWriter
+        from cyclonedds.qos import Policy, Qos
+        from cyclonedds.sub import DataReader
+        from cyclonedds.topic import Topic
+
+        from . import messages as m
+
+        self.m, self.names, self.joint_names = m, list(names), list(joint_names)
+        self.domain = Domain(settings.domain_id, cyclone_config(settings.allow_network))
+        dp = self.participant = DomainParticipant(settings.domain_id)
+        plain = Policy.DataRepresentation(use_cdrv0_representation=True)
+        sensor = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(5),
+                     Policy.Durability.Volatile, plain)
+        reliable = Qos(Policy.Reliability.Reliable(max_blocking_time=0),
+                       Policy.History.KeepLast(10), Policy.Durability.Volatile, plain)
+        latched = Qos(Policy.Reliability.Reliable(max_blocking_time=0),
+                      Policy.History.KeepLast(1), Policy.Durability.TransientLocal, plain)
+
+        def writer(name: str, type_, qos):
+            return DataWriter(dp, Topic(dp, "rt" + name, type_, qos=qos), qos=qos)
+
+        def reader(name: str, type_, qos):
+            return DataReader(dp, Topic(dp, "rt" + name, type_, qos=qos), qos=qos)
+
+        self.actual = writer("/joints/actual", m.JointState, sensor)
+        self.demand = writer("/joints/demand", m.JointState, sensor)
+        self.image = writer("/camera/image/compressed", m.CompressedImage, sensor) \
+            if settings.images else None
+        self.tip = [writer(f"/{n}/estimate/tip", m.PoseWithCovarianceStamped, sensor)
+                    for n in names]
+        self.state = [writer(f"/{n}/supervisor", m.String, latched) for n in names]
+        self.true = [writer(f"/{n}/tip_true", m.PointStamped, sensor) for n in names] \
+            if sim else None
+        self.commands = [(n, reader(f"/{n}/tip_command", m.PointStamped, reliable),
+                          reader(f"/{n}/tip_velocity", m.TwistStamped, reliable),
+                          reader(f"/{n}/enable", m.Bool, reliable)) for n in names]
+        self.sent = 0
+
+    def describe(self) -> dict:
+        return {"topics": sorted(t for n in self.names for t in (
+            f"/{n}/estimate/tip", f"/{n}/supervisor", f"/{n}/tip_command",
+            f"/{n}/tip_velocity", f"/{n}/enable")) + ["/joints/actual", "/joints/demand"]}
+
+    def run(self, sock: socket.socket) -> None:
+        sock.setblocking(False)
+        while True:
+            ready, _, _ = select.select([sock], [], [], POLL_S)
+            if ready:
+                for _ in range(256):  # what the loop sent, before the commands again
+                    try:
+                        data = sock.recv(1 << 20)
+                    except BlockingIOError:
+                        break
+                    if not data:  # the loop's end is closed: the run is over
+                        return
+                    self.publish(pickle.loads(data))
+            self.forward(sock)
+
+    # -- the loop's records out --------------------------------------------------------
+    def publish(self, item: tuple) -> None:
+        m = self.m
+        kind = item[0]
+        if kind == "cycle":
+            _, ns, demand, actual, true_tips = item
+            stamp = m.time_of(ns)
+            self.demand.write(m.JointState(m.Header(stamp, ""), self.joint_names,
+                                           _si_joints(demand)))
+            self.actual.write(m.JointState(m.Header(stamp, ""), self.joint_names,
+                                           _si_joints(actual)))
+            if true_tips is not None and self.true is not None:
+                for w, p in zip(self.true, true_tips, strict=True):
+                    w.write(m.PointStamped(m.Header(stamp, CAMERA_FRAME), _point(m, p)))
+        elif kind == "estimate":
+            _, i, ns, tip_mm, cov_mm2 = item
+            cov = [0.0] * 36
+            for r in range(3):
+                for c in range(3):
+                    cov[6 * r + c] = cov_mm2[3 * r + c] * 1e-6
+            for r in range(3, 6):
+                cov[7 * r] = 1e6  # the orientation is not estimated
+            self.tip[i].write(m.PoseWithCovarianceStamped(
+                m.Header(m.time_of(ns), CAMERA_FRAME),
+                m.PoseWithCovariance(m.Pose(_point(m, tip_mm)), cov)))
+        elif kind == "state":
+            _, i, state = item
+            self.state[i].write(m.String(state))
+        elif kind == "image" and self.image is not None:
+            _, ns, jpeg = item
+            self.image.write(m.CompressedImage(m.Header(m.time_of(ns), CAMERA_FRAME),
+                                               "jpeg", jpeg))
+        self.sent += 1
+
+    # -- the master's commands in ----------------------------------------------------------
+    def forward(self, sock: socket.socket) -> None:
+        for name, tip, velocity, enable in self.commands:
+            for s in tip.take(N=TAKE_MAX):
+                if isinstance(s, self.m.PointStamped):
+                    p = s.point
+                    _send(sock, ("tip", name, _ns(s.header.stamp),
+                                 (p.x * 1e3, p.y * 1e3, p.z * 1e3)))
+            for s in velocity.take(N=TAKE_MAX):
+                if isinstance(s, self.m.TwistStamped):
+                    v = s.twist.linear
+                    _send(sock, ("velocity", name, _ns(s.header.stamp),
+                                 (v.x * 1e3, v.y * 1e3, v.z * 1e3)))
+            for s in enable.take(N=TAKE_MAX):
+                if isinstance(s, self.m.Bool):
+                    _send(sock, ("enable", name, bool(s.data)))
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.participant = None
+
+
+def _si_joints(values) -> list[float]:
+    """Each instrument's (insertion mm, roll rad, bending rad) as ROS has them: m, rad,
+    rad."""
+    out = [float(v) for v in values]
+    for k in range(0, len(out), 3):
+        out[k] *= 1e-3
+    return out
+
+
+def _point(m, p_mm):
+    return m.Point(float(p_mm[0]) * 1e-3, float(p_mm[1]) * 1e-3, float(p_mm[2]) * 1e-3)
+
+
+def _ns(stamp) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+

@@ -1,0 +1,198 @@
+"""A master console as a ROS 2 node would be one: a Cyclone DDS participant of its own, with
+its own definitions of the ROS 2 messages under their ROS 2 names (nothing of endoservo's),
+configured by ``CYCLONEDDS_URI`` as `endoservo ros2-config` prints it.
+
+``python ros2_master.py DOMAIN INSTRUMENT SECONDS OFFSET_M``: it waits for the
+instrument's true tip (``/NAME/tip_true``), then commands a point OFFSET_M along x from
+there at 100 Hz (``/NAME/tip_command``, with ``/NAME/enable`` true), for SECONDS, counting
+what it hears; at the end it prints one JSON line of what it heard and sent.
+"""
+
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+import cyclonedds.idl.annotations as annotate
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.idl import IdlStruct
+from cyclonedds.idl.types import array, float64, int32, sequence, uint32
+from cyclonedds.pub import DataWriter
+from cyclonedds.qos import Policy, Qos
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
+
+
+@dataclass
+@annotate.final
+class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
+    sec: int32 = 0
+    nanosec: uint32 = 0
+
+
+@dataclass
+@annotate.final
+class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
+    stamp: Time = field(default_factory=Time)
+    frame_id: str = ""
+
+
+@dataclass
+@annotate.final
+class Bool(IdlStruct, typename="std_msgs::msg::dds_::Bool_"):
+    data: bool = False
+
+
+@dataclass
+@annotate.final
+class String(IdlStruct, typename="std_msgs::msg::dds_::String_"):
+    data: str = ""
+
+
+@dataclass
+@annotate.final
+class Point(IdlStruct, typename="geometry_msgs::msg::dds_::Point_"):
+    x: float64 = 0.0
+    y: float64 = 0.0
+    z: float64 = 0.0
+
+
+@dataclass
+@annotate.final
+class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
+    x: float64 = 0.0
+    y: float64 = 0.0
+    z: float64 = 0.0
+    w: float64 = 1.0
+
+
+@dataclass
+@annotate.final
+class Pose(IdlStruct, typename="geometry_msgs::msg::dds_::Pose_"):
+    position: Point = field(default_factory=Point)
+    orientation: Quaternion = field(default_factory=Quaternion)
+
+
+@dataclass
+@annotate.final
+class PoseWithCovariance(IdlStruct, typename="geometry_msgs::msg::dds_::PoseWithCovariance_"):
+    pose: Pose = field(default_factory=Pose)
+    covariance: array[float64, 36] = field(default_factory=lambda: [0.0] * 36)
+
+
+@dataclass
+@annotate.final
+class PoseWithCovarianceStamped(
+        IdlStruct, typename="geometry_msgs::msg::dds_::PoseWithCovarianceStamped_"):
+    header: Header = field(default_factory=Header)
+    pose: PoseWithCovariance = field(default_factory=PoseWithCovariance)
+
+
+@dataclass
+@annotate.final
+class PointStamped(IdlStruct, typename="geometry_msgs::msg::dds_::PointStamped_"):
+    header: Header = field(default_factory=Header)
+    point: Point = field(default_factory=Point)
+
+
+@dataclass
+@annotate.final
+class JointState(IdlStruct, typename="sensor_msgs::msg::dds_::JointState_"):
+    header: Header = field(default_factory=Header)
+    name: sequence[str] = field(default_factory=list)
+    position: sequence[float64] = field(default_factory=list)
+    velocity: sequence[float64] = field(default_factory=list)
+    effort: sequence[float64] = field(default_factory=list)
+
+
+class _Heard:
+    def __init__(self, joints, true, tip, state) -> None:
+        self.readers = joints, true, tip, state
+        self.heard = {"joints": [], "tip_true": None, "estimates": 0, "states": [],
+                      "names": None, "covariance_m2": None}
+
+    def listen(self) -> None:
+        joints, true, tip, state = self.readers
+        heard = self.heard
+        for s in joints.take(N=1000):
+            if isinstance(s, JointState):
+                heard["joints"].append(s.header.stamp.sec + s.header.stamp.nanosec * 1e-9)
+                heard["names"] = list(s.name)
+                heard["last_joints"] = list(s.position)
+        for s in true.take(N=1000):
+            if isinstance(s, PointStamped):
+                heard["tip_true"] = [s.point.x, s.point.y, s.point.z]
+                heard["frame"] = s.header.frame_id
+        for s in tip.take(N=1000):
+            if isinstance(s, PoseWithCovarianceStamped):
+                heard["estimates"] += 1
+                heard["covariance_m2"] = list(s.pose.covariance[:9])
+        for s in state.take(N=100):
+            if isinstance(s, String):
+                heard["states"].append(s.data)
+
+
+def main(domain: int, name: str, seconds: float, offset_m: float, garbage: bool) -> dict:
+    dp = DomainParticipant(domain)
+    plain = Policy.DataRepresentation(use_cdrv0_representation=True)
+    sensor = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1000), plain)
+    reliable = Qos(Policy.Reliability.Reliable(max_blocking_time=100_000_000),
+                   Policy.History.KeepLast(10), plain)
+    latched = Qos(Policy.Reliability.Reliable(max_blocking_time=100_000_000),
+                  Policy.History.KeepLast(1), Policy.Durability.TransientLocal, plain)
+
+    def reader(topic, type_, qos):
+        return DataReader(dp, Topic(dp, "rt" + topic, type_, qos=qos), qos=qos)
+
+    def writer(topic, type_, qos):
+        return DataWriter(dp, Topic(dp, "rt" + topic, type_, qos=qos), qos=qos)
+
+    joints = reader("/joints/actual", JointState, sensor)
+    true = reader(f"/{name}/tip_true", PointStamped, sensor)
+    tip = reader(f"/{name}/estimate/tip", PoseWithCovarianceStamped, sensor)
+    state = reader(f"/{name}/supervisor", String, latched)
+    command = writer(f"/{name}/tip_command", PointStamped, reliable)
+    enable = writer(f"/{name}/enable", Bool, reliable)
+    heard = _Heard(joints, true, tip, state)
+    listen = heard.listen
+    heard = heard.heard
+
+    deadline = time.monotonic() + 30
+    while heard["tip_true"] is None and time.monotonic() < deadline:
+        listen()
+        time.sleep(0.01)
+    if heard["tip_true"] is None:
+        return {"error": "no tip_true heard"}
+    goal = [heard["tip_true"][0] + offset_m, heard["tip_true"][1], heard["tip_true"][2]]
+    sent = 0
+    heard["joints"].clear()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        enable.write(Bool(True))
+        ns = time.time_ns()
+        command.write(PointStamped(Header(Time(ns // 10**9, ns % 10**9), "endoscope_optical"),
+                                   Point(*goal)))
+        sent += 1
+        if garbage and sent % 10 == 0:  # NaN, far out of the workspace, a stale stamp
+            command.write(PointStamped(Header(Time(ns // 10**9, ns % 10**9 + 1)),
+                                       Point(math.nan, 0.0, 0.0)))
+            command.write(PointStamped(Header(Time(ns // 10**9, ns % 10**9 + 2)),
+                                       Point(goal[0], goal[1], 5.0)))
+            command.write(PointStamped(Header(Time(1, 0)), Point(*goal)))
+        listen()
+        time.sleep(0.01)
+    wall = time.monotonic() - t0
+    listen()
+    return {"goal_m": goal, "sent": sent, "wall_s": wall, "joint_states": len(heard["joints"]),
+            "joint_span_s": (max(heard["joints"]) - min(heard["joints"]))
+            if heard["joints"] else 0.0, "names": heard["names"],
+            "last_joints": heard.get("last_joints"), "tip_true_m": heard["tip_true"],
+            "frame": heard.get("frame"), "estimates": heard["estimates"],
+            "covariance_m2": heard["covariance_m2"], "states": heard["states"]}
+
+
+if __name__ == "__main__":
+    out = main(int(sys.argv[1]), sys.argv[2], float(sys.argv[3]), float(sys.argv[4]),
+               len(sys.argv) > 5 and sys.argv[5] == "garbage")
+    print(json.dumps(out), flush=True)

@@ -1,0 +1,91 @@
+"""The controller as a ROS 2 peer: a second process, a Cyclone DDS participant with its own
+definitions of the ROS 2 messages (`ros2_master.py`), commands ``sim --realtime --ros2`` and
+reads its joint states, estimates and states."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.ros2 import messages as m
+from drivers.ros2.peer import cyclone_config
+from servo.record.cdr import encode, header
+
+MASTER = Path(__file__).with_name("ros2_master.py")
+
+
+def _master(domain: int, seconds: float, offset_m: float, garbage: bool = False):
+    env = {**os.environ, "CYCLONEDDS_URI": cyclone_config(False)}
+    return subprocess.Popen(
+        [sys.executable, str(MASTER), str(domain), "left", str(seconds), str(offset_m)]
+        + (["garbage"] if garbage else []), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True, env=env)
+
+
+def _sim(out: Path, domain: int, seconds: float):
+    config = out.parent / "ros2.toml"
+    configs = Path(__file__).parents[2] / "configs"
+    base = (configs / "sim-ideal.toml").read_text().replace(
+        'eds = "drives/', f'eds = "{configs}/drives/')
+    config.write_text(base + f"\n[ros2]\ndomain_id = {domain}\n")
+    return subprocess.Popen(
+        [sys.executable, "-m", "servo.app.cli", "sim", "--realtime", "--teleop", "ros2",
+         "--camera", "points", "--duration-s", str(seconds), "--no-baseline",
+         "--config", str(config), "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize("garbage", [False, True], ids=["clean", "with garbage"])
+def test_a_ros2_master_moves_the_tip_and_hears_the_joints(tmp_path, garbage):
+    domain = 37 + garbage
+    sim = _sim(tmp_path / "out", domain, 12.0)
+    master = _master(domain, 6.0, 0.003, garbage)
+    heard_out, master_err = master.communicate(timeout=120)
+    sim_out, sim_err = sim.communicate(timeout=120)
+    assert master.returncode == 0, master_err[-2000:]
+    assert sim.returncode == 0, sim_err[-2000:]
+    heard = json.loads(heard_out.strip().splitlines()[-1])
+    assert "error" not in heard, (heard, sim_out[-1500:])
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    # the joint states: ROS's names and units (the insertion in m), at the control rate
+    assert heard["names"][:3] == ["left/insertion", "left/roll", "left/bending"]
+    assert 0.005 < heard["last_joints"][0] < 0.1  # metres
+    expected = heard["joint_span_s"] * rep["loop"]["rate_hz"]
+    assert heard["joint_states"] >= 0.95 * expected and heard["joint_span_s"] > 5.0, heard
+    assert heard["frame"] == "endoscope_optical"
+    assert heard["estimates"] > 100 and 0 < heard["covariance_m2"][0] < 1e-6  # m², < 1 mm σ
+    assert heard["states"][-1] == "servoing"
+    # the tip went where the master said, 3 mm along x (metres on the wire, mm inside)
+    counters = rep["teleop"]
+    assert counters["accepted"] >= 0.9 * heard["sent"]
+    tip = np.array(heard["tip_true_m"])
+    assert np.linalg.norm(tip - np.array(heard["goal_m"])) < 0.5e-3, (tip, heard["goal_m"])
+    if garbage:  # NaN dropped, out of the workspace clamped, the stale stamp out of order
+        assert counters["non_finite"] >= heard["sent"] // 10 - 1
+        assert counters["clamped"] >= heard["sent"] // 10 - 1
+        assert counters["out_of_order"] >= heard["sent"] // 10 - 1
+    assert rep["ros2"]["dropped"] == 0 and rep["ros2"]["error"] is None
+
+
+def test_the_messages_are_the_ros2_reference_encoders_bytes():
+    ns = 1_766_000_000_123_456_789
+    joints = m.JointState(m.Header(m.time_of(ns), ""), ["a/insertion", "a/roll"], [0.01, 0.2])
+    assert joints.serialize() == encode("sensor_msgs/msg/JointState", {
+        "header": header(ns, ""), "name": ["a/insertion", "a/roll"], "position": [0.01, 0.2]})
+    cov = [float(k) for k in range(36)]
+    pose = m.PoseWithCovarianceStamped(m.Header(m.time_of(ns), "endoscope_optical"),
+                                       m.PoseWithCovariance(m.Pose(m.Point(1, 2, 3)), cov))
+    assert pose.serialize() == encode("geometry_msgs/msg/PoseWithCovarianceStamped", {
+        "header": header(ns, "endoscope_optical"),
+        "pose": {"pose": {"position": {"x": 1.0, "y": 2.0, "z": 3.0},
+                          "orientation": {"w": 1.0}}, "covariance": cov}})
+    image = m.CompressedImage(m.Header(m.time_of(5), "c"), "jpeg", b"\xff\xd8\x00")
+    assert image.serialize() == encode("sensor_msgs/msg/CompressedImage", {
+        "header": header(5, "c"), "format": "jpeg", "data": b"\xff\xd8\x00"})
+    assert m.String("hold").serialize() == encode("std_msgs/msg/String", {"data": "hold"})
+    assert m.ros_type(m.TwistStamped) == "geometry_msgs/msg/TwistStamped"
+    assert m.JointState.__idl_typename__ == "sensor_msgs::msg::dds_::JointState_"
