@@ -222,7 +222,7 @@ def _run(args, config) -> int:
         return _fail(f"--camera-latency-ms {args.camera_latency_ms:g}: expected 0 to 10000 ms "
                      "(how long after its capture a frame arrives)")
     return run.main(config, args.duration_s, Path(args.out), args.teleop, args.udp_port,
-                    args.script, args.camera, args.camera_latency_ms / 1e3)
+                    args.script, args.camera, args.camera_latency_ms / 1e3, args.ros2)
 
 
 def _drives_sim(args, config) -> int:

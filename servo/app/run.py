@@ -29,6 +29,7 @@ import numpy as np
 from drivers.camera import open_camera
 from drivers.can.bus import CanLog, connect_network, disconnect_network, open_bus
 from drivers.can.drive import DriveGroup
+from drivers.ros2.link import Ros2Link, Ros2Teleop
 from drivers.teleop.base import WORKSPACE_HALF_MM, workspace_around
 from drivers.teleop.scripted import ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
@@ -38,6 +39,8 @@ from servo.errors import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
 from servo.loop import FixedRateLoop
 from servo.realtime import freeze_heap, realtime_priority, short_switch_interval
 from servo.record.recording import RunRecording
+from servo.record.tee import tee
+from servo.record.telemetry import JOINTS
 from servo.station import Station
 from servo.supervisor import ServoState
 
@@ -153,7 +156,7 @@ class CameraFeed:
 
 def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: str = "script",
          udp_port: int = 0, script: str = "eight", camera_spec: str = "off",
-         camera_latency_s: float = 0.0) -> int:
+         camera_latency_s: float = 0.0, ros2: bool = False) -> int:
     if teleop_kind == "script":  # a broken script is refused before any drive is enabled
         make_scripts(script, {g.name: np.zeros(3) for g in config.instruments})
     stop = threading.Event()
@@ -173,8 +176,13 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     realtime.enter_context(short_switch_interval())  # the CAN and telemetry threads
     network = connect_network(open_bus(config.bus))
     group = DriveGroup(network, list(config.drives), config.can, clock=clock.now)
-    teleop = recording = can_log = feed = None
+    teleop = recording = can_log = feed = link = None
     try:
+        if ros2 or teleop_kind == "ros2":  # before the drives come up: its start takes 1 s
+            link = Ros2Link(names, JOINTS, config.ros2, time.time_ns())
+            print(f"run: a ROS 2 peer on DDS domain {config.ros2.domain_id} "
+                  f"({'any interface' if config.ros2.allow_network else 'loopback only'})",
+                  flush=True)
         if config.can.log_path is not None:
             # a listening bus of its own: on the remote bus it doubles this process's receive
             # work, so it is on only when the config asks (drives-sim --log is the other way)
@@ -187,7 +195,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             station.start(fb)
             homes = {n: m.tip(q) for n, m, q in zip(names, station.models, station.motors(fb),
                                                     strict=True)}
-            teleop = _teleop(teleop_kind, homes, udp_port, script, period, duration_s)
+            teleop = _teleop(teleop_kind, homes, udp_port, script, period, duration_s, link)
             print(f"run: {len(group.drives)} drives enabled on {config.bus.interface} "
                   f"{config.bus.channel}; {config.servo.rate_hz:g} Hz; SIGINT stops",
                   flush=True)
@@ -199,9 +207,12 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                                          {"command": "run", "config": config.source,
                                           "teleop": teleop_kind, "script": script,
                                           "camera": camera_spec}, fps=0.0)
-                station.recorder = recording.mcap
-                if feed is not None:
-                    feed.recorder = recording.mcap
+            if link is not None:  # its stamps: the recording's clock, or the loop's start
+                link.start_ns = recording.start_ns if recording is not None \
+                    else time.time_ns()
+            station.recorder = tee(recording.mcap if recording is not None else None, link)
+            if feed is not None:
+                feed.recorder = station.recorder
             step = _Step(station, group, fb, teleop, feed, clock, stop)
             cycles = int(round(duration_s / period))
             freeze_heap()  # everything built so far lives for the whole run
@@ -210,6 +221,9 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
             step.finish()
         report = _report(config, station, group, stats, feed, teleop, step)
         report["interrupted"] = stop.is_set()
+        if link is not None:
+            report["ros2"] = {"domain_id": config.ros2.domain_id, **dict(link.counters),
+                              "error": link.check()}
         report["loop"]["scheduling"] = scheduling
         # the monotonic time of t = 0: a camera's capture stamps in the run's time
         report["loop"]["origin_monotonic_s"] = loop.start
@@ -222,7 +236,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
         return EXIT_INTERRUPTED if report["interrupted"] else EXIT_OK
     finally:
         realtime.close()
-        for closer in (feed, teleop, recording, can_log):  # each one's own, if it was made
+        for closer in (feed, teleop, link, recording, can_log):  # each one's own, if made
             if closer is not None and hasattr(closer, "close"):
                 closer.close()
         disconnect_network(network)
@@ -309,8 +323,14 @@ def _interrupt_handler(stop: threading.Event):
 
 
 def _teleop(kind: str, homes: dict, udp_port: int, script: str, period: float,
-            duration_s: float):
-    """The master's commands: a UDP stream on the loopback, or a script."""
+            duration_s: float, link: Ros2Link | None = None):
+    """The master's commands: a UDP stream on the loopback, the ROS 2 topics, or a
+    script."""
+    if kind == "ros2":
+        assert link is not None
+        print("run: teleop on /NAME/tip_command, /NAME/tip_velocity, /NAME/enable",
+              flush=True)
+        return Ros2Teleop(link, workspace_around(homes))
     if kind == "udp":
         teleop = UdpTeleop.around(homes, WORKSPACE_HALF_MM, "127.0.0.1", udp_port)
         print(f"run: teleop on udp://{teleop.address[0]}:{teleop.address[1]}", flush=True)

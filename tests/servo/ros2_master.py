@@ -2,10 +2,12 @@
 its own definitions of the ROS 2 messages under their ROS 2 names (nothing of endoservo's),
 configured by ``CYCLONEDDS_URI`` as `endoservo ros2-config` prints it.
 
-``python ros2_master.py DOMAIN INSTRUMENT SECONDS OFFSET_M``: it waits for the
-instrument's true tip (``/NAME/tip_true``), then commands a point OFFSET_M along x from
-there at 100 Hz (``/NAME/tip_command``, with ``/NAME/enable`` true), for SECONDS, counting
-what it hears; at the end it prints one JSON line of what it heard and sent.
+``python ros2_master.py DOMAIN INSTRUMENT SECONDS OFFSET_M [garbage|clean] [X,Y,Z]``: it
+waits for the instrument's true tip (``/NAME/tip_true``; with X,Y,Z, metres, for the first
+joint state instead, and takes that point as the start), then commands a point OFFSET_M
+along x from there at 100 Hz (``/NAME/tip_command``, with ``/NAME/enable`` true), for
+SECONDS, counting what it hears; with ``garbage`` it also sends NaN, points out of the
+workspace and stale stamps. At the end it prints one JSON line of what it heard and sent.
 """
 
 import json
@@ -133,7 +135,8 @@ class _Heard:
                 heard["states"].append(s.data)
 
 
-def main(domain: int, name: str, seconds: float, offset_m: float, garbage: bool) -> dict:
+def main(domain: int, name: str, seconds: float, offset_m: float, garbage: bool,
+         start: list[float] | None) -> dict:  # noqa: C901 - a script, read top to bottom
     dp = DomainParticipant(domain)
     plain = Policy.DataRepresentation(use_cdrv0_representation=True)
     sensor = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1000), plain)
@@ -159,12 +162,16 @@ def main(domain: int, name: str, seconds: float, offset_m: float, garbage: bool)
     heard = heard.heard
 
     deadline = time.monotonic() + 30
-    while heard["tip_true"] is None and time.monotonic() < deadline:
+    while time.monotonic() < deadline and (
+            heard["tip_true"] is None if start is None else not heard["joints"]):
         listen()
         time.sleep(0.01)
-    if heard["tip_true"] is None:
+    if start is None and heard["tip_true"] is None:
         return {"error": "no tip_true heard"}
-    goal = [heard["tip_true"][0] + offset_m, heard["tip_true"][1], heard["tip_true"][2]]
+    if start is not None and not heard["joints"]:
+        return {"error": "no joint state heard"}
+    origin = heard["tip_true"] if start is None else start
+    goal = [origin[0] + offset_m, origin[1], origin[2]]
     sent = 0
     heard["joints"].clear()
     t0 = time.monotonic()
@@ -194,5 +201,6 @@ def main(domain: int, name: str, seconds: float, offset_m: float, garbage: bool)
 
 if __name__ == "__main__":
     out = main(int(sys.argv[1]), sys.argv[2], float(sys.argv[3]), float(sys.argv[4]),
-               len(sys.argv) > 5 and sys.argv[5] == "garbage")
+               len(sys.argv) > 5 and sys.argv[5] == "garbage",
+               [float(v) for v in sys.argv[6].split(",")] if len(sys.argv) > 6 else None)
     print(json.dumps(out), flush=True)

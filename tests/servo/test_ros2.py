@@ -4,6 +4,7 @@ reads its joint states, estimates and states."""
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -14,16 +15,19 @@ import pytest
 from drivers.ros2 import messages as m
 from drivers.ros2.peer import cyclone_config
 from servo.record.cdr import encode, header
+from tests.drivers.test_hil import hil  # noqa: F401  (the server + drives-sim fixture)
 
 MASTER = Path(__file__).with_name("ros2_master.py")
 
 
-def _master(domain: int, seconds: float, offset_m: float, garbage: bool = False):
+def _master(domain: int, seconds: float, offset_m: float, garbage: bool = False,
+            start_m=None):
     env = {**os.environ, "CYCLONEDDS_URI": cyclone_config(False)}
     return subprocess.Popen(
-        [sys.executable, str(MASTER), str(domain), "left", str(seconds), str(offset_m)]
-        + (["garbage"] if garbage else []), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True, env=env)
+        [sys.executable, str(MASTER), str(domain), "left", str(seconds), str(offset_m),
+         "garbage" if garbage else "clean"]
+        + ([",".join(f"{v:.9f}" for v in start_m)] if start_m is not None else []),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
 def _sim(out: Path, domain: int, seconds: float):
@@ -89,3 +93,34 @@ def test_the_messages_are_the_ros2_reference_encoders_bytes():
     assert m.String("hold").serialize() == encode("std_msgs/msg/String", {"data": "hold"})
     assert m.ros_type(m.TwistStamped) == "geometry_msgs/msg/TwistStamped"
     assert m.JointState.__idl_typename__ == "sensor_msgs::msg::dds_::JointState_"
+
+
+def test_run_is_a_ros2_peer_over_the_hil_bus(hil, tmp_path):  # noqa: F811
+    """``run --ros2 --teleop ros2`` against drives-sim over the remote bus: the master's
+    command makes the model's tip go there (no camera here), the joint states arrive."""
+    from estimator import InstrumentModel
+    from servo.config import load_config
+
+    config, group, proc = hil
+    path = next(p for p in tmp_path.iterdir() if p.suffix == ".toml")
+    with open(path, "a") as f:
+        f.write("\n[ros2]\ndomain_id = 39\n")
+    model = InstrumentModel(load_config(path).instruments[0])
+    start = model.tip(np.asarray(config.sim.initial_q, float)) * 1e-3
+    out = tmp_path / "run"
+    run = subprocess.Popen([sys.executable, "-m", "servo.app.cli", "run", "--config", str(path),
+                            "--duration-s", "10", "--teleop", "ros2", "--out", str(out)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    master = _master(39, 5.0, 0.003, start_m=start)
+    heard_out, master_err = master.communicate(timeout=120)
+    _, run_err = run.communicate(timeout=120)
+    assert master.returncode == 0 and run.returncode == 0, (master_err[-1500:], run_err[-1500:])
+    heard = json.loads(heard_out.strip().splitlines()[-1])
+    assert "error" not in heard, heard
+    rep = json.loads((out / "report.json").read_text())
+    assert heard["joint_states"] >= 0.95 * heard["joint_span_s"] * rep["loop"]["rate_hz"]
+    assert rep["teleop"]["accepted"] >= 0.9 * heard["sent"]
+    assert heard["states"][-1] == "servoing" and rep["ros2"]["error"] is None
+    assert rep["model_tip_vs_target_mm"]["median"] < 0.5
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=10) == 0
