@@ -200,16 +200,19 @@ def _sim(args, config) -> int:
     if args.duration_s is not None and (problem := _duration_problem(args.duration_s)):
         return _fail(problem)
     from servo.record.candump import can_log_problem
+    from servo.record.live import live_port_problem
 
     if (problem := can_log_problem(args.can_log)) is not None:
         return _fail(f"--can-log {args.can_log}: {problem}")
+    if args.live is not None and (problem := live_port_problem(args.live)) is not None:
+        return _fail(problem)
     opts = sim.SimOptions(duration_s=args.duration_s, realtime=args.realtime,
                           law=LawKind(args.law), camera=args.camera,
                           baseline=not args.no_baseline, seed=args.seed,
                           script=args.script, teleop=args.teleop,
                           udp_port=args.udp_port, bus=args.bus,
                           record=not args.no_record, can_log=args.can_log,
-                          ros2=args.ros2 or args.teleop == "ros2")
+                          ros2=args.ros2 or args.teleop == "ros2", live=args.live)
     return sim.main(config, opts, Path(args.out), progress_bar("sim"))
 
 
@@ -218,11 +221,16 @@ def _run(args, config) -> int:
 
     if problem := _duration_problem(args.duration_s):
         return _fail(problem)
+    from servo.record.live import live_port_problem
+
+    if args.live is not None and (problem := live_port_problem(args.live)) is not None:
+        return _fail(problem)
     if not 0.0 <= args.camera_latency_ms <= 10_000.0:  # NaN fails too
         return _fail(f"--camera-latency-ms {args.camera_latency_ms:g}: expected 0 to 10000 ms "
                      "(how long after its capture a frame arrives)")
     return run.main(config, args.duration_s, Path(args.out), args.teleop, args.udp_port,
-                    args.script, args.camera, args.camera_latency_ms / 1e3, args.ros2)
+                    args.script, args.camera, args.camera_latency_ms / 1e3, args.ros2,
+                    args.live)
 
 
 def _drives_sim(args, config) -> int:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from servo.record.live import LIVE_PORT
+
 __all__ = ["SCRIPT_HELP", "parser"]
 
 
@@ -78,6 +80,10 @@ def parser() -> argparse.ArgumentParser:
     sim.add_argument("--teleop", choices=["script", "udp", "ros2"], default="script",
                      help="udp: JSON datagrams on 127.0.0.1; ros2: /NAME/tip_command over DDS "
                           "(implies --ros2); both need --realtime")
+    sim.add_argument("--live", nargs="?", const=LIVE_PORT, default=None, type=_port,
+                     metavar="PORT", help="a Foxglove WebSocket server on 127.0.0.1:PORT "
+                     f"(default {LIVE_PORT}; 0: any free one) serving the recording's "
+                     "channels as the run goes on; needs --realtime")
     sim.add_argument("--ros2", action="store_true",
                      help="a ROS 2 peer over DDS ([ros2] in the config; needs --realtime)")
     sim.add_argument("--udp-port", type=_port, default=0, help="0: any free port")
@@ -96,6 +102,10 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="out/run")
     run.add_argument("--teleop", choices=["script", "udp", "ros2"], default="script",
                      help="ros2: /NAME/tip_command over DDS (implies --ros2)")
+    run.add_argument("--live", nargs="?", const=LIVE_PORT, default=None, type=_port,
+                     metavar="PORT", help="a Foxglove WebSocket server on 127.0.0.1:PORT "
+                     f"(default {LIVE_PORT}; 0: any free one) serving the recording's "
+                     "channels as the run goes on")
     run.add_argument("--ros2", action="store_true",
                      help="a ROS 2 peer over DDS ([ros2] in the config)")
     run.add_argument("--udp-port", type=_port, default=0, help="0: any free port")

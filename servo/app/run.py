@@ -156,7 +156,8 @@ class CameraFeed:
 
 def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: str = "script",
          udp_port: int = 0, script: str = "eight", camera_spec: str = "off",
-         camera_latency_s: float = 0.0, ros2: bool = False) -> int:
+         camera_latency_s: float = 0.0, ros2: bool = False,
+         live_port: int | None = None) -> int:
     if teleop_kind == "script":  # a broken script is refused before any drive is enabled
         make_scripts(script, {g.name: np.zeros(3) for g in config.instruments})
     stop = threading.Event()
@@ -206,7 +207,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                 recording = RunRecording(out_dir, names, format_config(config),
                                          {"command": "run", "config": config.source,
                                           "teleop": teleop_kind, "script": script,
-                                          "camera": camera_spec}, fps=0.0)
+                                          "camera": camera_spec}, fps=0.0,
+                                         live_port=live_port)
             if link is not None:  # its stamps: the recording's clock, or the loop's start
                 link.start_ns = recording.start_ns if recording is not None \
                     else time.time_ns()

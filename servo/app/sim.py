@@ -65,6 +65,7 @@ class SimOptions:
     record: bool = True  # with an output folder: telemetry.mcap, can.log, annotated.mp4
     can_log: str = "can.log"  # its extension picks python-can's writer (CAN_LOG_FORMATS)
     ros2: bool = False  # a ROS 2 peer over DDS (needs realtime)
+    live: int | None = None  # a Foxglove WebSocket server on this port (needs realtime)
     camera_process: bool = True  # render and estimate in a process of their own
 
 
@@ -274,11 +275,19 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     return out
 
 
-def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:
-    for needs, what in ((opts.teleop == "udp", "--teleop udp"), (opts.ros2, "--ros2")):
+def _check_options(opts: SimOptions, out_dir: Path | None) -> None:
+    """What the options ask for together, refused before anything starts."""
+    for needs, what in ((opts.teleop == "udp", "--teleop udp"), (opts.ros2, "--ros2"),
+                        (opts.live is not None, "--live")):
         if needs and not opts.realtime:
-            raise SimInputError(f"{what} needs --realtime: a master device and ROS 2 peers "
-                                "work in wall-clock time")
+            raise SimInputError(f"{what} needs --realtime: a master device, ROS 2 peers and "
+                                "a live view work in wall-clock time")
+    if opts.live is not None and (out_dir is None or not opts.record):
+        raise SimInputError("--live serves the recording's channels: not with --no-record")
+
+
+def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:
+    _check_options(opts, out_dir)
     recording = None
     if out_dir is not None and opts.record:
         meta = {"command": "sim", "seed": opts.seed, "script": opts.script,
@@ -288,7 +297,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         # would slow the loop), and writes them while the open-loop run goes on
         recording = RunRecording(out_dir, [g.name for g in config.instruments],
                                  format_config(config), meta, FPS, hold=not opts.realtime,
-                                 can_log=opts.can_log)
+                                 can_log=opts.can_log, live_port=opts.live)
     reference: list[float] = []  # the reference work's time before and after a lockstep run
     images = None
     link = None

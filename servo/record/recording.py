@@ -150,11 +150,13 @@ class RunRecording:
     extension, `CAN_LOG_FORMATS`), and with annotated frames, ``annotated.mp4`` (mp4v).
     ``mcap`` takes the telemetry calls, ``can`` is the bus listener, ``time_s`` the run's
     clock for the CAN stamps. ``hold``: the writer writes nothing until `release` (up to
-    ``hold_max_bytes`` of batches), for a lockstep run (see the module's note)."""
+    ``hold_max_bytes`` of batches), for a lockstep run (see the module's note).
+    ``live_port``: the writer also serves what it writes to Foxglove (`live`)."""
 
     def __init__(self, out_dir: Path, names: list[str], config_text: str, metadata: dict,
                  fps: float, start_ns: int | None = None, hold: bool = False,
-                 hold_max_bytes: int = HOLD_MAX_BYTES, can_log: str = "can.log") -> None:
+                 hold_max_bytes: int = HOLD_MAX_BYTES, can_log: str = "can.log",
+                 live_port: int | None = None) -> None:
         if (problem := can_log_problem(can_log)) is not None:
             raise ValueError(f"can_log = {can_log!r}: {problem}")
         self.out_dir = Path(out_dir)
@@ -166,7 +168,8 @@ class RunRecording:
         self._process = ctx.Process(
             target=serve, name="endoservo-recording", daemon=True,
             args=(data_in, status_out, str(self.out_dir), list(names), config_text,
-                  dict(metadata), fps, self.start_ns, hold, int(hold_max_bytes), can_log))
+                  dict(metadata), fps, self.start_ns, hold, int(hold_max_bytes), can_log,
+                  live_port))
         self._process.start()
         data_in.close()
         status_out.close()
@@ -193,6 +196,7 @@ class RunRecording:
         self._sent_at = self._checked_at = time.monotonic()
         self.holding = hold
         self.ready = False  # the writer has started (`wait_ready`)
+        self.failure: str | None = None  # what the writer reported failing
         self.closed = False
 
     def annotated_jpeg(self, t_s: float, jpeg: bytes) -> None:
@@ -278,7 +282,8 @@ class RunRecording:
             except (EOFError, OSError):
                 break
             if kind == "error":
-                raise WorkerError(f"recording failed: {text}")
+                self.failure = f"recording failed: {text}"
+                raise WorkerError(self.failure)
             self.ready |= kind == "ready"
             try:
                 waiting = self._status.poll()
@@ -293,6 +298,11 @@ class RunRecording:
         if self.closed:
             return
         self.closed = True
+        if self.failure is not None:  # said already: the writer is gone, nothing to finish
+            self._process.join(5.0)
+            self._data.close()
+            self._status.close()
+            raise WorkerError(self.failure)
         self._take_frames()
         if self.holding:
             self._outbox.put(RELEASE)

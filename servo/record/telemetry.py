@@ -46,6 +46,7 @@ from mcap.writer import CompressionType, Writer
 
 from servo.errors import WorkerError
 from servo.record.cdr import SCHEMAS, encode, header, joint_state_template, point_template, stamp
+from servo.record.live import LiveView, Tap
 
 __all__ = ["JOINTS", "Recorder", "attachment", "metadata",
            "read_messages"]
@@ -75,7 +76,8 @@ class Recorder:
 
     def __init__(self, path: Path, names: list[str], config_text: str = "",
                  metadata: dict | None = None, flush_period_s: float = 0.5,
-                 jpeg_quality: int = 90, start_ns: int | None = None) -> None:
+                 jpeg_quality: int = 90, start_ns: int | None = None,
+                 live: LiveView | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.names = list(names)
@@ -83,8 +85,11 @@ class Recorder:
         self.flush_period_s = flush_period_s
         self._jpeg = [int(cv2.IMWRITE_JPEG_QUALITY), int(jpeg_quality)]
         self._file = open(self.path, "wb")  # noqa: SIM115 -- held open until close()
-        w = self._writer = Writer(self._file, compression=CompressionType.ZSTD)
-        w.start(profile="ros2", library="endoservo")
+        self._mcap = Writer(self._file, compression=CompressionType.ZSTD)
+        self._mcap.start(profile="ros2", library="endoservo")
+        # with a live view, what is written is also served (`live`)
+        w = self._writer = self._mcap if live is None else Tap(self._mcap, live)
+        self.live = live
         ids = {t: w.register_schema(t, "ros2msg", text.encode()) for t, text in SCHEMAS.items()}
         json_id = w.register_schema("endoservo.Estimate", "jsonschema",
                                     json.dumps(_ESTIMATE_SCHEMA).encode())
@@ -262,9 +267,11 @@ class Recorder:
             return
         self.closed = True
         try:
-            self._writer.finish()
+            self._mcap.finish()
         finally:
             self._file.close()
+            if self.live is not None:
+                self.live.close()
 
     def __enter__(self) -> Recorder:
         return self
