@@ -37,7 +37,7 @@ import socket
 import traceback
 from dataclasses import dataclass
 
-__all__ = ["CAMERA_FRAME", "Ros2Settings", "cyclone_config", "serve"]
+__all__ = ["CAMERA_FRAME", "Ros2Settings", "cyclone_config", "serve", "si_joints"]
 
 CAMERA_FRAME = "endoscope_optical"  # the endoscope camera's optical frame (x right, y down)
 POLL_S = 0.001  # how often the commands' readers are looked at
@@ -161,9 +161,9 @@ class _Peer:
             _, ns, demand, actual, true_tips = item
             stamp = m.time_of(ns)
             self.demand.write(m.JointState(m.Header(stamp, ""), self.joint_names,
-                                           _si_joints(demand)))
+                                           si_joints(demand)))
             self.actual.write(m.JointState(m.Header(stamp, ""), self.joint_names,
-                                           _si_joints(actual)))
+                                           si_joints(actual)))
             if true_tips is not None and self.true is not None:
                 for w, p in zip(self.true, true_tips, strict=True):
                     w.write(m.PointStamped(m.Header(stamp, CAMERA_FRAME), _point(m, p)))
@@ -209,9 +209,9 @@ class _Peer:
             self.participant = None
 
 
-def _si_joints(values) -> list[float]:
+def si_joints(values) -> list[float]:
     """Each instrument's (insertion mm, roll rad, bending rad) as ROS has them: m, rad,
-    rad."""
+    rad (the telemetry's MCAP too)."""
     out = [float(v) for v in values]
     for k in range(0, len(out), 3):
         out[k] *= 1e-3

@@ -7,11 +7,12 @@ and PlotJuggler show them with no plugin:
 ==============================  ============================================  =============
 topic                           type                                          rate
 ==============================  ============================================  =============
-``/joints/demand``              sensor_msgs/msg/JointState (all joints)       every cycle
+``/joints/demand``              sensor_msgs/msg/JointState (all; m, rad)      every cycle
 ``/joints/actual``              sensor_msgs/msg/JointState                    every cycle
-``/NAME/teleop_target``         geometry_msgs/msg/PointStamped (C0, mm)       every cycle
+``/NAME/teleop_target``         geometry_msgs/msg/PointStamped (C0, m)        every cycle
 ``/NAME/tip_true``              geometry_msgs/msg/PointStamped (simulation)   every cycle
 ``/NAME/estimate/tip``          geometry_msgs/msg/PoseWithCovarianceStamped   each estimate
+                                (m, m²)
 ``/NAME/supervisor``            std_msgs/msg/String (the state)               on change
 ``/rosout``                     rcl_interfaces/msg/Log (transitions, faults)  on event
 ``/camera/image``               sensor_msgs/msg/CompressedImage (JPEG)        each frame
@@ -19,11 +20,13 @@ topic                           type                                          ra
 ``/NAME/estimate``              JSON: q, its covariance, validity, prior      each estimate
 ==============================  ============================================  =============
 
-Positions are in mm, as everywhere here (the viewers do not care; a ROS consumer must
-scale). Message stamps and log times are the run's clock from ``start_ns`` (wall-clock epoch
-at the start, so a simulated run has a date too); an estimate is stamped with its capture
-time and logged when it was processed. The config of the run is stored as an attachment
-and its summary as metadata.
+The ROS messages are in ROS's units (REP 103: metres, radians), so that Foxglove and
+PlotJuggler show true distances; positions are in the endoscope camera's optical frame
+(``endoscope_optical``: C0, x right, y down, z along the view). The JSON estimates keep the
+program's own units (their fields say so: ``tip_mm``). Message stamps and log times are the
+run's clock from ``start_ns`` (wall-clock epoch at the start, so a simulated run has a date
+too); an estimate is stamped with its capture time and logged when it was processed. The
+config of the run is stored as an attachment and its summary as metadata.
 
 The file is chunked (zstd) and flushed at least every ``flush_period_s`` of wall time, so a
 crash of the writer loses at most that much; `read_messages` reads a file cut short. (A run
@@ -44,6 +47,7 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
+from drivers.ros2.peer import CAMERA_FRAME, si_joints
 from servo.errors import WorkerError
 from servo.record.cdr import SCHEMAS, encode, header, joint_state_template, point_template, stamp
 from servo.record.live import LiveView, Tap
@@ -113,7 +117,7 @@ class Recorder:
         self._state = [channel(f"/{n}/supervisor", "std_msgs/msg/String") for n in self.names]
         joint_names = [f"{n}/{j}" for n in self.names for j in JOINTS]
         self._joints = joint_state_template(joint_names)
-        self._point = point_template("camera")
+        self._point = point_template(CAMERA_FRAME)
         self._last_state: list[str | None] = [None] * len(self.names)
         self._seq = 0
         if config_text:
@@ -195,14 +199,17 @@ class Recorder:
     def _write_cycle(self, t_s, demand, actual, targets, true_tips) -> None:
         ns = self._ns(t_s)
         w = self._writer
-        w.add_message(self._demand, ns, self._joints.encode(ns, demand), ns, self._next())
-        w.add_message(self._actual, ns, self._joints.encode(ns, actual), ns, self._next())
+        w.add_message(self._demand, ns, self._joints.encode(ns, si_joints(demand)), ns,
+                      self._next())
+        w.add_message(self._actual, ns, self._joints.encode(ns, si_joints(actual)), ns,
+                      self._next())
         point = self._point.encode
         for i, target in enumerate(targets):
             if target is not None and all(map(math.isfinite, target)):
-                w.add_message(self._target[i], ns, point(ns, target), ns, self._next())
+                w.add_message(self._target[i], ns, point(ns, _m(target)), ns, self._next())
             if true_tips is not None:
-                w.add_message(self._true[i], ns, point(ns, true_tips[i]), ns, self._next())
+                w.add_message(self._true[i], ns, point(ns, _m(true_tips[i])), ns,
+                              self._next())
 
     def _write_state(self, t_s, i, state, before, why) -> None:
         ns = self._ns(t_s)
@@ -229,7 +236,7 @@ class Recorder:
     def _write_jpeg(self, t_s, jpeg: bytes, annotated) -> None:
         ns = self._ns(t_s)
         msg = encode("sensor_msgs/msg/CompressedImage",
-                     {"header": header(ns, "camera"), "format": "jpeg", "data": jpeg})
+                     {"header": header(ns, CAMERA_FRAME), "format": "jpeg", "data": jpeg})
         channel = self._annotated if annotated else self._image
         self._writer.add_message(channel, ns, msg, ns, self._next())
 
@@ -237,11 +244,11 @@ class Recorder:
                         cov_tip, q_prior, pixels, sigma_px, frame) -> None:
         ns, capture = self._ns(t_s), self._ns(capture_s)
         cov = np.zeros((6, 6))
-        cov[:3, :3] = cov_tip
+        cov[:3, :3] = np.asarray(cov_tip, float) * 1e-6  # mm² -> m²
         cov[3:, 3:] = np.eye(3) * 1e6  # orientation: not estimated
-        x, y, z = (float(v) for v in np.ravel(tip))
+        x, y, z = _m(np.ravel(tip))
         pose = encode("geometry_msgs/msg/PoseWithCovarianceStamped", {
-            "header": header(capture, "camera"),
+            "header": header(capture, CAMERA_FRAME),
             "pose": {"pose": {"position": {"x": x, "y": y, "z": z},
                               "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
                      "covariance": cov.ravel().tolist()}})
@@ -285,6 +292,11 @@ class Recorder:
     def _next(self) -> int:
         self._seq += 1
         return self._seq
+
+
+def _m(p_mm) -> list[float]:
+    """A point in mm, in metres."""
+    return [float(v) * 1e-3 for v in p_mm]
 
 
 def _num(v: float):

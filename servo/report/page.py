@@ -125,6 +125,14 @@ def _load_csvs(folder: Path) -> RunData:
     return data
 
 
+def _program_joints(si) -> np.ndarray:
+    """A recording's joints (m, rad, rad each instrument, as ROS has them) in the
+    program's units (mm, rad, rad)."""
+    q = np.array(si, float)
+    q[0::3] *= 1e3
+    return q
+
+
 def _load_mcap(path: Path) -> tuple[RunData, bool]:
     """A recording's per-cycle joints, targets and states and its estimates. What only a
     simulation knows (the true tip, the true joints) is NaN unless it was recorded."""
@@ -147,11 +155,11 @@ def _load_mcap(path: Path) -> tuple[RunData, bool]:
             joints = decode("sensor_msgs/msg/JointState", data)
             joint_names = joints.name
             (demand if topic.endswith("demand") else actual).append(
-                (ns, np.array(joints.position)))
+                (ns, _program_joints(joints.position)))
             names = names or list(dict.fromkeys(n.split("/")[0] for n in joint_names))
         elif topic.endswith(("/teleop_target", "/tip_true")):
             p = decode("geometry_msgs/msg/PointStamped", data).point
-            points.setdefault(topic, {})[ns] = np.array([p.x, p.y, p.z])
+            points.setdefault(topic, {})[ns] = np.array([p.x, p.y, p.z]) * 1e3  # m -> mm
         elif topic.endswith("/supervisor"):
             state = decode("std_msgs/msg/String", data).data
             states.setdefault(topic.split("/")[1], []).append((ns, state))

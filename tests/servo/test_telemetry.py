@@ -59,10 +59,15 @@ def test_every_message_decodes_with_the_ros2_reference_decoder(tmp_path):
                                                                     1_000_000_000)
     assert js.name == ["left/insertion", "left/roll", "left/bending", "right/insertion",
                        "right/roll", "right/bending"]
-    np.testing.assert_array_equal(js.position, demand.ravel())
-    np.testing.assert_array_equal(by["/joints/actual"][0][1].position, demand.ravel() + 0.01)
+    # ROS's units: the insertion in m, the angles in rad; points in m in the optical frame
+    si = demand.ravel() * [1e-3, 1, 1, 1e-3, 1, 1]
+    np.testing.assert_allclose(js.position, si, rtol=1e-15)
+    np.testing.assert_allclose(by["/joints/actual"][0][1].position,
+                               (demand.ravel() + 0.01) * [1e-3, 1, 1, 1e-3, 1, 1], rtol=1e-15)
     p = by["/right/tip_true"][0][1]
-    assert (p.point.x, p.point.y, p.point.z, p.header.frame_id) == (-1.0, 2.0, 29.0, "camera")
+    np.testing.assert_allclose((p.point.x, p.point.y, p.point.z), (-1e-3, 2e-3, 29e-3),
+                               rtol=1e-15)
+    assert p.header.frame_id == "endoscope_optical"
     assert [d.data for _, d in by["/left/supervisor"]] == ["hold", "fault"]
     logs = [d for _, d in by["/rosout"]]
     assert [(x.level, x.name, x.msg) for x in logs] == [
