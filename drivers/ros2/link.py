@@ -3,8 +3,12 @@
 the peer's process, and `Ros2Teleop` turns the master's commands the peer forwards into
 teleop samples, through the same `CommandGate` as the UDP path.
 
-Nothing here waits on the peer: a packet that does not fit in the socket's buffer (the
-peer is behind, or gone) is dropped and counted (``dropped``); the commands are drained
+The telemetry goes in batches, one packet every `BATCH_S` at most: a packet sent costs
+the loop a system call, 30 to 80 µs on this project's machine when the loop has just woken
+from its sleep (measured), against a microsecond to add a record to the batch; so a ROS
+subscriber gets the joint states at the control rate, two or three at a time. Nothing here
+waits on the peer: a batch that does not fit in the socket's buffer (the peer is behind, or
+gone) is dropped and its records counted (``dropped``); the commands are drained
 without blocking, at most ``max_per_poll`` a poll (more is a flood, dropped and counted).
 A peer that failed is reported by `check` and in ``error``; the loop goes on without it.
 """
@@ -26,6 +30,7 @@ from .peer import Ros2Settings, serve
 __all__ = ["Ros2Error", "Ros2Link", "Ros2Teleop"]
 
 READY_TIMEOUT_S = 30.0
+BATCH_S = 0.01  # a batch of records is sent when it is this old
 SEND_BUFFER = 4 << 20  # bytes the loop may be ahead of the peer by (images are ~50 kB)
 _PICKLE = pickle.HIGHEST_PROTOCOL
 
@@ -54,6 +59,8 @@ class Ros2Link:
         self._commands: list[tuple] = []
         self._last_state: list[str | None] = [None] * len(self.names)
         self._cycle = 0
+        self._batch: list[tuple] = []
+        self._batch_since = 0.0
         self._wait_ready()
         ours.setblocking(False)
 
@@ -71,13 +78,25 @@ class Ros2Link:
 
     # -- the recorder's calls (the loop's thread) --------------------------------------------
     def _put(self, item: tuple) -> None:
+        now = time.monotonic()
+        if not self._batch:
+            self._batch_since = now
+        self._batch.append(item)
+        if now - self._batch_since >= BATCH_S:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the batch now."""
+        batch, self._batch = self._batch, []
+        if not batch:
+            return
         try:
-            self._sock.send(pickle.dumps(item, _PICKLE))
-            self.counters["sent"] += 1
+            self._sock.send(pickle.dumps(batch, _PICKLE))
+            self.counters["sent"] += len(batch)
         except BlockingIOError:
-            self.counters["dropped"] += 1
+            self.counters["dropped"] += len(batch)
         except OSError:
-            self.counters["dropped"] += 1
+            self.counters["dropped"] += len(batch)
             self.check()
 
     def _ns(self, t_s: float) -> int:
@@ -146,6 +165,7 @@ class Ros2Link:
 
     def close(self) -> None:
         if self._sock.fileno() >= 0:
+            self.flush()
             self._sock.close()
         self._process.join(timeout=5)
         if self._process.is_alive():

@@ -31,6 +31,7 @@ node on the same machine must use the same configuration (``CYCLONEDDS_URI``, th
 from __future__ import annotations
 
 import contextlib
+import os
 import pickle
 import select
 import socket
@@ -70,7 +71,11 @@ def cyclone_config(allow_network: bool) -> str:
 
 def serve(sock: socket.socket, settings: Ros2Settings, names: list[str],
           joint_names: list[str], sim: bool) -> None:
-    """The peer process: until the loop's socket closes."""
+    """The peer process: until the loop's socket closes. It runs behind the loop (nice
+    +10): woken by every packet, at the ordinary priority it would preempt the sender on
+    its own core, and the loop would wait out the publishing (80 µs a cycle, measured)."""
+    with contextlib.suppress(OSError):
+        os.nice(10)
     try:
         peer = _Peer(settings, names, joint_names, sim)
     except Exception as exc:  # noqa: BLE001 - the loop is told why, in one line
@@ -150,7 +155,8 @@ class _Peer:
                         break
                     if not data:  # the loop's end is closed: the run is over
                         return
-                    self.publish(pickle.loads(data))
+                    for item in pickle.loads(data):  # a batch (`link.BATCH_S`)
+                        self.publish(item)
             self.forward(sock)
 
     # -- the loop's records out --------------------------------------------------------

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.ros2.link import Ros2Link
 from drivers.sim.camera import FPS
 from drivers.sim.rig import InProcessRig
 from drivers.teleop.scripted import ScriptedTeleop, default_script
@@ -43,10 +44,12 @@ from servo.app.sim import start_pose
 from servo.bench.can import BenchFault
 from servo.config import Config
 from servo.record.recording import RunRecording
+from servo.record.telemetry import JOINTS
 from servo.station import Station
 
 TARGET_US = 250.0
 RECORDING_SHARE = 0.10  # of the cycle budget
+ROS2_TARGET_US = 20.0  # the ROS 2 peer's share of the cycle, median
 
 
 class _Timed:
@@ -71,10 +74,11 @@ class _Timed:
 
 
 def _session(config: Config, cycles: int, record: bool, paced: bool,
-             direct: bool = False) -> dict:
+             direct: bool = False, ros2: bool = False) -> dict:
     """``cycles`` servo cycles; with ``record`` into a telemetry recorder, ``paced`` on the
     wall clock's deadlines (sleeping between them, as the real loop does) instead of back to
-    back; ``direct``: on the direct bus instead of the threaded virtual one. Times in
+    back; ``direct``: on the direct bus instead of the threaded virtual one; ``ros2``: the
+    ROS 2 peer (`Ros2Link`) given the telemetry instead of a recording. Times in
     microseconds."""
     period = config.period_s
     station = Station(config, feedback=True)
@@ -87,7 +91,10 @@ def _session(config: Config, cycles: int, record: bool, paced: bool,
     with tempfile.TemporaryDirectory() as tmp, InProcessRig(
             list(config.drives), config.can, config.sim, initial_q=q0, direct=direct) as rig:
         recording = RunRecording(Path(tmp), names, "", {}, 0.0) if record else None
-        recorder = _Timed(recording.mcap) if recording is not None else None
+        link = Ros2Link(names, JOINTS, config.ros2, time.time_ns(), sim=True) if ros2 \
+            else None
+        taker = recording.mcap if recording is not None else link
+        recorder = _Timed(taker) if taker is not None else None
         station.recorder = recorder  # the station's own recording path, timed
         fb = rig.group.start()
         station.start(fb)
@@ -134,6 +141,10 @@ def _session(config: Config, cycles: int, record: bool, paced: bool,
         if recording is not None:
             recording.close()
             out["writer"] = [recording.writer_cpu_s / cycles]
+        if link is not None:
+            link.close()
+            out["ros2_dropped"] = [link.counters["dropped"] / 1e6]  # (times 1e6 below)
+            out["ros2_sent"] = [link.counters["sent"] / 1e6]
     return {k: np.array(v) * 1e6 for k, v in out.items()}
 
 
@@ -154,6 +165,7 @@ def run(config: Config, cycles: int = 2500, paced_cycles: int = 1000) -> dict:
     virtual = _session(config, cycles, record=False, paced=False)
     plain = _session(config, paced_cycles, record=False, paced=True)
     recorded = _session(config, paced_cycles, record=True, paced=True)
+    peer = _session(config, paced_cycles, record=False, paced=True, ros2=True)
     reference = 0.5 * (before + after)
     compute = fast["control"] + fast["can"]
     return {"instruments": len(config.instruments), "cycles": cycles, "rate_hz": 1.0 / period,
@@ -168,6 +180,10 @@ def run(config: Config, cycles: int = 2500, paced_cycles: int = 1000) -> dict:
             "paced_cycles": paced_cycles,
             "recording_in_cycle_us": _stats(recorded["record"]),
             "recording_writer_us_per_cycle": float(recorded["writer"][0]),
+            "ros2_in_cycle_us": _stats(peer["record"]),
+            "ros2_messages": {"sent": int(peer["ros2_sent"][0]),
+                              "dropped": int(peer["ros2_dropped"][0])},
+            "start_late_with_ros2_us": _stats(peer["late"]),
             "start_late_us": {"without_recording": _stats(plain["late"]),
                               "with_recording": _stats(recorded["late"])},
             "paced_cycle_compute_us": {
@@ -208,6 +224,12 @@ def main(config: Config, as_json: bool) -> int:
         print(f"{label:<46}{v['median']:10.1f}{v['p99']:10.1f}{v['mean']:10.1f}")
     print(f"{'writer process, CPU time per cycle':<46}"
           f"{r['recording_writer_us_per_cycle']:>30.1f}")
+    for label, v in (("ROS 2 peer, in the cycle (pickle, send)", r["ros2_in_cycle_us"]),
+                     ("cycle start late, with the ROS 2 peer", r["start_late_with_ros2_us"])):
+        print(f"{label:<46}{v['median']:10.1f}{v['p99']:10.1f}{v['mean']:10.1f}")
+    m = r["ros2_messages"]
+    print(f"  the peer's messages: {m['sent']} sent, {m['dropped']} dropped (its buffer full); "
+          "--live serves from the recording's writer process, nothing of it in the cycle")
     ref = r["reference_us"]
     print(f"\nthis machine now: the reference work took {ref['before']:.1f} us before the cycles "
           f"and {ref['after']:.1f} us after;\nthe cycle's median compute is "
@@ -221,4 +243,7 @@ def main(config: Config, as_json: bool) -> int:
           f"{'ok' if share <= RECORDING_SHARE else 'MISSED'}")
     print(f"  median paced cycle compute, with recording minus without: "
           f"{r['recording_overhead_us']:+.1f} us")
+    peer = r["ros2_in_cycle_us"]["median"]
+    print(f"{'ROS 2 peer in the cycle <= 20 us median':<46}{peer:>8.1f}us  "
+          f"{'ok' if peer <= ROS2_TARGET_US else 'MISSED'}")
     return 0

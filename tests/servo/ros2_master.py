@@ -192,6 +192,7 @@ def main(domain: int, name: str, seconds: float, offset_m: float, garbage: bool,
     wall = time.monotonic() - t0
     listen()
     return {"goal_m": goal, "sent": sent, "wall_s": wall, "joint_states": len(heard["joints"]),
+            "joint_stamps": heard["joints"],
             "joint_span_s": (max(heard["joints"]) - min(heard["joints"]))
             if heard["joints"] else 0.0, "names": heard["names"],
             "last_joints": heard.get("last_joints"), "tip_true_m": heard["tip_true"],

@@ -15,6 +15,7 @@ import pytest
 from drivers.ros2 import messages as m
 from drivers.ros2.peer import cyclone_config
 from servo.record.cdr import encode, header
+from servo.record.telemetry import read_messages
 from tests.drivers.test_hil import hil  # noqa: F401  (the server + drives-sim fixture)
 
 MASTER = Path(__file__).with_name("ros2_master.py")
@@ -28,6 +29,16 @@ def _master(domain: int, seconds: float, offset_m: float, garbage: bool = False,
          "garbage" if garbage else "clean"]
         + ([",".join(f"{v:.9f}" for v in start_m)] if start_m is not None else []),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _delivered(heard: dict, recording: Path) -> tuple[int, int]:
+    """The joint states the peer heard, and those the run recorded in the same span (the
+    loop's own cycles: a late cycle is no lost message)."""
+    stamps = heard["joint_stamps"]
+    lo, hi = min(stamps), max(stamps)
+    demand, _ = read_messages(recording, {"/joints/actual"})
+    sent = sum(lo - 1e-6 <= ns / 1e9 <= hi + 1e-6 for _, ns, _, _ in demand)
+    return len(stamps), sent
 
 
 def _sim(out: Path, domain: int, seconds: float):
@@ -58,8 +69,8 @@ def test_a_ros2_master_moves_the_tip_and_hears_the_joints(tmp_path, garbage):
     # the joint states: ROS's names and units (the insertion in m), at the control rate
     assert heard["names"][:3] == ["left/insertion", "left/roll", "left/bending"]
     assert 0.005 < heard["last_joints"][0] < 0.1  # metres
-    expected = heard["joint_span_s"] * rep["loop"]["rate_hz"]
-    assert heard["joint_states"] >= 0.95 * expected and heard["joint_span_s"] > 5.0, heard
+    got, sent = _delivered(heard, tmp_path / "out" / "telemetry.mcap")
+    assert got >= 0.95 * sent and heard["joint_span_s"] > 5.0, (got, sent, rep["ros2"])
     assert heard["frame"] == "endoscope_optical"
     assert heard["estimates"] > 100 and 0 < heard["covariance_m2"][0] < 1e-6  # m², < 1 mm σ
     assert heard["states"][-1] == "servoing"
@@ -118,7 +129,8 @@ def test_run_is_a_ros2_peer_over_the_hil_bus(hil, tmp_path):  # noqa: F811
     heard = json.loads(heard_out.strip().splitlines()[-1])
     assert "error" not in heard, heard
     rep = json.loads((out / "report.json").read_text())
-    assert heard["joint_states"] >= 0.95 * heard["joint_span_s"] * rep["loop"]["rate_hz"]
+    got, sent = _delivered(heard, out / "telemetry.mcap")
+    assert got >= 0.95 * sent, (got, sent, rep["ros2"], rep["loop"]["overruns"])
     assert rep["teleop"]["accepted"] >= 0.9 * heard["sent"]
     assert heard["states"][-1] == "servoing" and rep["ros2"]["error"] is None
     assert rep["model_tip_vs_target_mm"]["median"] < 0.5
