@@ -35,13 +35,14 @@ import os
 import pickle
 import select
 import socket
+import threading
 import traceback
 from dataclasses import dataclass
 
 __all__ = ["CAMERA_FRAME", "Ros2Settings", "cyclone_config", "serve", "si_joints"]
 
 CAMERA_FRAME = "endoscope_optical"  # the endoscope camera's optical frame (x right, y down)
-POLL_S = 0.001  # how often the commands' readers are looked at
+WAIT_S = 1.0  # the longest the peer sleeps between the loop's batches
 TAKE_MAX = 32  # samples taken from a command reader at a time
 
 
@@ -99,6 +100,7 @@ def _send(sock: socket.socket, item: tuple) -> bool:
 class _Peer:
     def __init__(self, settings: Ros2Settings, names: list[str], joint_names: list[str],
                  sim: bool) -> None:
+        from cyclonedds.core import Listener
         from cyclonedds.domain import Domain, DomainParticipant
         from cyclonedds.pub import DataWriter
         from cyclonedds.qos import Policy, Qos
@@ -122,7 +124,10 @@ class _Peer:
             return DataWriter(dp, Topic(dp, "rt" + name, type_, qos=qos), qos=qos)
 
         def reader(name: str, type_, qos):
-            return DataReader(dp, Topic(dp, "rt" + name, type_, qos=qos), qos=qos)
+            # taken in Cyclone's own thread as they come (`forward`): the peer's thread
+            # sleeps until the loop's next batch, no polling (a wake-up costs here)
+            return DataReader(dp, Topic(dp, "rt" + name, type_, qos=qos), qos=qos,
+                              listener=Listener(on_data_available=self._arrived))
 
         self.actual = writer("/joints/actual", m.JointState, sensor)
         self.demand = writer("/joints/demand", m.JointState, sensor)
@@ -133,6 +138,8 @@ class _Peer:
         self.state = [writer(f"/{n}/supervisor", m.String, latched) for n in names]
         self.true = [writer(f"/{n}/tip_true", m.PointStamped, sensor) for n in names] \
             if sim else None
+        self.sock: socket.socket | None = None
+        self._lock = threading.Lock()
         self.commands = [(n, reader(f"/{n}/tip_command", m.PointStamped, reliable),
                           reader(f"/{n}/tip_velocity", m.TwistStamped, reliable),
                           reader(f"/{n}/enable", m.Bool, reliable)) for n in names]
@@ -145,8 +152,10 @@ class _Peer:
 
     def run(self, sock: socket.socket) -> None:
         sock.setblocking(False)
+        self.sock = sock
+        self.forward()  # what came before the socket was ours to use
         while True:
-            ready, _, _ = select.select([sock], [], [], POLL_S)
+            ready, _, _ = select.select([sock], [], [], WAIT_S)
             if ready:
                 for _ in range(256):  # what the loop sent, before the commands again
                     try:
@@ -157,7 +166,6 @@ class _Peer:
                         return
                     for item in pickle.loads(data):  # a batch (`link.BATCH_S`)
                         self.publish(item)
-            self.forward(sock)
 
     # -- the loop's records out --------------------------------------------------------
     def publish(self, item: tuple) -> None:
@@ -194,7 +202,19 @@ class _Peer:
         self.sent += 1
 
     # -- the master's commands in ----------------------------------------------------------
-    def forward(self, sock: socket.socket) -> None:
+    def _arrived(self, _reader) -> None:
+        self.forward()
+
+    def forward(self) -> None:
+        """Every command the readers hold, to the loop (from Cyclone's listener thread, or
+        once at the start)."""
+        sock = self.sock
+        if sock is None:
+            return
+        with self._lock:
+            self._forward(sock)
+
+    def _forward(self, sock: socket.socket) -> None:
         for name, tip, velocity, enable in self.commands:
             for s in tip.take(N=TAKE_MAX):
                 if isinstance(s, self.m.PointStamped):
