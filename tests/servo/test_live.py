@@ -79,7 +79,7 @@ def test_the_live_view_serves_the_recordings_channels(tmp_path):
         "left/insertion"
     assert len(got["/left/estimate/tip"]) > 30 * 3
     pose = decode("geometry_msgs/msg/PoseWithCovarianceStamped", got["/left/estimate/tip"][-1][1])
-    assert pose.header.frame_id == "camera"
+    assert pose.header.frame_id == "endoscope_optical"  # metres, in the optical frame
 
 
 def test_live_needs_real_time_and_the_recording(tmp_path, capsys):
