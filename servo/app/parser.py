@@ -33,6 +33,16 @@ def _port(text: str) -> int:
     return value
 
 
+def _beyond_one_machine(command, needs: str) -> None:
+    """``--live`` and ``--ros2`` (docs/ros2.md), for ``sim`` and ``run``."""
+    command.add_argument("--live", nargs="?", const=LIVE_PORT, default=None, type=_port,
+                         metavar="PORT", help="a Foxglove WebSocket server on 127.0.0.1:PORT "
+                         f"(default {LIVE_PORT}; 0: any free one) serving the recording's "
+                         f"channels as the run goes on{needs}")
+    command.add_argument("--ros2", action="store_true",
+                         help=f"a ROS 2 peer over DDS ([ros2] in the config{needs})")
+
+
 SCRIPT_HELP = ("teleop script: eight (default: figure-eight and steps), circle, steps, or a CSV "
                "file (time_s, instrument, x_mm/y_mm/z_mm or dx_mm/dy_mm/dz_mm)")
 
@@ -80,12 +90,7 @@ def parser() -> argparse.ArgumentParser:
     sim.add_argument("--teleop", choices=["script", "udp", "ros2"], default="script",
                      help="udp: JSON datagrams on 127.0.0.1; ros2: /NAME/tip_command over DDS "
                           "(implies --ros2); both need --realtime")
-    sim.add_argument("--live", nargs="?", const=LIVE_PORT, default=None, type=_port,
-                     metavar="PORT", help="a Foxglove WebSocket server on 127.0.0.1:PORT "
-                     f"(default {LIVE_PORT}; 0: any free one) serving the recording's "
-                     "channels as the run goes on; needs --realtime")
-    sim.add_argument("--ros2", action="store_true",
-                     help="a ROS 2 peer over DDS ([ros2] in the config; needs --realtime)")
+    _beyond_one_machine(sim, "; needs --realtime")
     sim.add_argument("--udp-port", type=_port, default=0, help="0: any free port")
     sim.add_argument("--no-record", action="store_true",
                      help="skip telemetry.mcap, can.log and annotated.mp4 (the report, CSVs "
@@ -102,12 +107,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="out/run")
     run.add_argument("--teleop", choices=["script", "udp", "ros2"], default="script",
                      help="ros2: /NAME/tip_command over DDS (implies --ros2)")
-    run.add_argument("--live", nargs="?", const=LIVE_PORT, default=None, type=_port,
-                     metavar="PORT", help="a Foxglove WebSocket server on 127.0.0.1:PORT "
-                     f"(default {LIVE_PORT}; 0: any free one) serving the recording's "
-                     "channels as the run goes on")
-    run.add_argument("--ros2", action="store_true",
-                     help="a ROS 2 peer over DDS ([ros2] in the config)")
+    _beyond_one_machine(run, "")
     run.add_argument("--udp-port", type=_port, default=0, help="0: any free port")
     run.add_argument("--script", default="eight", help=SCRIPT_HELP + " (with --teleop script)")
     run.add_argument("--camera", default="off",
