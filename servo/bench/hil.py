@@ -3,7 +3,9 @@ processes for `SOAK_S` of wall time per case, as the platform's targets are stat
 
 Cases: each cross-process transport (python-can-remote, python-can's udp_multicast, both on
 127.0.0.1) with the simulated endoscope streamed to ``run`` at 250 Hz, and without the
-camera at 500 Hz (the stretch figure). The heartbeat timeout is the config's own. Each
+camera at 500 Hz (the stretch figure); the udp_multicast camera case once more with the ROS 2
+peer and the Foxglove live view on (``run --ros2 --live 0``), paired with the one without.
+The heartbeat timeout is the config's own. Each
 row: faults, overruns (share of the cycles), cycle compute median and p99, start jitter p99,
 the camera's frames and valid fraction, the drives' round trip (SYNC to the last TPDO,
 outside the cycle's compute); against the targets of the real-time path (0 faults, overruns
@@ -40,9 +42,11 @@ class Soak:
     transport: str  # "remote" or "udp_multicast"
     camera: bool
     rate_hz: float
+    beside: bool = False  # the ROS 2 peer and the live view on too (--ros2 --live 0)
 
 
 CASES = (Soak("remote", True, 250.0), Soak("udp_multicast", True, 250.0),
+         Soak("udp_multicast", True, 250.0, beside=True),
          Soak("remote", False, 500.0), Soak("udp_multicast", False, 500.0))
 
 
@@ -53,19 +57,22 @@ def soak(config: Config, case: Soak, duration_s: float = SOAK_S) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         truth = Path(tmp) / "truth.csv"
         with drives_sim(config, case.transport, camera=case.camera, truth=truth) as pair:
-            ran, rep = _run(pair, Path(tmp) / "run", duration_s)
+            ran, rep = _run(pair, Path(tmp) / "run", duration_s,
+                            ["--ros2", "--live", "0"] if case.beside else [])
         tracking = hil_tracking(Path(tmp) / "run", truth, config) \
             if case.camera and ran.returncode == 0 and truth.is_file() else {}
     return _row(case, ran, rep, tracking)
 
 
-def _run(pair, out: Path, duration_s: float) -> tuple[subprocess.CompletedProcess, dict]:
-    """``run`` against the pair (on its camera when it streams one): its exit, its report."""
+def _run(pair, out: Path, duration_s: float, extra: list[str]
+         ) -> tuple[subprocess.CompletedProcess, dict]:
+    """``run`` against the pair (on its camera when it streams one), with ``extra``
+    options: its exit, its report."""
     found = re.search(r"camera on (stream://127\.0\.0\.1:\d+)", pair.first_line)
     camera = ["--camera", found.group(1)] if found else []
     ran = subprocess.run([sys.executable, "-m", "servo.app.cli", "run", "--config",
                           str(pair.path), "--duration-s", str(duration_s), "--out", str(out),
-                          *camera], capture_output=True, text=True,
+                          *camera, *extra], capture_output=True, text=True,
                          timeout=duration_s * 4 + 60)
     report = out / "report.json"
     return ran, json.loads(report.read_text()) if report.is_file() else {}
@@ -77,6 +84,7 @@ def _row(case: Soak, ran: subprocess.CompletedProcess, rep: dict,
     cycles = loop.get("cycles", 0)
     cam = rep.get("camera") or {}
     return {"transport": case.transport, "camera": case.camera, "rate_hz": case.rate_hz,
+            "beside": case.beside,
             "exit": ran.returncode, "faults": len(rep.get("faults", [])), "cycles": cycles,
             "overruns_percent": 100.0 * loop.get("overruns", 0) / max(cycles, 1),
             "compute_median_us": loop.get("cycle_compute_us", {}).get("median", float("nan")),
@@ -110,13 +118,16 @@ def print_table(rows: list[dict], duration_s: float) -> None:
           f"{'frames':>8}  targets")
     for r in rows:
         frames = "-" if r["camera_frames"] is None else str(r["camera_frames"])
-        print(f"{r['transport']:<15}{'yes' if r['camera'] else 'no':>8}{r['rate_hz']:>6.0f}"
+        transport = r["transport"] + (" +ros2+live" if r.get("beside") else "")
+        print(f"{transport:<15}{'yes' if r['camera'] else 'no':>8}{r['rate_hz']:>6.0f}"
               f"{r['faults']:>8}{r['overruns_percent']:>9.2f}%{r['compute_median_us']:>11.0f}us"
               f"{r['compute_p99_us']:>7.0f}us{r['jitter_p99_us']:>10.0f}us"
               f"{r['round_trip_median_us']:>10.0f}us{r['round_trip_p99_us']:>7.0f}us"
               f"{frames:>8}  {'met' if _meets(r) else 'MISSED'}")
         if r["first_fault"]:
             print(f"  first fault: {r['first_fault']}")
+    print("(+ros2+live: the same case with run's --ros2 --live 0, the ROS 2 peer and the "
+          "Foxglove server beside the loop)")
     print(f"\ntargets: 0 faults, overruns <= {TARGETS['overruns_percent']:g} %, compute median "
           f"<= {TARGETS['compute_median_us']:g} us, start jitter p99 <= "
           f"{TARGETS['jitter_p99_us']:g} us")
