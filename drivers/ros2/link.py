@@ -56,7 +56,6 @@ class Ros2Link:
         self.counters: Counter = Counter(sent=0, dropped=0, flood=0)
         self.error: str | None = None
         self.topics: list[str] = []
-        self._commands: list[tuple] = []
         self._last_state: list[str | None] = [None] * len(self.names)
         self._cycle = 0
         self._batch: list[tuple] = []
@@ -191,18 +190,16 @@ class Ros2Teleop(TeleopSource):
         self._gate = CommandGate(workspace)
         self.counters: Counter = self._gate.counters
         self.max_per_poll = max_per_poll
-        self._enable: dict[str, bool] = {}
 
     def poll(self, t: float) -> dict[str, TeleopSample]:
         for item in self.link.commands(self.max_per_poll):
             kind, name = item[0], item[1]
             if kind == "enable":
-                self._enable[name] = item[2]
-                self._gate.enable(t, name, item[2])
+                self._gate.enable(name, item[2])
                 continue
             stamp, vector = item[2], np.array(item[3], float)
             seq = stamp if stamp > 0 else self._gate.last_seq(name) + 1
-            self._gate.offer(t, name, seq, self._enable.get(name, False), vector,
+            self._gate.offer(t, name, seq, self._gate.deadman.get(name, False), vector,
                              velocity=kind == "velocity")
         self.counters["flood"] = self.link.counters["flood"]
         return dict(self._gate.last)
@@ -210,12 +207,3 @@ class Ros2Teleop(TeleopSource):
     def close(self) -> None:
         """(The link is the caller's to close.)"""
 
-
-def wait_for(predicate, timeout_s: float, poll_s: float = 0.01) -> bool:
-    """``predicate()`` true within ``timeout_s`` (for callers and tests)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(poll_s)
-    return bool(predicate())

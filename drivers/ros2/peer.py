@@ -143,7 +143,6 @@ class _Peer:
         self.commands = [(n, reader(f"/{n}/tip_command", m.PointStamped, reliable),
                           reader(f"/{n}/tip_velocity", m.TwistStamped, reliable),
                           reader(f"/{n}/enable", m.Bool, reliable)) for n in names]
-        self.sent = 0
 
     def describe(self) -> dict:
         return {"topics": sorted(t for n in self.names for t in (
@@ -199,7 +198,6 @@ class _Peer:
             _, ns, jpeg = item
             self.image.write(m.CompressedImage(m.Header(m.time_of(ns), CAMERA_FRAME),
                                                "jpeg", jpeg))
-        self.sent += 1
 
     # -- the master's commands in ----------------------------------------------------------
     def _arrived(self, _reader) -> None:
@@ -229,10 +227,6 @@ class _Peer:
             for s in enable.take(N=TAKE_MAX):
                 if isinstance(s, self.m.Bool):
                     _send(sock, ("enable", name, bool(s.data)))
-
-    def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self.participant = None
 
 
 def si_joints(values) -> list[float]:

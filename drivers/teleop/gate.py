@@ -28,6 +28,7 @@ class CommandGate:
                           for n, (lo, hi) in workspace.items()}
         self.counters: Counter = Counter() if counters is None else counters
         self.last: dict[str, TeleopSample] = {}
+        self.deadman: dict[str, bool] = {}  # as `enable` last heard it, where it comes alone
         self._seq: dict[str, int] = {}
 
     def offer(self, t: float, name: str, seq: int, enable: bool, vector: np.ndarray,
@@ -62,11 +63,13 @@ class CommandGate:
         """The sequence number last accepted for ``name`` (-1: none)."""
         return self._seq.get(name, -1)
 
-    def enable(self, t: float, name: str, enable: bool) -> None:
-        """The deadman alone (a topic of its own): the last target kept, its age too."""
+    def enable(self, name: str, enable: bool) -> None:
+        """The deadman alone (a topic of its own): held in ``deadman`` for the commands
+        that follow, and given to the last target (which keeps its age)."""
         if name not in self.workspace:
             self.counters["unknown_instrument"] += 1
             return
+        self.deadman[name] = bool(enable)
         last = self.last.get(name)
         if last is not None and last.enable != enable:
             self.last[name] = TeleopSample(last.time_s, last.tip_mm, bool(enable))

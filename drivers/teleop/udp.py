@@ -116,11 +116,15 @@ class UdpTeleop(TeleopSource):
                 and isinstance(enable, bool) and (tip is None) != (velocity is None)):
             self.counters["malformed"] += 1
             return
+        if name not in self.workspace:  # said before a malformed vector, as it always was
+            self.counters["unknown_instrument"] += 1
+            return
         vector = _vector(tip if tip is not None else velocity)
         if vector is None:
             self.counters["malformed"] += 1
             return
         self._gate.offer(t, name, seq, enable, vector, velocity=tip is None)
+
 
 def _vector(value) -> np.ndarray | None:
     """Three numbers as floats (NaN for a non-finite one); None for anything else,

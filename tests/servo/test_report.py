@@ -147,7 +147,11 @@ def _in_chromium(page: Path, work: Path) -> dict:
     if CHROMIUM is None:
         if os.environ.get("ENDOSERVO_BROWSER") == "required":
             pytest.fail("ENDOSERVO_BROWSER=required but no chromium on PATH")
-        pytest.skip("no chromium on PATH (Debian: apt-get install chromium)")
+        # a system package, not a Python one: a developer's machine may lack it; CI
+        # installs it and requires the test (above), so there it never skips
+        pytest.skip("the report's browser test needs Debian's chromium, not on PATH here "
+                    "(apt-get install chromium; CI installs it and sets "
+                    "ENDOSERVO_BROWSER=required)")
     checked = work / "checked.html"
     checked.write_text(page.read_text().replace("</body>", _CHECK + "</body>"))
     cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
