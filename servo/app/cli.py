@@ -165,7 +165,7 @@ def _check_config(args) -> int:
 
 
 def _ros2_config(args, config) -> int:
-    from drivers.ros2.peer import cyclone_config
+    from servo.ros2.peer import cyclone_config
 
     print(cyclone_config(config.ros2.allow_network))
     return EXIT_OK

@@ -29,18 +29,17 @@ import numpy as np
 from drivers.camera import open_camera
 from drivers.can.bus import CanLog, connect_network, disconnect_network, open_bus
 from drivers.can.drive import DriveGroup
-from drivers.ros2.link import Ros2Link, Ros2Teleop
 from drivers.teleop.base import WORKSPACE_HALF_MM, workspace_around
 from drivers.teleop.scripted import ScriptedTeleop, make_scripts
 from drivers.teleop.udp import UdpTeleop
 from servo.clock import RealClock
 from servo.config import Config, format_config
-from servo.errors import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK
+from servo.errors import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_OK, InputError
 from servo.loop import FixedRateLoop
 from servo.realtime import freeze_heap, realtime_priority, short_switch_interval
 from servo.record.recording import RunRecording
-from servo.record.tee import tee
 from servo.record.telemetry import JOINTS
+from servo.ros2.link import Ros2Link, Ros2Teleop
 from servo.station import Station
 from servo.supervisor import ServoState
 
@@ -180,10 +179,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
     teleop = recording = can_log = feed = link = None
     try:
         if ros2 or teleop_kind == "ros2":  # before the drives come up: its start takes 1 s
-            link = Ros2Link(names, JOINTS, config.ros2, time.time_ns())
-            print(f"run: a ROS 2 peer on DDS domain {config.ros2.domain_id} "
-                  f"({'any interface' if config.ros2.allow_network else 'loopback only'})",
-                  flush=True)
+            link = _ros2_link(config, names, out_dir)
         if config.can.log_path is not None:
             # a listening bus of its own: on the remote bus it doubles this process's receive
             # work, so it is on only when the config asks (drives-sim --log is the other way)
@@ -209,10 +205,9 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                                           "teleop": teleop_kind, "script": script,
                                           "camera": camera_spec}, fps=0.0,
                                          live_port=live_port)
-            if link is not None:  # its stamps: the recording's clock, or the loop's start
-                link.start_ns = recording.start_ns if recording is not None \
-                    else time.time_ns()
-            station.recorder = tee(recording.mcap if recording is not None else None, link)
+            if link is not None and recording is not None:  # (`main` saw to the second)
+                link.attach(recording)  # stamped on the recording's clock
+            station.recorder = recording.mcap if recording is not None else None
             if feed is not None:
                 feed.recorder = station.recorder
             step = _Step(station, group, fb, teleop, feed, clock, stop)
@@ -224,8 +219,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
         report = _report(config, station, group, stats, feed, teleop, step)
         report["interrupted"] = stop.is_set()
         if link is not None:
-            report["ros2"] = {"domain_id": config.ros2.domain_id, **dict(link.counters),
-                              "error": link.check()}
+            report["ros2"] = _ros2_report(config, link, recording)
         report["loop"]["scheduling"] = scheduling
         # the monotonic time of t = 0: a camera's capture stamps in the run's time
         report["loop"]["origin_monotonic_s"] = loop.start
@@ -238,12 +232,27 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
         return EXIT_INTERRUPTED if report["interrupted"] else EXIT_OK
     finally:
         realtime.close()
-        for closer in (feed, teleop, link, recording, can_log):  # each one's own, if made
+        for closer in (feed, teleop, recording, link, can_log):  # each one's own, if made
             if closer is not None and hasattr(closer, "close"):
                 closer.close()
         disconnect_network(network)
         for sig, before in previous.items():
             signal.signal(sig, before)
+
+
+def _ros2_link(config: Config, names: list[str], out_dir: Path | None) -> Ros2Link:
+    if out_dir is None:
+        raise InputError("--ros2 publishes the recording's telemetry: give --out")
+    link = Ros2Link(names, JOINTS, config.ros2)
+    print(f"run: a ROS 2 peer on DDS domain {config.ros2.domain_id} "
+          f"({'any interface' if config.ros2.allow_network else 'loopback only'})", flush=True)
+    return link
+
+
+def _ros2_report(config: Config, link: Ros2Link, recording: RunRecording | None) -> dict:
+    if recording is not None:
+        recording.close()  # its last batches are the peer's too
+    return {"domain_id": config.ros2.domain_id, **dict(link.counters), "error": link.check()}
 
 
 class _Step:

@@ -24,7 +24,6 @@ import can
 import numpy as np
 
 from drivers.can.load import bus_load_percent
-from drivers.ros2.link import Ros2Link, Ros2Teleop
 from drivers.sim.camera import FPS
 from drivers.sim.rig import InProcessRig
 from drivers.teleop.base import WORKSPACE_HALF_MM, TeleopSource, workspace_around
@@ -37,9 +36,9 @@ from servo.errors import EXIT_FAULT, EXIT_OK, InputError
 from servo.law import LawKind
 from servo.loop import MAX_DURATION_S, FixedRateLoop
 from servo.record.recording import RunRecording
-from servo.record.tee import tee
 from servo.record.telemetry import JOINTS
 from servo.report.page import draw_logs
+from servo.ros2.link import Ros2Link, Ros2Teleop
 from servo.station import Station
 from servo.supervisor import ServoState
 
@@ -169,15 +168,15 @@ class _Frames:
 
 def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
              events=None, teleop: TeleopSource | None = None,
-             recording: RunRecording | None = None, ros2: Ros2Link | None = None) -> SimRun:
+             recording: RunRecording | None = None) -> SimRun:
     """One run. ``events(k, t, rig, controllers)``, when given, is called at the start of
     every cycle: scripted incidents (a drive fault, an occlusion) for tests and studies.
     ``teleop``: a source other than ``opts.script`` (a UDP stream, a recorded run). An
     instrument not heard from yet holds; its target is logged as NaN. ``recording``: the
-    run's telemetry, CAN log and annotated video, written as it goes; ``ros2``: the ROS 2
-    peer, given the same telemetry."""
+    run's telemetry, CAN log and annotated video, written as it goes (and, shared with it,
+    the ROS 2 peer's: `Ros2Link.attach`)."""
     period = config.period_s
-    telemetry = tee(recording.mcap if recording is not None else None, ros2)
+    telemetry = recording.mcap if recording is not None else None
     station = Station(config, feedback, law=opts.law, recorder=telemetry)
     names = station.names
     q0 = {n: start_pose(m) for n, m in zip(names, station.models, strict=True)}
@@ -195,7 +194,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
     duration = opts.duration_s or getattr(teleop, "duration_s", UDP_DEFAULT_S)
     # started first: the workers' start-up overlaps the drives'
     sim_camera = (CameraProcess if opts.camera_process else LocalCamera)(
-        config, opts.seed, recording is not None or ros2 is not None, opts.camera) \
+        config, opts.seed, recording is not None, opts.camera) \
         if feedback \
         else contextlib.nullcontext()
     cycles = int(round(duration / period))
@@ -282,8 +281,10 @@ def _check_options(opts: SimOptions, out_dir: Path | None) -> None:
         if needs and not opts.realtime:
             raise SimInputError(f"{what} needs --realtime: a master device, ROS 2 peers and "
                                 "a live view work in wall-clock time")
-    if opts.live is not None and (out_dir is None or not opts.record):
-        raise SimInputError("--live serves the recording's channels: not with --no-record")
+    for needs, what in ((opts.live is not None, "--live serves"),
+                        (opts.ros2, "--ros2 publishes")):
+        if needs and (out_dir is None or not opts.record):
+            raise SimInputError(f"{what} the recording's telemetry: not with --no-record")
 
 
 def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) -> int:
@@ -303,10 +304,10 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
     link = None
     try:
         if opts.ros2:
-            # the peer's stamps are the recording's (wall-clock epoch at the start)
+            assert recording is not None  # (`_check_options`)
             link = Ros2Link([g.name for g in config.instruments], JOINTS, config.ros2,
-                            recording.start_ns if recording is not None else time.time_ns(),
                             sim=True)
+            link.attach(recording)  # stamped on the recording's clock
             print(f"sim: a ROS 2 peer on DDS domain {config.ros2.domain_id} "
                   f"({'any interface' if config.ros2.allow_network else 'loopback only'})",
                   flush=True)
@@ -322,7 +323,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
                       flush=True)
             try:
                 closed = run_once(config, opts, feedback=True, progress=progress,
-                                  teleop=source, recording=recording, ros2=link)
+                                  teleop=source, recording=recording)
             finally:
                 source.close()
             replay = ScriptedTeleop(closed.scripts, config.period_s)
@@ -332,7 +333,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         else:
             reference.append(reference_us())
             closed = run_once(config, opts, feedback=True, progress=progress,
-                              recording=recording, ros2=link)
+                              recording=recording)
             reference.append(reference_us())
             if recording is not None:
                 recording.release()
@@ -343,10 +344,10 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
             write_logs(out_dir, closed)
             images = draw_logs(out_dir)
     finally:
+        if recording is not None:
+            recording.close()  # (first: its last batches are the peer's too)
         if link is not None:
             link.close()
-        if recording is not None:
-            recording.close()
     rep = report(config, closed, open_loop)
     if link is not None:
         rep["ros2"] = {"domain_id": config.ros2.domain_id, **dict(link.counters),

@@ -18,7 +18,11 @@ cycles paced by the wall clock, as the real loop runs them: what the cycle itsel
 (the per-cycle values as plain data into the batch: joint demand and actual, teleop targets,
 the true tips every fourth cycle, supervisor states, the estimates; and each batch handed to
 the sender thread), the writer process's CPU time per cycle, and how much later the cycles
-start with the recording on than without it.
+start with the recording on than without it. Then the same with the run watched as it goes
+(``--ros2 --live``: the ROS 2 peer given the recording's batches, a Foxglove server in the
+writer's process, the batches every `SHARED_BATCH_PERIOD_S`): what that adds to the cycle,
+the two kinds of session taken in turn, twice, so that a drift of the machine's speed falls
+on both.
 
 A fixed reference work (`reference_us`, none of this project's code) is timed before and
 after the back-to-back cycles: on a shared machine whose speed drifts, the cycle's compute
@@ -34,7 +38,6 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.ros2.link import Ros2Link
 from drivers.sim.camera import FPS
 from drivers.sim.rig import InProcessRig
 from drivers.teleop.scripted import ScriptedTeleop, default_script
@@ -45,11 +48,12 @@ from servo.bench.can import BenchFault
 from servo.config import Config
 from servo.record.recording import RunRecording
 from servo.record.telemetry import JOINTS
+from servo.ros2.link import Ros2Link
 from servo.station import Station
 
 TARGET_US = 250.0
 RECORDING_SHARE = 0.10  # of the cycle budget
-ROS2_TARGET_US = 20.0  # the ROS 2 peer's share of the cycle, median
+WATCHED_TARGET_US = 20.0  # what --ros2 --live add to the cycle, median
 
 
 class _Timed:
@@ -74,12 +78,12 @@ class _Timed:
 
 
 def _session(config: Config, cycles: int, record: bool, paced: bool,
-             direct: bool = False, ros2: bool = False) -> dict:
+             direct: bool = False, watched: bool = False) -> dict:
     """``cycles`` servo cycles; with ``record`` into a telemetry recorder, ``paced`` on the
     wall clock's deadlines (sleeping between them, as the real loop does) instead of back to
-    back; ``direct``: on the direct bus instead of the threaded virtual one; ``ros2``: the
-    ROS 2 peer (`Ros2Link`) given the telemetry instead of a recording. Times in
-    microseconds."""
+    back; ``direct``: on the direct bus instead of the threaded virtual one; ``watched``:
+    the recording shared with a ROS 2 peer (`Ros2Link`) and served live (``--ros2 --live
+    0``). Times in microseconds."""
     period = config.period_s
     station = Station(config, feedback=True)
     names, models, camera = station.names, station.models, station.camera
@@ -90,11 +94,14 @@ def _session(config: Config, cycles: int, record: bool, paced: bool,
     out: dict[str, list[float]] = {k: [] for k in ("control", "can", "trip", "record", "late")}
     with tempfile.TemporaryDirectory() as tmp, InProcessRig(
             list(config.drives), config.can, config.sim, initial_q=q0, direct=direct) as rig:
-        recording = RunRecording(Path(tmp), names, "", {}, 0.0) if record else None
-        link = Ros2Link(names, JOINTS, config.ros2, time.time_ns(), sim=True) if ros2 \
-            else None
-        taker = recording.mcap if recording is not None else link
-        recorder = _Timed(taker) if taker is not None else None
+        recording = RunRecording(Path(tmp), names, "", {}, 0.0,
+                                 live_port=0 if watched else None) if record else None
+        link = Ros2Link(names, JOINTS, config.ros2, sim=True) if watched else None
+        if link is not None and recording is not None:
+            link.attach(recording)
+        if recording is not None:
+            recording.wait_ready()  # (the writer's start-up, a second's CPU, not in them)
+        recorder = _Timed(recording.mcap) if recording is not None else None
         station.recorder = recorder  # the station's own recording path, timed
         fb = rig.group.start()
         station.start(fb)
@@ -145,7 +152,14 @@ def _session(config: Config, cycles: int, record: bool, paced: bool,
             link.close()
             out["ros2_dropped"] = [link.counters["dropped"] / 1e6]  # (times 1e6 below)
             out["ros2_sent"] = [link.counters["sent"] / 1e6]
+            if link.check() is not None:
+                raise BenchFault(f"the ROS 2 peer: {link.error}")
     return {k: np.array(v) * 1e6 for k, v in out.items()}
+
+
+def _pool(sessions: list[dict]) -> dict:
+    """The samples of several sessions of one kind, together."""
+    return {k: np.concatenate([s[k] for s in sessions]) for k in sessions[0]}
 
 
 def _stats(v: np.ndarray) -> dict:
@@ -164,8 +178,12 @@ def run(config: Config, cycles: int = 2500, paced_cycles: int = 1000) -> dict:
     after = reference_us()  # the bracket around the budget's figure, as close as it can be
     virtual = _session(config, cycles, record=False, paced=False)
     plain = _session(config, paced_cycles, record=False, paced=True)
-    recorded = _session(config, paced_cycles, record=True, paced=True)
-    peer = _session(config, paced_cycles, record=False, paced=True, ros2=True)
+    recorded, watched = [], []
+    for _ in range(2):  # in turn: the machine's drift on both
+        recorded.append(_session(config, paced_cycles // 2, record=True, paced=True))
+        watched.append(_session(config, paced_cycles // 2, record=True, paced=True,
+                                watched=True))
+    recorded, peer = _pool(recorded), _pool(watched)
     reference = 0.5 * (before + after)
     compute = fast["control"] + fast["can"]
     return {"instruments": len(config.instruments), "cycles": cycles, "rate_hz": 1.0 / period,
@@ -179,11 +197,13 @@ def run(config: Config, cycles: int = 2500, paced_cycles: int = 1000) -> dict:
                             "can_round_trip_us": _stats(virtual["trip"])},
             "paced_cycles": paced_cycles,
             "recording_in_cycle_us": _stats(recorded["record"]),
-            "recording_writer_us_per_cycle": float(recorded["writer"][0]),
-            "ros2_in_cycle_us": _stats(peer["record"]),
-            "ros2_messages": {"sent": int(peer["ros2_sent"][0]),
-                              "dropped": int(peer["ros2_dropped"][0])},
-            "start_late_with_ros2_us": _stats(peer["late"]),
+            "recording_writer_us_per_cycle": float(np.mean(recorded["writer"])),
+            "watched_in_cycle_us": _stats(peer["record"]),
+            "watched_added_us": float(np.median(peer["record"])
+                                      - np.median(recorded["record"])),
+            "ros2_records": {"sent": int(np.sum(peer["ros2_sent"])),
+                             "dropped": int(np.sum(peer["ros2_dropped"]))},
+            "start_late_watched_us": _stats(peer["late"]),
             "start_late_us": {"without_recording": _stats(plain["late"]),
                               "with_recording": _stats(recorded["late"])},
             "paced_cycle_compute_us": {
@@ -224,12 +244,13 @@ def main(config: Config, as_json: bool) -> int:
         print(f"{label:<46}{v['median']:10.1f}{v['p99']:10.1f}{v['mean']:10.1f}")
     print(f"{'writer process, CPU time per cycle':<46}"
           f"{r['recording_writer_us_per_cycle']:>30.1f}")
-    for label, v in (("ROS 2 peer, in the cycle (pickle, send)", r["ros2_in_cycle_us"]),
-                     ("cycle start late, with the ROS 2 peer", r["start_late_with_ros2_us"])):
+    for label, v in (("recording, watched (--ros2 --live), in the cycle",
+                      r["watched_in_cycle_us"]),
+                     ("cycle start late, watched", r["start_late_watched_us"])):
         print(f"{label:<46}{v['median']:10.1f}{v['p99']:10.1f}{v['mean']:10.1f}")
-    m = r["ros2_messages"]
-    print(f"  the peer's messages: {m['sent']} sent, {m['dropped']} dropped (its buffer full); "
-          "--live serves from the recording's writer process, nothing of it in the cycle")
+    m = r["ros2_records"]
+    print(f"  the ROS 2 peer was given {m['sent']} records, {m['dropped']} dropped (its buffer "
+          "full); the live view serves from the recording's writer process")
     ref = r["reference_us"]
     print(f"\nthis machine now: the reference work took {ref['before']:.1f} us before the cycles "
           f"and {ref['after']:.1f} us after;\nthe cycle's median compute is "
@@ -243,7 +264,7 @@ def main(config: Config, as_json: bool) -> int:
           f"{'ok' if share <= RECORDING_SHARE else 'MISSED'}")
     print(f"  median paced cycle compute, with recording minus without: "
           f"{r['recording_overhead_us']:+.1f} us")
-    peer = r["ros2_in_cycle_us"]["median"]
-    print(f"{'ROS 2 peer in the cycle <= 20 us median':<46}{peer:>8.1f}us  "
-          f"{'ok' if peer <= ROS2_TARGET_US else 'MISSED'}")
+    added = r["watched_added_us"]
+    print(f"{'--ros2 --live add to the cycle <= 20 us median':<46}{added:>+8.1f}us  "
+          f"{'ok' if added <= WATCHED_TARGET_US else 'MISSED'}")
     return 0

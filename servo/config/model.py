@@ -6,13 +6,13 @@ from dataclasses import dataclass
 
 from drivers.can.bus import BusConfig
 from drivers.can.config import CanSettings, DriveSpec
-from drivers.ros2.peer import Ros2Settings
 from drivers.sim.camera_error import CameraMismatch
 from drivers.sim.drives import SimSettings
 from drivers.sim.shape import ShapeMismatch
 from estimator import CameraIntrinsics, InstrumentGeometry, TrackerSettings
 from estimator.markers import MarkerSet
 from servo.law import LawSettings
+from servo.ros2.peer import Ros2Settings
 from servo.smoothing import MotionLimits
 from servo.supervisor import SupervisorSettings
 

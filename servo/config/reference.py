@@ -12,11 +12,11 @@ import sys
 from pathlib import Path
 
 from drivers.can.config import JointKind
-from drivers.ros2.peer import Ros2Settings
 from drivers.sim.camera_error import CameraMismatch
 from drivers.sim.drives import SimSettings
 from drivers.sim.shape import ShapeMismatch
 from estimator.markers import default_markers
+from servo.ros2.peer import Ros2Settings
 
 from .can import CAN_KEYS, JOINT_KEYS, default_can
 from .keys import markdown_table, toml_value

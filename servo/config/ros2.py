@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from drivers.ros2.peer import Ros2Settings
+from servo.ros2.peer import Ros2Settings
 
 from .keys import Key, build, read_keys
 from .reader import Table

@@ -5,7 +5,7 @@ Foxglove app shows the endoscope view, the estimates and the joints live.
 It lives in the recording's writer process (`writer`): every message the `Recorder` writes
 to ``telemetry.mcap`` is logged on the server's channel of the same topic, schema and
 encoding, as written; nothing is encoded twice, and nothing of it runs in the loop's
-process. What a viewer sees lags the run by a batch (`recording.BATCH_PERIOD_S`, 0.1 s).
+process. What a viewer sees lags the run by a batch (`recording.SHARED_BATCH_PERIOD_S`, 20 ms).
 """
 
 from __future__ import annotations

@@ -8,9 +8,12 @@ it is given, as plain values (one `records` type per kind; CAN frames packed, on
 channel, joining the batch when it is sent; a camera frame as its JPEG), and sends each batch
 to a spawned process (`writer`) that owns the files and writes them with `Recorder` and
 `FrameLog` (python-can's candump -L writer, the frames made again from the packed ones).
-Batches go at least every `BATCH_PERIOD_S` of wall time; the process flushes the MCAP file
+Batches go at least every `BATCH_PERIOD_S` of wall time (`SHARED_BATCH_PERIOD_S` when the
+run is watched as it goes: the live view, the ROS 2 peer); the process flushes the MCAP file
 every 0.5 s, so a crash loses little, and a run that dies leaves the writer to finish the
-files from what it received.
+files from what it received. `share` gives each pickled batch, as it is, to one more
+taker (the ROS 2 peer's link), from the sender thread: one handing-over in the loop for
+the files, the live view and ROS.
 
 A lockstep simulation's files are read only when it is over, while the writer's work,
 on the other core, still slows the loop: on a two-core machine, any busy process did (one
@@ -34,6 +37,7 @@ import pickle
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -61,6 +65,7 @@ __all__ = ["RunRecording"]
 BATCH_ITEMS = 256  # a batch is sent when it holds this many records ...
 BATCH_FRAMES = 4096  # ... or this many CAN frames (128 kB) ...
 BATCH_PERIOD_S = 0.1  # ... or is this old
+SHARED_BATCH_PERIOD_S = 0.02  # (when the run is seen as it goes: --live, the ROS 2 peer)
 CLOSE_TIMEOUT_S = 120.0  # to write out what is queued and finish the files
 READY_TIMEOUT_S = 60.0  # for the writer's start-up
 POLL_S = 0.5  # how often a waiting run checks that the writer is alive
@@ -178,6 +183,8 @@ class RunRecording:
         # (a SimpleQueue: its put costs a run's cycle a few microseconds, a Queue's twenty
         # and more after the loop's sleep; `_send` keeps it to OUTBOX_BATCHES)
         self._outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._share: Callable[[bytes, int], None] | None = None
+        self._period = SHARED_BATCH_PERIOD_S if live_port is not None else BATCH_PERIOD_S
         self._send_error: OSError | None = None
         self._sender = threading.Thread(target=self._send_loop, name="endoservo-recording",
                                         daemon=True)
@@ -210,7 +217,7 @@ class RunRecording:
         self._batch.append(item)
         self._count += 1
         if self._count >= BATCH_ITEMS or len(self._frames) >= BATCH_FRAMES or \
-                time.monotonic() - self._sent_at >= BATCH_PERIOD_S:
+                time.monotonic() - self._sent_at >= self._period:
             self._send()
 
     def _send(self) -> None:
@@ -249,11 +256,23 @@ class RunRecording:
             self._outbox.put(RELEASE)
             self.holding = False
 
+    def share(self, taker: Callable[[bytes, int], None]) -> None:
+        """From now on, every batch also goes to ``taker`` (called from the sender thread
+        with the pickled batch and its number of records, before the writer gets it; it
+        must not block), and batches go every `SHARED_BATCH_PERIOD_S`."""
+        self._share = taker
+        self._period = SHARED_BATCH_PERIOD_S
+
     def _send_loop(self) -> None:
         while (batch := self._outbox.get()) is not None:
             try:
-                self._data.send_bytes(batch if batch is RELEASE else
-                                      pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL))
+                if batch is RELEASE:
+                    self._data.send_bytes(batch)
+                    continue
+                data = pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL)
+                if self._share is not None:
+                    self._share(data, len(batch))
+                self._data.send_bytes(data)
             except OSError as exc:
                 self._send_error = exc
                 return

@@ -47,10 +47,10 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
-from drivers.ros2.peer import CAMERA_FRAME, si_joints
 from servo.errors import WorkerError
 from servo.record.cdr import SCHEMAS, encode, header, joint_state_template, point_template, stamp
 from servo.record.live import LiveView, Tap
+from servo.ros2.peer import CAMERA_FRAME, si_joints
 
 __all__ = ["JOINTS", "Recorder", "attachment", "metadata",
            "read_messages"]

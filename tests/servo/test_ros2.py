@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.ros2 import messages as m
-from drivers.ros2.peer import cyclone_config
 from servo.record.cdr import encode, header
 from servo.record.telemetry import read_messages
+from servo.ros2 import messages as m
+from servo.ros2.peer import cyclone_config
 from tests.drivers.test_hil import hil  # noqa: F401  (the server + drives-sim fixture)
 
 MASTER = Path(__file__).with_name("ros2_master.py")
@@ -136,3 +136,14 @@ def test_run_is_a_ros2_peer_over_the_hil_bus(hil, tmp_path):  # noqa: F811
     assert rep["model_tip_vs_target_mm"]["median"] < 0.5
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=10) == 0
+
+
+def test_ros2_needs_real_time_and_the_recording(tmp_path, capsys):
+    from servo.app.cli import main
+
+    assert main(["sim", "--camera", "points", "--ros2", "--out", str(tmp_path)]) == 2
+    assert "--ros2 needs --realtime" in capsys.readouterr().err
+    assert main(["sim", "--realtime", "--no-record", "--camera", "points", "--ros2",
+                 "--out", str(tmp_path)]) == 2
+    assert "--ros2 publishes the recording's telemetry: not with --no-record" in \
+        capsys.readouterr().err

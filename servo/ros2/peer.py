@@ -1,10 +1,12 @@
 """The process that is the controller's ROS 2 peer: it owns the DDS participant (Cyclone
 DDS), publishes what the loop sends it and forwards the master's commands to the loop.
 
-The loop and this process talk over a pair of connected ``AF_UNIX`` ``SOCK_SEQPACKET``
-sockets, one pickled tuple a packet; the loop's end never blocks (`link`). Here every
-publish (Cyclone's Python serialiser: about 25 µs a JointState) and every ``take`` is off
-the loop's interpreter.
+The run's process and this one talk over a pair of connected ``AF_UNIX``
+``SOCK_SEQPACKET`` sockets: the recording's batches of records come in (`link`: the
+``records`` types, pickled, as the recording's writer gets them), the master's commands go
+out, one pickled tuple a packet; the run's end never blocks. Here every publish (Cyclone's
+Python serialiser: about 25 µs a JointState) and every ``take`` is off the loop's
+interpreter.
 
 Topics, under ROS 2's naming (``rt/`` prefix on the wire, `messages` for the types) and its
 QoS (sensor data best effort, keep last; commands and states reliable):
@@ -39,10 +41,15 @@ import threading
 import traceback
 from dataclasses import dataclass
 
+import numpy as np
+
+from servo.record.records import Cycle, Estimate, Image, State
+
 __all__ = ["CAMERA_FRAME", "Ros2Settings", "cyclone_config", "serve", "si_joints"]
 
 CAMERA_FRAME = "endoscope_optical"  # the endoscope camera's optical frame (x right, y down)
-WAIT_S = 1.0  # the longest the peer sleeps between the loop's batches
+WAIT_S = 1.0  # the longest the peer sleeps between the recording's batches
+RECEIVE_BYTES = 8 << 20  # the largest batch taken (more than the run's socket buffer)
 TAKE_MAX = 32  # samples taken from a command reader at a time
 
 
@@ -110,6 +117,9 @@ class _Peer:
         from . import messages as m
 
         self.m, self.names, self.joint_names = m, list(names), list(joint_names)
+        self.every = settings.joints_every
+        self.start_ns = 0  # the run's clock: its t = 0 on the wall clock (the first word)
+        self.cycles = 0
         self.domain = Domain(settings.domain_id, cyclone_config(settings.allow_network))
         dp = self.participant = DomainParticipant(settings.domain_id)
         plain = Policy.DataRepresentation(use_cdrv0_representation=True)
@@ -156,48 +166,58 @@ class _Peer:
         while True:
             ready, _, _ = select.select([sock], [], [], WAIT_S)
             if ready:
-                for _ in range(256):  # what the loop sent, before the commands again
+                for _ in range(256):  # what the run sent, before the commands again
                     try:
-                        data = sock.recv(1 << 20)
+                        data = sock.recv(RECEIVE_BYTES)
                     except BlockingIOError:
                         break
-                    if not data:  # the loop's end is closed: the run is over
+                    if not data:  # the run's end is closed: the run is over
                         return
-                    for item in pickle.loads(data):  # a batch (`link.BATCH_S`)
-                        self.publish(item)
+                    item = pickle.loads(data)
+                    if isinstance(item, tuple) and item[0] == "start":
+                        self.start_ns = int(item[1])
+                        continue
+                    for record in item:  # a batch of the recording's
+                        self.publish(record)
 
-    # -- the loop's records out --------------------------------------------------------
-    def publish(self, item: tuple) -> None:
+    # -- the run's records out ---------------------------------------------------------
+    def _stamp(self, t_s: float):
+        return self.m.time_of(self.start_ns + int(round(t_s * 1e9)))
+
+    def publish(self, r) -> None:
+        """One record of the recording's batch: those ROS hears of published, the others
+        (log lines, CAN frames, annotated views) are the recording's alone."""
         m = self.m
-        kind = item[0]
-        if kind == "cycle":
-            _, ns, demand, actual, true_tips = item
-            stamp = m.time_of(ns)
+        kind = type(r)
+        if kind is Cycle:
+            k, self.cycles = self.cycles, self.cycles + 1
+            if k % self.every:
+                return
+            stamp = self._stamp(r.t_s)
             self.demand.write(m.JointState(m.Header(stamp, ""), self.joint_names,
-                                           si_joints(demand)))
+                                           si_joints(np.ravel(r.demand))))
             self.actual.write(m.JointState(m.Header(stamp, ""), self.joint_names,
-                                           si_joints(actual)))
-            if true_tips is not None and self.true is not None:
-                for w, p in zip(self.true, true_tips, strict=True):
+                                           si_joints(np.ravel(r.actual))))
+            if r.true_tips is not None and self.true is not None:
+                for w, p in zip(self.true, r.true_tips, strict=True):
                     w.write(m.PointStamped(m.Header(stamp, CAMERA_FRAME), _point(m, p)))
-        elif kind == "estimate":
-            _, i, ns, tip_mm, cov_mm2 = item
+        elif kind is Estimate:
+            if not r.valid:
+                return
             cov = [0.0] * 36
-            for r in range(3):
-                for c in range(3):
-                    cov[6 * r + c] = cov_mm2[3 * r + c] * 1e-6
-            for r in range(3, 6):
-                cov[7 * r] = 1e6  # the orientation is not estimated
-            self.tip[i].write(m.PoseWithCovarianceStamped(
-                m.Header(m.time_of(ns), CAMERA_FRAME),
-                m.PoseWithCovariance(m.Pose(_point(m, tip_mm)), cov)))
-        elif kind == "state":
-            _, i, state = item
-            self.state[i].write(m.String(state))
-        elif kind == "image" and self.image is not None:
-            _, ns, jpeg = item
-            self.image.write(m.CompressedImage(m.Header(m.time_of(ns), CAMERA_FRAME),
-                                               "jpeg", jpeg))
+            for row in range(3):
+                for col in range(3):
+                    cov[6 * row + col] = r.cov_tip[3 * row + col] * 1e-6
+            for row in range(3, 6):
+                cov[7 * row] = 1e6  # the orientation is not estimated
+            self.tip[r.i].write(m.PoseWithCovarianceStamped(
+                m.Header(self._stamp(r.capture_s), CAMERA_FRAME),
+                m.PoseWithCovariance(m.Pose(_point(m, r.tip)), cov)))
+        elif kind is State:
+            self.state[r.i].write(m.String(r.state))
+        elif kind is Image and not r.annotated and self.image is not None:
+            self.image.write(m.CompressedImage(m.Header(self._stamp(r.t_s), CAMERA_FRAME),
+                                               "jpeg", r.jpeg))
 
     # -- the master's commands in ----------------------------------------------------------
     def _arrived(self, _reader) -> None:

@@ -1,16 +1,21 @@
-"""The loop's side of the ROS 2 peer (`peer`): `Ros2Link` takes the run's telemetry calls
-(the recorder's: ``cycle``, ``supervisors``, ``estimate``, ``image_jpeg``) and hands them to
-the peer's process, and `Ros2Teleop` turns the master's commands the peer forwards into
-teleop samples, through the same `CommandGate` as the UDP path.
+"""The loop's side of the ROS 2 peer (`peer`): `Ros2Link` starts the peer's process, hands
+it the run's telemetry and takes the master's commands it forwards; `Ros2Teleop` turns those
+into teleop samples, through the same `CommandGate` as the UDP path.
 
-The telemetry goes in batches, one packet every `BATCH_S` at most: a packet sent costs
-the loop a system call, 30 to 80 µs on this project's machine when the loop has just woken
-from its sleep (measured), against a microsecond to add a record to the batch; so a ROS
-subscriber gets the joint states at the control rate, two or three at a time. Nothing here
-waits on the peer: a batch that does not fit in the socket's buffer (the peer is behind, or
-gone) is dropped and its records counted (``dropped``); the commands are drained
-without blocking, at most ``max_per_poll`` a poll (more is a flood, dropped and counted).
-A peer that failed is reported by `check` and in ``error``; the loop goes on without it.
+The telemetry costs the loop nothing of its own: the peer is given the batches the run's
+recording already makes (`RunRecording.share`: its sender thread sends each pickled batch to
+the writer's process and, as it is, to the peer's), so the cycle adds a record to one batch
+whoever reads it. (A packet of its own, a cycle, cost the loop 30 to 80 µs on this
+project's machine: the system call just after the loop's sleep; a link-side batch and
+copies into shared memory, 40 and 50 µs median in ``bench servo``: the cold code after the
+sleep.) The batches then come every `recording.SHARED_BATCH_PERIOD_S`, so a ROS subscriber
+gets the joint states at the control rate, a few at a time.
+
+Nothing here waits on the peer: a batch that does not fit in the socket's buffer (the peer
+is behind, or gone) is dropped and its records counted (``dropped``); the commands are
+drained without blocking, at most ``max_per_poll`` a poll (more is a flood, dropped and
+counted). A peer that failed is reported by `check` and in ``error``; the loop goes on
+without it.
 """
 
 from __future__ import annotations
@@ -18,20 +23,19 @@ from __future__ import annotations
 import multiprocessing as mp
 import pickle
 import socket
-import time
 from collections import Counter
 
 import numpy as np
 
-from ..teleop.base import TeleopError, TeleopSample, TeleopSource
-from ..teleop.gate import CommandGate
+from drivers.teleop.base import TeleopError, TeleopSample, TeleopSource
+from drivers.teleop.gate import CommandGate
+
 from .peer import Ros2Settings, serve
 
 __all__ = ["Ros2Error", "Ros2Link", "Ros2Teleop"]
 
 READY_TIMEOUT_S = 30.0
-BATCH_S = 0.01  # a batch of records is sent when it is this old
-SEND_BUFFER = 4 << 20  # bytes the loop may be ahead of the peer by (images are ~50 kB)
+SEND_BUFFER = 4 << 20  # bytes the run may be ahead of the peer by (a batch is ~10-60 kB)
 _PICKLE = pickle.HIGHEST_PROTOCOL
 
 
@@ -40,9 +44,12 @@ class Ros2Error(TeleopError):
 
 
 class Ros2Link:
+    """The peer's process, for instruments ``names`` with joints ``joints``; `attach` gives
+    it a recording's telemetry."""
+
     def __init__(self, names: list[str], joints: tuple[str, ...], settings: Ros2Settings,
-                 start_ns: int, sim: bool = False) -> None:
-        self.names, self.settings, self.start_ns = list(names), settings, int(start_ns)
+                 sim: bool = False) -> None:
+        self.names, self.settings = list(names), settings
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
         ctx = mp.get_context("spawn")  # the run has threads: no fork under them
@@ -56,10 +63,7 @@ class Ros2Link:
         self.counters: Counter = Counter(sent=0, dropped=0, flood=0)
         self.error: str | None = None
         self.topics: list[str] = []
-        self._last_state: list[str | None] = [None] * len(self.names)
-        self._cycle = 0
-        self._batch: list[tuple] = []
-        self._batch_since = 0.0
+        self._closed = False
         self._wait_ready()
         ours.setblocking(False)
 
@@ -75,61 +79,18 @@ class Ros2Link:
             raise Ros2Error(f"the ROS 2 peer could not start: {item[1]}")
         self.topics = item[1]["topics"]
 
-    # -- the recorder's calls (the loop's thread) --------------------------------------------
-    def _put(self, item: tuple) -> None:
-        now = time.monotonic()
-        if not self._batch:
-            self._batch_since = now
-        self._batch.append(item)
-        if now - self._batch_since >= BATCH_S:
-            self.flush()
+    def attach(self, recording) -> None:
+        """Publish ``recording``'s telemetry (a `RunRecording`), stamped on its clock."""
+        self._sock.send(pickle.dumps(("start", recording.start_ns), _PICKLE))
+        recording.share(self.feed)
 
-    def flush(self) -> None:
-        """Send the batch now."""
-        batch, self._batch = self._batch, []
-        if not batch:
-            return
+    def feed(self, batch: bytes, records: int) -> None:
+        """One pickled batch of the recording's (its sender thread's call)."""
         try:
-            self._sock.send(pickle.dumps(batch, _PICKLE))
-            self.counters["sent"] += len(batch)
-        except BlockingIOError:
-            self.counters["dropped"] += len(batch)
-        except OSError:
-            self.counters["dropped"] += len(batch)
-            self.check()
-
-    def _ns(self, t_s: float) -> int:
-        return self.start_ns + int(round(t_s * 1e9))
-
-    def cycle(self, t_s: float, demand: np.ndarray, actual: np.ndarray, targets: list,
-              true_tips: list | None = None) -> None:
-        k, self._cycle = self._cycle, self._cycle + 1
-        if k % self.settings.joints_every:
-            return
-        self._put(("cycle", self._ns(t_s), np.ravel(demand).tolist(),
-                   np.ravel(actual).tolist(),
-                   None if true_tips is None else [np.ravel(p).tolist() for p in true_tips]))
-
-    def supervisors(self, t_s: float, supervisors) -> None:
-        for i, sup in enumerate(supervisors):
-            state = sup.state.value
-            if state != self._last_state[i]:
-                self._last_state[i] = state
-                self._put(("state", i, state))
-
-    def event(self, t_s: float, level: str, name: str, text: str) -> None:
-        """(The run's log lines go to its recording, not to ROS.)"""
-
-    def estimate(self, t_s: float, i: int, e, q_prior=None, pixels=None, sigma_px=None,
-                 frame: int = -1) -> None:
-        if not e.valid:
-            return
-        self._put(("estimate", i, self._ns(float(e.time_s)), np.ravel(e.p_cam_tip).tolist(),
-                   np.ravel(e.cov_tip).tolist()))
-
-    def image_jpeg(self, t_s: float, jpeg: bytes, annotated: bool = False) -> None:
-        if not annotated and self.settings.images:
-            self._put(("image", self._ns(t_s), bytes(jpeg)))
+            self._sock.send(batch)
+            self.counters["sent"] += records
+        except OSError:  # full (the peer is behind), too big, or the peer is gone
+            self.counters["dropped"] += records
 
     # -- the commands (the loop's thread) ----------------------------------------------------
     def commands(self, most: int) -> list[tuple]:
@@ -158,13 +119,14 @@ class Ros2Link:
 
     def check(self) -> str | None:
         """Why the peer is not there any more, or None."""
-        if self.error is None and not self._process.is_alive():
+        if self.error is None and not self._closed and not self._process.is_alive():
             self.error = f"the ROS 2 peer exited ({self._process.exitcode})"
         return self.error
 
     def close(self) -> None:
+        """(After the recording's close: its last batches are the peer's too.)"""
+        self._closed = True
         if self._sock.fileno() >= 0:
-            self.flush()
             self._sock.close()
         self._process.join(timeout=5)
         if self._process.is_alive():
