@@ -260,6 +260,10 @@ def _bench(args, config) -> int:
         from servo.bench import hil as bench_hil
 
         return bench_hil.main(config, args.json)
+    if args.what == "teleop":
+        from servo.bench import teleop as bench_teleop
+
+        return bench_teleop.main(config, args.json)
     if args.what == "images":
         from servo.bench import images as bench_images
 

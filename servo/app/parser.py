@@ -67,7 +67,7 @@ def parser() -> argparse.ArgumentParser:
     ros2.add_argument("--config", default=None)
     bench = sub.add_parser("bench", help="benchmarks that print their figures")
     bench.add_argument("what", choices=["estimator", "can", "images", "servo", "calibration",
-                                        "faults", "hil"])
+                                        "faults", "hil", "teleop"])
     bench.add_argument("--config", default=None,
                        help="TOML config (default: the embedded configs/sim.toml)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")

@@ -40,6 +40,7 @@ from servo.realtime import freeze_heap, realtime_priority, short_switch_interval
 from servo.record.recording import RunRecording
 from servo.record.telemetry import JOINTS
 from servo.ros2.link import Ros2Link, Ros2Teleop
+from servo.ros2.peer import exits_of
 from servo.station import Station
 from servo.supervisor import ServoState
 
@@ -204,7 +205,8 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
                                          {"command": "run", "config": config.source,
                                           "teleop": teleop_kind, "script": script,
                                           "camera": camera_spec}, fps=0.0,
-                                         live_port=live_port)
+                                         live_port=live_port,
+                                         exits=exits_of(config.instruments))
             if link is not None and recording is not None:  # (`main` saw to the second)
                 link.attach(recording)  # stamped on the recording's clock
             station.recorder = recording.mcap if recording is not None else None
@@ -243,7 +245,7 @@ def main(config: Config, duration_s: float, out_dir: Path | None, teleop_kind: s
 def _ros2_link(config: Config, names: list[str], out_dir: Path | None) -> Ros2Link:
     if out_dir is None:
         raise InputError("--ros2 publishes the recording's telemetry: give --out")
-    link = Ros2Link(names, JOINTS, config.ros2)
+    link = Ros2Link(names, JOINTS, config.ros2, exits=exits_of(config.instruments))
     print(f"run: a ROS 2 peer on DDS domain {config.ros2.domain_id} "
           f"({'any interface' if config.ros2.allow_network else 'loopback only'})", flush=True)
     return link

@@ -39,6 +39,7 @@ from servo.record.recording import RunRecording
 from servo.record.telemetry import JOINTS
 from servo.report.page import draw_logs
 from servo.ros2.link import Ros2Link, Ros2Teleop
+from servo.ros2.peer import exits_of
 from servo.station import Station
 from servo.supervisor import ServoState
 
@@ -298,7 +299,8 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         # would slow the loop), and writes them while the open-loop run goes on
         recording = RunRecording(out_dir, [g.name for g in config.instruments],
                                  format_config(config), meta, FPS, hold=not opts.realtime,
-                                 can_log=opts.can_log, live_port=opts.live)
+                                 can_log=opts.can_log, live_port=opts.live,
+                                 exits=exits_of(config.instruments))
     reference: list[float] = []  # the reference work's time before and after a lockstep run
     images = None
     link = None
@@ -306,7 +308,7 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
         if opts.ros2:
             assert recording is not None  # (`_check_options`)
             link = Ros2Link([g.name for g in config.instruments], JOINTS, config.ros2,
-                            sim=True)
+                            sim=True, exits=exits_of(config.instruments))
             link.attach(recording)  # stamped on the recording's clock
             print(f"sim: a ROS 2 peer on DDS domain {config.ros2.domain_id} "
                   f"({'any interface' if config.ros2.allow_network else 'loopback only'})",

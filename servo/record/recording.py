@@ -156,12 +156,13 @@ class RunRecording:
     ``mcap`` takes the telemetry calls, ``can`` is the bus listener, ``time_s`` the run's
     clock for the CAN stamps. ``hold``: the writer writes nothing until `release` (up to
     ``hold_max_bytes`` of batches), for a lockstep run (see the module's note).
-    ``live_port``: the writer also serves what it writes to Foxglove (`live`)."""
+    ``live_port``: the writer also serves what it writes to Foxglove (`live`). ``exits``:
+    each instrument's ``T_cam_exit``, on ``/tf_static``."""
 
     def __init__(self, out_dir: Path, names: list[str], config_text: str, metadata: dict,
                  fps: float, start_ns: int | None = None, hold: bool = False,
                  hold_max_bytes: int = HOLD_MAX_BYTES, can_log: str = "can.log",
-                 live_port: int | None = None) -> None:
+                 live_port: int | None = None, exits: dict[str, list] | None = None) -> None:
         if (problem := can_log_problem(can_log)) is not None:
             raise ValueError(f"can_log = {can_log!r}: {problem}")
         self.out_dir = Path(out_dir)
@@ -174,7 +175,7 @@ class RunRecording:
             target=serve, name="endoservo-recording", daemon=True,
             args=(data_in, status_out, str(self.out_dir), list(names), config_text,
                   dict(metadata), fps, self.start_ns, hold, int(hold_max_bytes), can_log,
-                  live_port))
+                  live_port, exits))
         self._process.start()
         data_in.close()
         status_out.close()

@@ -14,6 +14,8 @@ topic                           type                                          ra
 ``/NAME/estimate/tip``          geometry_msgs/msg/PoseWithCovarianceStamped   each estimate
                                 (m, m²)
 ``/NAME/supervisor``            std_msgs/msg/String (the state)               on change
+``/tf_static``                  tf2_msgs/msg/TFMessage (each channel exit      once
+                                ``NAME_channel_exit`` in the optical frame)
 ``/rosout``                     rcl_interfaces/msg/Log (transitions, faults)  on event
 ``/camera/image``               sensor_msgs/msg/CompressedImage (JPEG)        each frame
 ``/camera/annotated``           sensor_msgs/msg/CompressedImage (overlay)     each estimate
@@ -50,7 +52,7 @@ from mcap.writer import CompressionType, Writer
 from servo.errors import WorkerError
 from servo.record.cdr import SCHEMAS, encode, header, joint_state_template, point_template, stamp
 from servo.record.live import LiveView, Tap
-from servo.ros2.peer import CAMERA_FRAME, si_joints
+from servo.ros2.peer import CAMERA_FRAME, exit_transforms, si_joints
 
 __all__ = ["JOINTS", "Recorder", "attachment", "metadata",
            "read_messages"]
@@ -81,7 +83,7 @@ class Recorder:
     def __init__(self, path: Path, names: list[str], config_text: str = "",
                  metadata: dict | None = None, flush_period_s: float = 0.5,
                  jpeg_quality: int = 90, start_ns: int | None = None,
-                 live: LiveView | None = None) -> None:
+                 live: LiveView | None = None, exits: dict[str, list] | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.names = list(names)
@@ -126,6 +128,14 @@ class Recorder:
         # the clock's origin: stamps are start_ns + run time, and replay needs it back
         w.add_metadata("endoservo", {"start_ns": str(self.start_ns),
                                      **{k: str(v) for k, v in (metadata or {}).items()}})
+        if exits:  # the channel exits in the optical frame, once (`exit_transforms`)
+            tf = channel("/tf_static", "tf2_msgs/msg/TFMessage")
+            w.add_message(tf, self.start_ns, encode("tf2_msgs/msg/TFMessage", {"transforms": [
+                {"header": header(self.start_ns, CAMERA_FRAME),
+                 "child_frame_id": x["child_frame_id"],
+                 "transform": {"translation": dict(zip("xyz", x["translation"], strict=True)),
+                               "rotation": dict(zip("xyzw", x["rotation"], strict=True))}}
+                for x in exit_transforms(exits)]}), self.start_ns, self._next())
         self._last_flush = time.monotonic()
         self.closed = False
 

@@ -23,7 +23,8 @@ RELEASE = b"release"  # on the pipe: write what is held (a batch is a pickle: b"
 
 def serve(conn, status, out_dir: str, names: list[str], config_text: str, metadata: dict,
           fps: float, start_ns: int, hold: bool, hold_max_bytes: int,
-          can_log: str = "can.log", live_port: int | None = None) -> None:
+          can_log: str = "can.log", live_port: int | None = None,
+          exits: dict[str, list] | None = None) -> None:
     """The writer process: batches in, files out, until `Close` (or the run is gone). When
     ``hold``, the batches are kept as they came until the release (or the pipe's end, or
     ``hold_max_bytes``), then written in order."""
@@ -33,7 +34,7 @@ def serve(conn, status, out_dir: str, names: list[str], config_text: str, metada
     writer = None
     try:
         writer = _Writer(Path(out_dir), names, config_text, metadata, fps, start_ns, can_log,
-                         live_port)
+                         live_port, exits)
         cpu0 = time.process_time()  # the writing's own, after the start-up
         status.send(("ready", None))
         for data in _batches(conn, hold, hold_max_bytes):
@@ -82,7 +83,7 @@ class _Writer:
 
     def __init__(self, out: Path, names: list[str], config_text: str, metadata: dict,
                  fps: float, start_ns: int, can_log: str = "can.log",
-                 live_port: int | None = None) -> None:
+                 live_port: int | None = None, exits: dict[str, list] | None = None) -> None:
         from servo.record.telemetry import Recorder
 
         self.out, self.fps, self.can_log = out, fps, can_log
@@ -93,7 +94,8 @@ class _Writer:
             live = LiveView(live_port)
             print(f"live: Foxglove on {live.url}", flush=True)
         self.mcap: Recorder | None = Recorder(out / "telemetry.mcap", names, config_text,
-                                              metadata, start_ns=start_ns, live=live)
+                                              metadata, start_ns=start_ns, live=live,
+                                              exits=exits)
         self.log: FrameLog | None = None
         self.video: Any = None  # cv2.VideoWriter, at the first annotated frame
         self.channel: str | None = None

@@ -44,11 +44,12 @@ class Ros2Error(TeleopError):
 
 
 class Ros2Link:
-    """The peer's process, for instruments ``names`` with joints ``joints``; `attach` gives
-    it a recording's telemetry."""
+    """The peer's process, for instruments ``names`` with joints ``joints`` and channel exits
+    ``exits`` (name: ``T_cam_exit``, published on ``/tf_static``); `attach` gives it a
+    recording's telemetry."""
 
     def __init__(self, names: list[str], joints: tuple[str, ...], settings: Ros2Settings,
-                 sim: bool = False) -> None:
+                 sim: bool = False, exits: dict[str, list] | None = None) -> None:
         self.names, self.settings = list(names), settings
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
@@ -56,7 +57,7 @@ class Ros2Link:
         self._process = ctx.Process(
             target=serve, name="endoservo-ros2", daemon=True,
             args=(theirs, settings, self.names, [f"{n}/{j}" for n in names for j in joints],
-                  sim))
+                  sim, exits))
         self._process.start()
         theirs.close()
         self._sock = ours

@@ -16,8 +16,9 @@ from cyclonedds.idl import IdlStruct
 from cyclonedds.idl.types import array, float64, int32, sequence, uint8, uint32
 
 __all__ = ["Bool", "CompressedImage", "Header", "JointState", "Point", "PointStamped", "Pose",
-           "PoseWithCovariance", "PoseWithCovarianceStamped", "Quaternion", "String", "Time",
-           "Twist", "TwistStamped", "Vector3", "ros_type", "time_of"]
+           "PoseWithCovariance", "PoseWithCovarianceStamped", "Quaternion", "String", "TFMessage",
+           "Time", "Transform", "TransformStamped", "Twist", "TwistStamped", "Vector3",
+           "ros_type", "time_of"]
 
 
 def _name(pkg: str, type_: str) -> str:
@@ -116,6 +117,27 @@ class Twist(IdlStruct, typename=_name("geometry_msgs", "Twist")):
 class TwistStamped(IdlStruct, typename=_name("geometry_msgs", "TwistStamped")):
     header: Header = field(default_factory=Header)
     twist: Twist = field(default_factory=Twist)
+
+
+@dataclass
+@annotate.final
+class Transform(IdlStruct, typename=_name("geometry_msgs", "Transform")):
+    translation: Vector3 = field(default_factory=Vector3)
+    rotation: Quaternion = field(default_factory=Quaternion)
+
+
+@dataclass
+@annotate.final
+class TransformStamped(IdlStruct, typename=_name("geometry_msgs", "TransformStamped")):
+    header: Header = field(default_factory=Header)
+    child_frame_id: str = ""
+    transform: Transform = field(default_factory=Transform)
+
+
+@dataclass
+@annotate.final
+class TFMessage(IdlStruct, typename=_name("tf2_msgs", "TFMessage")):
+    transforms: sequence[TransformStamped] = field(default_factory=list)
 
 
 @dataclass

@@ -20,6 +20,9 @@ QoS (sensor data best effort, keep last; commands and states reliable):
                                           kept for a late subscriber)
 ``/NAME/tip_true``                        geometry_msgs/PointStamped (simulation only)
 ``/camera/image/compressed``              sensor_msgs/CompressedImage (JPEG)
+``/tf_static``                            tf2_msgs/TFMessage: each channel exit
+                                          ``NAME_channel_exit`` in ``endoscope_optical``,
+                                          at the start (reliable, transient local)
 ``/NAME/tip_command`` (in)                geometry_msgs/PointStamped, m, the camera frame
 ``/NAME/tip_velocity`` (in)               geometry_msgs/TwistStamped, m/s (linear)
 ``/NAME/enable`` (in)                     std_msgs/Bool, the deadman
@@ -45,7 +48,8 @@ import numpy as np
 
 from servo.record.records import Cycle, Estimate, Image, State
 
-__all__ = ["CAMERA_FRAME", "Ros2Settings", "cyclone_config", "serve", "si_joints"]
+__all__ = ["CAMERA_FRAME", "Ros2Settings", "cyclone_config", "exit_frame", "exit_transforms",
+           "exits_of", "serve", "si_joints"]
 
 CAMERA_FRAME = "endoscope_optical"  # the endoscope camera's optical frame (x right, y down)
 WAIT_S = 1.0  # the longest the peer sleeps between the recording's batches
@@ -78,14 +82,14 @@ def cyclone_config(allow_network: bool) -> str:
 
 
 def serve(sock: socket.socket, settings: Ros2Settings, names: list[str],
-          joint_names: list[str], sim: bool) -> None:
+          joint_names: list[str], sim: bool, exits: dict[str, list] | None = None) -> None:
     """The peer process: until the loop's socket closes. It runs behind the loop (nice
     +10): woken by every packet, at the ordinary priority it would preempt the sender on
     its own core, and the loop would wait out the publishing (80 µs a cycle, measured)."""
     with contextlib.suppress(OSError):
         os.nice(10)
     try:
-        peer = _Peer(settings, names, joint_names, sim)
+        peer = _Peer(settings, names, joint_names, sim, exits or {})
     except Exception as exc:  # noqa: BLE001 - the loop is told why, in one line
         _send(sock, ("error", f"{type(exc).__name__}: {exc}"))
         return
@@ -106,7 +110,7 @@ def _send(sock: socket.socket, item: tuple) -> bool:
 
 class _Peer:
     def __init__(self, settings: Ros2Settings, names: list[str], joint_names: list[str],
-                 sim: bool) -> None:
+                 sim: bool, exits: dict[str, list]) -> None:
         from cyclonedds.core import Listener
         from cyclonedds.domain import Domain, DomainParticipant
         from cyclonedds.pub import DataWriter
@@ -146,6 +150,10 @@ class _Peer:
         self.tip = [writer(f"/{n}/estimate/tip", m.PoseWithCovarianceStamped, sensor)
                     for n in names]
         self.state = [writer(f"/{n}/supervisor", m.String, latched) for n in names]
+        # the channel exits in the optical frame, as a static transform broadcaster sends
+        # them (reliable, transient local): published at the run's start
+        self.exits = exit_transforms(exits)
+        self.tf_static = writer("/tf_static", m.TFMessage, latched) if self.exits else None
         self.true = [writer(f"/{n}/tip_true", m.PointStamped, sensor) for n in names] \
             if sim else None
         self.sock: socket.socket | None = None
@@ -157,7 +165,8 @@ class _Peer:
     def describe(self) -> dict:
         return {"topics": sorted(t for n in self.names for t in (
             f"/{n}/estimate/tip", f"/{n}/supervisor", f"/{n}/tip_command",
-            f"/{n}/tip_velocity", f"/{n}/enable")) + ["/joints/actual", "/joints/demand"]}
+            f"/{n}/tip_velocity", f"/{n}/enable")) + ["/joints/actual", "/joints/demand"]
+            + (["/tf_static"] if self.exits else [])}
 
     def run(self, sock: socket.socket) -> None:
         sock.setblocking(False)
@@ -176,6 +185,7 @@ class _Peer:
                     item = pickle.loads(data)
                     if isinstance(item, tuple) and item[0] == "start":
                         self.start_ns = int(item[1])
+                        self.publish_exits()
                         continue
                     for record in item:  # a batch of the recording's
                         self.publish(record)
@@ -183,6 +193,15 @@ class _Peer:
     # -- the run's records out ---------------------------------------------------------
     def _stamp(self, t_s: float):
         return self.m.time_of(self.start_ns + int(round(t_s * 1e9)))
+
+    def publish_exits(self) -> None:
+        if self.tf_static is None:
+            return
+        m, stamp = self.m, self._stamp(0.0)
+        self.tf_static.write(m.TFMessage([m.TransformStamped(
+            m.Header(stamp, CAMERA_FRAME), x["child_frame_id"],
+            m.Transform(m.Vector3(*x["translation"]), m.Quaternion(*x["rotation"])))
+            for x in self.exits]))
 
     def publish(self, r) -> None:
         """One record of the recording's batch: those ROS hears of published, the others
@@ -247,6 +266,33 @@ class _Peer:
             for s in enable.take(N=TAKE_MAX):
                 if isinstance(s, self.m.Bool):
                     _send(sock, ("enable", name, bool(s.data)))
+
+
+def exit_frame(name: str) -> str:
+    """The frame of instrument ``name``'s channel exit C1 (z along the channel)."""
+    return f"{name}_channel_exit"
+
+
+def exits_of(instruments) -> dict[str, list]:
+    """Each instrument's (an `InstrumentGeometry`'s) ``T_cam_exit``, by name, as plain
+    lists (to hand to another process)."""
+    return {g.name: np.asarray(g.T_cam_exit, float).tolist() for g in instruments}
+
+
+def exit_transforms(exits: dict[str, list]) -> list[dict]:
+    """Each channel exit's pose in the optical frame (``T_cam_exit``, 4×4 in mm), as
+    ``geometry_msgs/TransformStamped`` fields without the header: the child frame, the
+    translation in m and the rotation as a unit quaternion (x, y, z, w)."""
+    from scipy.spatial.transform import Rotation
+
+    out = []
+    for name, T in exits.items():
+        T = np.asarray(T, float)
+        x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
+        out.append({"child_frame_id": exit_frame(name),
+                    "translation": [float(v) * 1e-3 for v in T[:3, 3]],
+                    "rotation": [float(x), float(y), float(z), float(w)]})
+    return out
 
 
 def si_joints(values) -> list[float]:

@@ -100,6 +100,35 @@ class PointStamped(IdlStruct, typename="geometry_msgs::msg::dds_::PointStamped_"
 
 @dataclass
 @annotate.final
+class Vector3(IdlStruct, typename="geometry_msgs::msg::dds_::Vector3_"):
+    x: float64 = 0.0
+    y: float64 = 0.0
+    z: float64 = 0.0
+
+
+@dataclass
+@annotate.final
+class Transform(IdlStruct, typename="geometry_msgs::msg::dds_::Transform_"):
+    translation: Vector3 = field(default_factory=Vector3)
+    rotation: Quaternion = field(default_factory=Quaternion)
+
+
+@dataclass
+@annotate.final
+class TransformStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TransformStamped_"):
+    header: Header = field(default_factory=Header)
+    child_frame_id: str = ""
+    transform: Transform = field(default_factory=Transform)
+
+
+@dataclass
+@annotate.final
+class TFMessage(IdlStruct, typename="tf2_msgs::msg::dds_::TFMessage_"):
+    transforms: sequence[TransformStamped] = field(default_factory=list)
+
+
+@dataclass
+@annotate.final
 class JointState(IdlStruct, typename="sensor_msgs::msg::dds_::JointState_"):
     header: Header = field(default_factory=Header)
     name: sequence[str] = field(default_factory=list)
@@ -109,14 +138,21 @@ class JointState(IdlStruct, typename="sensor_msgs::msg::dds_::JointState_"):
 
 
 class _Heard:
-    def __init__(self, joints, true, tip, state) -> None:
-        self.readers = joints, true, tip, state
+    def __init__(self, joints, true, tip, state, tf) -> None:
+        self.readers = joints, true, tip, state, tf
         self.heard = {"joints": [], "tip_true": None, "estimates": 0, "states": [],
-                      "names": None, "covariance_m2": None}
+                      "names": None, "covariance_m2": None, "tf_static": {}}
 
     def listen(self) -> None:
-        joints, true, tip, state = self.readers
+        joints, true, tip, state, tf = self.readers
         heard = self.heard
+        for s in tf.take(N=10):
+            if isinstance(s, TFMessage):
+                for t in s.transforms:
+                    v, q = t.transform.translation, t.transform.rotation
+                    heard["tf_static"][t.child_frame_id] = {
+                        "parent": t.header.frame_id, "translation_m": [v.x, v.y, v.z],
+                        "rotation_xyzw": [q.x, q.y, q.z, q.w]}
         for s in joints.take(N=1000):
             if isinstance(s, JointState):
                 heard["joints"].append(s.header.stamp.sec + s.header.stamp.nanosec * 1e-9)
@@ -157,7 +193,8 @@ def main(domain: int, name: str, seconds: float, offset_m: float, garbage: bool,
     state = reader(f"/{name}/supervisor", String, latched)
     command = writer(f"/{name}/tip_command", PointStamped, reliable)
     enable = writer(f"/{name}/enable", Bool, reliable)
-    heard = _Heard(joints, true, tip, state)
+    tf = reader("/tf_static", TFMessage, latched)
+    heard = _Heard(joints, true, tip, state, tf)
     listen = heard.listen
     heard = heard.heard
 
@@ -197,7 +234,8 @@ def main(domain: int, name: str, seconds: float, offset_m: float, garbage: bool,
             if heard["joints"] else 0.0, "names": heard["names"],
             "last_joints": heard.get("last_joints"), "tip_true_m": heard["tip_true"],
             "frame": heard.get("frame"), "estimates": heard["estimates"],
-            "covariance_m2": heard["covariance_m2"], "states": heard["states"]}
+            "covariance_m2": heard["covariance_m2"], "states": heard["states"],
+            "tf_static": heard["tf_static"]}
 
 
 if __name__ == "__main__":

@@ -41,6 +41,38 @@ def _delivered(heard: dict, recording: Path) -> tuple[int, int]:
     return len(stamps), sent
 
 
+def _exits_as_configured(frames: dict, config_path: Path) -> None:
+    """Each channel exit's transform (heard on ``/tf_static`` or recorded) is the config's
+    ``T_cam_exit``, in metres, below the optical frame."""
+    from scipy.spatial.transform import Rotation
+
+    from servo.config import load_config
+
+    config = load_config(config_path)
+    assert sorted(frames) == sorted(f"{g.name}_channel_exit" for g in config.instruments)
+    for g in config.instruments:
+        f = frames[f"{g.name}_channel_exit"]
+        assert f["parent"] == "endoscope_optical"
+        np.testing.assert_allclose(f["translation_m"], g.T_cam_exit[:3, 3] * 1e-3, atol=1e-12)
+        R = Rotation.from_quat(f["rotation_xyzw"]).as_matrix()
+        np.testing.assert_allclose(R, g.T_cam_exit[:3, :3], atol=1e-9)
+
+
+def _recorded_exits(recording: Path) -> dict:
+    from servo.record.cdr import decode
+
+    msgs, _ = read_messages(recording, {"/tf_static"})
+    assert len(msgs) == 1
+    tf = decode("tf2_msgs/msg/TFMessage", msgs[0][2])
+    return {t.child_frame_id: {
+        "parent": t.header.frame_id,
+        "translation_m": [t.transform.translation.x, t.transform.translation.y,
+                          t.transform.translation.z],
+        "rotation_xyzw": [t.transform.rotation.x, t.transform.rotation.y,
+                          t.transform.rotation.z, t.transform.rotation.w]}
+        for t in tf.transforms}
+
+
 def _sim(out: Path, domain: int, seconds: float):
     config = out.parent / "ros2.toml"
     configs = Path(__file__).parents[2] / "configs"
@@ -74,6 +106,9 @@ def test_a_ros2_master_moves_the_tip_and_hears_the_joints(tmp_path, garbage):
     assert heard["frame"] == "endoscope_optical"
     assert heard["estimates"] > 100 and 0 < heard["covariance_m2"][0] < 1e-6  # m², < 1 mm σ
     assert heard["states"][-1] == "servoing"
+    _exits_as_configured(heard["tf_static"], tmp_path / "ros2.toml")
+    _exits_as_configured(_recorded_exits(tmp_path / "out" / "telemetry.mcap"),
+                         tmp_path / "ros2.toml")
     # the tip went where the master said, 3 mm along x (metres on the wire, mm inside)
     counters = rep["teleop"]
     assert counters["accepted"] >= 0.9 * heard["sent"]
@@ -102,6 +137,13 @@ def test_the_messages_are_the_ros2_reference_encoders_bytes():
     assert image.serialize() == encode("sensor_msgs/msg/CompressedImage", {
         "header": header(5, "c"), "format": "jpeg", "data": b"\xff\xd8\x00"})
     assert m.String("hold").serialize() == encode("std_msgs/msg/String", {"data": "hold"})
+    tf = m.TFMessage([m.TransformStamped(
+        m.Header(m.time_of(ns), "endoscope_optical"), "left_channel_exit",
+        m.Transform(m.Vector3(0.001, -0.002, 0.003), m.Quaternion(0.1, 0.2, 0.3, 0.927)))])
+    assert tf.serialize() == encode("tf2_msgs/msg/TFMessage", {"transforms": [{
+        "header": header(ns, "endoscope_optical"), "child_frame_id": "left_channel_exit",
+        "transform": {"translation": {"x": 0.001, "y": -0.002, "z": 0.003},
+                      "rotation": {"x": 0.1, "y": 0.2, "z": 0.3, "w": 0.927}}}]})
     assert m.ros_type(m.TwistStamped) == "geometry_msgs/msg/TwistStamped"
     assert m.JointState.__idl_typename__ == "sensor_msgs::msg::dds_::JointState_"
 
