@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .model import POINT_NAMES
+from .modelerror import ModelError
 
 __all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "TrackerSettings", "agrees",
            "chi2_2dof_threshold"]
@@ -52,6 +53,9 @@ class TrackerSettings:
     with that spread widened by ``gate_prior_scale``: backlash is a dead band with heavy
     tails, not a Gaussian, and the projection is far from linear over a few sigmas of roll,
     while the outliers the gate is for (a wrong blob) lie tens of pixels away.
+    ``model_error``: what the calibrated model may be off by (`modelerror`), counted in
+    each estimate's ``cov_tip``; the validity test (``max_tip_std_mm``) is on the fit's own
+    spread, which says whether the points pin the pose down.
     """
 
     prior_std: tuple[float, float, float] = (0.5, 0.1, 0.08)
@@ -61,6 +65,7 @@ class TrackerSettings:
     gate_prior_scale: float = 3.0
     max_tip_std_mm: float = 1.0
     step_tolerance: float = 1e-6
+    model_error: ModelError = ModelError()  # exact
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,9 +25,14 @@ from .estimate import (
 )
 from .fit import Evaluation, Prior, evaluate
 from .model import InstrumentModel
+from .modelerror import model_covariance
 
 __all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "Tracker", "TrackerSettings",
            "chi2_2dof_threshold"]
+
+# how far the pose may move before the model's share of the covariance is computed again
+# (insertion mm, roll rad, bending rad)
+MODEL_COVARIANCE_REUSE = (0.25, 0.01, 0.01)
 
 
 class _Offset(NamedTuple):
@@ -60,6 +65,9 @@ class Tracker:
         # per-frame buffers
         self._eval: Evaluation | None = None  # the fit's last evaluation
         self._obs_in_front: list[tuple] = []
+        # each point's whitening of a pixel displacement, as `_observations` made it
+        self._pixel_whitening: list[tuple] = [(0.0,) * 4] * 3
+        self._model_cov: tuple | None = None  # (points used, q, the model's tip covariance)
         self._last_q: tuple[float, float, float] | None = None
         self._last_q_encoder: tuple[float, float, float] | None = None
         self._offset: _Offset | None = None  # the last valid plain fit's
@@ -133,7 +141,7 @@ class Tracker:
                 q, prior, obs, status, try_each=len(obs) == 3 and pixel_cov is None)
             iterations += more
         estimate = self._finish(q, prior, q_enc, obs, sigma, status, iterations, converged,
-                                time_s, plain=True)
+                                time_s, plain=True, uv=uv)
         if carry and estimate.reason is EstimateReason.UNCERTAIN and obs:
             carried = self._carried_prior(q_enc, time_s, estimate.points_used)
             if carried is not None and agrees(estimate, *carried):
@@ -143,7 +151,7 @@ class Tracker:
                                       info[1, 2], info[2, 2]))
                 q, more, converged = self._solve(q, refit, obs, status)
                 estimate = self._finish(q, refit, q_enc, obs, sigma, status, iterations + more,
-                                        converged, time_s, plain=False)
+                                        converged, time_s, plain=False, uv=uv)
         return estimate
 
     def _carried_prior(self, q_enc, time_s: float, points: str):
@@ -195,6 +203,7 @@ class Tracker:
         and the whitening ``W = D / sigma`` (D = d uv / d n there), or ``W = L^-1 D`` with
         ``L L^T`` the pixel covariance."""
         obs = []
+        whitening = self._pixel_whitening
         for i, ((u, v), s) in enumerate(zip(uv, sigma, strict=True)):
             if not (math.isfinite(u) and math.isfinite(v) and math.isfinite(s) and s > 0):
                 status[i] = PointStatus.NOT_FINITE
@@ -206,6 +215,7 @@ class Tracker:
             x, y, d00, d01, d10, d11 = point
             if cov is None:
                 obs.append((i, x, y, d00 / s, d01 / s, d10 / s, d11 / s))
+                whitening[i] = (1.0 / s, 0.0, 0.0, 1.0 / s)
                 continue
             a, b, c = cov[i, 0, 0], cov[i, 0, 1], cov[i, 1, 1]
             l11 = math.sqrt(a)
@@ -215,6 +225,7 @@ class Tracker:
             i00, i10, i11 = 1.0 / l11, -l21 / (l11 * l22), 1.0 / l22
             obs.append((i, x, y, i00 * d00, i00 * d01, i10 * d00 + i11 * d10,
                         i10 * d01 + i11 * d11))
+            whitening[i] = (i00, 0.0, i10, i11)
         return obs
 
     def _initial_q(self, q_enc) -> tuple[float, float, float]:
@@ -338,10 +349,26 @@ class Tracker:
             return front
         return kept
 
+    def _model_covariance(self, q, ev, obs, uv, cov_q) -> np.ndarray:
+        """`model_covariance` at this fit, or the last one's while the pose is within
+        `MODEL_COVARIANCE_REUSE` of it and the same points are used: the model's effect is
+        smooth in q (a first-order figure itself), and computing it doubled the frame."""
+        used = tuple(o[0] for o in obs)
+        last = self._model_cov
+        if last is not None and last[0] == used and all(
+                abs(a - b) <= r for a, b, r in zip(q, last[1], MODEL_COVARIANCE_REUSE,
+                                                   strict=True)):
+            return last[2]
+        cov = model_covariance(self.model, self.camera, self.settings.model_error, ev, obs,
+                               uv, self._pixel_whitening, cov_q)
+        self._model_cov = (used, tuple(q), cov)
+        return cov
+
     def _finish(self, q, prior, q_enc, obs, sigma, status, iterations, converged, time_s,
-                plain: bool):
+                plain: bool, uv):
         """``prior``: the fit's `Prior` (None without encoders); ``q_enc`` the encoders;
-        ``plain``: the prior is the encoders' own, not a carried offset."""
+        ``plain``: the prior is the encoders' own, not a carried offset; ``uv`` the
+        frame's pixels."""
         for o in obs:
             status[o[0]] = PointStatus.USED
         ev = self._eval if obs else None
@@ -373,6 +400,9 @@ class Tracker:
         else:
             reason = EstimateReason.OK
         valid = reason is EstimateReason.OK
+        if ev is not None and ev.q == q and not self.settings.model_error.exact:
+            # what the model may be off by, beside the noise (judged valid on the noise)
+            cov_tip = cov_tip + self._model_covariance(q, ev, obs, uv, cov_q)
         if reason in (EstimateReason.OK, EstimateReason.UNCERTAIN):
             # an uncertain fit still predicts the next frame better than the encoders alone
             # (which stay the prior either way)

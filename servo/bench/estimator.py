@@ -18,6 +18,7 @@ the speed-up compares them under those same conditions, and the tracker's figure
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -31,6 +32,7 @@ from drivers.sim.camera import FPS
 from estimator import InstrumentModel, Tracker, make_camera
 from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraModel
+from estimator.modelerror import ModelError
 from servo.app.reference import reference_us
 from servo.config import Config
 
@@ -207,13 +209,16 @@ def run(config: Config, frames: int = FRAMES, seed: int = 0, sigma_px: float = 0
 def hidden_marker_check(config: Config, camera: CameraModel, sigma_px: float,
                         seed: int, frames: int = 300, hide: tuple[int, int] = (100, 130),
                         point: int = 0) -> dict:
-    """One marker hidden for 30 frames: validity, covariance growth, branch, recovery."""
+    """One marker hidden for 30 frames: validity, covariance growth, branch, recovery. (The
+    frames are the model's own, so the tracker is told its model is exact: the spread
+    that grows is the fit's.)"""
     geometry = config.instruments[0]
     model = InstrumentModel(geometry)
     rng = np.random.default_rng(seed + 1)
     prior_std = np.asarray(config.tracker.prior_std)
     seq = make_sequence(rng, model, camera, prior_std, sigma_px, frames)
-    tracker = Tracker(model, camera, config.tracker)
+    tracker = Tracker(model, camera, dataclasses.replace(config.tracker,
+                                                         model_error=ModelError()))
     std, err, valid, wrong_branch = [], [], [], 0
     for k in range(frames):
         pixels = seq.pixels[k].copy()

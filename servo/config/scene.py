@@ -11,6 +11,7 @@ from estimator import CameraIntrinsics, InstrumentGeometry, JointLimits, Tracker
 from estimator.camera import make_camera
 from estimator.errors import EstimatorError
 from estimator.markers import PALETTE, MarkerSet, MarkerSpec, default_markers
+from estimator.modelerror import ModelError
 from estimator.se3 import is_rotation, rotation_from_euler_xyz, transform
 
 from .keys import REQUIRED, Key, build, read_keys
@@ -166,12 +167,32 @@ TRACKER_KEYS = (
     Key("max_tip_std_mm", "mm", "an estimate whose tip spread `sqrt(trace(cov_tip))` exceeds "
         "this is invalid (reason `UNCERTAIN`): the servo must not act on a worse one",
         "settings.max_tip_std_mm", lo=0, hi=1000, lo_open=True),
+    Key("model_focal_std", "", "what the model may be off by, counted in every estimate's "
+        "covariance (estimator/modelerror.py), 1σ: the focal lengths' common scale, as a "
+        "fraction (a calibration leaves about 1 %); 0 for all five claims an exact model",
+        "settings.model_error.focal", lo=0, hi=0.5),
+    Key("model_centre_std_px", "pixels", "same for each axis of the principal point",
+        "settings.model_error.centre_px", lo=0, hi=100),
+    Key("model_exit_std_deg", "degrees", "same for each axis of the channel exit's rotation "
+        "(its calibration, the play of the instrument in its channel)",
+        "settings.model_error.exit_deg", lo=0, hi=10),
+    Key("model_exit_std_mm", "mm", "same for each axis of the channel exit's position",
+        "settings.model_error.exit_mm", lo=0, hi=10),
+    Key("model_curvature_std", "", "same for each of the two Legendre coefficients of the "
+        "curvature's profile along the bend (a fraction of its mean: 0.1 is a 10 % tilt of "
+        "the profile)", "settings.model_error.curvature", lo=0, hi=1),
 )
+
+# a platform's calibration leaves about this much (the product's default; the estimator's
+# own default is the exact model)
+PLATFORM_MODEL_ERROR = ModelError(focal=0.01, centre_px=1.5, exit_deg=0.5, exit_mm=0.2,
+                                  curvature=0.1)
 
 
 def default_tracker() -> dict:
     """The ``[tracker]`` section's settings: the tracker's, and the pixel noise assumed."""
-    return {"settings": TrackerSettings(), "pixel_sigma_px": 0.5}
+    return {"settings": TrackerSettings(model_error=PLATFORM_MODEL_ERROR),
+            "pixel_sigma_px": 0.5}
 
 
 def read_tracker(t: Table) -> tuple[TrackerSettings, float] | None:
