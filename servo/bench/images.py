@@ -3,7 +3,7 @@
 Two sequences of 300 frames, both instruments, at teleoperation speeds:
 
 - ``ideal``: a pinhole camera, the true shape equal to the model, the estimator given the
-  exact calibration;
+  exact calibration and told its model is exact (no model spread in its covariance);
 - ``realistic``: the configured fisheye, curvature varying +/-15 % along the bend, exit play
   up to 0.8 deg / 0.3 mm, the estimator given a calibration 1 % off in focal length and 2 px
   off in the principal point, with the renderer's glare, blur, motion blur and noise.
@@ -36,6 +36,7 @@ from estimator import InstrumentModel, make_camera
 from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraIntrinsics
 from estimator.consistency import WITHIN_2_SIGMA, consistency
+from estimator.modelerror import ModelError
 from servo.app.images import ImagePipeline, make_renderer, make_sequence
 from servo.app.images import ShapeMismatch as _ShapeMismatch
 from servo.app.reference import reference_us
@@ -54,8 +55,10 @@ def _sequences(config: Config) -> dict:
                                (c.width_px - 1) / 2, (c.height_px - 1) / 2, (0.0,) * 5)
     off = dataclasses.replace(c, fx_px=c.fx_px * 1.01, fy_px=c.fy_px * 1.01,
                               cx_px=c.cx_px + 2.0, cy_px=c.cy_px - 2.0)
+    # (ideal: the model is the world, and the estimator is told so, as configs/sim-ideal.toml
+    # tells it; realistic: the config's own model spread)
     return {"ideal": dict(camera=pinhole, estimator_camera=pinhole,
-                          mismatch=_ShapeMismatch()),
+                          mismatch=_ShapeMismatch(), model_error=ModelError()),
             "realistic": dict(camera=c, estimator_camera=off,
                               mismatch=_ShapeMismatch(0.15, 0.8, 0.3))}
 
@@ -95,7 +98,11 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     out["crlb_mm"] = (dict(zip(AXES, np.sqrt(np.mean(bound, axis=0)).tolist(), strict=True))
                       if bound else dict.fromkeys(AXES, float("nan")))
     for method in methods:
-        pipeline = ImagePipeline(estimator_config or config, method, spec["estimator_camera"])
+        told = estimator_config or config
+        if spec.get("model_error") is not None:
+            told = dataclasses.replace(told, tracker=dataclasses.replace(
+                told.tracker, model_error=spec["model_error"]))
+        pipeline = ImagePipeline(told, method, spec["estimator_camera"])
         errors, latency, valid_all, wrong, covs = [], [], [], 0, []
         unseen_end = 0  # marker-less: invalid where all markers show, the tip's end unseen
         by_frame = np.full((frames, len(models), 3), np.nan)
