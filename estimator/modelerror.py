@@ -44,7 +44,7 @@ from .camera import CameraModel
 from .fit import Evaluation
 from .model import InstrumentModel
 
-__all__ = ["ModelError", "PARAMETERS", "model_covariance", "sensitivity"]
+__all__ = ["ModelError", "PARAMETERS", "model_covariance", "residual_spread", "sensitivity"]
 
 PARAMETERS = ("focal_scale", "centre_x_px", "centre_y_px", "exit_rx", "exit_ry", "exit_rz",
               "exit_x_mm", "exit_y_mm", "exit_z_mm", "curvature_p1", "curvature_p2")
@@ -139,11 +139,13 @@ def model_covariance(model: InstrumentModel, camera: CameraModel, error: ModelEr
 
 
 def sensitivity(model: InstrumentModel, camera: CameraModel, ev: Evaluation,
-                obs: list[tuple], pixels: list, pixel_whitening: list, cov_q: np.ndarray
-                ) -> list[list[float]]:
+                obs: list[tuple], pixels: list, pixel_whitening: list, cov_q: np.ndarray,
+                effects: list | None = None) -> list[list[float]]:
     """``G`` (3 rows of 11): how far the reported tip is from the true one per unit of each
     parameter's error (`PARAMETERS` order), to first order. Plain floats: numpy's per-call
-    cost on these 2x3 blocks would be most of the tracker's frame."""
+    cost on these 2x3 blocks would be most of the tracker's frame. ``effects``, when given,
+    gets the rows of E (each whitened residual's change per unit of each parameter), two
+    per used point, in the order of ``ev.r``."""
     q1, q2, q3 = ev.q
     geometry = model.geometry
     lo, hi = model.limits.lower[2], model.limits.upper[2]
@@ -185,6 +187,8 @@ def sensitivity(model: InstrumentModel, camera: CameraModel, ev: Evaluation,
             b = (col[1] - uy * col[2]) * iz
             row0.append(w00 * a + w01 * b)
             row1.append(w10 * a + w11 * b)
+        if effects is not None:
+            effects += [row0, row1]
         for j in range(3):
             hj0, hj1 = h0[j], h1[j]
             Mj = M[j]
@@ -202,3 +206,19 @@ def sensitivity(model: InstrumentModel, camera: CameraModel, ev: Evaluation,
             row[3 + k] -= col[a]
         G.append(row)
     return G
+
+
+def residual_spread(model: InstrumentModel, camera: CameraModel, error: ModelError,
+                    ev: Evaluation, obs: list[tuple], pixels: list, pixel_whitening: list,
+                    cov_q: np.ndarray) -> list[np.ndarray]:
+    """Per used point, the 2x2 covariance (whitened: in units of its pixel noise) of the
+    residual the model's spread leaves after the fit: ``M E Sigma E^T M^T``, ``M = I - H
+    S^-1 H^T`` (the joints take up the rest). What a point's residual may be without it
+    being an outlier: a calibration a percent off leaves pixels, not tenths."""
+    effects: list = []
+    sensitivity(model, camera, ev, obs, pixels, pixel_whitening, cov_q, effects)
+    E = np.array(effects)
+    H = np.array([row for pair in ev.H for row in pair])
+    ME = E - H @ (cov_q @ (H.T @ E))
+    C = (ME * error.variances()) @ ME.T
+    return [C[2 * k:2 * k + 2, 2 * k:2 * k + 2] for k in range(len(obs))]

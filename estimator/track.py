@@ -25,7 +25,7 @@ from .estimate import (
 )
 from .fit import Evaluation, Prior, evaluate
 from .model import InstrumentModel
-from .modelerror import model_covariance
+from .modelerror import model_covariance, residual_spread
 
 __all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "Tracker", "TrackerSettings",
            "chi2_2dof_threshold"]
@@ -136,7 +136,8 @@ class Tracker:
                 obs = self._gate(self._clip(q_enc), obs, status, self._prior_var_t, lone=True)
         q, iterations, converged = self._solve(q, prior, obs, status)
         if len(obs) > 1 and (prior is not None or len(obs) > 2) and self._eval is not None \
-                and max(self._eval.e2) > self._gate_threshold:
+                and max(self._eval.e2) > self._gate_threshold \
+                and not self._explained_by_model(q, obs, uv):
             q, obs, more, converged = self._drop_outlier(
                 q, prior, obs, status, try_each=len(obs) == 3 and pixel_cov is None)
             iterations += more
@@ -153,6 +154,23 @@ class Tracker:
                 estimate = self._finish(q, refit, q_enc, obs, sigma, status, iterations + more,
                                         converged, time_s, plain=False, uv=uv)
         return estimate
+
+    def _explained_by_model(self, q, obs, uv) -> bool:
+        """Whether every point's residual after the fit lies within what the pixel noise and
+        the model's spread together explain (the same chi-square gate): then none is an
+        outlier. Without a model spread, never (the plain test has spoken)."""
+        ev = self._eval
+        if self.settings.model_error.exact or ev is None or ev.q != q:
+            return False
+        cov_q = sym3.inverse_psd(ev.A, self._range_variance)
+        spread = residual_spread(self.model, self.camera, self.settings.model_error, ev, obs,
+                                 uv, self._pixel_whitening, cov_q)
+        for (r0, r1), C in zip(ev.r, spread, strict=True):
+            a, b, d = 1.0 + C[0, 0], C[0, 1], 1.0 + C[1, 1]
+            if (d * r0 * r0 - 2.0 * b * r0 * r1 + a * r1 * r1) / (a * d - b * b) \
+                    > self._gate_threshold:
+                return False
+        return True
 
     def _carried_prior(self, q_enc, time_s: float, points: str):
         """The carried prior for this frame, ``(mean, covariance)`` (module's note), or None

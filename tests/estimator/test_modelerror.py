@@ -118,3 +118,25 @@ def test_a_negative_or_infinite_spread_is_refused():
         ModelError(focal=-0.01)
     with pytest.raises(ValueError, match="exit_mm"):
         ModelError(exit_mm=math.inf)
+
+
+def test_a_point_the_model_spread_explains_is_kept_and_a_wrong_one_still_goes(setup):
+    """A calibration a few sigma off leaves residuals of pixels: counted against the noise
+    alone, a good point looks like an outlier and is dropped; within the model's spread it
+    is kept. A point 25 px off is still dropped."""
+    from estimator.estimate import PointStatus
+
+    config, geometry = setup
+    error = ModelError(0.01, 1.5, 0.5, 0.2, 0.1)
+    theta = 2.5 * np.sqrt(error.variances()) * np.array([1, 1, -1, 1, -1, 0, 1, 1, 0, 1, 0])
+    q = POSES[1]
+    uv, tip = _world(config, geometry, q, theta)
+    _, alone = _fit(config, geometry, uv, q)
+    assert PointStatus.RESIDUAL in alone.point_status  # the noise alone cannot explain it
+    _, told = _fit(config, geometry, uv, q, error)
+    assert told.point_status == (PointStatus.USED,) * 3
+    assert np.linalg.norm(told.p_cam_tip - tip) < np.linalg.norm(alone.p_cam_tip - tip)
+    wrong = uv.copy()
+    wrong[1] += (25.0, 0.0)
+    _, e = _fit(config, geometry, wrong, q, error)
+    assert e.point_status[1] is PointStatus.RESIDUAL
