@@ -128,22 +128,16 @@ def model_covariance(model: InstrumentModel, camera: CameraModel, error: ModelEr
     whitening of a pixel displacement: 1/sigma, or the inverse Cholesky factor of its
     covariance), the fit's noise-only covariance ``cov_q`` (= S^-1)."""
     G = sensitivity(model, camera, ev, obs, pixels, pixel_whitening, cov_q)
-    v = error.variances().tolist()
-    out = np.empty((3, 3))
-    for a in range(3):
-        ga = G[a]
-        for b in range(a, 3):
-            gb = G[b]
-            out[a, b] = out[b, a] = sum(x * y * w for x, y, w in zip(ga, gb, v, strict=True))
-    return out
+    return (G * error.variances()) @ G.T
 
 
 def sensitivity(model: InstrumentModel, camera: CameraModel, ev: Evaluation,
                 obs: list[tuple], pixels: list, pixel_whitening: list, cov_q: np.ndarray,
-                effects: list | None = None) -> list[list[float]]:
-    """``G`` (3 rows of 11): how far the reported tip is from the true one per unit of each
-    parameter's error (`PARAMETERS` order), to first order. Plain floats: numpy's per-call
-    cost on these 2x3 blocks would be most of the tracker's frame. ``effects``, when given,
+                effects: list | None = None) -> np.ndarray:
+    """``G`` (3, 11): how far the reported tip is from the true one per unit of each
+    parameter's error (`PARAMETERS` order), to first order. The rows of E in plain floats
+    (numpy's per-call cost on these 2x3 blocks would be most of the tracker's frame), the
+    products of the whole matrices in numpy. ``effects``, when given,
     gets the rows of E (each whitened residual's change per unit of each parameter), two
     per used point, in the order of ``ev.r``."""
     q1, q2, q3 = ev.q
@@ -169,8 +163,8 @@ def sensitivity(model: InstrumentModel, camera: CameraModel, ev: Evaluation,
         cols.append(tuple(e0[k] * xa2 + e2[k] * za2 for k in range(3)))
         return cols
 
-    n = len(PARAMETERS)
-    M = [[0.0] * n for _ in range(3)]  # H^T (the whitened effect of each parameter)
+    rows: list[list[float]] = []  # E, two rows per used point
+    H_rows: list = []
     for (i, _nx, _ny, w00, w01, w10, w11), (h0, h1) in zip(obs, ev.H, strict=True):
         X, Y, Z = ev.points[i]
         iz = 1.0 / Z
@@ -187,24 +181,14 @@ def sensitivity(model: InstrumentModel, camera: CameraModel, ev: Evaluation,
             b = (col[1] - uy * col[2]) * iz
             row0.append(w00 * a + w01 * b)
             row1.append(w10 * a + w11 * b)
-        if effects is not None:
-            effects += [row0, row1]
-        for j in range(3):
-            hj0, hj1 = h0[j], h1[j]
-            Mj = M[j]
-            for k in range(n):
-                Mj[k] += hj0 * row0[k] + hj1 * row1[k]
-    C = cov_q.tolist()
-    dq = [[C[a][0] * M[0][k] + C[a][1] * M[1][k] + C[a][2] * M[2][k] for k in range(n)]
-          for a in range(3)]  # what the fit takes of each parameter's effect
-    J = ev.columns[2]  # (dC/dq1, dC/dq2, dC/dq3), each a 3-tuple in C0
-    direct = shape_columns(2, ev.points[2])  # the true tip moves with the shape
-    G = []
-    for a in range(3):
-        row = [J[0][a] * dq[0][k] + J[1][a] * dq[1][k] + J[2][a] * dq[2][k] for k in range(n)]
-        for k, col in enumerate(direct):
-            row[3 + k] -= col[a]
-        G.append(row)
+        rows += [row0, row1]
+        H_rows += [h0, h1]
+    if effects is not None:
+        effects += rows
+    E, H = np.array(rows), np.array(H_rows)
+    # what the fit takes of each parameter's effect, through the tip's Jacobian
+    G = np.array(ev.columns[2]).T @ (cov_q @ (H.T @ E))
+    G[:, 3:] -= np.array(shape_columns(2, ev.points[2])).T  # the true tip moves too
     return G
 
 
