@@ -172,23 +172,27 @@ class _Peer:
         sock.setblocking(False)
         self.sock = sock
         self.forward()  # what came before the socket was ours to use
+        buffer = bytearray(RECEIVE_BYTES)  # one, reused: a batch is copied out of it once
+        view = memoryview(buffer)
         while True:
             ready, _, _ = select.select([sock], [], [], WAIT_S)
-            if ready:
-                for _ in range(256):  # what the run sent, before the commands again
-                    try:
-                        data = sock.recv(RECEIVE_BYTES)
-                    except BlockingIOError:
-                        break
-                    if not data:  # the run's end is closed: the run is over
-                        return
-                    item = pickle.loads(data)
-                    if isinstance(item, tuple) and item[0] == "start":
-                        self.start_ns = int(item[1])
-                        self.publish_exits()
-                        continue
-                    for record in item:  # a batch of the recording's
-                        self.publish(record)
+            for _ in range(256 if ready else 0):  # what the run sent, then the commands
+                try:
+                    size = sock.recv_into(buffer)
+                except BlockingIOError:
+                    break
+                if size == 0:  # the run's end is closed: the run is over
+                    return
+                self.take(pickle.loads(view[:size]))
+
+    def take(self, item) -> None:
+        """One packet of the run's: its clock's start, or a batch of the recording's."""
+        if isinstance(item, tuple) and item[0] == "start":
+            self.start_ns = int(item[1])
+            self.publish_exits()
+            return
+        for record in item:
+            self.publish(record)
 
     # -- the run's records out ---------------------------------------------------------
     def _stamp(self, t_s: float):
