@@ -349,8 +349,16 @@ def _images(args, config) -> int:
     return EXIT_OK
 
 
+def _score(args) -> int:
+    from servo.app.score import main_score
+    main_score(Path(args.truth), Path(args.est), args.min_area_px, args.wrong_mm,
+               args.instrument, args.json)
+    return EXIT_OK
+
+
 # the commands by name: those that read no config, and those given the loaded one
-_WITHOUT_CONFIG = {"check-config": _check_config, "replay": _replay, "report": _report}
+_WITHOUT_CONFIG = {"check-config": _check_config, "replay": _replay, "report": _report,
+                   "score": _score}
 _WITH_CONFIG = {"render": _images, "estimate": _images, "sim": _sim, "run": _run,
                 "drives-sim": _drives_sim, "bench": _bench, "ros2-config": _ros2_config}
 

@@ -177,6 +177,23 @@ def parser() -> argparse.ArgumentParser:
     est.add_argument("--encoders", default=None,
                      help="encoder log CSV (default: encoders.csv beside the images)")
     est.add_argument("--video", default=None, help="annotated mp4 of the estimates")
+    score = sub.add_parser("score", help="tip estimates against ground truth: accuracy, "
+                                         "valid share, confident errors, consistency")
+    score.add_argument("--truth", required=True,
+                       help="truth CSV (endoservo render's truth.csv, or one instrument's "
+                            "with Cx_mm,Cy_mm,Cz_mm, A_visible..., A_area_px...)")
+    score.add_argument("--est", required=True,
+                       help="estimate CSV (endoservo estimate's, or frame,valid,tip_x_mm,"
+                            "tip_y_mm,tip_z_mm[,tip_std_x_mm,...])")
+    score.add_argument("--min-area-px", type=float, default=0.0,
+                       help="a band counts as visible only with at least this many pixels "
+                            "in view (where the truth gives areas)")
+    score.add_argument("--wrong-mm", type=float, default=5.0,
+                       help="a valid estimate further than this from the truth is counted "
+                            "as confidently wrong (default 5)")
+    score.add_argument("--instrument", default=None,
+                       help="the instrument to score when only one side names several")
+    score.add_argument("--json", action="store_true", help="one JSON object on stdout")
     drives = sub.add_parser("drives-sim", help="run the simulated drives and plant on the "
                                                "configured bus (hardware-in-the-loop)")
     drives.add_argument("--config", default=None, help="TOML config (e.g. configs/hil.toml)")
