@@ -179,6 +179,25 @@ class MarkerDetector:
             out.append(MarkerDetection(pixels, sigma, area, full[i]))
         return out
 
+    def candidates(self, image: np.ndarray) -> list[list[tuple[np.ndarray, float]]]:
+        """Every blob of each marker colour in the whole frame, as (centroid px, area px),
+        per colour in the order of `colour_of`'s indices: what a start without a prediction
+        chooses from (`acquire.Acquirer`)."""
+        h, w = image.shape[:2]
+        return self._blobs(image, [(0, 0, w, h)])
+
+    def expected_bands(self, q: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray,
+                                                                np.ndarray]]:
+        """Per instrument at joints ``q``: its bands' axis pixels (3, 2) (NaN where predicted
+        hidden), the offset of each band's visible centroid from them (3, 2) and each band's
+        visible area (3,) px, as `detect` predicts them."""
+        return [p[:3] for p in self._predict(q)]
+
+    @property
+    def colour_of(self) -> list[list[int]]:
+        """Per instrument, the colour index of its bands A, B, C."""
+        return self._colour_of
+
     def _excess(self, area: float, expected: float, band_size: float) -> float:
         """The centroid's error when the blob is larger than the band's predicted visible
         part: something else of its colour joined it (another instrument's band of the same

@@ -66,6 +66,12 @@ class TrackerSettings:
     max_tip_std_mm: float = 1.0
     step_tolerance: float = 1e-6
     model_error: ModelError = ModelError()  # exact
+    # without encoders, a frame is fitted with the joints predicted from the last estimates
+    # as its prior (`Tracker._motion_prior`): a constant velocity, changed by an
+    # acceleration of this spread (1 sigma; mm/s^2, rad/s^2, rad/s^2), the first velocity
+    # as uncertain as ``motion_speed``; the servo's limits. A zero fits each frame alone.
+    motion_speed: tuple[float, float, float] = (15.0, 1.5, 1.5)
+    motion_acceleration: tuple[float, float, float] = (300.0, 40.0, 40.0)
 
 
 @dataclass(frozen=True, eq=False)

@@ -71,6 +71,10 @@ class Tracker:
         self._last_q: tuple[float, float, float] | None = None
         self._last_q_encoder: tuple[float, float, float] | None = None
         self._offset: _Offset | None = None  # the last valid plain fit's
+        # without encoders, the constant-velocity state (time, x (6,), P (6, 6)) of the last
+        # estimates, and this frame's prediction (x, P, its joints' information)
+        self._motion: tuple[float, np.ndarray, np.ndarray] | None = None
+        self._motion_predicted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._prior_cov0 = np.diag(self._prior_var_t)
         p0, p1, p2 = self._prior_info_t
         self._diag_info = (p0, 0.0, 0.0, p1, 0.0, p2)  # the plain prior's, as ``Prior``
@@ -89,6 +93,75 @@ class Tracker:
         self._last_q = None
         self._last_q_encoder = None
         self._offset = None
+        self._motion = None
+
+    @property
+    def tracking(self) -> bool:
+        """Whether the tracker has a last estimate to predict from."""
+        return self._last_q is not None
+
+    def seed(self, q) -> None:
+        """Start the next fit from ``q`` (3,) as if it were the last estimate: a pose found
+        without the encoders (`acquire.Acquirer`)."""
+        self._last_q = self._clip(tuple(float(x) for x in q))
+        self._last_q_encoder = None
+        self._offset = None
+        self._motion = None
+
+    def _motion_prior(self, time_s: float) -> Prior | None:
+        """Without encoders: the joints predicted from the last estimates (without encoders
+        too) by a constant-velocity model whose acceleration is
+        `TrackerSettings.motion_acceleration` (one sigma, white), as the frame's prior; None
+        without a last estimate, or when the time is unknown or runs back. The prediction is
+        kept for `_motion_update`."""
+        self._motion_predicted = None
+        last, accel = self._motion, self.settings.motion_acceleration
+        if last is None or not all(a > 0 for a in accel):
+            return None
+        t0, x, P = last
+        dt = time_s - t0
+        if not (math.isfinite(dt) and dt >= 0.0):
+            return None
+        F = np.eye(6)
+        F[:3, 3:] = dt * np.eye(3)
+        a2 = np.square(accel)
+        Q = np.zeros((6, 6))
+        Q[:3, :3] = np.diag(a2 * dt ** 4 / 4)
+        Q[:3, 3:] = Q[3:, :3] = np.diag(a2 * dt ** 3 / 2)
+        Q[3:, 3:] = np.diag(a2 * dt ** 2)
+        x_pred = F @ x
+        x_pred[:3] = self._clip(x_pred[:3])
+        P_pred = F @ P @ F.T + Q
+        try:
+            info = np.linalg.inv(P_pred[:3, :3])
+        except np.linalg.LinAlgError:
+            return None
+        self._motion_predicted = (x_pred, P_pred, info)
+        return Prior(tuple(x_pred[:3].tolist()), (info[0, 0], info[0, 1], info[0, 2],
+                                                   info[1, 1], info[1, 2], info[2, 2]))
+
+    def _motion_update(self, time_s: float, q: tuple, cov_q: np.ndarray) -> None:
+        """The constant-velocity state after a fit without encoders: the fit is the
+        Kalman update of the joints (its prior was the prediction), the velocities follow
+        through their correlation with the joints. The first fit starts at rest, its
+        velocities at the speed limits' spread."""
+        pred = self._motion_predicted
+        if pred is None or not math.isfinite(time_s):
+            P = np.zeros((6, 6))
+            P[:3, :3] = cov_q
+            P[3:, 3:] = np.diag(np.square(self.settings.motion_speed))
+            self._motion = (time_s, np.concatenate([q, np.zeros(3)]), P)
+            return
+        x_pred, P_pred, info = pred
+        M = P_pred[:, :3] @ info
+        x = x_pred + M @ (np.asarray(q) - x_pred[:3])
+        P = P_pred - M @ (P_pred[:3, :3] - cov_q) @ M.T
+        self._motion = (time_s, x, 0.5 * (P + P.T))
+
+    def last_whitened_residuals(self) -> list[float]:
+        """Each used point's squared residual in its own sigmas at the last fit (empty
+        without one)."""
+        return list(self._eval.e2) if self._eval is not None else []
 
     # -- the per-frame entry point -------------------------------------------------------
     def update(self, pixels: np.ndarray, sigma_px, q_encoder: np.ndarray | None = None,
@@ -122,11 +195,12 @@ class Tracker:
             q_enc = (e0, e1, e2)
             # a broken encoder reading must not steer the estimate: no prior then
             q_enc = q_enc if all(map(math.isfinite, q_enc)) else None
-        prior = None if q_enc is None else Prior(q_enc, self._diag_info)
+        prior = Prior(q_enc, self._diag_info) if q_enc is not None else \
+            self._motion_prior(time_s)
         status = [PointStatus.USED] * 3
         obs = self._observations(uv, sigma, status, None if pixel_cov is None else cov)
         q = self._initial_q(q_enc)
-        if prior is not None and obs:
+        if q_enc is not None and obs:
             # the gate stays on the encoders and the plain spread: a carried offset is no
             # ground to reject a point on (a direction reversal changes it)
             obs = self._gate(self._clip(q_enc), obs, status, self._gate_var_t)
@@ -139,7 +213,8 @@ class Tracker:
                 and max(self._eval.e2) > self._gate_threshold \
                 and not self._explained_by_model(q, obs, uv):
             q, obs, more, converged = self._drop_outlier(
-                q, prior, obs, status, try_each=len(obs) == 3 and pixel_cov is None)
+                q, prior, obs, status, try_each=len(obs) == 3 and pixel_cov is None,
+                informative=q_enc is None)
             iterations += more
         estimate = self._finish(q, prior, q_enc, obs, sigma, status, iterations, converged,
                                 time_s, plain=True, uv=uv)
@@ -186,7 +261,7 @@ class Tracker:
         return mean, (a * a) * carried.cov + (1.0 - a * a) * self._prior_cov0
 
     # -- steps -------------------------------------------------------------------------
-    def _drop_outlier(self, q, prior, obs, status, try_each: bool):
+    def _drop_outlier(self, q, prior, obs, status, try_each: bool, informative: bool = False):
         """One point failed the residual test after the fit: drop one and refit. Returns
         (q, the points kept, iterations, converged).
 
@@ -196,7 +271,10 @@ class Tracker:
         two (and the prior) most consistent goes. Not with two points, where either one
         alone fits the prior about as well; nor with points measured in one direction only
         (``pixel_cov``), which constrain unequally, so that their costs do not compare.
-        There the largest residual goes."""
+        There the largest residual goes. ``informative`` (without encoders, whose prior
+        would bound a loose point): of the subsets that pass the test, the one that pins the
+        tip down best; a loose point (a blob merged with another, its sigma large) fits
+        anything, and would win by its low cost."""
         assert self._eval is not None  # the fit that found an outlier evaluated it
         e2, iterations, best = self._eval.e2, 0, None
         if try_each:
@@ -204,8 +282,13 @@ class Tracker:
                 rest = obs[:k] + obs[k + 1:]
                 q_k, more, converged_k = self._solve(q, prior, rest, status)
                 iterations += more
-                if self._eval is not None and (best is None or self._eval.cost < best[0]):
-                    best = (self._eval.cost, k, q_k, converged_k, self._eval, rest)
+                ev = self._eval
+                if ev is None:
+                    continue
+                passes = informative and max(ev.e2) <= self._gate_threshold
+                rank = (not passes, self._tip_variance(ev) if passes else ev.cost)
+                if best is None or rank < best[0]:
+                    best = (rank, k, q_k, converged_k, ev, rest)
         if best is not None:
             _, k, q, converged, self._eval, rest = best
         else:
@@ -215,6 +298,12 @@ class Tracker:
             iterations += more
         status[obs[k][0]] = PointStatus.RESIDUAL
         return q, rest, iterations, converged
+
+    def _tip_variance(self, ev: Evaluation) -> float:
+        """The trace of the tip's covariance from the fit ``ev``'s information."""
+        cov_q = sym3.inverse_psd(ev.A, self._range_variance)
+        J = np.array(ev.columns[2]).T  # dC/dq
+        return float(np.trace(J @ cov_q @ J.T))
 
     def _observations(self, uv, sigma, status, cov=None) -> list[tuple]:
         """Usable points as ``(index, nx, ny, w00, w01, w10, w11)``: normalised coordinates
@@ -409,7 +498,7 @@ class Tracker:
         used = len(obs)
         if used == 0:
             reason = EstimateReason.NO_POINTS
-        elif prior is None and used < 2:
+        elif q_enc is None and used < 2:
             reason = EstimateReason.TOO_FEW_POINTS
         elif not converged:
             reason = EstimateReason.NOT_CONVERGED
@@ -426,6 +515,11 @@ class Tracker:
             # (which stay the prior either way)
             self._last_q = tuple(q)
             self._last_q_encoder = q_enc
+            # without encoders, the next frame's prior (`_motion_prior`)
+            if q_enc is None:
+                self._motion_update(time_s, q, cov_q)
+            else:
+                self._motion = None
         estimate = PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=np.array(points[2]),
                                 cov_tip=cov_tip, residual_px=residual, point_status=tuple(status),
                                 valid=valid, reason=reason, iterations=iterations,

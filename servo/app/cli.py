@@ -343,7 +343,8 @@ def _images(args, config) -> int:
                              Path(args.encoders) if args.encoders else None,
                              Path(args.video) if args.video else None,
                              progress_bar("estimate"),
-                             log=lambda *a, **k: print(*a, **k))
+                             log=lambda *a, **k: print(*a, **k),
+                             images_alone=args.no_encoders)
     print(f"estimates in {args.out}" + (f"; {failed} frames could not be read" if failed
                                          else ""))
     return EXIT_OK

@@ -26,6 +26,7 @@ from drivers.sim.camera import FPS, EndoscopeRenderer, RenderSettings
 from drivers.sim.camera_error import true_intrinsics
 from drivers.sim.shape import ShapeMismatch, TrueShape  # noqa: F401  (re-exported)
 from estimator import InstrumentModel, Tracker, make_camera, solve_tip
+from estimator.acquire import MISSING, Acquirer
 from estimator.camera import CameraIntrinsics
 from estimator.detect import MarkerDetector
 from estimator.markerless import MarkerlessDetector
@@ -37,6 +38,9 @@ ESTIMATE_COLUMNS = ("frame", "time_s", "instrument", "valid", "q1_mm", "q2_rad",
                     "tip_std_z_mm", "residual_px", "markers_used", "tip_cov_xy_mm2",
                     "tip_cov_xz_mm2", "tip_cov_yz_mm2")
 METHODS = ("marker", "markerless")
+# frames in a row without a valid estimate after which an instrument without encoders is
+# looked for again from the frame alone
+REACQUIRE_AFTER_FRAMES = 3
 
 
 # -- simulated sequences ---------------------------------------------------------------------
@@ -268,16 +272,59 @@ class ImagePipeline:
         self.models = [InstrumentModel(g) for g in config.instruments]
         self.trackers = [Tracker(m, self.camera, config.tracker) for m in self.models]
         self.detector: MarkerDetector | MarkerlessDetector
+        self.acquirers: list[Acquirer] = []
         if method == "marker":
             self.detector = MarkerDetector(self.camera, self.models, list(config.markers))
+            self.acquirers = [Acquirer(m, self.camera, ms.width_mm, _bands_of(
+                MarkerDetector(self.camera, [m], [ms])))
+                for m, ms in zip(self.models, config.markers, strict=True)]
         else:
             self.detector = MarkerlessDetector(self.camera, self.models)
+        # frames in a row without a valid estimate, per instrument without encoders
+        self._lost = [0] * len(self.models)
         # the last frame's detections, per instrument (`MarkerDetection` or, marker-less,
         # `MarkerlessDetection`)
         self.last_detections: list[Any] = []
 
     def step(self, image: np.ndarray, q_encoder: collections.abc.Sequence[np.ndarray | None],
              time_s: float):
+        alone = [q is None or not np.all(np.isfinite(q)) for q in q_encoder]
+        if self.acquirers and any(a and not t.tracking for a, t in zip(
+                alone, self.trackers, strict=True)):
+            self._acquire(image, [i for i, (a, t) in enumerate(zip(
+                alone, self.trackers, strict=True)) if a and not t.tracking])
+        estimates = self._track(image, q_encoder, time_s)
+        for i, (a, e) in enumerate(zip(alone, estimates, strict=True)):
+            self._lost[i] = 0 if not a or e.valid else self._lost[i] + 1
+            if self._lost[i] >= REACQUIRE_AFTER_FRAMES:
+                self.trackers[i].reset()  # look for it again in the next frame
+                self._lost[i] = 0
+        return estimates
+
+    def _acquire(self, image: np.ndarray, which: list[int]) -> None:
+        """Seed the trackers of ``which`` (no encoders, no track) from the frame alone
+        (`Acquirer`): the instrument whose bands fit best first, its blobs then taken."""
+        assert isinstance(self.detector, MarkerDetector)
+        blobs = self.detector.candidates(image)
+        colours = self.detector.colour_of
+        taken: set[tuple[int, int]] = set()
+        pending = list(which)
+        while pending:
+            best = None
+            for i in pending:
+                hyps = self.acquirers[i].hypotheses(blobs, tuple(colours[i]), taken)
+                if hyps and (best is None or hyps[0].residual < best[1].residual):
+                    best = (i, hyps[0])
+            if best is None:
+                return
+            i, h = best
+            self.trackers[i].seed(h.q)
+            taken |= {(c, b) for c, b in zip(colours[i], h.blobs, strict=True)
+                      if b != MISSING}
+            pending.remove(i)
+
+    def _track(self, image: np.ndarray, q_encoder: collections.abc.Sequence[np.ndarray | None],
+               time_s: float):
         predicted = []
         for tracker, model, q in zip(self.trackers, self.models, q_encoder, strict=True):
             p = tracker.predict(q)
@@ -300,8 +347,13 @@ class ImagePipeline:
         return estimates
 
 
+def _bands_of(detector: MarkerDetector):
+    """An instrument's expected bands at q, from a detector of it alone (`Acquirer`)."""
+    return lambda q: detector.expected_bands([q])[0]
+
+
 def estimate(config: Config, source: Path, method: str, out: Path, encoders: Path | None,
-             video: Path | None, progress=None, log=print) -> int:
+             video: Path | None, progress=None, log=print, images_alone: bool = False) -> int:
     for flag, path in (("--out", out), ("--video", video)):  # before any work
         if path is not None and (problem := _output_file_problem(path)):
             raise InputError(f"{flag} {path}: {problem}")
@@ -309,7 +361,10 @@ def estimate(config: Config, source: Path, method: str, out: Path, encoders: Pat
     size = (config.camera.width_px, config.camera.height_px)
     count, frames = open_frames(source, size)
     names = [g.name for g in config.instruments]
-    if encoders is None and source.is_dir() and (source / "encoders.csv").is_file():
+    if images_alone and encoders is not None:
+        raise InputError("--no-encoders and --encoders exclude each other")
+    if encoders is None and not images_alone and source.is_dir() and \
+            (source / "encoders.csv").is_file():
         encoders = source / "encoders.csv"
     readings = read_encoders(encoders, names) if encoders else {}
     writer = None

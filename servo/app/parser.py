@@ -176,6 +176,8 @@ def parser() -> argparse.ArgumentParser:
     est.add_argument("--out", required=True, help="CSV, one row per frame and instrument")
     est.add_argument("--encoders", default=None,
                      help="encoder log CSV (default: encoders.csv beside the images)")
+    est.add_argument("--no-encoders", action="store_true",
+                     help="images alone, even with encoders.csv beside them")
     est.add_argument("--video", default=None, help="annotated mp4 of the estimates")
     score = sub.add_parser("score", help="tip estimates against ground truth: accuracy, "
                                          "valid share, confident errors, consistency")

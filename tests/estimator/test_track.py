@@ -398,3 +398,73 @@ def test_a_carried_offset_is_not_used_where_it_does_not_apply(model, fisheye, hi
                         hidden=hidden, shifted=shifted, carry=carry)
     assert est.reason is EstimateReason.UNCERTAIN
     np.testing.assert_allclose(est.q, plain.q, atol=1e-9)  # left as the plain fit
+
+
+def test_without_encoders_the_motion_prior_tightens_without_lagging(model, fisheye):
+    # a tip moving steadily (insertion at 6 mm/s, bending at 0.3 rad/s), 2 px noise,
+    # no encoders: the constant-velocity prior narrows the spread over frames alone and
+    # does not trail the motion (a position-only prior would, by several frames of it)
+    rng = np.random.default_rng(21)
+    alone = Tracker(model, fisheye, TrackerSettings(motion_acceleration=(0.0, 0.0, 0.0)))
+    moving = Tracker(model, fisheye)
+    q0, rate = np.array([12.0, 0.5, 0.6]), np.array([6.0, 0.0, 0.3])
+    for tracker in (alone, moving):
+        tracker.seed(q0)
+    err = {id(alone): [], id(moving): []}
+    spread = {id(alone): [], id(moving): []}
+    nees = []
+    for k in range(90):
+        t = k / 30
+        q = q0 + rate * t
+        uv = _frame(model, fisheye, q, rng, sigma=2.0)
+        for tracker in (alone, moving):
+            est = tracker.update(uv, 2.0, None, t)
+            assert est.reason in (EstimateReason.OK, EstimateReason.UNCERTAIN)
+            if k >= 30:
+                e = est.p_cam_tip - model.tip(q)
+                err[id(tracker)].append(e)
+                spread[id(tracker)].append(est.cov_tip.trace())
+                if tracker is moving:
+                    nees.append(e @ np.linalg.solve(est.cov_tip, e))
+    rms = {k: math.sqrt(np.mean(np.sum(np.square(v), axis=1))) for k, v in err.items()}
+    assert np.median(spread[id(moving)]) < 0.7 * np.median(spread[id(alone)])
+    assert rms[id(moving)] < rms[id(alone)]
+    # no lag: the mean error along the motion is small against the error itself
+    bias = np.linalg.norm(np.mean(err[id(moving)], axis=0))
+    assert bias < 0.5 * rms[id(moving)]
+    assert 1.5 < np.mean(nees) < 4.5  # 60 correlated frames: loosely chi-square(3)
+
+
+def test_the_motion_prior_is_dropped_with_the_encoders_and_on_reset(model, fisheye):
+    rng = np.random.default_rng(22)
+    q = np.array([15.0, 0.3, 0.8])
+    tracker = Tracker(model, fisheye)
+    tracker.seed(q)
+    for k in range(5):
+        tracker.update(_frame(model, fisheye, q, rng), 0.5, None, k / 30)
+    assert tracker.tracking and tracker._motion is not None
+    tracker.update(_frame(model, fisheye, q, rng), 0.5, q, 5 / 30)
+    assert tracker._motion is None  # the encoders' frame: their prior, not the motion's
+    tracker.update(_frame(model, fisheye, q, rng), 0.5, None, 6 / 30)
+    tracker.reset()
+    assert not tracker.tracking and tracker._motion is None
+    # time running back: the frame is fitted alone
+    tracker.seed(q)
+    tracker.update(_frame(model, fisheye, q, rng), 0.5, None, 1.0)
+    assert tracker._motion_prior(0.5) is None
+
+
+def test_a_loose_point_does_not_outvote_a_tight_one(model, fisheye):
+    # A's blob merged with another of its colour lies 12 px off with a spread that says
+    # so; B and C are tight. The outlier is A: keeping it would let a loose point fit
+    # anything (its low cost won before)
+    q = np.array([12.0, 0.7, 0.9])
+    uv = _frame(model, fisheye, q)
+    uv[1] += [9.0, -8.0]  # B off, but reported as tight: the true outlier
+    est = Tracker(model, fisheye).update(uv, np.array([0.5, 0.5, 0.5]), None)
+    assert est.point_status[1] is PointStatus.RESIDUAL
+    uv = _frame(model, fisheye, q)
+    uv[0] += [10.0, 7.0]
+    est = Tracker(model, fisheye).update(uv, np.array([6.0, 0.5, 0.5]), None)
+    assert est.points_used in ("ABC", "BC")
+    assert np.linalg.norm(est.p_cam_tip - model.tip(q)) < 0.5

@@ -291,3 +291,31 @@ def test_quiet_draws_no_progress(capsys):
         show(k, 10)
     assert capsys.readouterr().err == ""
     setup_logging()
+
+
+def test_estimate_from_images_alone(tmp_path, capsys):
+    # no encoders: each instrument is found in the first frame from its bands alone
+    # (`estimator.acquire`), then tracked with its own motion as the prior
+    out = tmp_path / "seq"
+    assert main(["render", "--out", str(out), "--frames", "12", "--seed", "1"]) == 0
+    est = tmp_path / "est.csv"
+    assert main(["estimate", "--input", str(out), "--no-encoders", "--out", str(est)]) == 0
+    with open(est) as f:
+        rows = list(csv.DictReader(f))
+    with open(out / "truth.csv") as f:
+        truth = list(csv.DictReader(f))
+    seen = [all(t[f"{p}_visible"] == "1" for p in "ABC") for t in truth]
+    valid = [r["valid"] == "1" for r in rows]
+    assert sum(v for v, s in zip(valid, seen, strict=True) if s) >= 0.9 * sum(seen)
+    errors = np.array([[float(r[f"tip_{a}_mm"]) - float(t[f"C_{a}_mm"]) for a in "xyz"]
+                       for r, t, v in zip(rows, truth, valid, strict=True) if v])
+    norms = np.linalg.norm(errors, axis=1)
+    # the realistic world (the default config's): images alone leave the depth to the
+    # bands' spacing, which the curvature's variation biases; their reported spread says so
+    assert norms.max() < 2.5 and np.median(norms) < 1.5
+    stds = np.array([[float(r[f"tip_std_{a}_mm"]) for a in "xyz"] for r in rows
+                     if r["valid"] == "1"])
+    assert np.mean(np.abs(errors) <= 2 * stds) >= 0.9
+    assert main(["estimate", "--input", str(out), "--no-encoders", "--encoders",
+                 str(out / "encoders.csv"), "--out", str(est)]) == 2
+    assert "exclude each other" in capsys.readouterr().err
