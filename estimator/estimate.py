@@ -39,6 +39,8 @@ class EstimateReason(enum.Enum):
     NO_POINTS = "no usable point"
     TOO_FEW_POINTS = "too few points without an encoder prior"
     NOT_CONVERGED = "not converged"
+    RESIDUAL = "residual above what the noise and the model explain"
+    NO_START = "marker-less: no start without the encoders"
     UNCERTAIN = "tip uncertainty above limit"
 
 

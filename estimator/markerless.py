@@ -1,9 +1,27 @@
 """Marker-less detection: three feature points per instrument from its silhouette alone.
 
-The instrument is segmented from tissue by colour: metal is grey (low saturation) where
-mucosa is saturated red. Around the projections predicted from the tracker, three feature
-points are then measured on the silhouette, each with the pixel covariance of what it
-really pins down:
+The instrument is told from tissue by its saturation, which shading and light fall-off
+leave nearly unchanged: metal is grey, mucosa is red. No fixed threshold holds across
+looks (one renderer's tissue has a saturation of 80, another's 133 of 255): the tissue's is
+measured in every frame over the whole image, robustly (median and MAD of a subsample: the
+view is mostly tissue, whatever its palette; `Look`). Two segmentations are measured on:
+
+- **sharp**: 1 where a pixel is less saturated than the tissue by three of its spreads, the
+  edge at 0.5 of that (blurred) mask;
+- **graded**: 1 - saturation over the tissue's. Metal in the shade reflects the tissue's
+  light and lies in between (on another renderer's images the bend's shaded side is a
+  third as saturated as the tissue, half of it near the edges), where the sharp mask cuts
+  it unevenly. Every profile takes its own level there: that of a pixel half its
+  instrument (its top tenth) and half its tissue (its bottom tenth), mixed in the image's
+  colours as a blurred edge mixes them; nothing is found where the two differ by too
+  little.
+
+Each measurement is taken on the sharp mask, and on the graded one where the sharp one
+finds nothing. A pixel too dark for its saturation to mean anything counts as tissue; a
+frame whose tissue is hardly saturated (grey, black, white) finds nothing. Each profile is
+the mean of three parallel lines, 2 px apart. Around the projections predicted from the
+tracker, three feature points are then measured on the silhouette, each with the pixel
+covariance of what it really pins down:
 
 - at A and at B (middle and end of the bend): the silhouette's two edges along the image
   normal of the predicted centre line; their midpoint locates the centre line *across* the
@@ -33,6 +51,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -40,13 +59,25 @@ import numpy as np
 from .camera import CameraModel
 from .model import InstrumentModel
 
-__all__ = ["MarkerlessDetection", "MarkerlessDetector", "MarkerlessSettings"]
+__all__ = ["Look", "MarkerlessDetection", "MarkerlessDetector", "MarkerlessSettings"]
 
 
 @dataclass(frozen=True)
 class MarkerlessSettings:
-    saturation_max: int = 70  # metal: below this saturation (OpenCV 0-255)
-    value_min: int = 30  # and brighter than this
+    # darker than this (the brightest channel, 0-255), a pixel's saturation is noise:
+    # tissue
+    value_min: int = 20
+    look_stride_px: int = 12  # the tissue is measured on every this-many-th pixel
+    # a tissue less saturated than this (a grey, black or white frame) tells nothing
+    # apart: nothing is found
+    min_saturation: float = 40.0
+    # the sharp segmentation: less saturated than the tissue's median by this many of its
+    # spreads (the MAD's sigma)
+    tissue_sigmas: float = 3.0
+    # a graded profile's instrument must lie this far above its tissue (of the tissue-to-grey
+    # distance) for its edges to be sought
+    min_contrast: float = 0.25
+    strip_px: float = 2.0  # the profile's parallel lines, this far apart
     search_px: float = 12.0  # beyond the predicted edges, each way
     # where that finds no edge, a second look this far: kept only with both edges at the
     # predicted width (a lone edge so far off may be the other instrument's). Over `bench
@@ -92,20 +123,51 @@ class MarkerlessDetector:
         self.models = models
         self.settings = settings
 
-    def segment(self, image: np.ndarray) -> np.ndarray:
-        """Instrument likelihood in [0, 1] (H, W) float32: low saturation, not dark."""
+    def look(self, image: np.ndarray) -> Look:
+        """The frame's tissue saturation (module's note)."""
         s = self.settings
+        k = max(int(s.look_stride_px), 1)
+        sample = image[k // 2::k, k // 2::k]
+        hsv = cv2.cvtColor(np.ascontiguousarray(sample), cv2.COLOR_BGR2HSV).reshape(-1, 3)
+        bright = hsv[:, 2] >= s.value_min
+        if not bright.any():
+            return Look(0.0, False, 0.0)
+        sat = hsv[bright, 1].astype(np.float32)
+        tissue = float(np.median(sat))
+        # (a tissue of one colour has no spread to measure: 5 % of its saturation, at least)
+        spread = max(1.4826 * float(np.median(np.abs(sat - tissue))), 0.05 * tissue)
+        return Look(tissue, tissue >= s.min_saturation,
+                    max(tissue - s.tissue_sigmas * spread, 0.0))
+
+    def segment(self, image: np.ndarray, look: Look | None = None,
+                graded: bool = False) -> np.ndarray:
+        """How instrument-like each pixel is, in [0, 1] (H, W) float32 (module's note):
+        sharp (1 where less than half as saturated as the tissue), or ``graded``
+        (1 - saturation over the tissue's); ``look``: the whole frame's (`look`), by default
+        this image's own."""
+        look = look or self.look(image)
+        if not look.usable:
+            return np.zeros(image.shape[:2], np.float32)
         hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-        mask = cv2.inRange(hsv, (0, 0, s.value_min), (179, s.saturation_max, 255))
-        return cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (3, 3), 0.8)
+        saturation = hsv[..., 1].astype(np.float32) * np.float32(1.0 / look.tissue)
+        if graded:
+            v = 1.0 - saturation
+            np.clip(v, 0.0, 1.0, out=v)
+        else:
+            v = (hsv[..., 1] < look.below).astype(np.float32)
+        v[hsv[..., 2] < self.settings.value_min] = 0.0
+        return cv2.GaussianBlur(v, (3, 3), 0.8)
 
     def detect(self, image: np.ndarray, q_predicted: list[np.ndarray]) -> list[MarkerlessDetection]:
-        mask = _Segmented(self, image)  # the likelihood where the profiles look, no more
+        # the segmentations where the profiles look, no more: the sharp one first, the
+        # graded one where it finds nothing (module's note)
+        sharp = _Segmented(self, image, graded=False)
+        masks = (sharp, _Segmented(self, image, graded=True, look=sharp.look))
         others = [self._footprint(m, q) for m, q in zip(self.models, q_predicted, strict=True)]
         out = []
         for i, (model, q) in enumerate(zip(self.models, q_predicted, strict=True)):
             blocked = [f for j, f in enumerate(others) if j != i]
-            out.append(self._instrument(mask, model, q, blocked))
+            out.append(self._instrument(masks, model, q, blocked))
         return out
 
     # -- geometry of the prediction -------------------------------------------------------
@@ -134,8 +196,11 @@ class MarkerlessDetector:
         return uv, t, n, ok & ok2
 
     # -- measurements ---------------------------------------------------------------------
-    def _instrument(self, mask, model: InstrumentModel, q, blocked) -> MarkerlessDetection:
+    def _instrument(self, masks, model: InstrumentModel, q, blocked) -> MarkerlessDetection:
+        """``masks``: the segmentations to measure on, each point on the first that finds
+        it (one mask, or a tuple of them)."""
         st = self.settings
+        masks = masks if isinstance(masks, tuple) else (masks,)
         g = model.geometry
         P = model.points(q)
         frames = model.frames(q)
@@ -146,6 +211,7 @@ class MarkerlessDetector:
         pixels = np.full((3, 2), np.nan)
         cov = np.full((3, 2, 2), np.nan)
         lead = 0.0  # how far across B's centre line lay from its prediction
+        level = None  # B's profile level: the tip's walks along the instrument use it
         tip_end = False
         behind = [False, False, False]
         for m in range(3):
@@ -155,27 +221,34 @@ class MarkerlessDetector:
             # C lies on the distal part beside B, with the same direction in the image: its
             # search starts where B's centre line was found
             origin = uv[m] + lead * n[m] if m == 2 else uv[m]
-            found = self._centre_offset(mask, origin, n[m], half[m], st.search_px)
-            if found is None:  # a second, wider look: both edges, or nothing
-                found = self._centre_offset(mask, origin, n[m], half[m], st.wide_search_px,
-                                            lone_edge=False)
+            found, mask = None, masks[0]
+            for mask in masks:
+                found = self._centre_offset(mask, origin, n[m], half[m], st.search_px)
+                if found is None:  # a second, wider look: both edges, or nothing
+                    found = self._centre_offset(mask, origin, n[m], half[m],
+                                                st.wide_search_px, lone_edge=False)
+                if found is not None:
+                    break
             if found is None:
                 if m == 2 and np.isfinite(pixels[1, 0]) and not behind[2]:
                     # C is not where it was predicted, but B was found: its distal part
                     # runs on from B, so walk from B to the silhouette's end
-                    walked = self._tip_from_b(mask, model, q, P[2], tangents[2], pixels[1],
-                                              t[1], n[1], half[2], blocked)
-                    if walked is not None:
-                        pixels[2], cov[2] = walked
-                        tip_end = True
+                    for mask in masks:
+                        walked = self._tip_from_b(mask, model, q, P[2], tangents[2],
+                                                  pixels[1], t[1], n[1], half[2], blocked,
+                                                  level)
+                        if walked is not None:
+                            pixels[2], cov[2] = walked
+                            tip_end = True
+                            break
                 continue
-            across, across_sigma = found
+            across, across_sigma = found.offset, found.sigma
             if m == 1:
-                lead = across
+                lead, level = across, found.level
             point = origin + across * n[m]
             along_sigma = st.sigma_along_px
             if m == 2:
-                shift = self._tip_shift(mask, model, q, t[m], half[m], blocked)
+                shift = self._tip_shift(mask, model, q, t[m], half[m], found.level, blocked)
                 if shift is not None:
                     point = point + shift * t[m]
                     along_sigma = st.sigma_tip_px
@@ -186,10 +259,12 @@ class MarkerlessDetector:
         return MarkerlessDetection(pixels, cov, tip_end, (behind[0], behind[1], behind[2]))
 
     def _profile(self, mask, origin, direction, t_values) -> np.ndarray:
-        """The likelihood sampled along ``origin + t * direction``; NaN where a sample is
-        not within the image (no crossing is found there: the image's border is never
-        taken for the silhouette's)."""
-        pts = origin[None, :] + t_values[:, None] * direction[None, :]
+        """The segmentation along ``origin + t * direction``, the mean of three parallel
+        lines ``strip_px`` apart; NaN where a sample is not within the image (no crossing
+        is found there: the image's border is never taken for the silhouette's)."""
+        side = np.array([-direction[1], direction[0]]) * self.settings.strip_px
+        line = origin[None, :] + t_values[:, None] * direction[None, :]
+        pts = np.concatenate([line - side, line, line + side])
         map_x = pts[:, 0].astype(np.float32).reshape(1, -1)
         map_y = pts[:, 1].astype(np.float32).reshape(1, -1)
         if isinstance(mask, _Segmented):
@@ -199,11 +274,43 @@ class MarkerlessDetector:
         h, w = mask.shape
         within = (pts[:, 0] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] >= 0) & \
             (pts[:, 1] <= h - 1)
+        n = len(t_values)
+        within = within[:n] & within[n:2 * n] & within[2 * n:]
+        v = (v[:n] + v[n:2 * n] + v[2 * n:]) / 3.0
         return np.where(within, v, np.nan)
 
+    def _level(self, mask, v: np.ndarray, pts: np.ndarray, ts: np.ndarray,
+               half_px: float) -> float | None:
+        """The profile's own level at the points ``pts`` (N, 2) it sampled: the value of a
+        pixel half its instrument (its samples of the top tenth) and half its tissue (the
+        bottom tenth; the frame's tissue where none of it lies beyond the predicted
+        silhouette within the image), mixed in the image's colours as a blurred edge mixes
+        them, so that the crossing lies where the edge does however the two differ in
+        brightness; None when they differ by less than ``min_contrast``. A binary mask's
+        level is 0.5, wherever its edge."""
+        if not isinstance(mask, _Segmented) or not mask.graded:
+            return 0.5
+        finite = np.isfinite(v)
+        if not finite.any():
+            return None
+        high = float(np.percentile(v[finite], 90))
+        beyond = finite & (np.abs(ts) >= 1.3 * half_px)
+        if beyond.any():
+            low = float(np.percentile(v[finite], 10))
+            low_at = finite & (v <= low)
+        else:
+            low_at, low = None, 0.0
+        if not high - low >= self.settings.min_contrast:
+            return None
+        inside = mask.colour(pts[finite & (v >= high)])
+        outside = mask.colour(pts[low_at]) if low_at is not None else mask.tissue_colour()
+        mixed = np.round(0.5 * (inside + outside)).astype(np.uint8).reshape(1, 1, 3)
+        return float(self.segment(mixed, mask.look, graded=True)[0, 0])
+
     def _centre_offset(self, mask, origin, normal, half_px, search_px: float,
-                       lone_edge: bool = True) -> tuple[float, float] | None:
-        """(offset of the centre line along the normal from ``origin``, its sigma in px).
+                       lone_edge: bool = True) -> _Centre | None:
+        """The offset of the centre line along the normal from ``origin``, its sigma in px,
+        and the profile's level (`_level`); None where nothing is found.
 
         Each silhouette edge is sought near where the prediction puts it (+/- ``search_px``);
         with both, the centre is their midpoint, if the width fits the predicted diameter;
@@ -215,37 +322,41 @@ class MarkerlessDetector:
         reach = half_px + search_px
         ts = np.arange(-reach, reach + st.step_px, st.step_px)
         v = self._profile(mask, origin, normal, ts)  # an edge outside the image is not found
+        level = self._level(mask, v, origin + ts[:, None] * normal, ts, half_px)
+        if level is None:
+            return None
         a, b = v[:-1], v[1:]
         edges = []
         for side in (-1.0, 1.0):
             # inside to outside, walking outward: toward -t on the low side, +t on the high
-            inward = (b > 0.5) & (a <= 0.5) if side < 0 else (a > 0.5) & (b <= 0.5)
+            inward = (b > level) & (a <= level) if side < 0 else (a > level) & (b <= level)
             edges.append(_nearest_crossing(ts, v, np.flatnonzero(inward), side * half_px,
-                                           search_px))
+                                           search_px, level))
         lo, hi = edges
         if lo is not None and hi is not None:
             width = hi - lo
             if abs(width - 2 * half_px) <= st.width_tolerance * 2 * half_px:
-                return 0.5 * (lo + hi), st.sigma_across_px
+                return _Centre(0.5 * (lo + hi), st.sigma_across_px, level)
             return None
         if not lone_edge:
             return None
         one_sided = 2.5 * st.sigma_across_px + 0.1 * half_px  # the radius is a prediction
         if lo is not None:
-            return lo + half_px, one_sided
+            return _Centre(lo + half_px, one_sided, level)
         if hi is not None:
-            return hi - half_px, one_sided
+            return _Centre(hi - half_px, one_sided, level)
         return None
 
     def _tip_from_b(self, mask, model: InstrumentModel, q, P_c, axis, b_px, t_img, n_img,
-                    half_px, blocked):
+                    half_px, blocked, level: float | None):
         """C from B's measured centre: walk ``t_img`` (B's image direction, the distal
         part's) from B to where the silhouette ends, slide the predicted distal part along
         its own axis until its end ring's extreme lies there, take C on it, and find the
         centre line across at C. (pixel, covariance), or None when the walk finds no end,
         passes over another instrument's predicted silhouette, the end would put C behind
         B, or no centre line is found at C. ``P_c``: C predicted (camera frame, mm);
-        ``axis``: the distal part's direction there (a straight part)."""
+        ``axis``: the distal part's direction there (a straight part); ``level``: B's
+        profile's (`_level`), the silhouette's edge along the walk."""
         st = self.settings
         g = model.geometry
         P_end, R_end = model.centreline(q, np.array([model.total_length_mm(q)]))
@@ -261,13 +372,15 @@ class MarkerlessDetector:
         extreme = np.max((ring_uv.reshape(len(slides), -1, 2) - b_px) @ t_img, axis=1)
         if not np.all(np.diff(extreme) > 0):  # the end must move along the walk
             return None
+        if level is None:
+            return None
         ts = np.arange(0.0, extreme[-1] + st.step_px, st.step_px)
         v = self._profile(mask, b_px, t_img, ts)
-        off = np.flatnonzero(~(v > 0.5))  # NaN (outside the image) is not inside either
+        off = np.flatnonzero(~(v > level))  # NaN (outside the image) is not inside either
         if not off.size or off[0] == 0 or not np.isfinite(v[off[0]]):
             return None
         k = int(off[0])  # the first sample off the silhouette: its end, seen from B
-        t_end = ts[k - 1] + (0.5 - v[k - 1]) * (ts[k] - ts[k - 1]) / (v[k] - v[k - 1])
+        t_end = ts[k - 1] + (level - v[k - 1]) * (ts[k] - ts[k - 1]) / (v[k] - v[k - 1])
         if not extreme[0] < t_end < extreme[-1]:  # C behind B, or past the walk
             return None
         path = b_px[None, :] + ts[:k + 1, None] * t_img[None, :]
@@ -280,13 +393,13 @@ class MarkerlessDetector:
         found = self._centre_offset(mask, origin[0], n_img, half_px, st.search_px)
         if found is None:
             return None
-        across, across_sigma = found
+        across, across_sigma = found.offset, found.sigma
         point = origin[0] + across * n_img
         cov = across_sigma ** 2 * np.outer(n_img, n_img) + st.sigma_tip_px ** 2 * \
             np.outer(t_img, t_img)
         return point, cov
 
-    def _tip_shift(self, mask, model: InstrumentModel, q, t_img, half_px,
+    def _tip_shift(self, mask, model: InstrumentModel, q, t_img, half_px, level: float,
                    blocked=()) -> float | None:
         """How far along ``t_img`` the silhouette's distal end lies from the predicted one;
         None when it is not seen, or when the end found touches another instrument's
@@ -305,19 +418,28 @@ class MarkerlessDetector:
         reach = st.search_px + half_px
         ts = np.arange(predicted - reach, predicted + reach + st.step_px, st.step_px)
         v = self._profile(mask, uv_end[0], t_img, ts)
-        inside, outside = v > 0.5, v <= 0.5  # both False outside the image
+        # the end's own level: the tissue past the tip is not the tissue beside it (C's)
+        level = self._level(mask, v, uv_end[0] + ts[:, None] * t_img, ts - predicted,
+                            half_px) or level
+        inside, outside = v > level, v <= level  # both False outside the image
         # the inside-to-outside transition nearest the predicted end, with tube behind it
         # (a silhouette that runs out of the image has no end in it)
         run = int(math.ceil(3.0 / st.step_px))
         behind = np.concatenate([[0], np.cumsum(inside)])  # inside samples before each
         k = np.arange(run, len(ts))
         ends = k[outside[run:] & (behind[k] - behind[k - run] == run)]
-        best = _nearest_crossing(ts, v, ends - 1, predicted, math.inf)
+        best = _nearest_crossing(ts, v, ends - 1, predicted, math.inf, level)
         if best is None:
             return None
         if _over(uv_end[0] + best * t_img, blocked, st.end_margin_px):
             return None
         return best - predicted
+
+
+class _Centre(NamedTuple):
+    offset: float  # px along the normal
+    sigma: float  # px
+    level: float  # the profile's (`MarkerlessDetector._level`)
 
 
 class _Segmented:
@@ -328,10 +450,24 @@ class _Segmented:
 
     MARGIN_PX = 2
 
-    def __init__(self, detector: MarkerlessDetector, image: np.ndarray) -> None:
+    def __init__(self, detector: MarkerlessDetector, image: np.ndarray,
+                 graded: bool = False, look: Look | None = None) -> None:
         self.detector = detector
         self.image = image
         self.shape = image.shape[:2]
+        self.graded = graded
+        self.look = look or detector.look(image)  # the whole frame's
+
+    def colour(self, pts: np.ndarray) -> np.ndarray:
+        """The mean BGR (3,) float of the image at the pixels nearest ``pts`` (N, 2)."""
+        h, w = self.shape
+        ij = np.clip(np.round(pts).astype(int), 0, [w - 1, h - 1])
+        return self.image[ij[:, 1], ij[:, 0]].astype(float).mean(axis=0)
+
+    def tissue_colour(self) -> np.ndarray:
+        """A BGR (3,) float of the frame's tissue saturation."""
+        s = self.look.tissue / 255.0  # a red of the tissue's saturation
+        return 160.0 * np.array([1.0 - s, 1.0 - s, 1.0])
 
     def sample(self, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
         """Bilinear samples at (map_x, map_y) (1, N) float32; 0 outside the image."""
@@ -347,10 +483,21 @@ class _Segmented:
         y1 = min(int(math.ceil(float(ys.max()))) + m, h - 1)
         if x1 < x0 or y1 < y0:  # every sample outside the image
             return np.zeros(map_x.shape[1], np.float32)
-        patch = self.detector.segment(self.image[y0:y1 + 1, x0:x1 + 1])
+        patch = self.detector.segment(self.image[y0:y1 + 1, x0:x1 + 1], self.look,
+                                      self.graded)
         # whole pixels off float32 coordinates: exact, so the interpolation is the same
         return cv2.remap(patch, map_x - np.float32(x0), map_y - np.float32(y0),
                          cv2.INTER_LINEAR, borderValue=0.0)[0]
+
+
+@dataclass(frozen=True)
+class Look:
+    """A frame's tissue saturation (HSV, 0-255), and whether it is saturated enough to tell
+    an instrument from it."""
+
+    tissue: float
+    usable: bool
+    below: float  # less saturated than this is not tissue (`MarkerlessSettings.tissue_sigmas`)
 
 
 def _end_ring(model: InstrumentModel, R_end: np.ndarray) -> np.ndarray:
@@ -373,14 +520,14 @@ def _over(point: np.ndarray, blocked, margin_px: float, beyond_mm: float = math.
 
 
 def _nearest_crossing(ts: np.ndarray, v: np.ndarray, k: np.ndarray, target: float,
-                      within: float) -> float | None:
-    """Of the 0.5 crossings between samples ``k`` and ``k + 1`` (each a change of side, so
-    the values differ), the one nearest ``target`` and no further than ``within``; the
-    first of equals. None without one."""
+                      within: float, level: float = 0.5) -> float | None:
+    """Of the crossings of ``level`` between samples ``k`` and ``k + 1`` (each a change of
+    side, so the values differ), the one nearest ``target`` and no further than ``within``;
+    the first of equals. None without one."""
     if not k.size:
         return None
     t0, v0, v1 = ts[k], v[k], v[k + 1]
-    t = t0 + (0.5 - v0) * (ts[k + 1] - t0) / (v1 - v0)
+    t = t0 + (level - v0) * (ts[k + 1] - t0) / (v1 - v0)
     d = np.abs(t - target)
     best = int(np.argmin(d))
     return float(t[best]) if d[best] <= within else None

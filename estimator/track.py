@@ -230,6 +230,16 @@ class Tracker:
                                         converged, time_s, plain=False, uv=uv)
         return estimate
 
+    def _residual_fails(self, q, obs, uv) -> bool:
+        """Whether a used point's residual at the final fit lies beyond the chi-square gate
+        of its own noise and the model's spread (`_explained_by_model`): the points do not
+        fit the model at any pose, and the estimate is not valid (a fit held to the near
+        shaft with a residual of 12 px, one of 156 px, were reported valid before)."""
+        ev = self._eval
+        if not obs or ev is None or ev.q != q or max(ev.e2) <= self._gate_threshold:
+            return False
+        return not self._explained_by_model(q, obs, uv)
+
     def _explained_by_model(self, q, obs, uv) -> bool:
         """Whether every point's residual after the fit lies within what the pixel noise and
         the model's spread together explain (the same chi-square gate): then none is an
@@ -502,6 +512,8 @@ class Tracker:
             reason = EstimateReason.TOO_FEW_POINTS
         elif not converged:
             reason = EstimateReason.NOT_CONVERGED
+        elif self._residual_fails(q, obs, uv):
+            reason = EstimateReason.RESIDUAL
         elif not cov_tip.trace() <= self.settings.max_tip_std_mm**2:
             reason = EstimateReason.UNCERTAIN
         else:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import collections.abc
 import csv
+import dataclasses
 import logging
 import math
 from collections.abc import Iterator
@@ -29,6 +30,7 @@ from estimator import InstrumentModel, Tracker, make_camera, solve_tip
 from estimator.acquire import MISSING, Acquirer
 from estimator.camera import CameraIntrinsics
 from estimator.detect import MarkerDetector
+from estimator.estimate import EstimateReason
 from estimator.markerless import MarkerlessDetector
 from servo.config import Config, format_config
 from servo.errors import InputError  # the image commands' own, re-exported
@@ -333,7 +335,8 @@ class ImagePipeline:
         detections: list[Any] = self.detector.detect(image, predicted)
         self.last_detections = detections
         estimates = []
-        for tracker, det, q in zip(self.trackers, detections, q_encoder, strict=True):
+        for i, (tracker, det, q) in enumerate(zip(self.trackers, detections, q_encoder,
+                                                  strict=True)):
             if self.method == "marker":
                 sigma = np.where(np.isfinite(det.sigma_px), det.sigma_px, 1.0)
                 estimates.append(tracker.update(det.pixels, sigma, q, time_s))
@@ -341,10 +344,20 @@ class ImagePipeline:
                 # with C predicted behind the other instrument, what was measured there may
                 # be that one's silhouette: a carried offset would make such a fit look
                 # certain (over seeds 0-5, tip errors up to 3 mm at a spread below 1 mm)
-                estimates.append(tracker.update(det.pixels, 1.0, q, time_s,
-                                                pixel_cov=det.pixel_cov,
-                                                carry=not det.behind[2]))
+                cold = not tracker.tracking and (q is None or not np.all(np.isfinite(q)))
+                e = tracker.update(det.pixels, 1.0, q, time_s, pixel_cov=det.pixel_cov,
+                                   carry=not det.behind[2])
+                estimates.append(self._no_start(i, e) if cold else e)
         return estimates
+
+    def _no_start(self, i: int, e):
+        """Instrument ``i``'s marker-less estimate of a frame without encoders and without
+        a track: never valid. Without a prediction the silhouette's profiles find some part
+        of it, the near shaft as well as the tip, and a fit that agrees with them may lie
+        10-17 mm off (on another renderer's images, 16 of 45 frames so); the marker-less
+        method starts only from the encoders, and then carries on without them."""
+        self.trackers[i].reset()
+        return dataclasses.replace(e, valid=False, reason=EstimateReason.NO_START)
 
 
 def _bands_of(detector: MarkerDetector):

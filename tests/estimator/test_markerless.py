@@ -1,5 +1,6 @@
 import cv2
 import numpy as np
+import pytest
 
 from estimator import InstrumentModel, make_camera
 from estimator.markerless import MarkerlessDetector, _Segmented
@@ -135,7 +136,9 @@ def test_the_tip_is_sought_where_the_centre_line_was_found_at_b(config):
 
 def test_the_segmentation_around_a_profile_is_the_whole_images(config):
     """`detect` segments only the patches its profiles look at: sampled there, the
-    likelihood is the whole image's, bit for bit, to the image's border and beyond it."""
+    segmentation is the whole image's, to the image's border and beyond it (to rounding:
+    OpenCV's remap may differ in the last bit between its vectorised and scalar paths,
+    which depend on where a sample falls in the array)."""
     detector, model, image, _, _ = _silhouette(config, 1.0)
     rng = np.random.default_rng(3)
     image = np.clip(image.astype(int) + rng.integers(-40, 40, image.shape), 0, 255).astype(
@@ -148,8 +151,9 @@ def test_the_segmentation_around_a_profile_is_the_whole_images(config):
         origin = rng.uniform([-20.0, -20.0], [w + 20.0, h + 20.0])
         angle = rng.uniform(0.0, 2.0 * np.pi)
         direction = np.array([np.cos(angle), np.sin(angle)])
-        np.testing.assert_array_equal(detector._profile(patches, origin, direction, ts),
-                                      detector._profile(whole, origin, direction, ts))
+        np.testing.assert_allclose(detector._profile(patches, origin, direction, ts),
+                                   detector._profile(whole, origin, direction, ts),
+                                   rtol=0, atol=1e-6)
     # a degenerate direction (the tube seen end-on) samples nothing, in both
     for direction in (np.array([np.nan, np.nan]), np.array([np.nan, 1.0])):
         got = detector._profile(patches, np.array([300.0, 200.0]), direction, ts)
@@ -173,8 +177,9 @@ def test_an_instrument_beyond_the_search_is_found_by_the_wider_look_with_both_ed
     mask[:, band] = 1.0
     normal = np.array([1.0, 0.0])
     assert detector._centre_offset(mask, origin, normal, half, st.search_px) is None
-    centre, sigma = detector._centre_offset(mask, origin, normal, half, st.wide_search_px,
-                                            lone_edge=False)
+    centre, sigma, level = detector._centre_offset(mask, origin, normal, half,
+                                                   st.wide_search_px, lone_edge=False)
+    assert level == 0.5  # halfway between the silhouette (1) and the tissue (0)
     assert abs(centre - shift) < 1.0 and sigma == st.sigma_across_px
     merged = mask.copy()
     merged[:, x > origin[0] + shift] = 1.0  # the far edge runs on into something else
@@ -208,8 +213,10 @@ def test_a_tip_predicted_past_the_silhouettes_end_is_found_by_walking_from_b(con
     drawn_c = camera.project(model.centreline(
         Q, np.array([end - 5.0 - (g.distal_length_mm - g.tip_offset_mm)]))[0])[0][0]
     # (the drawn line's round cap reaches a whole radius past its end, a tube's end ring
-    # seen at this angle less: the walk's end lies some 3 px further than the model's)
-    assert np.linalg.norm(found.pixels[2] - drawn_c) < 4.0
+    # seen at this angle less: the walk's end lies some 3 px further than the model's; the
+    # sharp segmentation's edge, three tissue spreads below the tissue's saturation, lies
+    # nearer the tissue than halfway, some 0.4 px more)
+    assert np.linalg.norm(found.pixels[2] - drawn_c) < 4.5
     assert np.linalg.norm(found.pixels[2] - predicted[2]) > 20.0
     # another instrument predicted across the distal part, between B and the end
     middle = 0.5 * (predicted[1] + end_uv)
@@ -217,3 +224,54 @@ def test_a_tip_predicted_past_the_silhouettes_end_is_found_by_walking_from_b(con
     blocked = [(line, np.full(9, 3.0), np.full(9, 10.0))]
     crossed = detector._instrument(mask, model, Q, blocked)
     assert not crossed.tip_end and not np.isfinite(crossed.pixels[2, 0])
+
+
+def _tinted(tissue_bgr, metal_bgr, share):
+    """A colour ``share`` of the way from the tissue's chromaticity to the metal's, at the
+    metal's brightness: metal in the shade, lit by the tissue around it."""
+    t = np.log1p(np.asarray(tissue_bgr, float))
+    m = np.log1p(np.asarray(metal_bgr, float))
+    c = m + (1.0 - share) * ((t - t[1]) - (m - m[1]))  # the chromaticity moved, G kept
+    return tuple(int(x) for x in np.clip(np.expm1(c), 0, 255))
+
+
+@pytest.mark.parametrize("tissue", [(40, 40, 200), (60, 90, 170), (90, 70, 150)])
+def test_a_shaded_tinted_tip_on_another_palette_is_found(config, tissue):
+    """The distal part drawn dark and tinted 55 % of the way toward the tissue's colour (as
+    another renderer's metal in the shade is), on tissues of other palettes, with noise: the
+    profiles take their own level and find all three points and the tip's end."""
+    camera = make_camera(config.camera)
+    model = InstrumentModel(config.instruments[0])
+    detector = MarkerlessDetector(camera, [model])
+    s = np.linspace(0.0, model.total_length_mm(Q) - 1.0, 300)
+    uv, ok = camera.project(model.centreline(Q, s)[0])
+    half = detector._radius_px(model.points(Q), 0.5 * model.geometry.diameter_mm)
+    image = np.zeros((camera.height_px, camera.width_px, 3), np.uint8)
+    image[:] = tissue
+    pts = np.round(uv[ok] * 16).astype(np.int32).reshape(-1, 1, 2)
+    width = int(round(2 * half[2]))
+    cv2.polylines(image, [pts], False, (170, 170, 170), width, cv2.LINE_AA, 4)
+    distal = s > float(Q[0]) + 0.3 * model.geometry.bending_length_mm
+    cv2.polylines(image, [pts[distal[ok]]], False, _tinted(tissue, (70, 70, 70), 0.45), width,
+                  cv2.LINE_AA, 4)
+    rng = np.random.default_rng(5)
+    image = np.clip(image + rng.normal(0, 4, image.shape), 0, 255).astype(np.uint8)
+    (found,) = detector.detect(image, [Q])
+    assert np.all(np.isfinite(found.pixels)) and found.tip_end
+    predicted = camera.project(model.points(Q))[0]
+    assert np.linalg.norm(found.pixels[:2] - predicted[:2], axis=1).max() < 80  # along: free
+    # across the instrument, each point lies on the drawn centre line
+    for m in range(3):
+        d = np.min(np.linalg.norm(uv[ok] - found.pixels[m], axis=1))
+        assert d < 1.5
+
+
+@pytest.mark.parametrize("fill", [0, 255])
+def test_a_black_or_saturated_frame_finds_nothing(config, fill):
+    camera = make_camera(config.camera)
+    model = InstrumentModel(config.instruments[0])
+    detector = MarkerlessDetector(camera, [model])
+    image = np.full((camera.height_px, camera.width_px, 3), fill, np.uint8)
+    assert not detector.look(image).usable
+    (found,) = detector.detect(image, [Q])
+    assert np.isnan(found.pixels).all() and not found.tip_end

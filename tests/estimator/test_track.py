@@ -468,3 +468,16 @@ def test_a_loose_point_does_not_outvote_a_tight_one(model, fisheye):
     est = Tracker(model, fisheye).update(uv, np.array([6.0, 0.5, 0.5]), None)
     assert est.points_used in ("ABC", "BC")
     assert np.linalg.norm(est.p_cam_tip - model.tip(q)) < 0.5
+
+
+@pytest.mark.parametrize("shifts", [[(20, 0), (0, 0), (-20, 0)], [(0, 30), (30, 0), (0, -30)]])
+def test_points_no_pose_explains_are_never_a_valid_estimate(model, fisheye, shifts):
+    # two of three points off in contradictory directions: dropping one leaves the other
+    # two still beyond the residual test, with or without the encoders; reported as such
+    q = np.array([12.0, 0.7, 0.9])
+    uv = _frame(model, fisheye, q) + np.array(shifts, float)
+    for q_enc in (None, q):
+        est = Tracker(model, fisheye).update(uv, 0.5, q_enc)
+        assert not est.valid and est.reason is EstimateReason.RESIDUAL
+    # the same frame unshifted is valid
+    assert Tracker(model, fisheye).update(_frame(model, fisheye, q), 0.5, None).valid

@@ -319,3 +319,21 @@ def test_estimate_from_images_alone(tmp_path, capsys):
     assert main(["estimate", "--input", str(out), "--no-encoders", "--encoders",
                  str(out / "encoders.csv"), "--out", str(est)]) == 2
     assert "exclude each other" in capsys.readouterr().err
+
+
+def test_markerless_from_images_alone_is_never_valid(tmp_path):
+    # without a prediction the silhouette's profiles find some part of it (the near
+    # shaft as well as the tip): the marker-less method starts only from the encoders
+    out = tmp_path / "seq"
+    assert main(["render", "--out", str(out), "--frames", "4", "--seed", "1",
+                 "--no-markers"]) == 0
+    est = tmp_path / "est.csv"
+    assert main(["estimate", "--input", str(out), "--method", "markerless", "--no-encoders",
+                 "--out", str(est)]) == 0
+    with open(est) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 8 and not any(r["valid"] == "1" for r in rows)
+    assert main(["estimate", "--input", str(out), "--method", "markerless",
+                 "--out", str(est)]) == 0  # with the encoders beside the images
+    with open(est) as f:
+        assert sum(r["valid"] == "1" for r in csv.DictReader(f)) >= 4
