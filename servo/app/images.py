@@ -38,7 +38,7 @@ from servo.errors import InputError  # the image commands' own, re-exported
 ESTIMATE_COLUMNS = ("frame", "time_s", "instrument", "valid", "q1_mm", "q2_rad", "q3_rad",
                     "tip_x_mm", "tip_y_mm", "tip_z_mm", "tip_std_x_mm", "tip_std_y_mm",
                     "tip_std_z_mm", "residual_px", "markers_used", "tip_cov_xy_mm2",
-                    "tip_cov_xz_mm2", "tip_cov_yz_mm2")
+                    "tip_cov_xz_mm2", "tip_cov_yz_mm2", "reason")
 METHODS = ("marker", "markerless")
 # frames in a row without a valid estimate after which an instrument without encoders is
 # looked for again from the frame alone
@@ -398,14 +398,15 @@ def estimate(config: Config, source: Path, method: str, out: Path, encoders: Pat
                     "frame %d: %s; written as invalid", k, image)
                 for n in names:
                     rows.writerow([k, f"{t:.6f}", n, 0] + ["nan"] * 10 + [""]
-                                  + ["nan"] * 3)
+                                  + ["nan"] * 3 + [f"frame not read: {image}"])
                 continue
             estimates = pipeline.step(image, q_enc, t)
             for n, e in zip(names, estimates, strict=True):
                 std = e.tip_std_mm
                 rows.writerow([k, f"{t:.6f}", n, int(e.valid), *_fmt(e.q), *_fmt(e.p_cam_tip),
                                *_fmt(std), f"{e.residual_px:.4f}", e.points_used,
-                               *(f"{v:.6g}" for v in e.cov_tip[[0, 0, 1], [1, 2, 2]])])
+                               *(f"{v:.6g}" for v in e.cov_tip[[0, 0, 1], [1, 2, 2]]),
+                               e.reason.value])
             if writer is not None:
                 writer.write(annotate(image, pipeline, estimates))
             if progress:

@@ -70,6 +70,29 @@ def test_a_frame_that_cannot_be_read_becomes_an_invalid_row(tmp_path, capsys):
         rows = list(csv.DictReader(f))
     assert [r["valid"] for r in rows if r["frame"] in ("1", "2")] == ["0"] * 4
     assert len(rows) == 8
+    assert all(r["reason"].startswith("frame not read") for r in rows
+               if r["frame"] in ("1", "2"))
+
+
+@pytest.mark.parametrize("method", ["marker", "markerless"])
+def test_frames_without_an_instrument_are_invalid_rows_with_their_reason(tmp_path, method):
+    # all black, saturated white, plain tissue, a grey "instrument" filling the view: each
+    # an invalid row that says why, never an exception, never a confident estimate
+    out = tmp_path / "seq"
+    assert main(["render", "--out", str(out), "--frames", "4", "--seed", "1"]
+                + (["--no-markers"] if method == "markerless" else [])) == 0
+    frames = sorted((out / "frames").glob("*.png"))
+    tissue = np.zeros((576, 720, 3), np.uint8)
+    tissue[:] = (60, 70, 170)
+    for f, image in zip(frames, [np.zeros_like(tissue), np.full_like(tissue, 255), tissue,
+                                 np.full_like(tissue, 150)], strict=True):
+        cv2.imwrite(str(f), image)
+    est = tmp_path / "est.csv"
+    assert main(["estimate", "--input", str(out), "--method", method, "--out", str(est)]) == 0
+    with open(est) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 8 and not any(r["valid"] == "1" for r in rows)
+    assert all(r["reason"] and r["reason"] != "ok" for r in rows)
 
 
 def test_image_benchmark_figures(config):
