@@ -16,9 +16,12 @@ view is mostly tissue, whatever its palette; `Look`). Two segmentations are meas
   colours as a blurred edge mixes them; nothing is found where the two differ by too
   little.
 
-Each measurement is taken on the sharp mask, and on the graded one where the sharp one
-finds nothing. A pixel too dark for its saturation to mean anything counts as tissue; a
-frame whose tissue is hardly saturated (grey, black, white) finds nothing. Each profile is
+Each profile across the instrument is taken on the sharp mask, and on the graded one where
+the sharp one finds nothing; the tip's end the other way round (it is the darkest, most
+tinted part, where the sharp mask's cut lies furthest from the edge: on another renderer's
+images, within 2 sigma in y 70 % of the time taken on the sharp mask, 98 % on the
+graded). A pixel too dark for its saturation to mean anything counts as tissue; a frame
+whose tissue is hardly saturated (grey, black, white) finds nothing. Each profile is
 the mean of three parallel lines, 2 px apart. Around the projections predicted from the
 tracker, three feature points are then measured on the silhouette, each with the pixel
 covariance of what it really pins down:
@@ -248,7 +251,11 @@ class MarkerlessDetector:
             point = origin + across * n[m]
             along_sigma = st.sigma_along_px
             if m == 2:
-                shift = self._tip_shift(mask, model, q, t[m], half[m], found.level, blocked)
+                for end_mask in masks[::-1]:  # the end where the graded mask sees it
+                    shift = self._tip_shift(end_mask, model, q, t[m], half[m], found.level,
+                                            blocked)
+                    if shift is not None:
+                        break
                 if shift is not None:
                     point = point + shift * t[m]
                     along_sigma = st.sigma_tip_px
