@@ -6,10 +6,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+from . import sym3
 from .camera import MIN_DEPTH_MM
 from .model import InstrumentModel
 
-__all__ = ["Evaluation", "Prior", "Vec3", "evaluate"]
+__all__ = ["Evaluation", "Prior", "Vec3", "evaluate", "free_joints"]
 
 Vec3 = tuple[float, float, float]
 
@@ -90,3 +91,24 @@ def evaluate(model: InstrumentModel, q, prior: Prior | None, obs,
         g0, g1, g2 = g0 - f0, g1 - f1, g2 - f2
     return Evaluation(cost, (a00, a01, a02, a11, a12, a22), (g0, g1, g2), e2, Hs, rs,
                        columns, points, q)
+
+
+def free_joints(q, A, g, lo, hi):
+    """The normal equations with every joint that sits on a limit and is pushed beyond
+    it held fixed (active set): at such a joint the optimum is the limit itself, and a
+    projected step there only stalls."""
+    step = sym3.solve_damped(A, g, 0.0)
+    active = [j for j in range(3)
+              if (q[j] <= lo[j] and step[j] < 0.0)
+              or (q[j] >= hi[j] and step[j] > 0.0)]
+    if not active:
+        return A, g
+    a = [[A[0], A[1], A[2]], [A[1], A[3], A[4]], [A[2], A[4], A[5]]]
+    g = list(g)
+    for j in active:
+        scale = a[j][j] if a[j][j] > 0 else 1.0
+        for k in range(3):
+            a[j][k] = a[k][j] = 0.0
+        a[j][j] = scale
+        g[j] = 0.0
+    return (a[0][0], a[0][1], a[0][2], a[1][1], a[1][2], a[2][2]), tuple(g)

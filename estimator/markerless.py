@@ -61,8 +61,9 @@ import numpy as np
 
 from .camera import CameraModel
 from .model import InstrumentModel
+from .segment import Look, Segmented, measure_look, nearest_crossing, segment
 
-__all__ = ["Look", "MarkerlessDetection", "MarkerlessDetector", "MarkerlessSettings"]
+__all__ = ["MarkerlessDetection", "MarkerlessDetector", "MarkerlessSettings"]
 
 
 @dataclass(frozen=True)
@@ -127,45 +128,21 @@ class MarkerlessDetector:
         self.settings = settings
 
     def look(self, image: np.ndarray) -> Look:
-        """The frame's tissue saturation (module's note)."""
-        s = self.settings
-        k = max(int(s.look_stride_px), 1)
-        sample = image[k // 2::k, k // 2::k]
-        hsv = cv2.cvtColor(np.ascontiguousarray(sample), cv2.COLOR_BGR2HSV).reshape(-1, 3)
-        bright = hsv[:, 2] >= s.value_min
-        if not bright.any():
-            return Look(0.0, False, 0.0)
-        sat = hsv[bright, 1].astype(np.float32)
-        tissue = float(np.median(sat))
-        # (a tissue of one colour has no spread to measure: 5 % of its saturation, at least)
-        spread = max(1.4826 * float(np.median(np.abs(sat - tissue))), 0.05 * tissue)
-        return Look(tissue, tissue >= s.min_saturation,
-                    max(tissue - s.tissue_sigmas * spread, 0.0))
+        """The frame's tissue saturation (`segment.measure_look`)."""
+        return measure_look(image, self.settings)
 
     def segment(self, image: np.ndarray, look: Look | None = None,
                 graded: bool = False) -> np.ndarray:
-        """How instrument-like each pixel is, in [0, 1] (H, W) float32 (module's note):
-        sharp (1 where less than half as saturated as the tissue), or ``graded``
-        (1 - saturation over the tissue's); ``look``: the whole frame's (`look`), by default
-        this image's own."""
-        look = look or self.look(image)
-        if not look.usable:
-            return np.zeros(image.shape[:2], np.float32)
-        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
-        saturation = hsv[..., 1].astype(np.float32) * np.float32(1.0 / look.tissue)
-        if graded:
-            v = 1.0 - saturation
-            np.clip(v, 0.0, 1.0, out=v)
-        else:
-            v = (hsv[..., 1] < look.below).astype(np.float32)
-        v[hsv[..., 2] < self.settings.value_min] = 0.0
-        return cv2.GaussianBlur(v, (3, 3), 0.8)
+        """How instrument-like each pixel is (`segment.segment`); ``look``: the whole
+        frame's, by default this image's own."""
+        return segment(image, look or self.look(image), graded, self.settings.value_min)
 
     def detect(self, image: np.ndarray, q_predicted: list[np.ndarray]) -> list[MarkerlessDetection]:
         # the segmentations where the profiles look, no more: the sharp one first, the
         # graded one where it finds nothing (module's note)
-        sharp = _Segmented(self, image, graded=False)
-        masks = (sharp, _Segmented(self, image, graded=True, look=sharp.look))
+        sharp = Segmented(image, self.settings, graded=False)
+        masks = (sharp, Segmented(image, self.settings, graded=True,
+                                   look=sharp.look))
         others = [self._footprint(m, q) for m, q in zip(self.models, q_predicted, strict=True)]
         out = []
         for i, (model, q) in enumerate(zip(self.models, q_predicted, strict=True)):
@@ -274,7 +251,7 @@ class MarkerlessDetector:
         pts = np.concatenate([line - side, line, line + side])
         map_x = pts[:, 0].astype(np.float32).reshape(1, -1)
         map_y = pts[:, 1].astype(np.float32).reshape(1, -1)
-        if isinstance(mask, _Segmented):
+        if isinstance(mask, Segmented):
             v = mask.sample(map_x, map_y)
         else:
             v = cv2.remap(mask, map_x, map_y, cv2.INTER_LINEAR, borderValue=0.0)[0]
@@ -295,7 +272,7 @@ class MarkerlessDetector:
         them, so that the crossing lies where the edge does however the two differ in
         brightness; None when they differ by less than ``min_contrast``. A binary mask's
         level is 0.5, wherever its edge."""
-        if not isinstance(mask, _Segmented) or not mask.graded:
+        if not isinstance(mask, Segmented) or not mask.graded:
             return 0.5
         finite = np.isfinite(v)
         if not finite.any():
@@ -312,7 +289,7 @@ class MarkerlessDetector:
         inside = mask.colour(pts[finite & (v >= high)])
         outside = mask.colour(pts[low_at]) if low_at is not None else mask.tissue_colour()
         mixed = np.round(0.5 * (inside + outside)).astype(np.uint8).reshape(1, 1, 3)
-        return float(self.segment(mixed, mask.look, graded=True)[0, 0])
+        return float(segment(mixed, mask.look, True, self.settings.value_min)[0, 0])
 
     def _centre_offset(self, mask, origin, normal, half_px, search_px: float,
                        lone_edge: bool = True) -> _Centre | None:
@@ -337,7 +314,7 @@ class MarkerlessDetector:
         for side in (-1.0, 1.0):
             # inside to outside, walking outward: toward -t on the low side, +t on the high
             inward = (b > level) & (a <= level) if side < 0 else (a > level) & (b <= level)
-            edges.append(_nearest_crossing(ts, v, np.flatnonzero(inward), side * half_px,
+            edges.append(nearest_crossing(ts, v, np.flatnonzero(inward), side * half_px,
                                            search_px, level))
         lo, hi = edges
         if lo is not None and hi is not None:
@@ -435,7 +412,7 @@ class MarkerlessDetector:
         behind = np.concatenate([[0], np.cumsum(inside)])  # inside samples before each
         k = np.arange(run, len(ts))
         ends = k[outside[run:] & (behind[k] - behind[k - run] == run)]
-        best = _nearest_crossing(ts, v, ends - 1, predicted, math.inf, level)
+        best = nearest_crossing(ts, v, ends - 1, predicted, math.inf, level)
         if best is None:
             return None
         if _over(uv_end[0] + best * t_img, blocked, st.end_margin_px):
@@ -447,64 +424,6 @@ class _Centre(NamedTuple):
     offset: float  # px along the normal
     sigma: float  # px
     level: float  # the profile's (`MarkerlessDetector._level`)
-
-
-class _Segmented:
-    """``MarkerlessDetector.segment`` of an image, computed only around the samples a
-    profile asks for: the few profiles of a frame look at a small part of it. Each patch
-    reaches 2 px beyond its samples (the bilinear step needs 1, the 3x3 blur 1 more), so
-    what is sampled is what the whole image's segmentation gives, bit for bit."""
-
-    MARGIN_PX = 2
-
-    def __init__(self, detector: MarkerlessDetector, image: np.ndarray,
-                 graded: bool = False, look: Look | None = None) -> None:
-        self.detector = detector
-        self.image = image
-        self.shape = image.shape[:2]
-        self.graded = graded
-        self.look = look or detector.look(image)  # the whole frame's
-
-    def colour(self, pts: np.ndarray) -> np.ndarray:
-        """The mean BGR (3,) float of the image at the pixels nearest ``pts`` (N, 2)."""
-        h, w = self.shape
-        ij = np.clip(np.round(pts).astype(int), 0, [w - 1, h - 1])
-        return self.image[ij[:, 1], ij[:, 0]].astype(float).mean(axis=0)
-
-    def tissue_colour(self) -> np.ndarray:
-        """A BGR (3,) float of the frame's tissue saturation."""
-        s = self.look.tissue / 255.0  # a red of the tissue's saturation
-        return 160.0 * np.array([1.0 - s, 1.0 - s, 1.0])
-
-    def sample(self, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
-        """Bilinear samples at (map_x, map_y) (1, N) float32; 0 outside the image."""
-        h, w = self.shape
-        m = self.MARGIN_PX
-        finite = np.isfinite(map_x) & np.isfinite(map_y)  # a NaN sample gives 0, as remap's
-        if not finite.any():
-            return np.zeros(map_x.shape[1], np.float32)
-        xs, ys = map_x[finite], map_y[finite]
-        x0 = max(int(math.floor(float(xs.min()))) - m, 0)
-        y0 = max(int(math.floor(float(ys.min()))) - m, 0)
-        x1 = min(int(math.ceil(float(xs.max()))) + m, w - 1)
-        y1 = min(int(math.ceil(float(ys.max()))) + m, h - 1)
-        if x1 < x0 or y1 < y0:  # every sample outside the image
-            return np.zeros(map_x.shape[1], np.float32)
-        patch = self.detector.segment(self.image[y0:y1 + 1, x0:x1 + 1], self.look,
-                                      self.graded)
-        # whole pixels off float32 coordinates: exact, so the interpolation is the same
-        return cv2.remap(patch, map_x - np.float32(x0), map_y - np.float32(y0),
-                         cv2.INTER_LINEAR, borderValue=0.0)[0]
-
-
-@dataclass(frozen=True)
-class Look:
-    """A frame's tissue saturation (HSV, 0-255), and whether it is saturated enough to tell
-    an instrument from it."""
-
-    tissue: float
-    usable: bool
-    below: float  # less saturated than this is not tissue (`MarkerlessSettings.tissue_sigmas`)
 
 
 def _end_ring(model: InstrumentModel, R_end: np.ndarray) -> np.ndarray:
@@ -524,17 +443,3 @@ def _over(point: np.ndarray, blocked, margin_px: float, beyond_mm: float = math.
                                 & (distance < beyond_mm)):
             return True
     return False
-
-
-def _nearest_crossing(ts: np.ndarray, v: np.ndarray, k: np.ndarray, target: float,
-                      within: float, level: float = 0.5) -> float | None:
-    """Of the crossings of ``level`` between samples ``k`` and ``k + 1`` (each a change of
-    side, so the values differ), the one nearest ``target`` and no further than ``within``;
-    the first of equals. None without one."""
-    if not k.size:
-        return None
-    t0, v0, v1 = ts[k], v[k], v[k + 1]
-    t = t0 + (level - v0) * (ts[k + 1] - t0) / (v1 - v0)
-    d = np.abs(t - target)
-    best = int(np.argmin(d))
-    return float(t[best]) if d[best] <= within else None

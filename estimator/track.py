@@ -23,9 +23,11 @@ from .estimate import (
     agrees,
     chi2_2dof_threshold,
 )
-from .fit import Evaluation, Prior, evaluate
+from .fit import Evaluation, Prior, evaluate, free_joints
 from .model import InstrumentModel
 from .modelerror import model_covariance, residual_spread
+from .motion import ConstantVelocity
+from .observe import observations
 
 __all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "Tracker", "TrackerSettings",
            "chi2_2dof_threshold"]
@@ -65,16 +67,15 @@ class Tracker:
         # per-frame buffers
         self._eval: Evaluation | None = None  # the fit's last evaluation
         self._obs_in_front: list[tuple] = []
-        # each point's whitening of a pixel displacement, as `_observations` made it
+        # each point's whitening of a pixel displacement, as `observe.observations` made it
         self._pixel_whitening: list[tuple] = [(0.0,) * 4] * 3
         self._model_cov: tuple | None = None  # (points used, q, the model's tip covariance)
         self._last_q: tuple[float, float, float] | None = None
         self._last_q_encoder: tuple[float, float, float] | None = None
         self._offset: _Offset | None = None  # the last valid plain fit's
-        # without encoders, the constant-velocity state (time, x (6,), P (6, 6)) of the last
-        # estimates, and this frame's prediction (x, P, its joints' information)
-        self._motion: tuple[float, np.ndarray, np.ndarray] | None = None
-        self._motion_predicted: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # without encoders, the prior from the last estimates (`motion`)
+        self._motion = ConstantVelocity(settings.motion_acceleration, settings.motion_speed,
+                                        self._clip)
         self._prior_cov0 = np.diag(self._prior_var_t)
         p0, p1, p2 = self._prior_info_t
         self._diag_info = (p0, 0.0, 0.0, p1, 0.0, p2)  # the plain prior's, as ``Prior``
@@ -93,7 +94,7 @@ class Tracker:
         self._last_q = None
         self._last_q_encoder = None
         self._offset = None
-        self._motion = None
+        self._motion.reset()
 
     @property
     def tracking(self) -> bool:
@@ -106,57 +107,7 @@ class Tracker:
         self._last_q = self._clip(tuple(float(x) for x in q))
         self._last_q_encoder = None
         self._offset = None
-        self._motion = None
-
-    def _motion_prior(self, time_s: float) -> Prior | None:
-        """Without encoders: the joints predicted from the last estimates (without encoders
-        too) by a constant-velocity model whose acceleration is
-        `TrackerSettings.motion_acceleration` (one sigma, white), as the frame's prior; None
-        without a last estimate, or when the time is unknown or runs back. The prediction is
-        kept for `_motion_update`."""
-        self._motion_predicted = None
-        last, accel = self._motion, self.settings.motion_acceleration
-        if last is None or not all(a > 0 for a in accel):
-            return None
-        t0, x, P = last
-        dt = time_s - t0
-        if not (math.isfinite(dt) and dt >= 0.0):
-            return None
-        F = np.eye(6)
-        F[:3, 3:] = dt * np.eye(3)
-        a2 = np.square(accel)
-        Q = np.zeros((6, 6))
-        Q[:3, :3] = np.diag(a2 * dt ** 4 / 4)
-        Q[:3, 3:] = Q[3:, :3] = np.diag(a2 * dt ** 3 / 2)
-        Q[3:, 3:] = np.diag(a2 * dt ** 2)
-        x_pred = F @ x
-        x_pred[:3] = self._clip(x_pred[:3])
-        P_pred = F @ P @ F.T + Q
-        try:
-            info = np.linalg.inv(P_pred[:3, :3])
-        except np.linalg.LinAlgError:
-            return None
-        self._motion_predicted = (x_pred, P_pred, info)
-        return Prior(tuple(x_pred[:3].tolist()), (info[0, 0], info[0, 1], info[0, 2],
-                                                   info[1, 1], info[1, 2], info[2, 2]))
-
-    def _motion_update(self, time_s: float, q: tuple, cov_q: np.ndarray) -> None:
-        """The constant-velocity state after a fit without encoders: the fit is the
-        Kalman update of the joints (its prior was the prediction), the velocities follow
-        through their correlation with the joints. The first fit starts at rest, its
-        velocities at the speed limits' spread."""
-        pred = self._motion_predicted
-        if pred is None or not math.isfinite(time_s):
-            P = np.zeros((6, 6))
-            P[:3, :3] = cov_q
-            P[3:, 3:] = np.diag(np.square(self.settings.motion_speed))
-            self._motion = (time_s, np.concatenate([q, np.zeros(3)]), P)
-            return
-        x_pred, P_pred, info = pred
-        M = P_pred[:, :3] @ info
-        x = x_pred + M @ (np.asarray(q) - x_pred[:3])
-        P = P_pred - M @ (P_pred[:3, :3] - cov_q) @ M.T
-        self._motion = (time_s, x, 0.5 * (P + P.T))
+        self._motion.reset()
 
     def last_whitened_residuals(self) -> list[float]:
         """Each used point's squared residual in its own sigmas at the last fit (empty
@@ -196,9 +147,10 @@ class Tracker:
             # a broken encoder reading must not steer the estimate: no prior then
             q_enc = q_enc if all(map(math.isfinite, q_enc)) else None
         prior = Prior(q_enc, self._diag_info) if q_enc is not None else \
-            self._motion_prior(time_s)
+            self._motion.prior(time_s)
         status = [PointStatus.USED] * 3
-        obs = self._observations(uv, sigma, status, None if pixel_cov is None else cov)
+        obs = observations(self.camera, uv, sigma, status, self._pixel_whitening,
+                           None if pixel_cov is None else cov)
         q = self._initial_q(q_enc)
         if q_enc is not None and obs:
             # the gate stays on the encoders and the plain spread: a carried offset is no
@@ -315,36 +267,6 @@ class Tracker:
         J = np.array(ev.columns[2]).T  # dC/dq
         return float(np.trace(J @ cov_q @ J.T))
 
-    def _observations(self, uv, sigma, status, cov=None) -> list[tuple]:
-        """Usable points as ``(index, nx, ny, w00, w01, w10, w11)``: normalised coordinates
-        and the whitening ``W = D / sigma`` (D = d uv / d n there), or ``W = L^-1 D`` with
-        ``L L^T`` the pixel covariance."""
-        obs = []
-        whitening = self._pixel_whitening
-        for i, ((u, v), s) in enumerate(zip(uv, sigma, strict=True)):
-            if not (math.isfinite(u) and math.isfinite(v) and math.isfinite(s) and s > 0):
-                status[i] = PointStatus.NOT_FINITE
-                continue
-            point = self.camera.undistort_point(u, v)
-            if point is None:
-                status[i] = PointStatus.OUT_OF_DOMAIN
-                continue
-            x, y, d00, d01, d10, d11 = point
-            if cov is None:
-                obs.append((i, x, y, d00 / s, d01 / s, d10 / s, d11 / s))
-                whitening[i] = (1.0 / s, 0.0, 0.0, 1.0 / s)
-                continue
-            a, b, c = cov[i, 0, 0], cov[i, 0, 1], cov[i, 1, 1]
-            l11 = math.sqrt(a)
-            l21 = b / l11
-            l22 = math.sqrt(max(c - l21 * l21, 1e-12))
-            # inverse of the Cholesky factor [[l11, 0], [l21, l22]], applied to D
-            i00, i10, i11 = 1.0 / l11, -l21 / (l11 * l22), 1.0 / l22
-            obs.append((i, x, y, i00 * d00, i00 * d01, i10 * d00 + i11 * d10,
-                        i10 * d01 + i11 * d11))
-            whitening[i] = (i00, 0.0, i10, i11)
-        return obs
-
     def _initial_q(self, q_enc) -> tuple[float, float, float]:
         last, last_enc = self._last_q, self._last_q_encoder
         if last is not None:
@@ -378,7 +300,7 @@ class Tracker:
         tol = self.settings.step_tolerance
         for it in range(1, self.settings.max_iterations + 1):
             cost = ev.cost
-            A, g = self._free(q, ev.A, ev.g)
+            A, g = free_joints(q, ev.A, ev.g, self._lo_t, self._hi_t)
             step = sym3.solve_damped(A, g, mu)
             q_new = self._clip((q[0] + step[0], q[1] + step[1], q[2] + step[2]))
             # converged when the step that is left (inside the limits) is negligible
@@ -395,28 +317,8 @@ class Tracker:
                 if mu > 1e8:  # no descent left: converged if the gradient is negligible
                     break
         self._eval = ev
-        A, g = self._free(q, ev.A, ev.g)
+        A, g = free_joints(q, ev.A, ev.g, self._lo_t, self._hi_t)
         return q, self.settings.max_iterations, sym3.newton_decrement(A, g) < 1e-6
-
-    def _free(self, q, A, g):
-        """The normal equations with every joint that sits on a limit and is pushed beyond
-        it held fixed (active set): at such a joint the optimum is the limit itself, and a
-        projected step there only stalls."""
-        step = sym3.solve_damped(A, g, 0.0)
-        active = [j for j in range(3)
-                  if (q[j] <= self._lo_t[j] and step[j] < 0.0)
-                  or (q[j] >= self._hi_t[j] and step[j] > 0.0)]
-        if not active:
-            return A, g
-        a = [[A[0], A[1], A[2]], [A[1], A[3], A[4]], [A[2], A[4], A[5]]]
-        g = list(g)
-        for j in active:
-            scale = a[j][j] if a[j][j] > 0 else 1.0
-            for k in range(3):
-                a[j][k] = a[k][j] = 0.0
-            a[j][j] = scale
-            g[j] = 0.0
-        return (a[0][0], a[0][1], a[0][2], a[1][1], a[1][2], a[2][2]), tuple(g)
 
     def _retry_without_behind(self, q, prior, obs, status):
         kinematics = self.model.kinematics(q[0], q[1], q[2])
@@ -527,11 +429,11 @@ class Tracker:
             # (which stay the prior either way)
             self._last_q = tuple(q)
             self._last_q_encoder = q_enc
-            # without encoders, the next frame's prior (`_motion_prior`)
+            # without encoders, the next frame's prior (`motion`)
             if q_enc is None:
-                self._motion_update(time_s, q, cov_q)
+                self._motion.update(time_s, q, cov_q)
             else:
-                self._motion = None
+                self._motion.reset()
         estimate = PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=np.array(points[2]),
                                 cov_tip=cov_tip, residual_px=residual, point_status=tuple(status),
                                 valid=valid, reason=reason, iterations=iterations,

@@ -60,6 +60,12 @@ class RenderSettings:
     facets: int = 20
     ring_spacing_mm: float = 0.6
     markers: bool = True
+    # the tissue: its BGR albedo, the strength of its texture, its vessels and wet glints
+    tissue_bgr: tuple[float, float, float] = (0.36, 0.42, 0.86)
+    texture: float = 1.0
+    vessels: int = 18
+    glints: int = 10
+    jpeg_quality: int = 0  # each frame JPEG-compressed at this quality (1-100); 0: not
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,11 +127,11 @@ class EndoscopeRenderer:
         irradiance = s.tissue_gain * s.exposure * (s.light_reference_mm / depth) ** 2 \
             * cos_field
         texture = 0.5 * self._smooth_noise(rng, 40) + 0.25 * self._smooth_noise(rng, 10)
-        base = np.array([0.36, 0.42, 0.86])  # BGR albedo, pink-red mucosa
-        albedo = base[None, None, :] * (1.0 + 0.12 * texture[..., None])
+        base = np.array(s.tissue_bgr)  # BGR albedo, by default pink-red mucosa
+        albedo = base[None, None, :] * (1.0 + 0.12 * s.texture * texture[..., None])
         albedo[..., 1] *= 1.0 + 0.08 * self._smooth_noise(rng, 25)
         vessels = np.zeros((h, w), np.float32)
-        for _ in range(18):
+        for _ in range(s.vessels):
             point = rng.uniform([0, 0], [w, h])
             heading = rng.uniform(0, 2 * np.pi)
             pts = []
@@ -140,7 +146,7 @@ class EndoscopeRenderer:
             vessels[..., None]
         image = albedo * irradiance[..., None]  # linear radiance
         glints = np.zeros((h, w), np.float32)
-        for _ in range(10):  # wet mucosa: small specular glints
+        for _ in range(s.glints):  # wet mucosa: small specular glints
             c = rng.uniform([0, 0], [w, h]).astype(int)
             cv2.ellipse(glints, tuple(int(v) for v in c), (int(rng.integers(2, 7)),
                         int(rng.integers(1, 4))), float(rng.uniform(0, 180)), 0, 360, 1.0, -1)
@@ -222,6 +228,10 @@ class EndoscopeRenderer:
         truths = [self._truth(shape, q, k, part, label if visibility else None)
                   for k, (shape, q, part) in enumerate(zip(self.shapes, qs, parts, strict=True))]
         self._post(frame, parts, truths, index)
+        if self.settings.jpeg_quality:  # the stream's compression
+            ok, data = cv2.imencode(".jpg", frame,
+                                    [cv2.IMWRITE_JPEG_QUALITY, self.settings.jpeg_quality])
+            frame = cv2.imdecode(data, cv2.IMREAD_COLOR) if ok else frame
         return frame, truths
 
     def _truth(self, shape, q, k, part, label) -> InstrumentTruth:

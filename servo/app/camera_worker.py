@@ -141,7 +141,8 @@ def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, st
 
     from drivers.camera import CameraError, open_camera
 
-    from .images import ImagePipeline, annotate
+    from .annotate import annotate
+    from .images import ImagePipeline
 
     names = [g.name for g in config.instruments]
     ring = PriorRing(len(names), ring_name)

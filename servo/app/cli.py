@@ -135,6 +135,8 @@ def _main(args) -> int:
                 return _fail(problem)
         if args.command == "calibrate" or args.command == "render" and args.what != "sequence":
             return _calibrate(args)
+        if args.command == "bench" and args.looks is not None and args.what != "images":
+            return _fail(f"--looks applies to bench images, not to bench {args.what}")
         if args.command == "bench" and args.frames is not None and \
                 args.what not in ("estimator", "images"):
             return _fail(f"--frames applies to bench estimator and bench images, not to "
@@ -271,7 +273,10 @@ def _bench(args, config) -> int:
         if frames < bench_images.FRAMES:
             return _fail(f"--frames must be >= {bench_images.FRAMES}: the benchmark's "
                          "sequences are at least that long")
-        return bench_images.main(config, args.json, args.seed, frames)
+        looks = bench_images.LOOKS if args.looks is None else args.looks
+        if looks < 0:
+            return _fail("--looks must be >= 0")
+        return bench_images.main(config, args.json, args.seed, frames, looks)
     from servo.bench import estimator as bench_estimator
 
     frames = bench_estimator.FRAMES if args.frames is None else args.frames

@@ -75,6 +75,10 @@ def parser() -> argparse.ArgumentParser:
                        help="estimator: frames per instrument (default 2000, at least 100); "
                             "images: frames per sequence (default 300, at least 300)")
     bench.add_argument("--seed", type=_seed, default=0)
+    bench.add_argument("--looks", type=int, default=None,
+                       help="images: the realistic scene also in this many looks of the "
+                            "family (tissue, metal, light, sensor, JPEG, instrument size; "
+                            "default 4, 0 for none)")
     sim = sub.add_parser("sim", help="the closed loop in simulation (the main job)")
     sim.add_argument("--config", default=None)
     sim.add_argument("--duration-s", type=float, default=None,

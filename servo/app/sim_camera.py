@@ -184,7 +184,7 @@ class _Estimation:
                  raw: bytes | None) -> FrameResult:
         import cv2
 
-        from .images import annotate
+        from .annotate import annotate
 
         t0 = time.perf_counter()
         estimates = self.pipeline.step(image, c.prior, c.time_s)

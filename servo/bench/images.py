@@ -8,6 +8,10 @@ Two sequences of 300 frames, both instruments, at teleoperation speeds:
   up to 0.8 deg / 0.3 mm, the estimator given a calibration 1 % off in focal length and 2 px
   off in the principal point, with the renderer's glare, blur, motion blur and noise.
 
+Then the realistic scene again in ``looks`` looks of `drivers.sim.appearance` (tissue,
+metal, light, sensor, JPEG, the instruments' diameter and distal length), each look's
+figures and their spread over the family.
+
 Per sequence and method: tip RMS per axis (x horizontal, y vertical, z depth) over the
 frames the estimator calls valid, beside the reference paper's phantom results and the
 Cramer-Rao bound at 0.5 px with the encoder prior over the frames with all three markers in
@@ -32,6 +36,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import mannwhitneyu
 
+from drivers.sim.appearance import appearance
 from estimator import InstrumentModel, make_camera
 from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraIntrinsics
@@ -46,6 +51,7 @@ FRAMES = 300
 PAPER_MM = {"marker": {"x": 1.1, "y": 1.7, "z": 1.5}, "markerless": {"x": 1.5, "y": 1.6, "z": 1.8}}
 TARGET_MM = {"marker": 0.5, "markerless": 1.0}
 TARGET_VALID, TARGET_LATENCY_MS = 0.98, 4.0
+LOOKS = 4  # the realistic scene in this many looks of the family (`family`)
 AXES = ("x", "y", "z")
 
 
@@ -64,7 +70,8 @@ def _sequences(config: Config) -> dict:
 
 
 def _render(config, spec, seed, frames, seq, markers: bool):
-    renderer = make_renderer(config, seed, markers, spec["mismatch"], spec["camera"])
+    renderer = make_renderer(config, seed, markers, spec["mismatch"], spec["camera"],
+                             spec.get("settings"))
     rendered, render_ms = [], []
     for k in range(frames):
         t0 = time.perf_counter()
@@ -142,14 +149,33 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     return out
 
 
-def run(config: Config, seed: int = 0, log=print, frames: int = FRAMES) -> dict:
+def family(config: Config, looks: int) -> dict[str, tuple[Config, dict]]:
+    """The realistic scene in ``looks`` looks of `drivers.sim.appearance` (look k for the
+    sequence named ``look k``): each with its config (the instruments' diameter and distal
+    length, the world's and the estimator's alike) and its spec."""
+    realistic = _sequences(config)["realistic"]
+    out = {}
+    for k in range(looks):
+        look = appearance(k, min(g.tip_offset_mm for g in config.instruments))
+        inst = tuple(dataclasses.replace(g, diameter_mm=look.diameter_mm,
+                                         distal_length_mm=max(look.distal_length_mm,
+                                                              g.tip_offset_mm))
+                     for g in config.instruments)
+        out[f"look {k}"] = (dataclasses.replace(config, instruments=inst),
+                            {**realistic, "settings": look.settings, "look": look.describe()})
+    return out
+
+
+def run(config: Config, seed: int = 0, log=print, frames: int = FRAMES,
+        looks: int = LOOKS) -> dict:
     result: dict[str, Any] = {"frames": frames, "instruments": [g.name for g in config.instruments],
-              "sequences": {}}
+              "sequences": {}, "looks": {}}
     render_ms = []
     before = reference_us()
-    for name, spec in _sequences(config).items():
+    scenes = {name: (config, spec) for name, spec in _sequences(config).items()}
+    for name, (cfg, spec) in {**scenes, **family(config, looks)}.items():
         log(f"  {name}: rendering and estimating {frames} frames ...")
-        r = run_sequence(config, spec, seed, frames)
+        r = run_sequence(cfg, spec, seed, frames)
         render_ms += r["render_ms"]
         seq = {"crlb_mm": r["crlb_mm"]}
         for method, m in r["methods"].items():
@@ -159,17 +185,44 @@ def run(config: Config, seed: int = 0, log=print, frames: int = FRAMES) -> dict:
         test = mannwhitneyu(a, b, alternative="two-sided")
         seq["mann_whitney"] = {"u": float(test.statistic), "p_value": float(test.pvalue),
                                "significant_at_0.05": bool(test.pvalue < 0.05)}
-        result["sequences"][name] = seq
+        if name in scenes:
+            result["sequences"][name] = seq
+        else:
+            seq["look"] = spec["look"]
+            result["looks"][name] = seq
     result["render_ms"] = {"median": float(np.median(render_ms)),
                            "p99": float(np.percentile(render_ms, 99))}
     after = reference_us()
     reference_ms = 0.5e-3 * (before + after)
     result["reference_us"] = {"before": before, "after": after}
-    for seq in result["sequences"].values():
+    for seq in (*result["sequences"].values(), *result["looks"].values()):
         for method in ("marker", "markerless"):
             m = seq[method]
             m["latency_over_reference"] = m["latency_ms"]["median"] / reference_ms
     return result
+
+
+def _print_family(r: dict) -> None:
+    """Each look's figures, and their spread over the family."""
+    if not r["looks"]:
+        return
+    print("\n" + f"{'family of looks, realistic scene':<36}{'worst axis':>11}{'valid':>8}"
+          f"{'wrong':>7}{'NEES':>7}")
+    for name, seq in r["looks"].items():
+        print(f"  {seq['look']}")
+        for method in ("marker", "markerless"):
+            m = seq[method]
+            print(f"{name + ', ' + method:<36}{max(m['rms_mm'].values()):9.3f}mm"
+                  f"{100 * m['valid_fraction']:7.1f}%{m['wrong_frames']:7d}"
+                  f"{m['consistency']['nees_mean']:7.2f}")
+    for method in ("marker", "markerless"):
+        ms = [s[method] for s in r["looks"].values()]
+        worst = [max(m["rms_mm"].values()) for m in ms]
+        valid = [100 * m["valid_fraction"] for m in ms]
+        wrong = sum(m["wrong_frames"] for m in ms)
+        print(f"{'spread, ' + method:<36} worst axis {min(worst):.3f} / {np.median(worst):.3f} "
+              f"/ {max(worst):.3f} mm, valid {min(valid):.1f} / {np.median(valid):.1f} / "
+              f"{max(valid):.1f} % (min / median / max), wrong {wrong}")
 
 
 def print_table(r: dict) -> None:
@@ -189,6 +242,7 @@ def print_table(r: dict) -> None:
         print(f"{'  Cramer-Rao bound, all in view':<36}" + "".join(f"{c[a]:8.3f}" for a in AXES))
     for method, v in PAPER_MM.items():
         print(f"{'paper (phantom), ' + method:<36}" + "".join(f"{v[a]:8.1f}" for a in AXES))
+    _print_family(r)
     print(f"\n{'reported tip covariance, valid estimates':<44}{'NEES mean':>10}{'median':>8}"
           f"{'> 95 %':>8}{'error/spread':>14}   within 2 sigma x / y / z")
     for name, seq in r["sequences"].items():
@@ -241,10 +295,11 @@ def print_table(r: dict) -> None:
           f"{ok(r['render_ms']['median'] <= 8.0)}")
 
 
-def main(config: Config, as_json: bool, seed: int = 0, frames: int = FRAMES) -> int:
+def main(config: Config, as_json: bool, seed: int = 0, frames: int = FRAMES,
+         looks: int = LOOKS) -> int:
     log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
-    log(f"endoservo bench images: config {config.source}, seed {seed}")
-    result = run(config, seed, log, frames)
+    log(f"endoservo bench images: config {config.source}, seed {seed}, {looks} looks")
+    result = run(config, seed, log, frames, looks)
     if as_json:
         print(json.dumps(result, indent=2))
     else:

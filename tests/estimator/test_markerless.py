@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from estimator import InstrumentModel, make_camera
-from estimator.markerless import MarkerlessDetector, _Segmented
+from estimator.markerless import MarkerlessDetector
+from estimator.segment import Segmented
 
 Q = np.array([10.0, 0.4, 0.6])
 
@@ -144,7 +145,7 @@ def test_the_segmentation_around_a_profile_is_the_whole_images(config):
     image = np.clip(image.astype(int) + rng.integers(-40, 40, image.shape), 0, 255).astype(
         np.uint8)  # grain, so every pixel matters
     whole = detector.segment(image)
-    patches = _Segmented(detector, image)
+    patches = Segmented(image, detector.settings)
     h, w = whole.shape
     ts = np.arange(-30.0, 30.5, 0.5)
     for _ in range(200):

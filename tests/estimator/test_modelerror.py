@@ -10,6 +10,7 @@ import pytest
 
 from estimator import InstrumentModel, Tracker, make_camera
 from estimator.modelerror import PARAMETERS, ModelError, sensitivity
+from estimator.observe import observations
 from estimator.se3 import exp_twist
 from servo.config import load_config
 from tests.conftest import IDEAL_TOML
@@ -65,7 +66,8 @@ def test_each_parameters_effect_is_what_a_world_with_it_off_does(setup, q):
     config, geometry = setup
     uv, _ = _world(config, geometry, q, np.zeros(11))
     tracker, e = _fit(config, geometry, uv, q)
-    obs = tracker._observations(uv.tolist(), (0.5,) * 3, [None] * 3)
+    obs = observations(tracker.camera, uv.tolist(), (0.5,) * 3, [None] * 3,
+                       tracker._pixel_whitening)
     G = np.array(sensitivity(tracker.model, tracker.camera, tracker._eval, obs, uv.tolist(),
                              tracker._pixel_whitening, e.cov_q))
     steps = (0.002, 0.5, 0.5, 0.002, 0.002, 0.002, 0.05, 0.05, 0.05, 0.05, 0.05)

@@ -442,16 +442,16 @@ def test_the_motion_prior_is_dropped_with_the_encoders_and_on_reset(model, fishe
     tracker.seed(q)
     for k in range(5):
         tracker.update(_frame(model, fisheye, q, rng), 0.5, None, k / 30)
-    assert tracker.tracking and tracker._motion is not None
+    assert tracker.tracking and tracker._motion.state is not None
     tracker.update(_frame(model, fisheye, q, rng), 0.5, q, 5 / 30)
-    assert tracker._motion is None  # the encoders' frame: their prior, not the motion's
+    assert tracker._motion.state is None  # the encoders' frame: their prior, not the motion's
     tracker.update(_frame(model, fisheye, q, rng), 0.5, None, 6 / 30)
     tracker.reset()
-    assert not tracker.tracking and tracker._motion is None
+    assert not tracker.tracking and tracker._motion.state is None
     # time running back: the frame is fitted alone
     tracker.seed(q)
     tracker.update(_frame(model, fisheye, q, rng), 0.5, None, 1.0)
-    assert tracker._motion_prior(0.5) is None
+    assert tracker._motion.prior(0.5) is None
 
 
 def test_a_loose_point_does_not_outvote_a_tight_one(model, fisheye):

@@ -360,3 +360,27 @@ def test_markerless_from_images_alone_is_never_valid(tmp_path):
                  "--out", str(est)]) == 0  # with the encoders beside the images
     with open(est) as f:
         assert sum(r["valid"] == "1" for r in csv.DictReader(f)) >= 4
+
+
+def test_image_benchmark_over_a_look_of_the_family(config):
+    # a look of the family: other tissue, metal, light, sensor, JPEG and instrument size;
+    # both methods still valid and near the truth on a short stretch
+    from servo.bench.images import family
+
+    looks = family(config, 2)
+    assert list(looks) == ["look 0", "look 1"]
+    cfg, spec = looks["look 1"]
+    assert spec["settings"].jpeg_quality > 0 and "JPEG" in spec["look"]
+    assert all(g.diameter_mm != d.diameter_mm
+               for g, d in zip(cfg.instruments, config.instruments, strict=True))
+    r = run_sequence(cfg, spec, seed=1, frames=30)
+    for method in ("marker", "markerless"):
+        m = r["methods"][method]
+        assert m["wrong_frames"] == 0 and m["valid_fraction"] >= 0.9
+        assert max(m["rms_mm"].values()) < 1.0
+
+
+def test_looks_only_for_the_image_benchmark(capsys):
+    assert main(["bench", "estimator", "--looks", "2"]) == 2
+    assert "--looks applies to bench images" in capsys.readouterr().err
+    assert main(["bench", "images", "--looks", "-1"]) == 2
