@@ -1,12 +1,16 @@
 """``endoservo bench images``: accuracy on rendered endoscope sequences against ground truth.
 
-Two sequences of 300 frames, both instruments, at teleoperation speeds:
+Three sequences of 300 frames, both instruments, at teleoperation speeds:
 
 - ``ideal``: a pinhole camera, the true shape equal to the model, the estimator given the
   exact calibration and told its model is exact (no model spread in its covariance);
 - ``realistic``: the configured fisheye, curvature varying +/-15 % along the bend, exit play
   up to 0.8 deg / 0.3 mm, the estimator given a calibration 1 % off in focal length and 2 px
   off in the principal point, with the renderer's glare, blur, motion blur and noise.
+
+- ``hard``: the realistic scene with one of each hard event of `drivers.sim.events` (an
+  instrument not in the config crossing the view, a tissue flap over a band, glare with the
+  bands' hues, shake blur), each event's figures while it is under way.
 
 Then the realistic scene again in ``looks`` looks of `drivers.sim.appearance` (tissue,
 metal, light, sensor, JPEG, the instruments' diameter and distal length), each look's
@@ -37,6 +41,7 @@ import numpy as np
 from scipy.stats import mannwhitneyu
 
 from drivers.sim.appearance import appearance
+from drivers.sim.events import SCHEDULE, HardEvents
 from estimator import InstrumentModel, make_camera
 from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraIntrinsics
@@ -51,6 +56,7 @@ FRAMES = 300
 PAPER_MM = {"marker": {"x": 1.1, "y": 1.7, "z": 1.5}, "markerless": {"x": 1.5, "y": 1.6, "z": 1.8}}
 TARGET_MM = {"marker": 0.5, "markerless": 1.0}
 TARGET_VALID, TARGET_LATENCY_MS = 0.98, 4.0
+TARGET_VALID_HARD = 0.95  # the hard events' scene
 LOOKS = 4  # the realistic scene in this many looks of the family (`family`)
 AXES = ("x", "y", "z")
 
@@ -66,10 +72,13 @@ def _sequences(config: Config) -> dict:
     return {"ideal": dict(camera=pinhole, estimator_camera=pinhole,
                           mismatch=_ShapeMismatch(), model_error=ModelError()),
             "realistic": dict(camera=c, estimator_camera=off,
-                              mismatch=_ShapeMismatch(0.15, 0.8, 0.3))}
+                              mismatch=_ShapeMismatch(0.15, 0.8, 0.3)),
+            # the realistic scene with one of each hard event (`drivers.sim.events`)
+            "hard": dict(camera=c, estimator_camera=off,
+                         mismatch=_ShapeMismatch(0.15, 0.8, 0.3), events=True)}
 
 
-def _render(config, spec, seed, frames, seq, markers: bool):
+def _render(config, spec, seed, frames, seq, markers: bool, events=None):
     renderer = make_renderer(config, seed, markers, spec["mismatch"], spec["camera"],
                              spec.get("settings"))
     rendered, render_ms = [], []
@@ -77,8 +86,32 @@ def _render(config, spec, seed, frames, seq, markers: bool):
         t0 = time.perf_counter()
         image, truths = renderer.render([q[k] for q in seq.q_true], k)
         render_ms.append((time.perf_counter() - t0) * 1e3)
+        if events is not None:
+            image, truths = events.apply(image, truths, k)
         rendered.append((image, truths))
     return rendered, render_ms
+
+
+def _tally(per_event: dict, events: HardEvents | None, k: int, every_band: bool,
+           valid: bool, err: np.ndarray) -> None:
+    """Count frame ``k``'s estimate for each event under way (none without ``events``):
+    valid where every band shows, of those frames; the worst valid error; valid more than
+    5 mm off."""
+    for name in events.active(k) if events is not None else ():
+        tally = per_event[name]
+        if every_band:
+            tally[0] += int(valid)
+            tally[1] += 1
+        if valid:
+            tally[2] = max(tally[2], float(np.linalg.norm(err)))
+            tally[3] += int(np.linalg.norm(err) > 5.0)
+
+
+def _events(config: Config, spec: dict, seed: int, frames: int) -> HardEvents:
+    """The hard events of ``spec``'s sequence (`drivers.sim.events`)."""
+    c = spec["camera"]
+    return HardEvents(frames, seed, [m.color_bgr for m in config.markers[0].markers],
+                      (c.height_px, c.width_px))
 
 
 def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
@@ -89,11 +122,12 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     rendered from ``config``; the estimator gets ``estimator_config`` (default the same:
     geometry, markers) and ``spec["estimator_camera"]``."""
     seq = make_sequence(config, frames, seed)
+    events = _events(config, spec, seed, frames) if spec.get("events") else None
     truth_camera = make_camera(spec["camera"])
     models = [InstrumentModel(g) for g in config.instruments]
-    rendered, render_ms = _render(config, spec, seed, frames, seq, True)
-    plain = _render(config, spec, seed, frames, seq, False)[0] if "markerless" in methods \
-        else []
+    rendered, render_ms = _render(config, spec, seed, frames, seq, True, events)
+    plain = _render(config, spec, seed, frames, seq, False, events)[0] \
+        if "markerless" in methods else []
     out: dict[str, Any] = {"render_ms": render_ms, "methods": {}}
     bound = []  # over the frames with all three markers in view (see the module's note)
     prior = np.diag(1.0 / np.square(config.tracker.prior_std))
@@ -111,6 +145,8 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                 told.tracker, model_error=spec["model_error"]))
         pipeline = ImagePipeline(told, method, spec["estimator_camera"])
         errors, latency, valid_all, wrong, covs = [], [], [], 0, []
+        # per hard event: (valid where every band shows, of those frames), worst error, wrong
+        per_event: dict[str, list] = {name: [0, 0, 0.0, 0] for name, _, _ in SCHEDULE}
         unseen_end = 0  # marker-less: invalid where all markers show, the tip's end unseen
         by_frame = np.full((frames, len(models), 3), np.nan)
         frames_in = rendered if method == "marker" else [
@@ -131,6 +167,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                     by_frame[k, i] = err
                     wrong += int(np.linalg.norm(err) > 5.0)
                     covs.append(e.cov_tip)
+                _tally(per_event, events, k, tr.visible.all(), e.valid, err)
         errors = np.array(errors).reshape(-1, 3)
         out["methods"][method] = {
             "rms_mm": dict(zip(AXES, np.sqrt(np.mean(errors ** 2, axis=0)).tolist(),
@@ -146,7 +183,18 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
             "latency_ms": {"median": float(np.median(latency)),
                            "p99": float(np.percentile(latency, 99))},
         }
+        out["methods"][method].update(_event_figures(per_event, events))
     return out
+
+
+def _event_figures(per_event: dict, events: HardEvents | None) -> dict:
+    """``{"events": {name: figures}}`` of the tallies (`_tally`), or {} without events."""
+    if events is None:
+        return {}
+    return {"events": {name: {"valid_every_band": (v / n) if n else None,
+                              "frames_every_band": n, "worst_error_mm": worst,
+                              "wrong_frames": bad}
+                       for name, (v, n, worst, bad) in per_event.items()}}
 
 
 def family(config: Config, looks: int) -> dict[str, tuple[Config, dict]]:
@@ -202,6 +250,23 @@ def run(config: Config, seed: int = 0, log=print, frames: int = FRAMES,
     return result
 
 
+def _print_events(r: dict) -> None:
+    """The hard scene's figures, event by event."""
+    hard = r["sequences"].get("hard")
+    if hard is None:
+        return
+    print("\n" + f"{'hard events, while under way':<36}{'valid':>8}{'of':>6}{'worst':>9}"
+          f"{'wrong':>7}")
+    for name, _, _ in SCHEDULE:
+        for method in ("marker", "markerless"):
+            ev = hard[method]["events"][name]
+            v = ev["valid_every_band"]
+            print(f"{name + ', ' + method:<36}"
+                  + (f"{100 * v:7.1f}%" if v is not None else f"{'n/a':>8}")
+                  + f"{ev['frames_every_band']:6d}{ev['worst_error_mm']:7.2f}mm"
+                  f"{ev['wrong_frames']:7d}")
+
+
 def _print_family(r: dict) -> None:
     """Each look's figures, and their spread over the family."""
     if not r["looks"]:
@@ -242,6 +307,7 @@ def print_table(r: dict) -> None:
         print(f"{'  Cramer-Rao bound, all in view':<36}" + "".join(f"{c[a]:8.3f}" for a in AXES))
     for method, v in PAPER_MM.items():
         print(f"{'paper (phantom), ' + method:<36}" + "".join(f"{v[a]:8.1f}" for a in AXES))
+    _print_events(r)
     _print_family(r)
     print(f"\n{'reported tip covariance, valid estimates':<44}{'NEES mean':>10}{'median':>8}"
           f"{'> 95 %':>8}{'error/spread':>14}   within 2 sigma x / y / z")
@@ -276,9 +342,10 @@ def print_table(r: dict) -> None:
     for name, seq in r["sequences"].items():
         for method in ("marker", "markerless"):
             m = seq[method]
-            print(f"{f'{name}, {method}: >= 98 % valid, all markers visible':<52}"
+            target = TARGET_VALID_HARD if name == "hard" else TARGET_VALID
+            print(f"{f'{name}, {method}: >= {100 * target:.0f} % valid, all markers visible':<52}"
                   f"{100 * m['valid_fraction']:>9.1f}%  "
-                  f"{ok(m['valid_fraction'] >= TARGET_VALID)}")
+                  f"{ok(m['valid_fraction'] >= target)}")
             print(f"{f'{name}, {method}: no frame valid with error > 5 mm':<52}"
                   f"{m['wrong_frames']:>10d}  {ok(m['wrong_frames'] == 0)}")
     ref = r["reference_us"]

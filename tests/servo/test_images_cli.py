@@ -384,3 +384,15 @@ def test_looks_only_for_the_image_benchmark(capsys):
     assert main(["bench", "estimator", "--looks", "2"]) == 2
     assert "--looks applies to bench images" in capsys.readouterr().err
     assert main(["bench", "images", "--looks", "-1"]) == 2
+
+
+def test_image_benchmark_hard_scene_reports_each_event(config):
+    # the first 60 frames hold the crossing instrument (not in the config, the same band
+    # colours): estimated or gated, never confidently wrong; the figures per event
+    spec = _sequences(config)["hard"]
+    r = run_sequence(config, spec, seed=1, frames=60, methods=("marker",))
+    m = r["methods"]["marker"]
+    assert m["wrong_frames"] == 0 and m["valid_fraction"] >= 0.9
+    crossing = m["events"]["crossing"]
+    assert crossing["frames_every_band"] > 0 and crossing["wrong_frames"] == 0
+    assert crossing["worst_error_mm"] < 5.0
