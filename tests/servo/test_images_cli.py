@@ -113,11 +113,16 @@ def test_image_benchmark_json_has_the_promised_keys(config, capsys):
 
     from servo.bench.images import print_table, run
 
-    r = json.loads(json.dumps(run(config, seed=1, log=lambda *a: None, frames=8)))
+    r = json.loads(json.dumps(run(config, seed=1, log=lambda *a: None, frames=8, looks=1)))
     print_table(r)  # and its table prints the consistency, within 2 sigma per axis
-    assert "within 2 sigma x / y / z" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "within 2 sigma x / y / z" in out
+    assert "hard events, while under way" in out and "spread, markerless" in out
     assert r["render_ms"]["median"] > 0
-    for name in ("ideal", "realistic"):
+    assert list(r["looks"]) == ["look 0"] and r["looks"]["look 0"]["look"].startswith("look 0")
+    assert set(r["sequences"]["hard"]["marker"]["events"]) == {
+        "crossing", "flap", "glare", "shake"}
+    for name in ("ideal", "realistic", "hard"):
         for method in ("marker", "markerless"):
             m = r["sequences"][name][method]
             assert set(m["rms_mm"]) == {"x", "y", "z"}
