@@ -152,7 +152,7 @@ def _worker(config, spec: str, latency_s: float, ring_name: str, origin, out, st
         out.put(WorkerFailure(str(exc)))
         ring.close()
         return
-    pipeline = ImagePipeline(config, "marker")
+    pipeline = ImagePipeline(config, "marker", acquire=False)
     jpeg = [int(cv2.IMWRITE_JPEG_QUALITY), 90]
     size = (config.camera.width_px, config.camera.height_px)
     try:

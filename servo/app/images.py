@@ -267,7 +267,11 @@ class ImagePipeline:
     """Detection and tracking of every instrument in a frame."""
 
     def __init__(self, config: Config, method: str = "marker",
-                 camera: CameraIntrinsics | None = None) -> None:
+                 camera: CameraIntrinsics | None = None, acquire: bool = True) -> None:
+        """``acquire``: an instrument without encoders and without a track is looked for
+        in the frame alone (`Acquirer`: tens of milliseconds a frame while it is lost). The
+        servo's camera workers do without: they have the controller's prior, and a frame
+        must not cost more than its period."""
         if method not in METHODS:
             raise InputError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
         self.method = method
@@ -278,11 +282,12 @@ class ImagePipeline:
         self.acquirers: list[Acquirer] = []
         if method == "marker":
             self.detector = MarkerDetector(self.camera, self.models, list(config.markers))
+        else:
+            self.detector = MarkerlessDetector(self.camera, self.models)
+        if method == "marker" and acquire:
             self.acquirers = [Acquirer(m, self.camera, ms.width_mm, _bands_of(
                 MarkerDetector(self.camera, [m], [ms])))
                 for m, ms in zip(self.models, config.markers, strict=True)]
-        else:
-            self.detector = MarkerlessDetector(self.camera, self.models)
         # frames in a row without a valid estimate, per instrument without encoders
         self._lost = [0] * len(self.models)
         # the last frame's detections, per instrument (`MarkerDetection` or, marker-less,

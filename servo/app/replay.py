@@ -87,7 +87,7 @@ def replay(path: Path, config: Config | None = None, progress=None) -> dict:
                           "--config") from None
     names = [g.name for g in config.instruments]
     frames, recorded, complete, start_ns = _recorded(path, names)
-    pipeline = ImagePipeline(config, "marker")
+    pipeline = ImagePipeline(config, "marker", acquire=False)
     diffs: dict[str, list[np.ndarray]] = {n: [] for n in names}
     agree: dict[str, list[bool]] = {n: [] for n in names}
     replayed = 0

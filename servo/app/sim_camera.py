@@ -177,7 +177,7 @@ class _Estimation:
     def __init__(self, config, record: bool) -> None:
         from .images import ImagePipeline
 
-        self.pipeline = ImagePipeline(config, "marker")
+        self.pipeline = ImagePipeline(config, "marker", acquire=False)
         self.record = record
 
     def estimate(self, c: Capture, image: np.ndarray, true_tips: list,

@@ -4,6 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
+from estimator.detect import MarkerDetector
 from servo.app.cli import main
 from servo.app.images import ESTIMATE_COLUMNS
 from servo.bench.images import _sequences, run_sequence
@@ -401,3 +402,16 @@ def test_image_benchmark_hard_scene_reports_each_event(config):
     crossing = m["events"]["crossing"]
     assert crossing["frames_every_band"] > 0 and crossing["wrong_frames"] == 0
     assert crossing["worst_error_mm"] < 5.0
+
+
+def test_the_servos_pipeline_never_searches_the_frame_alone(config):
+    # the camera workers have the controller's prior: without one (NaN), an instrument is
+    # not looked for in the whole frame, which costs tens of milliseconds a frame
+    from servo.app.images import ImagePipeline
+
+    live = ImagePipeline(config, "marker", acquire=False)
+    assert live.acquirers == [] and isinstance(live.detector, MarkerDetector)
+    image = np.zeros((config.camera.height_px, config.camera.width_px, 3), np.uint8)
+    estimates = live.step(image, [np.full(3, np.nan)] * 2, 0.0)
+    assert not any(e.valid for e in estimates)
+    assert len(ImagePipeline(config, "marker").acquirers) == 2
