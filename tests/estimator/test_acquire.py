@@ -39,24 +39,34 @@ def test_the_bands_alone_give_the_pose(rig, q):
     assert np.linalg.norm(model.tip(best.q) - model.tip(q)) < 0.5
 
 
+Q_SEEN = np.array([8.16, 0.81, 1.37])
+
+
+def _hypotheses_with(rig, band: int, edit):
+    """The hypotheses at `Q_SEEN` after ``edit(blobs_of_band, centroid, area)`` changed
+    one band's blobs."""
+    _, acquirer, alone = rig
+    blobs = _blobs(alone, Q_SEEN)
+    c, area = blobs[band][0]
+    edit(blobs[band], c, area)
+    return acquirer.hypotheses(blobs, (0, 1, 2))
+
+
 def test_a_distractor_of_a_band_colour_is_not_taken(rig):
-    model, acquirer, alone = rig
-    q = np.array([8.16, 0.81, 1.37])
-    blobs = _blobs(alone, q)
-    c, area = blobs[2][0]
-    blobs[2].insert(0, (c + [45.0, -30.0], area * 1.1))  # glare of the tip's colour
-    (best, *_) = acquirer.hypotheses(blobs, (0, 1, 2))
+    model, q = rig[0], Q_SEEN
+    # glare of the tip's colour
+    (best, *_) = _hypotheses_with(rig, 2, lambda b, c, a: b.insert(0, (c + [45.0, -30.0],
+                                                                         a * 1.1)))
     assert best.blobs == (0, 0, 1)
     assert np.linalg.norm(model.tip(best.q) - model.tip(q)) < 0.5
 
 
 def test_two_bands_when_the_third_is_merged(rig):
-    model, acquirer, alone = rig
-    q = np.array([8.16, 0.81, 1.37])
-    blobs = _blobs(alone, q)
-    c, area = blobs[1][0]
-    blobs[1][0] = (c + [20.0, 25.0], area * 2.5)  # merged with another instrument's band
-    hyps = acquirer.hypotheses(blobs, (0, 1, 2))
+    model, q = rig[0], Q_SEEN
+
+    def merge(b, c, a):  # merged with another instrument's band
+        b[0] = (c + [20.0, 25.0], a * 2.5)
+    hyps = _hypotheses_with(rig, 1, merge)
     assert hyps and hyps[0].blobs == (0, MISSING, 0)
     assert np.linalg.norm(model.tip(hyps[0].q) - model.tip(q)) < 1.0
 
@@ -64,8 +74,7 @@ def test_two_bands_when_the_third_is_merged(rig):
 def test_nothing_to_start_from(rig):
     _, acquirer, alone = rig
     assert acquirer.hypotheses([[], [], []], (0, 1, 2)) == []
-    q = np.array([8.16, 0.81, 1.37])
-    blobs = _blobs(alone, q)
+    blobs = _blobs(alone, Q_SEEN)
     taken = {(0, 0), (1, 0), (2, 0)}  # another instrument has them
     assert acquirer.hypotheses(blobs, (0, 1, 2), taken) == []
     # three blobs no pose of the instrument explains
