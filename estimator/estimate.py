@@ -40,7 +40,8 @@ class EstimateReason(enum.Enum):
     TOO_FEW_POINTS = "too few points without an encoder prior"
     NOT_CONVERGED = "not converged"
     RESIDUAL = "residual above what the noise and the model explain"
-    NO_START = "marker-less: no start without the encoders"
+    NO_START = "marker-less: no start found in the frame"
+    SILHOUETTE = "marker-less: the frame's silhouette disagrees with the estimate"
     UNCERTAIN = "tip uncertainty above limit"
 
 

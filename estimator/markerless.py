@@ -138,17 +138,20 @@ class MarkerlessDetector:
         return segment(image, look or self.look(image), graded, self.settings.value_min)
 
     def detect(self, image: np.ndarray, q_predicted: list[np.ndarray]) -> list[MarkerlessDetection]:
-        # the segmentations where the profiles look, no more: the sharp one first, the
-        # graded one where it finds nothing (module's note)
-        sharp = Segmented(image, self.settings, graded=False)
-        masks = (sharp, Segmented(image, self.settings, graded=True,
-                                   look=sharp.look))
-        others = [self._footprint(m, q) for m, q in zip(self.models, q_predicted, strict=True)]
-        out = []
-        for i, (model, q) in enumerate(zip(self.models, q_predicted, strict=True)):
-            blocked = [f for j, f in enumerate(others) if j != i]
-            out.append(self._instrument(masks, model, q, blocked))
-        return out
+        masks = self.masks(image)
+        return [self.detect_one(masks, i, q_predicted) for i in range(len(self.models))]
+
+    def masks(self, image: np.ndarray, look: Look | None = None) -> tuple[Segmented, Segmented]:
+        """The sharp and the graded segmentations, where profiles look (module's note)."""
+        sharp = Segmented(image, self.settings, graded=False, look=look)
+        return sharp, Segmented(image, self.settings, graded=True, look=sharp.look)
+
+    def detect_one(self, masks: tuple[Segmented, Segmented], i: int,
+                   q_predicted: list[np.ndarray]) -> MarkerlessDetection:
+        """Instrument ``i``'s points about ``q_predicted[i]``, the others at theirs."""
+        blocked = [self._footprint(m, q) for j, (m, q) in enumerate(zip(
+            self.models, q_predicted, strict=True)) if j != i]
+        return self._instrument(masks, self.models[i], q_predicted[i], blocked)
 
     # -- geometry of the prediction -------------------------------------------------------
     def _footprint(self, model: InstrumentModel, q: np.ndarray):
@@ -162,7 +165,8 @@ class MarkerlessDetector:
 
     def _radius_px(self, P: np.ndarray, radius_mm: float) -> np.ndarray:
         _, J, ok = self.camera.project_jacobian(P)
-        scale = np.sqrt(np.abs(np.linalg.det(J[:, :, :2])))
+        with np.errstate(invalid="ignore"):  # NaN where a point does not project
+            scale = np.sqrt(np.abs(np.linalg.det(J[:, :, :2])))
         return np.where(ok, scale * radius_mm, np.nan)
 
     def _directions(self, model: InstrumentModel, q: np.ndarray, P: np.ndarray,

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import GeometryError
-from .se3 import _sinc_terms, is_rotation, rot_y, rot_y_batch
+from .se3 import _sinc_terms, is_rotation, rot_y
 
 __all__ = ["InstrumentGeometry", "InstrumentModel", "JointLimits", "POINT_NAMES"]
 
@@ -251,9 +251,23 @@ class InstrumentModel:
         ``[0, total_length_mm(q)]``: straight shaft for s <= q1, the bend, then the rigid
         distal part. Column 2 of each orientation is the tangent.
         """
-        s = np.clip(np.asarray(s_mm, dtype=float), 0.0, self.total_length_mm(q))
-        q1, q3, L = float(q[0]), float(q[2]), self._L
-        R02, p02 = self._pose_c2(q1, float(q[1]))
+        positions, frames = self.centrelines(np.asarray(q, float)[None],
+                                             np.asarray(s_mm, float)[None])
+        return positions[0], frames[0]
+
+    def centrelines(self, qs: np.ndarray, s_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`centreline` of many poses at once: ``qs`` (P, 3), ``s_mm`` (P, N) each pose's
+        arc lengths -> positions (P, N, 3) and orientations (P, N, 3, 3) in C0."""
+        qs = np.asarray(qs, dtype=float)
+        L = self._L
+        q1, q2, q3 = (qs[:, k:k + 1] for k in range(3))  # (P, 1) each
+        s = np.clip(np.asarray(s_mm, dtype=float), 0.0, q1 + L + self.geometry.distal_length_mm)
+        R = self._R_cam_exit
+        c, sn = np.cos(q2)[..., None], np.sin(q2)[..., None]  # (P, 1, 1)
+        x2 = c * R[:, 0] + sn * R[:, 1]  # the axes of c2 (`_pose_c2`), (P, 1, 3)
+        y2 = c * R[:, 1] - sn * R[:, 0]
+        z2 = R[:, 2]
+        p02 = self._p_cam_exit + q1[..., None] * self._z_exit
         u = np.clip(s - q1, 0.0, L)  # arc length inside the bend
         beyond = np.maximum(s - q1 - L, 0.0)  # along the distal part
         before = np.minimum(s - q1, 0.0)  # negative on the shaft
@@ -263,11 +277,13 @@ class InstrumentModel:
         # x = u (1 - cos t)/t, z = u sin t / t, with their series near t = 0
         fx = np.where(small, theta / 2 - theta**3 / 24, (1 - np.cos(th_safe)) / th_safe)
         fz = np.where(small, 1 - theta**2 / 6, np.sin(th_safe) / th_safe)
-        st, ct = np.sin(theta), np.cos(theta)
-        local = np.stack([u * fx + beyond * st, np.zeros_like(s), before + u * fz + beyond * ct],
-                         axis=-1)
-        positions = p02 + local @ R02.T
-        return positions, R02 @ rot_y_batch(theta)
+        st, ct = np.sin(theta)[..., None], np.cos(theta)[..., None]
+        lx = (u * fx)[..., None] + beyond[..., None] * st
+        lz = (before + u * fz)[..., None] + beyond[..., None] * ct
+        positions = p02 + lx * x2 + lz * z2
+        frames = np.stack([ct * x2 - st * z2, np.broadcast_to(y2, positions.shape),
+                           st * x2 + ct * z2], axis=-1)  # columns: R02 rot_y(theta)
+        return positions, frames
 
     # -- branch --------------------------------------------------------------------------
     def mirror(self, q: np.ndarray) -> np.ndarray | None:

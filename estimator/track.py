@@ -422,8 +422,12 @@ class Tracker:
             reason = EstimateReason.OK
         valid = reason is EstimateReason.OK
         if ev is not None and ev.q == q and not self.settings.model_error.exact:
-            # what the model may be off by, beside the noise (judged valid on the noise)
-            cov_tip = cov_tip + self._model_covariance(q, ev, obs, uv, cov_q)
+            # what the model may be off by, beside the noise (judged valid on the noise).
+            # A motion prior is earlier fits, which the same model error moved the same
+            # way: it holds the bias, so the model's effect is this frame's points' alone
+            cov_q_model = cov_q if q_enc is not None or prior is None else sym3.inverse_psd(
+                tuple(a - p for a, p in zip(A, prior.info, strict=True)), self._range_variance)
+            cov_tip = cov_tip + self._model_covariance(q, ev, obs, uv, cov_q_model)
         if reason in (EstimateReason.OK, EstimateReason.UNCERTAIN):
             # an uncertain fit still predicts the next frame better than the encoders alone
             # (which stay the prior either way)

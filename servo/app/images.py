@@ -9,15 +9,12 @@ writes one row per frame and instrument. It never reads ``truth.csv``.
 
 from __future__ import annotations
 
-import collections.abc
 import csv
-import dataclasses
 import logging
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -26,13 +23,10 @@ from drivers.camera.base import image_size
 from drivers.sim.camera import FPS, EndoscopeRenderer, RenderSettings
 from drivers.sim.camera_error import true_intrinsics
 from drivers.sim.shape import ShapeMismatch, TrueShape  # noqa: F401  (re-exported)
-from estimator import InstrumentModel, Tracker, make_camera, solve_tip
-from estimator.acquire import MISSING, Acquirer
+from estimator import InstrumentModel, make_camera, solve_tip
 from estimator.camera import CameraIntrinsics
-from estimator.detect import MarkerDetector
-from estimator.estimate import EstimateReason
-from estimator.markerless import MarkerlessDetector
 from servo.app.annotate import annotate
+from servo.app.pipeline import METHODS, ImagePipeline  # noqa: F401  (re-exported)
 from servo.config import Config, format_config
 from servo.errors import InputError  # the image commands' own, re-exported
 
@@ -40,10 +34,6 @@ ESTIMATE_COLUMNS = ("frame", "time_s", "instrument", "valid", "q1_mm", "q2_rad",
                     "tip_x_mm", "tip_y_mm", "tip_z_mm", "tip_std_x_mm", "tip_std_y_mm",
                     "tip_std_z_mm", "residual_px", "markers_used", "tip_cov_xy_mm2",
                     "tip_cov_xz_mm2", "tip_cov_yz_mm2", "reason")
-METHODS = ("marker", "markerless")
-# frames in a row without a valid estimate after which an instrument without encoders is
-# looked for again from the frame alone
-REACQUIRE_AFTER_FRAMES = 3
 
 
 # -- simulated sequences ---------------------------------------------------------------------
@@ -260,115 +250,6 @@ def read_encoders(path: Path, names: list[str]) -> dict[tuple[int, str], np.ndar
     if unknown:
         raise InputError(f"{path}: instruments {sorted(unknown)} are not in the config")
     return out
-
-
-# -- the estimator on images -------------------------------------------------------------
-class ImagePipeline:
-    """Detection and tracking of every instrument in a frame."""
-
-    def __init__(self, config: Config, method: str = "marker",
-                 camera: CameraIntrinsics | None = None, acquire: bool = True) -> None:
-        """``acquire``: an instrument without encoders and without a track is looked for
-        in the frame alone (`Acquirer`: tens of milliseconds a frame while it is lost). The
-        servo's camera workers do without: they have the controller's prior, and a frame
-        must not cost more than its period."""
-        if method not in METHODS:
-            raise InputError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
-        self.method = method
-        self.camera = make_camera(camera or config.camera)
-        self.models = [InstrumentModel(g) for g in config.instruments]
-        self.trackers = [Tracker(m, self.camera, config.tracker) for m in self.models]
-        self.detector: MarkerDetector | MarkerlessDetector
-        self.acquirers: list[Acquirer] = []
-        if method == "marker":
-            self.detector = MarkerDetector(self.camera, self.models, list(config.markers))
-        else:
-            self.detector = MarkerlessDetector(self.camera, self.models)
-        if method == "marker" and acquire:
-            self.acquirers = [Acquirer(m, self.camera, ms.width_mm, _bands_of(
-                MarkerDetector(self.camera, [m], [ms])))
-                for m, ms in zip(self.models, config.markers, strict=True)]
-        # frames in a row without a valid estimate, per instrument without encoders
-        self._lost = [0] * len(self.models)
-        # the last frame's detections, per instrument (`MarkerDetection` or, marker-less,
-        # `MarkerlessDetection`)
-        self.last_detections: list[Any] = []
-
-    def step(self, image: np.ndarray, q_encoder: collections.abc.Sequence[np.ndarray | None],
-             time_s: float):
-        alone = [q is None or not np.all(np.isfinite(q)) for q in q_encoder]
-        if self.acquirers and any(a and not t.tracking for a, t in zip(
-                alone, self.trackers, strict=True)):
-            self._acquire(image, [i for i, (a, t) in enumerate(zip(
-                alone, self.trackers, strict=True)) if a and not t.tracking])
-        estimates = self._track(image, q_encoder, time_s)
-        for i, (a, e) in enumerate(zip(alone, estimates, strict=True)):
-            self._lost[i] = 0 if not a or e.valid else self._lost[i] + 1
-            if self._lost[i] >= REACQUIRE_AFTER_FRAMES:
-                self.trackers[i].reset()  # look for it again in the next frame
-                self._lost[i] = 0
-        return estimates
-
-    def _acquire(self, image: np.ndarray, which: list[int]) -> None:
-        """Seed the trackers of ``which`` (no encoders, no track) from the frame alone
-        (`Acquirer`): the instrument whose bands fit best first, its blobs then taken."""
-        assert isinstance(self.detector, MarkerDetector)
-        blobs = self.detector.candidates(image)
-        colours = self.detector.colour_of
-        taken: set[tuple[int, int]] = set()
-        pending = list(which)
-        while pending:
-            best = None
-            for i in pending:
-                hyps = self.acquirers[i].hypotheses(blobs, tuple(colours[i]), taken)
-                if hyps and (best is None or hyps[0].residual < best[1].residual):
-                    best = (i, hyps[0])
-            if best is None:
-                return
-            i, h = best
-            self.trackers[i].seed(h.q)
-            taken |= {(c, b) for c, b in zip(colours[i], h.blobs, strict=True)
-                      if b != MISSING}
-            pending.remove(i)
-
-    def _track(self, image: np.ndarray, q_encoder: collections.abc.Sequence[np.ndarray | None],
-               time_s: float):
-        predicted = []
-        for tracker, model, q in zip(self.trackers, self.models, q_encoder, strict=True):
-            p = tracker.predict(q)
-            mid = 0.5 * (np.asarray(model.limits.lower) + np.asarray(model.limits.upper))
-            predicted.append(p if np.all(np.isfinite(p)) else mid)
-        detections: list[Any] = self.detector.detect(image, predicted)
-        self.last_detections = detections
-        estimates = []
-        for i, (tracker, det, q) in enumerate(zip(self.trackers, detections, q_encoder,
-                                                  strict=True)):
-            if self.method == "marker":
-                sigma = np.where(np.isfinite(det.sigma_px), det.sigma_px, 1.0)
-                estimates.append(tracker.update(det.pixels, sigma, q, time_s))
-            else:
-                # with C predicted behind the other instrument, what was measured there may
-                # be that one's silhouette: a carried offset would make such a fit look
-                # certain (over seeds 0-5, tip errors up to 3 mm at a spread below 1 mm)
-                cold = not tracker.tracking and (q is None or not np.all(np.isfinite(q)))
-                e = tracker.update(det.pixels, 1.0, q, time_s, pixel_cov=det.pixel_cov,
-                                   carry=not det.behind[2])
-                estimates.append(self._no_start(i, e) if cold else e)
-        return estimates
-
-    def _no_start(self, i: int, e):
-        """Instrument ``i``'s marker-less estimate of a frame without encoders and without
-        a track: never valid. Without a prediction the silhouette's profiles find some part
-        of it, the near shaft as well as the tip, and a fit that agrees with them may lie
-        10-17 mm off (on another renderer's images, 16 of 45 frames so); the marker-less
-        method starts only from the encoders, and then carries on without them."""
-        self.trackers[i].reset()
-        return dataclasses.replace(e, valid=False, reason=EstimateReason.NO_START)
-
-
-def _bands_of(detector: MarkerDetector):
-    """An instrument's expected bands at q, from a detector of it alone (`Acquirer`)."""
-    return lambda q: detector.expected_bands([q])[0]
 
 
 def estimate(config: Config, source: Path, method: str, out: Path, encoders: Path | None,

@@ -481,3 +481,25 @@ def test_points_no_pose_explains_are_never_a_valid_estimate(model, fisheye, shif
         assert not est.valid and est.reason is EstimateReason.RESIDUAL
     # the same frame unshifted is valid
     assert Tracker(model, fisheye).update(_frame(model, fisheye, q), 0.5, None).valid
+
+
+def test_without_encoders_the_models_share_of_the_spread_stays_with_the_frames(model, fisheye):
+    # a motion prior is the earlier frames' fits, which the same model error moved the same
+    # way: the model's share of the tip's covariance is a frame's own, however many frames
+    # the prior has gathered
+    from estimator.modelerror import ModelError
+
+    rng = np.random.default_rng(23)
+    error = ModelError(focal=0.01, centre_px=1.5, exit_deg=0.5, exit_mm=0.2, curvature=0.1)
+    counted, exact = Tracker(model, fisheye, TrackerSettings(model_error=error)), \
+        Tracker(model, fisheye)
+    q = np.array([14.0, 0.4, 0.9])
+    shares = []
+    for tracker in (counted, exact):
+        tracker.seed(q)
+    for k in range(60):
+        uv = _frame(model, fisheye, q, rng, sigma=0.5)
+        a, b = (t.update(uv, 0.5, None, k / 30) for t in (counted, exact))
+        np.testing.assert_allclose(a.q, b.q)  # the same fit: only its reported spread differs
+        shares.append(np.trace(a.cov_tip - b.cov_tip))
+    assert shares[-1] == pytest.approx(shares[0], rel=0.1) and shares[0] > 0.0

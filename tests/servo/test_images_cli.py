@@ -1,10 +1,12 @@
 import csv
+import dataclasses
 
 import cv2
 import numpy as np
 import pytest
 
 from estimator.detect import MarkerDetector
+from estimator.estimate import EstimateReason
 from servo.app.cli import main
 from servo.app.images import ESTIMATE_COLUMNS
 from servo.bench.images import _sequences, run_sequence
@@ -350,22 +352,56 @@ def test_estimate_from_images_alone(tmp_path, capsys):
     assert "exclude each other" in capsys.readouterr().err
 
 
-def test_markerless_from_images_alone_is_never_valid(tmp_path):
-    # without a prediction the silhouette's profiles find some part of it (the near
-    # shaft as well as the tip): the marker-less method starts only from the encoders
+def test_markerless_from_images_alone_starts_from_the_silhouette(tmp_path):
+    # no encoders: each instrument is started from its whole silhouette in the frame
+    # (`estimator.silhouette`), then tracked with its own motion as the prior
     out = tmp_path / "seq"
-    assert main(["render", "--out", str(out), "--frames", "4", "--seed", "1",
+    assert main(["render", "--out", str(out), "--frames", "6", "--seed", "1",
                  "--no-markers"]) == 0
     est = tmp_path / "est.csv"
     assert main(["estimate", "--input", str(out), "--method", "markerless", "--no-encoders",
                  "--out", str(est)]) == 0
     with open(est) as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 8 and not any(r["valid"] == "1" for r in rows)
-    assert main(["estimate", "--input", str(out), "--method", "markerless",
-                 "--out", str(est)]) == 0  # with the encoders beside the images
-    with open(est) as f:
-        assert sum(r["valid"] == "1" for r in csv.DictReader(f)) >= 4
+    with open(out / "truth.csv") as f:
+        truth = list(csv.DictReader(f))
+    assert len(rows) == len(truth) == 12
+    assert all(r["valid"] == "1" and r["reason"] == "ok" for r in rows)
+    errors = np.array([[float(r[f"tip_{a}_mm"]) - float(t[f"C_{a}_mm"]) for a in "xyz"]
+                       for r, t in zip(rows, truth, strict=True)])
+    # the realistic world: images alone leave the depth to the silhouette's shape, which
+    # the curvature's variation biases; the reported spread says so
+    assert np.linalg.norm(errors, axis=1).max() < 2.0
+    stds = np.array([[float(r[f"tip_std_{a}_mm"]) for a in "xyz"] for r in rows])
+    assert np.all(np.abs(errors) <= 2.5 * stds)
+
+
+def test_a_markerless_estimate_off_the_silhouette_is_not_valid(ideal_config):
+    # images alone: an estimate whose centre line leaves the frame's silhouette (a track
+    # drifting off the instrument) is held invalid, with the reason
+    from servo.app.images import ImagePipeline
+
+    pipeline = ImagePipeline(ideal_config, "markerless")
+    q = np.array([14.0, 0.5, 0.9])
+    model, camera = pipeline.models[0], pipeline.camera
+    image = np.zeros((camera.height_px, camera.width_px, 3), np.uint8)
+    image[:] = (40, 40, 200)
+    P = model.centreline(q, np.linspace(0.0, model.total_length_mm(q), 160))[0]
+    uv, ok = camera.project(P)
+    half = pipeline.detector._radius_px(P, 0.5 * model.geometry.diameter_mm)
+    for a, b, r in zip(uv[:-1], uv[1:], half[:-1], strict=True):  # as wide as it is deep
+        cv2.line(image, tuple(int(round(x)) for x in a), tuple(int(round(x)) for x in b),
+                 (170, 170, 170), int(round(2 * r)), cv2.LINE_AA)
+    assert ok.all()
+    pipeline.trackers[0].seed(q)
+    (good, other) = pipeline.step(image, [None, None], 0.0)
+    assert good.valid and np.linalg.norm(good.p_cam_tip - model.tip(q)) < 1.0
+    assert pipeline._check_silhouettes(image, [good, other], [True, True])[0] is good
+    drifted = dataclasses.replace(good, q=q + np.array([0.0, 1.5, 0.0]))
+    held = pipeline._check_silhouettes(image, [drifted, other], [True, True])[0]
+    assert not held.valid and held.reason is EstimateReason.SILHOUETTE
+    # with the encoders, they hold the track: no check
+    assert pipeline._check_silhouettes(image, [drifted, other], [False, False])[0] is drifted
 
 
 def test_image_benchmark_over_a_look_of_the_family(config):
