@@ -97,6 +97,7 @@ def _row(case: Soak, ran: subprocess.CompletedProcess, rep: dict,
             "scheduling": loop.get("scheduling", "-"),
             "camera_frames": cam.get("frames"),
             "camera_valid": cam.get("estimates_valid_fraction"),
+            "camera_latency_ms": (cam.get("latency_ms") or {}).get("median"),
             "first_fault": (rep.get("faults") or [""])[0],
             "tracking_rms_mm": tracking}
 
@@ -115,15 +116,16 @@ def print_table(rows: list[dict], duration_s: float) -> None:
           f"{rows[0]['scheduling'] if rows else '-'}")
     print(f"{'transport':<15}{'camera':>8}{'Hz':>6}{'faults':>8}{'overruns':>10}"
           f"{'compute med':>13}{'p99':>9}{'jitter p99':>12}{'round trip':>12}{'p99':>9}"
-          f"{'frames':>8}  targets")
+          f"{'frames':>8}{'cam lat':>9}  targets")
     for r in rows:
         frames = "-" if r["camera_frames"] is None else str(r["camera_frames"])
+        lat = "-" if r.get("camera_latency_ms") is None else f"{r['camera_latency_ms']:.0f}ms"
         transport = r["transport"] + (" +ros2+live" if r.get("beside") else "")
         print(f"{transport:<15}{'yes' if r['camera'] else 'no':>8}{r['rate_hz']:>6.0f}"
               f"{r['faults']:>8}{r['overruns_percent']:>9.2f}%{r['compute_median_us']:>11.0f}us"
               f"{r['compute_p99_us']:>7.0f}us{r['jitter_p99_us']:>10.0f}us"
               f"{r['round_trip_median_us']:>10.0f}us{r['round_trip_p99_us']:>7.0f}us"
-              f"{frames:>8}  {'met' if _meets(r) else 'MISSED'}")
+              f"{frames:>8}{lat:>9}  {'met' if _meets(r) else 'MISSED'}")
         if r["first_fault"]:
             print(f"  first fault: {r['first_fault']}")
     print("(+ros2+live: the same case with run's --ros2 --live 0, the ROS 2 peer and the "
