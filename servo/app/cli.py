@@ -137,6 +137,8 @@ def _main(args) -> int:
             return _calibrate(args)
         if args.command == "bench" and args.looks is not None and args.what != "images":
             return _fail(f"--looks applies to bench images, not to bench {args.what}")
+        if args.command == "bench" and args.no_encoders and args.what != "images":
+            return _fail(f"--no-encoders applies to bench images, not to bench {args.what}")
         if args.command == "bench" and args.frames is not None and \
                 args.what not in ("estimator", "images"):
             return _fail(f"--frames applies to bench estimator and bench images, not to "
@@ -276,7 +278,8 @@ def _bench(args, config) -> int:
         looks = bench_images.LOOKS if args.looks is None else args.looks
         if looks < 0:
             return _fail("--looks must be >= 0")
-        return bench_images.main(config, args.json, args.seed, frames, looks)
+        return bench_images.main(config, args.json, args.seed, frames, looks,
+                                 encoders=not args.no_encoders)
     from servo.bench import estimator as bench_estimator
 
     frames = bench_estimator.FRAMES if args.frames is None else args.frames

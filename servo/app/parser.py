@@ -75,6 +75,9 @@ def parser() -> argparse.ArgumentParser:
                        help="estimator: frames per instrument (default 2000, at least 100); "
                             "images: frames per sequence (default 300, at least 300)")
     bench.add_argument("--seed", type=_seed, default=0)
+    bench.add_argument("--no-encoders", action="store_true",
+                       help="images: the estimator on the images alone, without the encoder "
+                            "readings")
     bench.add_argument("--looks", type=int, default=None,
                        help="images: the realistic scene also in this many looks of the "
                             "family (tissue, metal, light, sensor, JPEG, instrument size; "

@@ -26,7 +26,9 @@ mm; detection + tracking time per frame for both instruments, also over a fixed 
 work timed before and after the sequences (`reference.reference_us`: on a shared machine
 whose speed drifts, that ratio is the figure to compare between runs). The estimator gets
 the config a user would have and the encoder readings, never the truth or the renderer's
-mismatch.
+mismatch; with ``--no-encoders`` not the readings either (the images alone: each
+instrument started from a frame, `servo.app.pipeline`), against the images-alone targets
+(95 % valid marker-based, 90 % marker-less, in every scene).
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ PAPER_MM = {"marker": {"x": 1.1, "y": 1.7, "z": 1.5}, "markerless": {"x": 1.5, "
 TARGET_MM = {"marker": 0.5, "markerless": 1.0}
 TARGET_VALID, TARGET_LATENCY_MS = 0.98, 4.0
 TARGET_VALID_HARD = 0.95  # the hard events' scene
+TARGET_VALID_ALONE = {"marker": 0.95, "markerless": 0.90}  # the images alone, every scene
 LOOKS = 4  # the realistic scene in this many looks of the family (`family`)
 AXES = ("x", "y", "z")
 
@@ -115,12 +118,13 @@ def _events(config: Config, spec: dict, seed: int, frames: int) -> HardEvents:
 
 
 def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
-                 methods=("marker", "markerless"), estimator_config: Config | None = None
-                 ) -> dict:
+                 methods=("marker", "markerless"), estimator_config: Config | None = None,
+                 encoders: bool = True) -> dict:
     """Both methods on the same trajectories: the marker-less one on frames rendered without
     bands (visibility taken from the marked rendering, where the bands say it). The world is
     rendered from ``config``; the estimator gets ``estimator_config`` (default the same:
-    geometry, markers) and ``spec["estimator_camera"]``."""
+    geometry, markers) and ``spec["estimator_camera"]``, and the encoder readings unless
+    ``encoders`` is False (the images alone)."""
     seq = make_sequence(config, frames, seed)
     events = _events(config, spec, seed, frames) if spec.get("events") else None
     truth_camera = make_camera(spec["camera"])
@@ -153,7 +157,8 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
             (p[0], r[1]) for p, r in zip(plain, rendered, strict=True)]
         for k, (image, truths) in enumerate(frames_in):
             t0 = time.perf_counter()
-            estimates = pipeline.step(image, [q[k] for q in seq.q_encoder], k / 30.0)
+            estimates = pipeline.step(image, [q[k] if encoders else None
+                                              for q in seq.q_encoder], k / 30.0)
             latency.append((time.perf_counter() - t0) * 1e3)
             for i, (e, tr) in enumerate(zip(estimates, truths, strict=True)):
                 err = e.p_cam_tip - tr.p_cam_points[2]
@@ -215,15 +220,15 @@ def family(config: Config, looks: int) -> dict[str, tuple[Config, dict]]:
 
 
 def run(config: Config, seed: int = 0, log=print, frames: int = FRAMES,
-        looks: int = LOOKS) -> dict:
+        looks: int = LOOKS, encoders: bool = True) -> dict:
     result: dict[str, Any] = {"frames": frames, "instruments": [g.name for g in config.instruments],
-              "sequences": {}, "looks": {}}
+              "encoders": encoders, "sequences": {}, "looks": {}}
     render_ms = []
     before = reference_us()
     scenes = {name: (config, spec) for name, spec in _sequences(config).items()}
     for name, (cfg, spec) in {**scenes, **family(config, looks)}.items():
         log(f"  {name}: rendering and estimating {frames} frames ...")
-        r = run_sequence(cfg, spec, seed, frames)
+        r = run_sequence(cfg, spec, seed, frames, encoders=encoders)
         render_ms += r["render_ms"]
         seq = {"crlb_mm": r["crlb_mm"]}
         for method, m in r["methods"].items():
@@ -292,9 +297,11 @@ def _print_family(r: dict) -> None:
 
 def print_table(r: dict) -> None:
     ok = lambda c: "ok" if c else "MISSED"  # noqa: E731
+    alone = not r.get("encoders", True)
     print(f"\nimage benchmark: {r['frames']} frames per sequence, instruments "
           f"{', '.join(r['instruments'])}; render {r['render_ms']['median']:.2f} ms median per "
-          f"frame (p99 {r['render_ms']['p99']:.2f})")
+          f"frame (p99 {r['render_ms']['p99']:.2f})"
+          + ("; the images alone, no encoder readings" if alone else ""))
     print(f"\n{'tip RMS [mm]':<36}{'x':>8}{'y':>8}{'z':>8}   valid   wrong   det+track")
     for name, seq in r["sequences"].items():
         for method in ("marker", "markerless"):
@@ -342,7 +349,8 @@ def print_table(r: dict) -> None:
     for name, seq in r["sequences"].items():
         for method in ("marker", "markerless"):
             m = seq[method]
-            target = TARGET_VALID_HARD if name == "hard" else TARGET_VALID
+            target = TARGET_VALID_ALONE[method] if alone else \
+                TARGET_VALID_HARD if name == "hard" else TARGET_VALID
             print(f"{f'{name}, {method}: >= {100 * target:.0f} % valid, all markers visible':<52}"
                   f"{100 * m['valid_fraction']:>9.1f}%  "
                   f"{ok(m['valid_fraction'] >= target)}")
@@ -363,10 +371,11 @@ def print_table(r: dict) -> None:
 
 
 def main(config: Config, as_json: bool, seed: int = 0, frames: int = FRAMES,
-         looks: int = LOOKS) -> int:
+         looks: int = LOOKS, encoders: bool = True) -> int:
     log = (lambda *a: print(*a, file=sys.stderr)) if as_json else print
-    log(f"endoservo bench images: config {config.source}, seed {seed}, {looks} looks")
-    result = run(config, seed, log, frames, looks)
+    log(f"endoservo bench images: config {config.source}, seed {seed}, {looks} looks"
+        + ("" if encoders else ", the images alone"))
+    result = run(config, seed, log, frames, looks, encoders)
     if as_json:
         print(json.dumps(result, indent=2))
     else:

@@ -422,10 +422,22 @@ def test_image_benchmark_over_a_look_of_the_family(config):
         assert max(m["rms_mm"].values()) < 1.0
 
 
+def test_image_benchmark_on_the_images_alone(config):
+    # no encoder readings: each instrument started from a frame, never confidently wrong
+    spec = _sequences(config)["realistic"]
+    r = run_sequence(config, spec, seed=1, frames=20, encoders=False)
+    for method in ("marker", "markerless"):
+        m = r["methods"][method]
+        assert m["wrong_frames"] == 0 and m["valid_fraction"] >= 0.5
+        assert max(m["rms_mm"].values()) < 2.0
+
+
 def test_looks_only_for_the_image_benchmark(capsys):
     assert main(["bench", "estimator", "--looks", "2"]) == 2
     assert "--looks applies to bench images" in capsys.readouterr().err
     assert main(["bench", "images", "--looks", "-1"]) == 2
+    assert main(["bench", "estimator", "--no-encoders"]) == 2
+    assert "--no-encoders applies to bench images" in capsys.readouterr().err
 
 
 def test_image_benchmark_hard_scene_reports_each_event(config):
