@@ -11,10 +11,12 @@ samples of the model's silhouette on the frame's sharp segmentation (`segment`),
 so that the score falls off smoothly with the distance:
 
 - **inside**: points on the predicted centre line, from the channel exit to the distal end,
+  and points half a radius in from the predicted edges of the bend and the distal part,
   should lie on the mask;
-- **outside**: points just beside the predicted edges of the bend and the distal part (a
-  fraction of the radius further out) and points past the distal end, along the distal
-  part's direction in the image, should not.
+- **outside**: points just beside those edges (a fraction of the radius further out) and
+  points past the distal end, along the distal part's direction in the image, should not;
+- **the end seen**: every point past the end lies within the image, off the mask and off
+  the other instruments (`Silhouette.end_seen`; a start needs it).
 
 The score is the share inside less the share outside, over the samples within the image;
 a pose needs most of its centre line within the image to be scored at all. The search:
@@ -26,12 +28,12 @@ a pose needs most of its centre line within the image to be scored at all. The s
 3. the refined poses that *agree* with the frame (inside at least ``min_inside``, outside
    at most ``max_outside``) are the hypotheses, best first.
 
-A second instrument is searched with the first's silhouette taken out: samples that fall
-on it count neither way (it may hide the second, or lie beside it). The caller seeds the
-tracker with a hypothesis and lets the detector and the fit judge the frame as any other;
-the same agreement, tested on the estimate, decides whether that frame's estimate may be
-valid (`agreement`). The two branches ``(q2, q3)`` and ``(q2 + pi, -q3)`` have the same
-silhouette, and the same tip: the search keeps whichever it finds.
+Other instruments' footprints (``claimed``) are taken out: samples on them count neither
+way (this one may lie beside them, or behind), and a pose whose bend and tip lie mostly on
+them is not scored at all (it would lie on the frame's silhouette whatever it is). Starts
+from these poses, and several instruments searched together, are `markerless_start`'s.
+The two branches ``(q2, q3)`` and ``(q2 + pi, -q3)`` have the same silhouette, and the same
+tip: the search keeps whichever it finds.
 """
 
 from __future__ import annotations
