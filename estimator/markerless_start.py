@@ -16,7 +16,7 @@ from .segment import Segmented
 from .silhouette import Silhouette, SilhouetteSearch, SilhouetteSettings
 from .track import Tracker
 
-__all__ = ["MAX_TOGETHER", "MarkerlessStart", "Start", "start_together"]
+__all__ = ["MAX_TOGETHER", "MarkerlessStart", "Start", "footprints", "start_together"]
 
 
 @dataclass(frozen=True)
@@ -91,14 +91,14 @@ def start_together(starts: Sequence[MarkerlessStart], which: list[int],
     instrument scored with the others' footprints taken out, less the share of the
     segmentation none of them explains; the best ``combinations`` each refined, every
     instrument in turn beside the others' footprints, and each instrument fitted
-    (`MarkerlessStart.fit`). The combination with
-    the most starts wins, then the least chi-square. ``predicted``: every instrument's
+    (`MarkerlessStart.fit`). The combination with the most starts wins, then the least
+    chi-square. ``predicted``: every instrument's
     prediction (`MarkerlessStart.fit`). Beyond `MAX_TOGETHER`, one instrument at a time."""
     if len(which) > MAX_TOGETHER:
         out: dict[int, Start] = {}
         for i in which:
-            out |= start_together(starts, [i], masks, mask, predicted,
-                                  np.maximum(claimed, _feet(starts, out, mask.shape)))
+            out |= start_together(starts, [i], masks, mask, predicted, np.maximum(
+                claimed, footprints(starts, {j: f.q for j, f in out.items()}, mask.shape)))
         return out
     settings = starts[which[0]].search.settings
     shape = mask.shape
@@ -157,6 +157,10 @@ def _union(base: np.ndarray, feet: list[np.ndarray]) -> np.ndarray:
     return out
 
 
-def _feet(starts, found: dict[int, Start], shape) -> np.ndarray:
+def footprints(starts: Sequence[MarkerlessStart], poses: dict[int, np.ndarray],
+               shape: tuple[int, int]) -> np.ndarray:
+    """The union (H, W) uint8 of instrument ``i``'s `SilhouetteSearch.footprint` at each
+    pose of ``poses`` (index -> q); a pose not finite has none."""
     return _union(np.zeros(shape, np.uint8),
-                  [starts[i].search.footprint(f.q, shape) for i, f in found.items()])
+                  [starts[i].search.footprint(q, shape) for i, q in poses.items()
+                   if np.all(np.isfinite(q))])

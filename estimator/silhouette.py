@@ -90,9 +90,10 @@ class SilhouetteSettings:
 
 @dataclass(frozen=True)
 class Silhouette:
-    """How a pose's silhouette lies on a frame: ``inside`` the share of its centre line on
-    the mask, ``outside`` the share of the points beside and past it on the mask (each in
-    [0, 1]; NaN when too little of it is within the image)."""
+    """How a pose's silhouette lies on a frame: ``inside`` the share of its centre line and
+    its edges' inner points on the mask, ``outside`` the share of the points beside and past
+    it on the mask (each in [0, 1]; ``inside`` NaN when too little of it is within the
+    image or off the other instruments)."""
 
     q: np.ndarray  # (3,)
     inside: float
@@ -150,16 +151,10 @@ class SilhouetteSearch:
                           bool(end[0]))
 
     def search(self, mask: np.ndarray, claimed: np.ndarray | None = None) -> list[Silhouette]:
-        """The poses that agree with ``mask``, best first (module's note)."""
-        found = [f for f in self.candidates(mask, claimed) if f.agrees(self.settings)]
-        found.sort(key=lambda f: -f.score)
-        return found
-
-    def candidates(self, mask: np.ndarray, claimed: np.ndarray | None = None,
-                   count: int | None = None) -> list[Silhouette]:
-        """The table's best ``count`` poses (``starts`` by default), each refined
-        (`refine`), in the table's order."""
-        return [self.refine(mask, q, claimed) for q in self.table_best(mask, claimed, count)]
+        """The table's best poses (`table_best`), each refined (`refine`), those that agree
+        with ``mask``, best first (module's note)."""
+        found = [self.refine(mask, q, claimed) for q in self.table_best(mask, claimed)]
+        return sorted((f for f in found if f.agrees(self.settings)), key=lambda f: -f.score)
 
     def table_best(self, mask: np.ndarray, claimed: np.ndarray | None = None,
                    count: int | None = None) -> list[np.ndarray]:

@@ -16,7 +16,7 @@ from estimator.camera import CameraIntrinsics
 from estimator.detect import MarkerDetector
 from estimator.estimate import EstimateReason
 from estimator.markerless import MarkerlessDetector
-from estimator.markerless_start import MarkerlessStart, start_together
+from estimator.markerless_start import MarkerlessStart, footprints, start_together
 from servo.config import Config
 from servo.errors import InputError
 
@@ -70,11 +70,14 @@ class ImagePipeline:
                 if a and not t.tracking]
         if self.acquirers and lost:
             self._acquire(image, lost)
-        if self.starts and lost:
-            self._start_markerless(image, lost, q_encoder)
+        # marker-less without encoders: the frame's segmentation for the search and the
+        # check, made once
+        mask = self._mask(image) if self.starts and any(alone) else None
+        if mask is not None and lost:
+            self._start_markerless(image, mask, lost, q_encoder)
         estimates = self._track(image, q_encoder, time_s)
-        if self.starts and any(alone):
-            estimates = self._check_silhouettes(image, estimates, alone)
+        if mask is not None:
+            estimates = self._check_silhouettes(mask, estimates, alone)
         for i, (a, e) in enumerate(zip(alone, estimates, strict=True)):
             self._lost[i] = 0 if not a or e.valid else self._lost[i] + 1
             if self._lost[i] >= REACQUIRE_AFTER_FRAMES:
@@ -104,40 +107,35 @@ class ImagePipeline:
                       if b != MISSING}
             pending.remove(i)
 
-    def _start_markerless(self, image: np.ndarray, which: list[int],
+    def _mask(self, image: np.ndarray) -> np.ndarray:
+        """The frame's segmentation for the silhouette search (`SilhouetteSearch.mask`)."""
+        assert isinstance(self.detector, MarkerlessDetector)
+        return self.starts[0].search.mask(image, self.detector.look(image),
+                                          self.detector.settings.value_min)
+
+    def _start_markerless(self, image: np.ndarray, mask: np.ndarray, which: list[int],
                           q_encoder: collections.abc.Sequence[np.ndarray | None]) -> None:
         """Seed the marker-less trackers of ``which`` (no encoders, no track) from the frame
         alone, searched together (`start_together`), the instruments already tracked taken
         out of the search."""
         assert isinstance(self.detector, MarkerlessDetector)
         masks = self.detector.masks(image)
-        search = self.starts[0].search
-        mask = search.mask(image, masks[0].look, self.detector.settings.value_min)
         predicted = [t.predict(q) for t, q in zip(self.trackers, q_encoder, strict=True)]
-        claimed = self._footprints(predicted, [i for i in range(len(self.models))
-                                               if i not in which], mask.shape)
+        claimed = footprints(self.starts, {i: predicted[i] for i in range(len(self.models))
+                                           if i not in which}, mask.shape)
         for i, start in start_together(self.starts, which, masks, mask, predicted,
                                        claimed).items():
             self.trackers[i].seed(start.q)
 
-    def _footprints(self, q: list[np.ndarray], which: list[int], shape) -> np.ndarray:
-        out = np.zeros(shape, np.uint8)
-        for i in which:
-            if np.all(np.isfinite(q[i])):
-                out = np.maximum(out, self.starts[i].search.footprint(q[i], shape))
-        return out
-
-    def _check_silhouettes(self, image: np.ndarray, estimates, alone: list[bool]):
+    def _check_silhouettes(self, mask: np.ndarray, estimates, alone: list[bool]):
         """Without encoders nothing else holds a marker-less track to the instrument: an
         estimate is valid only where its centre line lies on the frame's segmentation
-        (`Silhouette.inside`). Only that: beside it may lie another instrument this frame
-        has no estimate of, and its end may be behind one."""
-        assert isinstance(self.detector, MarkerlessDetector)
-        search = self.starts[0].search
-        mask = search.mask(image, self.detector.look(image), self.detector.settings.value_min)
+        (``mask``: `_mask`; `Silhouette.inside`). Only that: beside it may lie another
+        instrument this frame has no estimate of, and its end may be behind one."""
         out = list(estimates)
         for i, e in enumerate(estimates):
-            if alone[i] and e.valid and not self.starts[i].search.agreement(
+            search = self.starts[i].search
+            if alone[i] and e.valid and not search.agreement(
                     mask, e.q).inside >= search.settings.min_inside:
                 out[i] = dataclasses.replace(e, valid=False, reason=EstimateReason.SILHOUETTE)
         return out

@@ -156,3 +156,19 @@ def test_ends_hidden_in_the_other_instrument_give_no_start(rig):
     masks, mask = _mask(rig, _draw(rig, poses))
     assert start_together(starts, [0, 1], masks, mask, [np.full(3, np.nan)] * 2,
                           np.zeros(mask.shape, np.uint8)) == {}
+
+
+def test_beyond_the_instruments_searched_together_one_at_a_time(rig, monkeypatch):
+    # more instruments than `MAX_TOGETHER`: each searched alone, those started taken out
+    # of the next one's search
+    import estimator.markerless_start as ms
+
+    camera, models, detector, starts = rig
+    masks, mask = _mask(rig, _draw(rig, {0: LEFT}))
+    monkeypatch.setattr(ms, "MAX_TOGETHER", 1)
+    found = start_together(starts, [0, 1], masks, mask, [np.full(3, np.nan)] * 2,
+                           np.zeros(mask.shape, np.uint8))
+    assert sorted(found) == [0]
+    assert np.linalg.norm(found[0].estimate.p_cam_tip - models[0].tip(LEFT)) < 0.5
+    union = ms.footprints(starts, {0: LEFT, 1: np.full(3, np.nan)}, mask.shape)
+    np.testing.assert_array_equal(union, starts[0].search.footprint(LEFT, mask.shape))

@@ -396,12 +396,13 @@ def test_a_markerless_estimate_off_the_silhouette_is_not_valid(ideal_config):
     pipeline.trackers[0].seed(q)
     (good, other) = pipeline.step(image, [None, None], 0.0)
     assert good.valid and np.linalg.norm(good.p_cam_tip - model.tip(q)) < 1.0
-    assert pipeline._check_silhouettes(image, [good, other], [True, True])[0] is good
+    mask = pipeline._mask(image)
+    assert pipeline._check_silhouettes(mask, [good, other], [True, True])[0] is good
     drifted = dataclasses.replace(good, q=q + np.array([0.0, 1.5, 0.0]))
-    held = pipeline._check_silhouettes(image, [drifted, other], [True, True])[0]
+    held = pipeline._check_silhouettes(mask, [drifted, other], [True, True])[0]
     assert not held.valid and held.reason is EstimateReason.SILHOUETTE
     # with the encoders, they hold the track: no check
-    assert pipeline._check_silhouettes(image, [drifted, other], [False, False])[0] is drifted
+    assert pipeline._check_silhouettes(mask, [drifted, other], [False, False])[0] is drifted
 
 
 def test_image_benchmark_over_a_look_of_the_family(config):
