@@ -6,14 +6,15 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from .model import POINT_NAMES
-from .modelerror import ModelError
+from .modelerror import PARAMETERS, ModelError
 
-__all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "TrackerSettings", "agrees",
-           "chi2_2dof_threshold"]
+__all__ = ["EstimateReason", "LearntModel", "PointStatus", "PoseEstimate", "TrackerSettings",
+           "agrees", "chi2_2dof_threshold"]
 
 _CHI2_3_99 = 11.345  # chi-square, 3 degrees of freedom, 99 %
 
@@ -69,6 +70,7 @@ class TrackerSettings:
     max_tip_std_mm: float = 1.0
     step_tolerance: float = 1e-6
     model_error: ModelError = ModelError()  # exact
+    learn_model: bool = False  # learn model_error's parameters online (`selfcal`)
     # without encoders, a frame is fitted with the joints predicted from the last estimates
     # as its prior (`Tracker._motion_prior`): a constant velocity, changed by an
     # acceleration of this spread (1 sigma; mm/s^2, rad/s^2, rad/s^2), the first velocity
@@ -77,13 +79,45 @@ class TrackerSettings:
     motion_acceleration: tuple[float, float, float] = (300.0, 40.0, 40.0)
 
 
+class LearntModel(NamedTuple):
+    """What the tracker has learnt of its model (`selfcal`), per parameter in `PARAMETERS`
+    order: the value, its 1 sigma, whether it is pinned at its bound; and how many fits
+    taught it since the last reset."""
+
+    value: tuple[float, ...]
+    std: tuple[float, ...]
+    pinned: tuple[bool, ...]
+    frames: int
+
+    def flat(self) -> list[float]:
+        """Value, std and pinned (0 / 1), one after the other: a telemetry record's form."""
+        return [*self.value, *self.std, *(float(p) for p in self.pinned)]
+
+    @classmethod
+    def from_flat(cls, values, frames: int = -1) -> LearntModel:
+        n = len(PARAMETERS)
+        v = [float(x) for x in values]
+        if len(v) != 3 * n:
+            raise ValueError(f"learnt model: {len(v)} values, expected {3 * n}")
+        return cls(tuple(v[:n]), tuple(v[n:2 * n]), tuple(x != 0.0 for x in v[2 * n:]),
+                   frames)
+
+    def as_dict(self) -> dict:
+        """``{parameter: {"value", "std", "pinned"}}`` and ``"frames"``: report.json's."""
+        out: dict = {name: {"value": v, "std": s, "pinned": p} for name, v, s, p in
+                     zip(PARAMETERS, self.value, self.std, self.pinned, strict=True)}
+        out["frames"] = self.frames
+        return out
+
+
 @dataclass(frozen=True, eq=False)
 class PoseEstimate:
     """One instrument in one frame.
 
     ``q`` (3,) [mm, rad, rad]; ``cov_q`` (3, 3); ``p_cam_tip`` (3,) mm, point C in C0;
     ``cov_tip`` (3, 3) mm^2; ``residual_px`` RMS reprojection error of the used points;
-    ``point_status`` for A, B, C; ``time_s`` the capture time passed in.
+    ``point_status`` for A, B, C; ``time_s`` the capture time passed in; ``model`` what
+    the tracker has learnt of its model by then (None unless it learns, `selfcal`).
     """
 
     q: np.ndarray
@@ -96,6 +130,7 @@ class PoseEstimate:
     reason: EstimateReason
     iterations: int
     time_s: float = math.nan
+    model: LearntModel | None = None  # what is learnt of the model, when it is learnt
 
     @property
     def points_used(self) -> str:

@@ -169,11 +169,15 @@ def sensitivity(model: InstrumentModel, camera: CameraModel, ev: Evaluation,
         X, Y, Z = ev.points[i]
         iz = 1.0 / Z
         ux, uy = X * iz, Y * iz
-        u, v = pixels[i]
+        # the camera's: a seen pixel moved by the focal scale (radially from the centre)
+        # and by the centre; then the shape's through the projection. Where the pixel
+        # lies is the fit's projection, not the measurement: a regressor made of the
+        # measured pixel holds its noise, and the noise's own square would then read as
+        # evidence of a focal scale (`selfcal`)
+        uv = camera.project_point(X, Y, Z)
+        u, v = pixels[i] if uv is None else uv
         l00, l01, l10, l11 = pixel_whitening[i]
         du, dv = u - cx, v - cy
-        # the camera's: a seen pixel moved by the focal scale (radially from the centre)
-        # and by the centre; then the shape's through the projection
         row0 = [l00 * du + l01 * dv, -l00, -l01]
         row1 = [l10 * du + l11 * dv, -l10, -l11]
         for col in shape_columns(i, (X, Y, Z)):

@@ -25,16 +25,13 @@ from .estimate import (
 )
 from .fit import Evaluation, Prior, evaluate, free_joints
 from .model import InstrumentModel
-from .modelerror import model_covariance, residual_spread
+from .modelerror import residual_spread
 from .motion import ConstantVelocity
 from .observe import observations
+from .selfcal import ModelTerms
 
 __all__ = ["EstimateReason", "PointStatus", "PoseEstimate", "Tracker", "TrackerSettings",
            "chi2_2dof_threshold"]
-
-# how far the pose may move before the model's share of the covariance is computed again
-# (insertion mm, roll rad, bending rad)
-MODEL_COVARIANCE_REUSE = (0.25, 0.01, 0.01)
 
 
 class _Offset(NamedTuple):
@@ -69,7 +66,9 @@ class Tracker:
         self._obs_in_front: list[tuple] = []
         # each point's whitening of a pixel displacement, as `observe.observations` made it
         self._pixel_whitening: list[tuple] = [(0.0,) * 4] * 3
-        self._model_cov: tuple | None = None  # (points used, q, the model's tip covariance)
+        # the model's share of the tip: its considered spread, or what is learnt of it
+        self.model_terms = ModelTerms(model, camera, settings.model_error,
+                                      settings.learn_model)
         self._last_q: tuple[float, float, float] | None = None
         self._last_q_encoder: tuple[float, float, float] | None = None
         self._offset: _Offset | None = None  # the last valid plain fit's
@@ -95,6 +94,7 @@ class Tracker:
         self._last_q_encoder = None
         self._offset = None
         self._motion.reset()
+        self.model_terms.reset()
 
     @property
     def tracking(self) -> bool:
@@ -368,21 +368,6 @@ class Tracker:
             return front
         return kept
 
-    def _model_covariance(self, q, ev, obs, uv, cov_q) -> np.ndarray:
-        """`model_covariance` at this fit, or the last one's while the pose is within
-        `MODEL_COVARIANCE_REUSE` of it and the same points are used: the model's effect is
-        smooth in q (a first-order figure itself), and computing it doubled the frame."""
-        used = tuple(o[0] for o in obs)
-        last = self._model_cov
-        if last is not None and last[0] == used and all(
-                abs(a - b) <= r for a, b, r in zip(q, last[1], MODEL_COVARIANCE_REUSE,
-                                                   strict=True)):
-            return last[2]
-        cov = model_covariance(self.model, self.camera, self.settings.model_error, ev, obs,
-                               uv, self._pixel_whitening, cov_q)
-        self._model_cov = (used, tuple(q), cov)
-        return cov
-
     def _finish(self, q, prior, q_enc, obs, sigma, status, iterations, converged, time_s,
                 plain: bool, uv):
         """``prior``: the fit's `Prior` (None without encoders); ``q_enc`` the encoders;
@@ -421,13 +406,19 @@ class Tracker:
         else:
             reason = EstimateReason.OK
         valid = reason is EstimateReason.OK
+        tip = points[2]
         if ev is not None and ev.q == q and not self.settings.model_error.exact:
             # what the model may be off by, beside the noise (judged valid on the noise).
             # A motion prior is earlier fits, which the same model error moved the same
             # way: it holds the bias, so the model's effect is this frame's points' alone
             cov_q_model = cov_q if q_enc is not None or prior is None else sym3.inverse_psd(
                 tuple(a - p for a, p in zip(A, prior.info, strict=True)), self._range_variance)
-            cov_tip = cov_tip + self._model_covariance(q, ev, obs, uv, cov_q_model)
+            teach = valid and plain and q_enc is not None and len(obs) == 3
+            correction, cov_model = self.model_terms.at(
+                q, ev, obs, uv, self._pixel_whitening, cov_q_model, teach, time_s)
+            cov_tip = cov_tip + cov_model
+            if correction is not None:
+                tip = [a + c for a, c in zip(tip, correction.tolist(), strict=True)]
         if reason in (EstimateReason.OK, EstimateReason.UNCERTAIN):
             # an uncertain fit still predicts the next frame better than the encoders alone
             # (which stay the prior either way)
@@ -438,10 +429,10 @@ class Tracker:
                 self._motion.update(time_s, q, cov_q)
             else:
                 self._motion.reset()
-        estimate = PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=np.array(points[2]),
+        estimate = PoseEstimate(q=q_arr, cov_q=cov_q, p_cam_tip=np.array(tip),
                                 cov_tip=cov_tip, residual_px=residual, point_status=tuple(status),
                                 valid=valid, reason=reason, iterations=iterations,
-                                time_s=time_s)
+                                time_s=time_s, model=self.model_terms.learnt())
         if valid and plain and q_enc is not None and math.isfinite(time_s):
             # what a later uncertain frame of the same points is refitted with
             self._offset = _Offset(time_s, q_arr - np.array(q_enc), cov_q,

@@ -126,7 +126,7 @@ class InstrumentController:
             return
         used = [st is PointStatus.USED for st in estimate.point_status]
         n_used = sum(used)
-        uncertain = (self.law.settings.kind is LawKind.IBVS
+        uncertain = (self.law.settings.kind is not LawKind.TIP
                      and estimate.reason is EstimateReason.UNCERTAIN)
         # the points the tracker did not use as NaN rows (plain floats: the law's own form)
         pixels = [row if u else [math.nan, math.nan]

@@ -66,6 +66,7 @@ Points = np.ndarray | Sequence[Sequence[float]]  # (m, 2) pixels, as an array or
 class LawKind(enum.Enum):
     IBVS = "ibvs"
     TIP = "tip"
+    IMAGE = "image"
 
 
 @dataclass(frozen=True)
@@ -323,6 +324,46 @@ class ServoLaw:
             return None
         return e, J, var
 
+    def _tip_features(self, pixels: Points, q_pred: np.ndarray, estimate: PoseEstimate,
+                      sigma_px: np.ndarray | None):
+        """The image law's error where the tip (C) is seen in a valid estimate: C's image
+        position against its projection at the prediction (two features, measured, no
+        model in them but the camera's), and the tip's range along its line of sight
+        against the prediction's (one feature, the estimate's, weighed by its variance
+        along that line, the model's spread included). Their Jacobian at the estimate, and
+        the variances, as `_features` gives them; None where C is not usable."""
+        rows = np.asarray(pixels, float).tolist()
+        u, v = rows[2]
+        if not (math.isfinite(u) and math.isfinite(v)):
+            return None
+        a0, a1, a2 = np.asarray(q_pred, float).tolist()
+        predicted, _ = self.model.kinematics(a0, a1, a2, which=(2,))
+        e0, e1, e2 = np.asarray(estimate.q, float).tolist()
+        points, columns = self.model.kinematics(e0, e1, e2, which=(2,))
+        project = self.camera.project_point
+        (px, py, pz), (cx, cy, cz) = predicted[0], points[0]
+        uv = project(px, py, pz)
+        pj = project(cx, cy, cz, jacobian=True)
+        tip = estimate.p_cam_tip.tolist()
+        norm = math.sqrt(sum(x * x for x in tip))
+        if uv is None or pj is None or not norm > 0.0:
+            return None
+        ray = [x / norm for x in tip]
+        r_var = float(np.asarray(ray) @ estimate.cov_tip @ np.asarray(ray))
+        if not (math.isfinite(r_var) and r_var > 0.0):
+            return None
+        _, _, a0, a1, a2, b0, b1, b2 = pj
+        cols = columns[0]
+        r_est = sum(r * x for r, x in zip(ray, tip, strict=True))
+        r_pred = sum(r * x for r, x in zip(ray, predicted[0], strict=True))
+        e = [u - uv[0], v - uv[1], r_est - r_pred]
+        J = [[a0 * c[0] + a1 * c[1] + a2 * c[2] for c in cols],
+             [b0 * c[0] + b1 * c[1] + b2 * c[2] for c in cols],
+             [ray[0] * c[0] + ray[1] * c[1] + ray[2] * c[2] for c in cols]]
+        s2 = self._sigma(None if sigma_px is None else np.asarray(sigma_px, float).tolist(),
+                         2) ** 2
+        return e, J, [s2, s2, r_var]
+
     def correct(self, estimate: PoseEstimate, pixels: Points,
                 output_at_capture: np.ndarray, engaged_at_capture: np.ndarray,
                 sigma_px: np.ndarray | None = None) -> None:
@@ -337,7 +378,11 @@ class ServoLaw:
             e = estimate.p_cam_tip - self.model.tip(q_pred)
             J = self.model.tip_jacobian(estimate.q)
         else:
-            features = self._features(pixels, q_pred, estimate.q, sigma_px)
+            features = None
+            if s.kind is LawKind.IMAGE and estimate.valid:
+                features = self._tip_features(pixels, q_pred, estimate, sigma_px)
+            if features is None:
+                features = self._features(pixels, q_pred, estimate.q, sigma_px)
             if features is None:
                 return
             e, J, feature_var = features

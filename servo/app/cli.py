@@ -211,7 +211,7 @@ def _sim(args, config) -> int:
     if args.live is not None and (problem := live_port_problem(args.live)) is not None:
         return _fail(problem)
     opts = sim.SimOptions(duration_s=args.duration_s, realtime=args.realtime,
-                          law=LawKind(args.law), camera=args.camera,
+                          law=None if args.law is None else LawKind(args.law), camera=args.camera,
                           baseline=not args.no_baseline, seed=args.seed,
                           script=args.script, teleop=args.teleop,
                           udp_port=args.udp_port, bus=args.bus,

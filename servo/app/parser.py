@@ -88,7 +88,8 @@ def parser() -> argparse.ArgumentParser:
                      help="simulated seconds (default: the teleop script, about 21 s)")
     sim.add_argument("--out", default="out/sim", help="folder for report.json and telemetry")
     sim.add_argument("--realtime", action="store_true", help="pace the loop by the wall clock")
-    sim.add_argument("--law", choices=["ibvs", "tip"], default="ibvs")
+    sim.add_argument("--law", choices=["image", "ibvs", "tip"], default=None,
+                     help="the servo law (default: the config's [servo] law)")
     sim.add_argument("--camera", choices=["render", "points"], default="render")
     sim.add_argument("--no-baseline", action="store_true",
                      help="skip the open-loop run (camera feedback off)")

@@ -54,7 +54,7 @@ from .sim_run import EstimateRow, SimLog, SimRun
 class SimOptions:
     duration_s: float | None = None  # None: the script's length
     realtime: bool = False
-    law: LawKind = LawKind.IBVS
+    law: LawKind | None = None  # None: the config's ([servo] law)
     camera: str = "render"
     baseline: bool = True
     seed: int = 0
@@ -130,6 +130,7 @@ class _Frames:
         self.rng, self.recording, self.telemetry = rng, recording, telemetry
         self.rows: list[EstimateRow] = []
         self.latency_s: list[float] = []
+        self.models: dict = {}  # per instrument, the last `LearntModel` its tracker gave
         self._queue: list[tuple[float, float, list]] = []  # (release, capture time, encoders)
         self._next_s = 0.0
         self._number = 0
@@ -161,6 +162,8 @@ class _Frames:
         for i, e in enumerate(frame.estimates):
             self.rows.append(EstimateRow(capture, i, e.valid, e.p_cam_tip.copy(),
                                          frame.true_tips[i], e.cov_tip.copy()))
+            if e.model is not None:
+                self.models[i] = e.model
             if telemetry is not None:
                 telemetry.estimate(now, i, e, motor_q[i], frame.pixels[i], frame.sigmas[i])
         if recording is not None and frame.view_jpeg is not None:
@@ -264,6 +267,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
                                 config.can.heartbeat_period_ms, config.bus.bitrate)
         errors = rig.group.watcher.error_frames
     out = SimRun(log=log, estimates=frames.rows, estimator_latency_s=frames.latency_s,
+                 models=frames.models,
                  stats=stats,
                  wall_s=wall, sim_s=stats.cycles * period, faults=list(station.faults),
                  names=names, controllers=controllers, realtime=opts.realtime,
@@ -292,8 +296,9 @@ def main(config: Config, opts: SimOptions, out_dir: Path | None, progress=None) 
     _check_options(opts, out_dir)
     recording = None
     if out_dir is not None and opts.record:
+        law = opts.law or config.servo.law.kind
         meta = {"command": "sim", "seed": opts.seed, "script": opts.script,
-                "camera": opts.camera, "law": opts.law.value, "teleop": opts.teleop,
+                "camera": opts.camera, "law": law.value, "teleop": opts.teleop,
                 "config": config.source}
         # lockstep: the writer holds the batches until the closed loop is done (its work
         # would slow the loop), and writes them while the open-loop run goes on

@@ -94,7 +94,9 @@ def report(config: Config, closed: SimRun, open_loop: SimRun | None) -> dict:
                  "roll_scaled_cycles": closed.controllers[i].roll_scaled,
                  "model_carried_frames": closed.controllers[i].confirmed_only,
                  "smoothing_failures": closed.controllers[i].smoothing_failures,
-                 "unreachable_targets": closed.controllers[i].law.unreachable}
+                 "unreachable_targets": closed.controllers[i].law.unreachable,
+                 # what the tracker learnt of its model by the end (None: not learnt)
+                 "model_learnt": closed.models[i].as_dict() if i in closed.models else None}
         if open_loop is not None:
             ot = open_loop.log.true[:, i]
             otg = open_loop.log.target[:, i]

@@ -72,3 +72,4 @@ class SimRun:
     script: str
     can: dict
     scripts: dict = field(default_factory=dict)
+    models: dict = field(default_factory=dict)  # instrument -> its last `LearntModel`

@@ -181,6 +181,10 @@ TRACKER_KEYS = (
     Key("model_curvature_std", "", "same for each of the two Legendre coefficients of the "
         "curvature's profile along the bend (a fraction of its mean: 0.1 is a 10 % tilt of "
         "the profile)", "settings.model_error.curvature", lo=0, hi=1),
+    Key("learn_model", "", "learn those parameters online from what the fits leave "
+        "unexplained (three points over-determine three joints) and correct each estimate "
+        "by them; false counts them in the covariance only", "settings.learn_model",
+        kind="bool"),
 )
 
 # a platform's calibration leaves about this much (the product's default; the estimator's

@@ -123,7 +123,8 @@ class _Telemetry:
                            float(e.residual_px), e.q.tolist(), e.cov_q.ravel().tolist(),
                            e.p_cam_tip.tolist(), e.cov_tip.ravel().tolist(),
                            np.ravel(q_prior).tolist(), np.ravel(pixels).tolist(),
-                           np.ravel(sigma_px).tolist(), int(frame)))
+                           np.ravel(sigma_px).tolist(), int(frame),
+                           None if e.model is None else e.model.flat()))
 
 
 _pack = FRAME.pack

@@ -76,6 +76,7 @@ class Estimate(NamedTuple):
     pixels: Vec
     sigma_px: Vec
     frame: int
+    model: Vec | None = None  # what the tracker learnt of its model (`LearntModel.flat`)
 
 
 class Channel(NamedTuple):

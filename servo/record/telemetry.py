@@ -49,6 +49,7 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
+from estimator.estimate import LearntModel
 from servo.errors import WorkerError
 from servo.record.cdr import SCHEMAS, encode, header, joint_state_template, point_template, stamp
 from servo.record.live import LiveView, Tap
@@ -71,7 +72,9 @@ _ESTIMATE_SCHEMA = {
         "pixels": {"type": "array", "items": {"type": "number"}},
         "sigma_px": {"type": "array", "items": {"type": "number"}},
         "tip_mm": {"type": "array", "items": {"type": "number"}},
-        "cov_tip": {"type": "array", "items": {"type": "number"}}}}
+        "cov_tip": {"type": "array", "items": {"type": "number"}},
+        "model": {"type": "object", "description": "what the tracker learnt of its model: "
+                  "per parameter its value, std and whether it is pinned at its bound"}}}
 
 
 class Recorder:
@@ -187,16 +190,17 @@ class Recorder:
                              float(e.residual_px), np.array(e.q), np.array(e.cov_q),
                              np.array(e.p_cam_tip), np.array(e.cov_tip),
                              np.array(q_prior, float), np.array(pixels, float),
-                             np.array(sigma_px, float), int(frame))
+                             np.array(sigma_px, float), int(frame),
+                             None if e.model is None else e.model.flat())
 
     def estimate_fields(self, t_s: float, i: int, capture_s: float, valid: bool, reason: str,
                         residual_px: float, q, cov_q, tip, cov_tip, q_prior, pixels, sigma_px,
-                        frame: int) -> None:
+                        frame: int, model=None) -> None:
         """`estimate` from its fields (each array as an array or its values flat, in C
         order): what a recording's writer process is sent."""
         self._put(self._write_estimate, t_s, i, capture_s, valid, reason, residual_px, q,
                   cov_q, tip, np.reshape(np.asarray(cov_tip, float), (3, 3)), q_prior,
-                  pixels, sigma_px, frame)
+                  pixels, sigma_px, frame, model)
 
     def _put(self, fn, *args) -> None:
         if self.closed:
@@ -251,7 +255,7 @@ class Recorder:
         self._writer.add_message(channel, ns, msg, ns, self._next())
 
     def _write_estimate(self, t_s, i, capture_s, valid, reason, residual, q, cov_q, tip,
-                        cov_tip, q_prior, pixels, sigma_px, frame) -> None:
+                        cov_tip, q_prior, pixels, sigma_px, frame, model) -> None:
         ns, capture = self._ns(t_s), self._ns(capture_s)
         cov = np.zeros((6, 6))
         cov[:3, :3] = np.asarray(cov_tip, float) * 1e-6  # mm² -> m²
@@ -268,6 +272,10 @@ class Recorder:
                   "residual_px": _num(residual), "q": _nums(q), "cov_q": _nums(cov_q),
                   "q_prior": _nums(q_prior), "pixels": _nums(pixels),
                   "sigma_px": _nums(sigma_px), "tip_mm": _nums(tip), "cov_tip": _nums(cov_tip)}
+        if model:
+            learnt = LearntModel.from_flat(model).as_dict()
+            del learnt["frames"]
+            record["model"] = learnt
         self._writer.add_message(self._estimate[i], ns, json.dumps(record).encode(), capture,
                                  self._next())
 

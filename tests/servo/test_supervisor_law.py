@@ -252,3 +252,30 @@ def test_one_seen_point_confirms_the_model_only_where_it_is_predicted(model, fis
     assert not law.confirms(one, q)
     assert law.confirms(one, q, sigma_px=np.full(3, 3.0))  # a noisier band: within it
     assert not law.confirms(np.full((3, 2), np.nan), q)  # nothing seen confirms nothing
+
+
+def test_the_image_law_takes_the_tip_across_the_view_from_the_pixels(model, fisheye):
+    """An estimate whose tip is 0.5 mm off across the line of sight (a model error the fit
+    spread over the joints): the tip law servos to it, the image law takes the tip's
+    direction from C's pixel and only its range from the estimate, so its offset is the
+    true one."""
+    offset = np.array([0.5, 0.06, -0.08])
+    q_motor = np.array([18.0, 0.5, 0.8])
+    found = {}
+    for kind in (LawKind.IMAGE, LawKind.TIP):
+        law = _law(model, fisheye, LawSettings(kind=kind, offset_drift=(0.0, 0.0, 0.0)),
+                   q_motor)
+        tracker = Tracker(model, fisheye)
+        for _ in range(40):
+            engaged = law.advance(q_motor)
+            uv, _ = fisheye.project(model.points(q_motor + offset))
+            est = tracker.update(uv, 0.5, q_motor + law.offset, time_s=0.0)
+            tip = est.p_cam_tip
+            across = np.cross(tip, [0.0, 1.0, 0.0])
+            biased = dataclasses.replace(est, p_cam_tip=tip + 0.5 * across
+                                         / np.linalg.norm(across))
+            law.correct(biased, uv, law.band.copy(), engaged)
+        found[kind] = np.linalg.norm(model.tip(q_motor + law.offset)
+                                     - model.tip(q_motor + offset))
+    assert found[LawKind.IMAGE] < 0.02, found
+    assert found[LawKind.TIP] > 0.3, found

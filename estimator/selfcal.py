@@ -1,0 +1,157 @@
+"""What the model gets wrong, learnt online from what the fits leave unexplained.
+
+Three points give six image coordinates a frame for three joints. The residual a fit leaves
+is what the model got wrong, and noise. For a fit with whitened Jacobian ``H``, information
+``S`` and the model parameters' whitened effect ``E`` (`modelerror.sensitivity`), a
+parameter error ``theta`` leaves the residual ``r = P E theta + noise`` in the part
+``P = I - H H^+`` no joint can take up. ``P`` also removes the encoders' prior's pull: the
+prior (its backlash is a bias of its own) moves the fit along ``H`` only. So each frame adds
+``(P E)^T (P E)`` to the information on theta and ``(P E)^T P r`` to its evidence, and the
+estimate is the posterior mean from the declared spread (`ModelError`, zero mean):
+
+- **each frame counts for at most ``dt / correlation_s`` of an independent one**:
+  consecutive frames of a slow motion repeat one another, and an error not in the
+  parametrisation (a detector's bias, a bend that is not planar) would otherwise look like
+  evidence many times over;
+- **everything learnt fades** with ``memory_s``, so a parameter that drifts is followed and a
+  stretch of motion that says nothing of a parameter leaves it where it was, its spread
+  growing back towards the declared one only as the evidence fades;
+- **theta is clipped** to `CLIP_SIGMAS` of the declared spread, and a parameter pinned there
+  is reported (`pinned`), not hidden;
+- **only good fits teach**: the tracker passes a frame only when it is valid, fitted on the
+  encoders' own prior, with three points and every residual inside the noise's gate.
+
+The tip is corrected by ``-G theta`` (``G``: the tip's error per unit of each parameter, the
+same first-order effect the considered covariance uses) and its covariance takes the
+posterior's ``G Sigma G^T`` instead of the declared spread's. Re-initialising the tracker
+resets all of it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .camera import CameraModel
+from .estimate import LearntModel
+from .fit import Evaluation
+from .model import InstrumentModel
+from .modelerror import PARAMETERS, ModelError, sensitivity
+
+__all__ = ["CLIP_SIGMAS", "ModelLearner", "ModelTerms"]
+
+CLIP_SIGMAS = 3.0
+# how far the pose may move before the model's share of the covariance is computed again
+# (insertion mm, roll rad, bending rad), without a learner
+REUSE = (0.25, 0.01, 0.01)
+
+
+class ModelLearner:
+    """The model's parameters (`PARAMETERS`) with their covariance, from the fits."""
+
+    def __init__(self, error: ModelError, correlation_s: float = 0.5,
+                 memory_s: float = 120.0) -> None:
+        if not (correlation_s > 0 and memory_s > 0):
+            raise ValueError(f"learner correlation {correlation_s} s, memory {memory_s} s: "
+                             "both must be > 0")
+        v = error.variances()
+        self.active = np.flatnonzero(v > 0)
+        self._prior_info = np.diag(1.0 / v[self.active])
+        self.bound = CLIP_SIGMAS * np.sqrt(v)
+        self.correlation_s, self.memory_s = correlation_s, memory_s
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the declared spread: nothing learnt."""
+        k = len(self.active)
+        self._info = np.zeros((k, k))
+        self._evidence = np.zeros(k)
+        self.theta = np.zeros(len(PARAMETERS))
+        self.cov = np.zeros((len(PARAMETERS),) * 2)
+        self.cov[np.ix_(self.active, self.active)] = np.linalg.inv(self._prior_info)
+        self.pinned = np.zeros(len(PARAMETERS), bool)
+        self.frames = 0
+        self._last_s: float | None = None
+
+    def update(self, effects: list, r: list, H: list, time_s: float) -> bool:
+        """One fit's evidence: ``effects`` (E's rows), ``r`` its whitened residuals and
+        ``H`` its Jacobian's rows, in the same order. False (nothing learnt) for a frame
+        without a time, out of order, or whose numbers are not finite."""
+        if not math.isfinite(time_s) or not self.active.size:
+            return False
+        dt = self.correlation_s if self._last_s is None else time_s - self._last_s
+        E = np.asarray(effects, float)[:, self.active]
+        Hm, rv = np.asarray(H, float), np.asarray(r, float)
+        if not (dt > 0 and np.isfinite(E).all() and np.isfinite(Hm).all()
+                and np.isfinite(rv).all()):
+            return False
+        self._last_s = time_s
+        perp = np.eye(len(Hm)) - Hm @ np.linalg.pinv(Hm, rcond=1e-6)
+        PE = perp @ E
+        weight = min(1.0, dt / self.correlation_s)
+        fade = math.exp(-dt / self.memory_s)
+        self._info = fade * self._info + weight * (PE.T @ PE)
+        self._evidence = fade * self._evidence + weight * (PE.T @ (perp @ rv))
+        post = np.linalg.inv(self._prior_info + self._info)
+        theta = post @ self._evidence
+        bound = self.bound[self.active]
+        self.pinned[:] = False
+        self.pinned[self.active] = np.abs(theta) >= bound
+        self.theta[:] = 0.0
+        self.theta[self.active] = np.clip(theta, -bound, bound)
+        self.cov[np.ix_(self.active, self.active)] = post
+        self.frames += 1
+        return True
+
+    def std(self) -> np.ndarray:
+        """Each parameter's posterior 1 sigma (`PARAMETERS` order)."""
+        return np.sqrt(np.diag(self.cov))
+
+    def learnt(self) -> LearntModel:
+        return LearntModel(tuple(self.theta.tolist()), tuple(self.std().tolist()),
+                           tuple(bool(p) for p in self.pinned), self.frames)
+
+
+class ModelTerms:
+    """The model's share of a fit's tip: (a correction or None, its covariance), with the
+    `ModelLearner` when asked for, else the considered covariance of the declared spread,
+    reused while the pose stays within `REUSE` of the last and the same points are used
+    (the effect is smooth in q, a first-order figure itself, and computing it doubled the
+    frame)."""
+
+    def __init__(self, model: InstrumentModel, camera: CameraModel, error: ModelError,
+                 learn: bool, correlation_s: float = 0.5, memory_s: float = 120.0) -> None:
+        self.model, self.camera, self.error = model, camera, error
+        self._variances = error.variances()
+        self.learner = ModelLearner(error, correlation_s, memory_s) \
+            if learn and not error.exact else None
+        self._last: tuple | None = None  # (points used, q, the tip's covariance)
+
+    def reset(self) -> None:
+        if self.learner is not None:
+            self.learner.reset()
+
+    def learnt(self) -> LearntModel | None:
+        return None if self.learner is None else self.learner.learnt()
+
+    def at(self, q, ev: Evaluation, obs: list[tuple], uv: list, whitening: list,
+           cov_q: np.ndarray, teach: bool, time_s: float
+           ) -> tuple[np.ndarray | None, np.ndarray]:
+        """For the fit ``ev`` at ``q`` of the points ``obs`` seen at ``uv``; ``teach``: this
+        fit's residual is evidence (`ModelLearner.update`)."""
+        used = tuple(o[0] for o in obs)
+        learner, last = self.learner, self._last
+        if learner is None and last is not None and last[0] == used and all(
+                abs(a - b) <= r for a, b, r in zip(q, last[1], REUSE, strict=True)):
+            return None, last[2]
+        effects: list | None = [] if learner is not None and teach else None
+        G = sensitivity(self.model, self.camera, ev, obs, uv, whitening, cov_q, effects)
+        if learner is None:
+            cov = (G * self._variances) @ G.T
+            self._last = (used, tuple(q), cov)
+            return None, cov
+        if effects:
+            learner.update(effects, [x for pair in ev.r for x in pair],
+                           [row for pair in ev.H for row in pair], time_s)
+        return -(G @ learner.theta), G @ learner.cov @ G.T
