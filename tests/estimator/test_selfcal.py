@@ -164,7 +164,7 @@ def test_learns_the_simulated_world_and_removes_most_of_the_bias():
     ("a bend that turns out of its plane", dict(torsion=0.01)),
 ])
 def test_helps_where_the_mismatch_is_outside_its_basis(config, name, kwargs):
-    """Worlds the parametrisation was not made for, beside an exit 0.3 mm off: no term of
+    """Worlds the parametrisation was not made for, beside an exit 0.22 mm and 0.3 deg off: no term of
     it is a bend out of its plane, and its profile's P2 is not this one's shape along the
     arc length once the exit's error is in."""
     world = World(config.instruments[0], exit_twist=(0.0, 0.005, 0.0, 0.2, 0.1, 0.0),
