@@ -42,6 +42,7 @@ from .modelerror import PARAMETERS, ModelError, sensitivity
 __all__ = ["CLIP_SIGMAS", "ModelLearner", "ModelTerms"]
 
 CLIP_SIGMAS = 3.0
+EXPLAINED_CHI2 = 11.34  # chi-square, 3 degrees of freedom (six coordinates, three joints), 99 %
 # how far the pose may move before the model's share of the covariance is computed again
 # (insertion mm, roll rad, bending rad), without a learner
 REUSE = (0.25, 0.01, 0.01)
@@ -72,6 +73,7 @@ class ModelLearner:
         self.cov[np.ix_(self.active, self.active)] = np.linalg.inv(self._prior_info)
         self.pinned = np.zeros(len(PARAMETERS), bool)
         self.frames = 0
+        self.rejected = 0  # frames whose residual the learnt model did not explain
         self._last_s: float | None = None
 
     def update(self, effects: list, r: list, H: list, time_s: float) -> bool:
@@ -86,9 +88,18 @@ class ModelLearner:
         if not (dt > 0 and np.isfinite(E).all() and np.isfinite(Hm).all()
                 and np.isfinite(rv).all()):
             return False
-        self._last_s = time_s
         perp = np.eye(len(Hm)) - Hm @ np.linalg.pinv(Hm, rcond=1e-6)
         PE = perp @ E
+        # what the learnt model and the noise predict of the residual no joint takes up: a
+        # frame they do not explain (a detection biased by something not in the model)
+        # teaches nothing
+        k = self.active
+        s = perp @ rv - PE @ self.theta[k]
+        C = perp + PE @ self.cov[np.ix_(k, k)] @ PE.T
+        if float(s @ np.linalg.pinv(C, rcond=1e-9, hermitian=True) @ s) > EXPLAINED_CHI2:
+            self.rejected += 1
+            return False
+        self._last_s = time_s
         weight = min(1.0, dt / self.correlation_s)
         fade = math.exp(-dt / self.memory_s)
         self._info = fade * self._info + weight * (PE.T @ PE)

@@ -164,9 +164,9 @@ def test_learns_the_simulated_world_and_removes_most_of_the_bias():
     ("a bend that turns out of its plane", dict(torsion=0.01)),
 ])
 def test_helps_where_the_mismatch_is_outside_its_basis(config, name, kwargs):
-    """Worlds the parametrisation was not made for, beside an exit 0.22 mm and 0.3 deg off: no term of
-    it is a bend out of its plane, and its profile's P2 is not this one's shape along the
-    arc length once the exit's error is in."""
+    """Worlds the parametrisation was not made for, beside an exit 0.22 mm and 0.3 deg off:
+    no term of it is a bend out of its plane, and no term of it is this quadratic along the
+    arc once the profile is renormalised and the exit is off too."""
     world = World(config.instruments[0], exit_twist=(0.0, 0.005, 0.0, 0.2, 0.1, 0.0),
                   **kwargs)
     for seed in (0, 1):
@@ -251,3 +251,23 @@ def test_the_learner_refuses_what_it_cannot_use():
     assert not learner.update(rows, [0.0] * 6, H, 1.0)  # not after the last
     assert not learner.update(rows, [math.nan] * 6, H, 2.0)
     assert learner.frames == 1
+
+
+def test_a_residual_the_learnt_model_does_not_explain_teaches_nothing():
+    """Frames whose residual is the model's effect plus unit noise teach; one whose residual
+    is 20 sigmas beyond anything the model and the noise explain does not, and is counted."""
+    rng = np.random.default_rng(4)
+    learner = ModelLearner(SPREAD)
+    theta = 0.5 * np.sqrt(SPREAD.variances())
+    for k in range(40):
+        E = rng.normal(size=(6, len(PARAMETERS))) * 20.0
+        H = rng.normal(size=(6, 3))
+        r = E @ theta + rng.normal(size=6)
+        assert learner.update(E.tolist(), r.tolist(), H.tolist(), 0.1 * k)
+    before = learner.learnt()
+    E = rng.normal(size=(6, len(PARAMETERS))) * 20.0
+    H = rng.normal(size=(6, 3))
+    perp = np.eye(6) - H @ np.linalg.pinv(H)
+    r = E @ learner.theta + 20.0 * perp @ rng.normal(size=6) / np.sqrt(3.0)
+    assert not learner.update(E.tolist(), r.tolist(), H.tolist(), 4.1)
+    assert learner.rejected == 1 and learner.learnt() == before
