@@ -1,10 +1,10 @@
-"""The model learnt online (`estimator.selfcal`): it removes most of the tip's bias in worlds
-whose mismatch it can express, does no harm in worlds whose mismatch it cannot (a bend that
-is not planar, a curvature profile outside its basis), leaves what it learnt alone where a
-frame cannot teach it, reports a parameter pinned at its bound, and starts again on a reset.
+"""The model learnt online (`estimator.selfcal`): it removes most of the tip's bias in the
+simulator's world and in others (a quadratic profile, a bend that is not planar), leaves
+what it learnt alone where a frame cannot teach it, reports a parameter pinned at its
+bound, and starts again on a reset.
 
-The worlds are made here, not by the simulator: the bend's shape is integrated from its
-curvature and torsion along the arc, so the learner is never checked against the very
+Besides the simulator's, the worlds are made here: the bend's shape is integrated from its
+curvature and torsion along the arc, so the learner is not only checked against the very
 formula the simulator draws its mismatch with."""
 
 import dataclasses
@@ -139,7 +139,7 @@ class SimulatedWorld:
 def test_learns_the_simulated_world_and_removes_most_of_the_bias():
     """Both instruments of three seeds of `configs/sim.toml`'s world: the tip's RMS error
     over the six falls by more than a third, and the profile's slope is found in each. Not
-    every instrument gains: seed 2's left one loses 16 % (0.41 -> 0.47 mm), which bounds
+    every instrument gains: seed 2's left one loses 19 % (0.41 -> 0.48 mm), which bounds
     the test's per-instrument figure and is why learning is not the default."""
     config = load_config(SIM_TOML)
     plain_rms, learnt_rms = [], []
@@ -163,10 +163,11 @@ def test_learns_the_simulated_world_and_removes_most_of_the_bias():
     ("quadratic profile", dict(profile=lambda x: 0.2 * (x * x - 1 / 3))),
     ("a bend that turns out of its plane", dict(torsion=0.01)),
 ])
-def test_helps_where_the_mismatch_is_outside_its_basis(config, name, kwargs):
-    """Worlds the parametrisation was not made for, beside an exit 0.22 mm and 0.3 deg off:
-    no term of it is a bend out of its plane, and no term of it is this quadratic along the
-    arc once the profile is renormalised and the exit is off too."""
+def test_helps_in_worlds_other_than_the_simulators(config, name, kwargs):
+    """Worlds other than the simulator's, beside an exit 0.22 mm and 0.3 deg off: a
+    quadratic profile (the simulator draws a linear one; the basis's second term is this
+    one) and a bend that turns out of its plane (no term of the basis is). A profile with
+    higher terms (0.25 tanh(3x)) is not here: there it is mixed, see docs/estimator.md."""
     world = World(config.instruments[0], exit_twist=(0.0, 0.005, 0.0, 0.2, 0.1, 0.0),
                   **kwargs)
     for seed in (0, 1):
