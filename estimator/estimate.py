@@ -88,25 +88,29 @@ class LearntModel(NamedTuple):
     std: tuple[float, ...]
     pinned: tuple[bool, ...]
     frames: int
+    applied: bool = True  # whether the estimates are corrected by it (`ModelLearner.trusted`)
 
     def flat(self) -> list[float]:
-        """Value, std and pinned (0 / 1), one after the other: a telemetry record's form."""
-        return [*self.value, *self.std, *(float(p) for p in self.pinned)]
+        """Value, std and pinned (0 / 1), one after the other, then applied (0 / 1): a
+        telemetry record's form."""
+        return [*self.value, *self.std, *(float(p) for p in self.pinned), float(self.applied)]
 
     @classmethod
     def from_flat(cls, values, frames: int = -1) -> LearntModel:
         n = len(PARAMETERS)
         v = [float(x) for x in values]
-        if len(v) != 3 * n:
-            raise ValueError(f"learnt model: {len(v)} values, expected {3 * n}")
-        return cls(tuple(v[:n]), tuple(v[n:2 * n]), tuple(x != 0.0 for x in v[2 * n:]),
-                   frames)
+        if len(v) != 3 * n + 1:
+            raise ValueError(f"learnt model: {len(v)} values, expected {3 * n + 1}")
+        return cls(tuple(v[:n]), tuple(v[n:2 * n]), tuple(x != 0.0 for x in v[2 * n:3 * n]),
+                   frames, v[3 * n] != 0.0)
 
     def as_dict(self) -> dict:
-        """``{parameter: {"value", "std", "pinned"}}`` and ``"frames"``: report.json's."""
+        """``{parameter: {"value", "std", "pinned"}}``, ``"frames"`` and ``"applied"``:
+        report.json's."""
         out: dict = {name: {"value": v, "std": s, "pinned": p} for name, v, s, p in
                      zip(PARAMETERS, self.value, self.std, self.pinned, strict=True)}
         out["frames"] = self.frames
+        out["applied"] = self.applied
         return out
 
 

@@ -23,8 +23,11 @@ estimate is the posterior mean from the declared spread (`ModelError`, zero mean
 
 The tip is corrected by ``-G theta`` (``G``: the tip's error per unit of each parameter, the
 same first-order effect the considered covariance uses) and its covariance takes the
-posterior's ``G Sigma G^T`` instead of the declared spread's. Re-initialising the tracker
-resets all of it.
+posterior's ``G Sigma G^T`` instead of the declared spread's, once the learnt model is
+trusted (`ModelLearner.trusted`): it must have explained each frame, before learning from
+it, better than the calibrated model, by more than twice the spread of that gain. A model
+fitted to noise explains the next frames worse. Re-initialising the tracker resets all
+of it.
 """
 
 from __future__ import annotations
@@ -75,6 +78,9 @@ class ModelLearner:
         self.frames = 0
         self.rejected = 0  # frames whose residual the learnt model did not explain
         self._last_s: float | None = None
+        # each frame's residual, before it is learnt from, with the model learnt so far
+        # against without: the faded sum of what the model took off it, and of its square
+        self._gain = self._gain2 = 0.0
 
     def update(self, effects: list, r: list, H: list, time_s: float) -> bool:
         """One fit's evidence: ``effects`` (E's rows), ``r`` its whitened residuals and
@@ -99,9 +105,13 @@ class ModelLearner:
         if float(s @ np.linalg.pinv(C, rcond=1e-9, hermitian=True) @ s) > EXPLAINED_CHI2:
             self.rejected += 1
             return False
-        self._last_s = time_s
+        s0 = perp @ rv
+        gain = float(s0 @ s0 - s @ s)
         weight = min(1.0, dt / self.correlation_s)
         fade = math.exp(-dt / self.memory_s)
+        self._gain = fade * self._gain + weight * gain
+        self._gain2 = fade * self._gain2 + weight * gain * gain
+        self._last_s = time_s
         self._info = fade * self._info + weight * (PE.T @ PE)
         self._evidence = fade * self._evidence + weight * (PE.T @ (perp @ rv))
         post = np.linalg.inv(self._prior_info + self._info)
@@ -115,13 +125,21 @@ class ModelLearner:
         self.frames += 1
         return True
 
+    @property
+    def trusted(self) -> bool:
+        """Whether the model learnt so far has explained the frames it then learnt from
+        better than the calibrated one: the faded sum of what it took off each frame's
+        residual, before learning from it, more than twice its own spread. A model fitted
+        to noise makes the next frames' residuals larger, not smaller."""
+        return self._gain > 2.0 * math.sqrt(self._gain2)
+
     def std(self) -> np.ndarray:
         """Each parameter's posterior 1 sigma (`PARAMETERS` order)."""
         return np.sqrt(np.diag(self.cov))
 
     def learnt(self) -> LearntModel:
         return LearntModel(tuple(self.theta.tolist()), tuple(self.std().tolist()),
-                           tuple(bool(p) for p in self.pinned), self.frames)
+                           tuple(bool(p) for p in self.pinned), self.frames, self.trusted)
 
 
 class ModelTerms:
@@ -165,4 +183,6 @@ class ModelTerms:
         if effects:
             learner.update(effects, [x for pair in ev.r for x in pair],
                            [row for pair in ev.H for row in pair], time_s)
+        if not learner.trusted:  # the declared spread's, as without a learner
+            return None, (G * self._variances) @ G.T
         return -(G @ learner.theta), G @ learner.cov @ G.T

@@ -153,7 +153,7 @@ def test_learns_the_simulated_world_and_removes_most_of_the_bias():
             assert learnt_rms[-1] < 1.25 * plain_rms[-1], (seed, index, plain_rms[-1],
                                                            learnt_rms[-1])
             model = tracker.model_terms.learnt()
-            assert model.frames > 400 and not any(model.pinned)
+            assert model.frames > 400 and not any(model.pinned) and model.applied
             assert abs(model.value[P1] - 0.15) < 0.05, (seed, index, model.value[P1])
             assert model.std[P1] < 0.5 * SPREAD.curvature  # and it knows that it learnt it
     assert sum(learnt_rms) < 0.67 * sum(plain_rms), (plain_rms, learnt_rms)
@@ -174,6 +174,18 @@ def test_helps_in_worlds_other_than_the_simulators(config, name, kwargs):
         plain, _ = _run(config, world, learn=False, seed=seed)
         learnt, _ = _run(config, world, learn=True, seed=seed)
         assert _rms(learnt) < 0.8 * _rms(plain), (name, seed, _rms(plain), _rms(learnt))
+
+
+def test_in_an_exact_world_what_the_noise_teaches_is_not_applied(config):
+    """Nothing to learn: the model fitted to the noise explains the next frames no better
+    than the calibrated one, so it is not trusted and the estimates are the plain ones."""
+    world = World(config.instruments[0])
+    for seed in (0, 1, 2):
+        plain, _ = _run(config, world, learn=False, seed=seed)
+        learnt, tracker = _run(config, world, learn=True, seed=seed)
+        assert _rms(learnt) <= 1.02 * _rms(plain), (seed, _rms(plain), _rms(learnt))
+        model = tracker.model_terms.learnt()
+        assert model.frames > 400 and not model.applied
 
 
 def test_frames_that_cannot_teach_leave_the_model_where_it_was(config):
