@@ -153,6 +153,25 @@ def write_logs(out_dir: Path, closed: SimRun) -> None:
                         *(f"{v:.4f}" for v in e.tip), *(f"{v:.4f}" for v in e.true_tip)])
 
 
+def _print_learnt(rep: dict) -> None:
+    """What each tracker learnt of its model ([tracker] learn_model), when it learnt: the
+    parameters it moved by more than their own spread, and any pinned at a bound."""
+    learnt = [(e["name"], e.get("model_learnt")) for e in rep["instruments"]]
+    if not any(m for _, m in learnt):
+        return
+    print("\nmodel learnt online (value +/- 1 sigma; moved by more than its sigma)")
+    for name, m in learnt:
+        if not m:
+            continue
+        params = {k: v for k, v in m.items() if isinstance(v, dict)}
+        moved = ", ".join(f"{k} {v['value']:+.3g} +/- {v['std']:.2g}"
+                          for k, v in params.items() if abs(v["value"]) > v["std"])
+        pinned = [k for k, v in params.items() if v["pinned"]]
+        state = "applied" if m["applied"] else "not trusted yet, not applied"
+        print(f"{name:<14}{m['frames']} frames, {state}: {moved or 'nothing'}"
+              + (f"; pinned at a bound: {', '.join(pinned)}" if pinned else ""))
+
+
 def print_summary(rep: dict) -> None:
     print(f"\nclosed-loop simulation: {rep['sim_time_s']:.1f} s simulated in "
           f"{rep['wall_time_s']:.1f} s ({rep['realtime_factor']:.1f}x real time)")
@@ -172,6 +191,7 @@ def print_summary(rep: dict) -> None:
         print(f"{e['name']:<28}{c['nees_mean']:>10.2f}{100 * c['beyond_95_percent']:>7.1f}%   "
               + " / ".join(f"{100 * w[a]:.0f} %" for a in "xyz"))
     print(f"{'  consistent':<28}{3.0:>10.2f}{5.0:>7.1f}%   95 / 95 / 95 %")
+    _print_learnt(rep)
     lp = rep["loop"]
     print(f"\nloop {lp['rate_hz']:.0f} Hz, {lp['cycles']} cycles, {lp['overruns']} overruns, "
           f"compute median {lp['cycle_compute_us']['median']:.0f} us (p99 "

@@ -339,3 +339,26 @@ def test_the_can_log_is_written_in_the_format_its_name_asks_for(tmp_path, capsys
         assert main(["sim", "--camera", "points", "--duration-s", "1", "--can-log", bad,
                      "--out", str(tmp_path / "bad")]) == 2
         assert "--can-log" in capsys.readouterr().err
+
+
+def test_what_the_trackers_learn_is_in_the_report_and_printed(config, capsys):
+    """`[tracker] learn_model`: each instrument's learnt model at the end of the run, every
+    parameter with its value, spread and pinned flag, in report.json and in the summary;
+    without it, the report says none was learnt."""
+    from estimator.modelerror import PARAMETERS
+
+    learning = dataclasses.replace(
+        config, tracker=dataclasses.replace(config.tracker, learn_model=True))
+    opts = sim.SimOptions(duration_s=6.0, camera="points", seed=1)
+    rep = sim.report(learning, sim.run_once(learning, opts, feedback=True), None)
+    for e in rep["instruments"]:
+        m = e["model_learnt"]
+        assert m["frames"] > 50 and isinstance(m["applied"], bool), m
+        assert all(set(m[p]) == {"value", "std", "pinned"} for p in PARAMETERS)
+        assert 0 < m["curvature_p1"]["std"] < 0.1  # it has learnt, from the declared 0.1
+    sim.print_summary(rep)
+    assert "model learnt online" in capsys.readouterr().out
+    plain = sim.report(config, sim.run_once(config, opts, feedback=True), None)
+    assert all(e["model_learnt"] is None for e in plain["instruments"])
+    sim.print_summary(plain)
+    assert "model learnt online" not in capsys.readouterr().out
