@@ -10,7 +10,9 @@ the whole frame):
    gate. Both instruments carry the same colours, so where they cross two bands can touch and
    form one blob, or one band hides part of the other: a blob claimed by two instruments is
    ambiguous and goes to neither (splitting it was tried: the hidden half biases both), and
-   the tracker goes on with the other points and the encoder prior;
+   the tracker goes on with the other points and the encoder prior. A band of the other
+   instrument that is predicted mostly hidden is not searched for, so it contests nothing:
+   the pixels the predicted view gives to it are taken out of the blob instead;
 4. sub-pixel centroid, then the visible-side bias removed. The camera sees only the part of a
    band that faces it, and where the tube bends away from the camera its nearer part hides
    the near side of the band behind it: the blob is a crescent whose centroid lies well off
@@ -155,6 +157,7 @@ class MarkerDetector:
         windows = [self._window(p[0], w, h, f) for p, f in zip(predictions, full, strict=True)]
         blobs = self._blobs(image, windows)
         claims = self._associate(predictions, blobs, full)
+        self._without_others(claims)
         self._drop_cut_bands(predictions, claims, covering)
         out = []
         for i, (_, bias, expected) in enumerate(predictions):
@@ -316,6 +319,9 @@ class MarkerDetector:
         x1 = max(wi[2] for wi in windows)
         y1 = max(wi[3] for wi in windows)
         found: list[list[tuple[np.ndarray, float]]] = [[] for _ in self._ranges]
+        # per colour: its components' label image and origin, and each kept blob's
+        # component and bounding box (`_without_others` reads them)
+        self._components: list = [None] * len(self._ranges)
         if x1 <= x0 or y1 <= y0:
             return found
         hsv = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2HSV)
@@ -328,14 +334,17 @@ class MarkerDetector:
             mask: np.ndarray = cv2.inRange(hsv, *ranges[0])
             for lo, hi in ranges[1:]:
                 mask |= cv2.inRange(hsv, lo, hi)
-            n, _, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8,
-                                                                      ltype=labels)
+            n, comp, stats, centroids = cv2.connectedComponentsWithStats(
+                mask, connectivity=8, ltype=labels)
+            kept = []
             for k in range(1, n):
                 area = float(stats[k, cv2.CC_STAT_AREA])
                 box = stats[k, cv2.CC_STAT_WIDTH] * stats[k, cv2.CC_STAT_HEIGHT]
                 if area < self._min_area or area < self.settings.min_fill * box:
                     continue
                 found[m].append((centroids[k] + (x0, y0), area))
+                kept.append((k, stats[k, :4].tolist()))
+            self._components[m] = (comp, x0, y0, kept)
         return found
 
     def _associate(self, predictions, blobs, full) -> dict:
@@ -358,5 +367,43 @@ class MarkerDetector:
         claimants: dict[tuple[int, int], list[tuple[int, int]]] = {}
         for (i, m), (_, b) in best.items():
             claimants.setdefault((self._colour_of[i][m], b), []).append((i, m))
-        return {owners[0]: blobs[c][b] for (c, b), owners in claimants.items()
-                if len(owners) == 1}
+        self._sources = {owners[0]: (c, b) for (c, b), owners in claimants.items()
+                         if len(owners) == 1}
+        return {owner: blobs[c][b] for owner, (c, b) in self._sources.items()}
+
+    def _without_others(self, claims: dict) -> None:
+        """Take out of each claimed blob the pixels that the predicted view gives to another
+        instrument's band of the same colour (grown by a pixel of the coarse view). Where
+        the instruments cross, two bands of one colour touch and form one blob; when the
+        other band is predicted mostly hidden it is not searched for, so nothing contests
+        the blob, and its centroid lies between the two (over 150 frames of a crossing, 13
+        px from the band's own at a reported 1.8 px). The centroid and the area are then
+        those of the rest; a blob left smaller than a band's least area is dropped."""
+        scale = self.settings.synthesis_scale
+        label = self._label
+        lh, lw = label.shape
+        for (i, m), (c, b) in list(self._sources.items()):
+            foreign = [4 * j + n + 2 for j, colours in enumerate(self._colour_of) if j != i
+                       for n, cj in enumerate(colours) if cj == c]
+            comp, x0, y0, kept = self._components[c]
+            k, (bx, by, bw, bh) = kept[b]
+            # the blob's box in the coarse view, a pixel wider on each side
+            u0, v0 = max(int((x0 + bx) * scale) - 1, 0), max(int((y0 + by) * scale) - 1, 0)
+            u1 = min(int(np.ceil((x0 + bx + bw) * scale)) + 1, lw)
+            v1 = min(int(np.ceil((y0 + by + bh) * scale)) + 1, lh)
+            view = label[v0:v1, u0:u1]
+            if not foreign or not np.isin(view, foreign).any():
+                continue
+            theirs = cv2.dilate(np.isin(view, foreign).astype(np.uint8), np.ones((3, 3),
+                                                                                 np.uint8))
+            ys, xs = np.nonzero(comp[by:by + bh, bx:bx + bw] == k)
+            fx = ((xs + bx + x0) * scale).astype(int) - u0
+            fy = ((ys + by + y0) * scale).astype(int) - v0
+            mine = theirs[np.clip(fy, 0, v1 - v0 - 1), np.clip(fx, 0, u1 - u0 - 1)] == 0
+            if mine.all():
+                continue
+            if mine.sum() < self._min_area:
+                del claims[(i, m)]
+                continue
+            claims[(i, m)] = (np.array([xs[mine].mean() + bx + x0, ys[mine].mean() + by + y0]),
+                              float(mine.sum()))

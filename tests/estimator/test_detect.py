@@ -213,3 +213,26 @@ def test_sixteen_bit_labels_hold_the_most_components_a_window_can_have():
                                                           ltype=cv2.CV_32S)
     assert n16 == n32 == 1 + ((h + 1) // 2) * ((w + 1) // 2)
     np.testing.assert_array_equal(stats16, stats32)
+
+
+def test_a_band_touching_the_other_instruments_band_of_its_colour_keeps_its_own_centroid(
+        ideal_config):
+    """Seed 1's crossing: the right instrument's A (blue) touches the left one's B (blue,
+    predicted mostly hidden, so not searched for) and they form one blob. The pixels the
+    predicted view gives to the left's band are taken out: A lies within 2 px of its axis
+    point (it lay 13 px off, at a reported 1.8 px). Detected at the true joints."""
+    seq = make_sequence(ideal_config, 150, seed=1)
+    renderer = make_renderer(ideal_config, seed=1)
+    models = [InstrumentModel(g) for g in ideal_config.instruments]
+    det = _detector(ideal_config, models)
+    errors = []
+    for k in range(0, 150):
+        image, truth = renderer.render([q[k] for q in seq.q_true], k)
+        if k >= 20:  # the first frame searches the whole image
+            found = det.detect(image, [tr.q for tr in truth])
+            if k >= 30 and k % 10 == 0:
+                errors.append(found[1].pixels[0] - truth[1].pixels[0])
+    errors = np.array(errors)
+    assert np.isfinite(errors).all()
+    assert np.hypot(*errors.mean(axis=0)) < 2.0, errors
+    assert np.max(np.hypot(errors[:, 0], errors[:, 1])) < 4.0, errors
