@@ -284,3 +284,31 @@ def test_a_residual_the_learnt_model_does_not_explain_teaches_nothing():
     r = E @ learner.theta + 20.0 * perp @ rng.normal(size=6) / np.sqrt(3.0)
     assert not learner.update(E.tolist(), r.tolist(), H.tolist(), 4.1)
     assert learner.rejected == 1 and learner.learnt() == before
+
+
+def test_a_stretch_without_motion_leaves_what_was_learnt_where_it_was():
+    """30 s of motion in the simulator's world, then 20 s held at one pose: a pose teaches
+    little of what only motion tells apart, and the frames of a held pose are one frame
+    many times over (each counts for `dt / correlation_s`), so no parameter moves by half
+    its spread, and the estimate stays corrected."""
+    config = load_config(SIM_TOML)
+    world = SimulatedWorld(config, 0, 0)
+    settings = dataclasses.replace(config.tracker, model_error=SPREAD, learn_model=True)
+    tracker = Tracker(InstrumentModel(world.g), make_camera(config.camera), settings)
+    camera = make_camera(world.camera)
+    rng = np.random.default_rng(0)
+    t, Q = _trajectory(900, rng)
+    sign = np.sign(np.gradient(Q, axis=0))
+    before = None
+    for k in range(1500):
+        j = min(k, 899)
+        uv, _ = camera.project(world.points(Q[j]))
+        uv = uv + rng.normal(0.0, 0.5, uv.shape)
+        tracker.update(uv, 0.5, Q[j] + sign[j] * np.array([0.5, 0.05, 0.07]), k / FPS)
+        if k == 899:
+            before = tracker.model_terms.learnt()
+    after = tracker.model_terms.learnt()
+    assert after.frames > before.frames + 500  # the held pose went on teaching
+    moved = np.abs(np.subtract(after.value, before.value)) / np.array(before.std)
+    assert moved.max() < 0.5, dict(zip(PARAMETERS, moved.round(2), strict=True))
+    assert before.applied and after.applied
