@@ -32,7 +32,8 @@ SERVO_KEYS = (
         "and the ordinary scheduling. 0: the ordinary scheduling",
         "realtime_priority", kind="integer", lo=0, hi=98),
     Key("law", "", '`"ibvs"`: the image error of A, B, C through the image Jacobian; `"tip"`: '
-        "the tip error through the 3×3 tip Jacobian", "law.kind", kind="choice",
+        'the tip error through the 3×3 tip Jacobian; `"image"`: the tip\'s pixel and its '
+        "range along the line of sight (docs/servo.md)", "law.kind", kind="choice",
         choices=tuple(k.value for k in LawKind)),
     Key("gain", "per frame", "fraction of the measured offset error corrected per camera "
         "frame (when `offset_drift` is 0)", "law.gain", lo=0, hi=1, lo_open=True),
