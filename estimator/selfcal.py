@@ -18,8 +18,10 @@ estimate is the posterior mean from the declared spread (`ModelError`, zero mean
   growing back towards the declared one only as the evidence fades;
 - **theta is clipped** to `CLIP_SIGMAS` of the declared spread, and a parameter pinned there
   is reported (`pinned`), not hidden;
-- **only good fits teach**: the tracker passes a frame only when it is valid, fitted on the
-  encoders' own prior, with three points and every residual inside the noise's gate.
+- **only good fits teach**: the tracker passes a frame only when it is valid (its residual
+  test passed), fitted on the encoders' own prior, with three points; and a frame whose
+  residual the learnt model and the noise do not explain (`EXPLAINED_CHI2`) teaches
+  nothing (`rejected`).
 
 The tip is corrected by ``-G theta`` (``G``: the tip's error per unit of each parameter, the
 same first-order effect the considered covariance uses) and its covariance takes the
