@@ -589,14 +589,17 @@ def test_a_split_cycle_collects_the_same_feedback_after_the_callers_wait(make_ri
     fb = rig.group.start()
     for _ in range(20):
         rig.group.send(fb.positions + 0.01)
+        sent = time.perf_counter()  # the SYNC went before this
         assert rig.group.pending
         time.sleep(config.can.period_s)
         t0 = time.perf_counter()
         fb = rig.group.collect()
-        waited = time.perf_counter() - t0
         assert not rig.group.pending and fb.fresh.all() and not fb.faults
         assert 0 < rig.group.round_trip_s < config.can.period_s + 0.05
-        assert waited < 0.002  # it had come: nothing left to wait for
+        # it had come during the caller's wait, so collect had nothing to wait for: the last
+        # answer came before collect began (a bound on collect's own time would only
+        # measure how loaded the machine is: 2.5 ms was seen against 2 on a clean clone)
+        assert sent + rig.group.round_trip_s < t0
     # a drive that stays silent: the wait ends at the feedback timeout counted from the SYNC,
     # the caller's own wait included
     rig.bank.drive(6).drop_tpdo_probability = 1.0
