@@ -126,6 +126,11 @@ class MarkerDetector:
                 if spec not in colours:
                     colours.append(spec)
         self._colour_of = [[colours.index(spec) for spec in ms.markers] for ms in markers]
+        # per instrument and colour, the predicted view's codes of the other instruments'
+        # bands of that colour (`_without_others`)
+        self._foreign = [[[4 * j + n + 2 for j, cs in enumerate(self._colour_of) if j != i
+                           for n, cj in enumerate(cs) if cj == c]
+                          for c in range(len(colours))] for i in range(len(markers))]
         self._min_area = min(ms.min_area_px for ms in markers)
         self._basis = ring_basis(settings.ring_facets)
         self._label = np.zeros((int(np.ceil(camera.height_px * settings.synthesis_scale)),
@@ -383,19 +388,19 @@ class MarkerDetector:
         label = self._label
         lh, lw = label.shape
         for (i, m), (c, b) in list(self._sources.items()):
-            foreign = [4 * j + n + 2 for j, colours in enumerate(self._colour_of) if j != i
-                       for n, cj in enumerate(colours) if cj == c]
+            foreign = self._foreign[i][c]
             comp, x0, y0, kept = self._components[c]
             k, (bx, by, bw, bh) = kept[b]
             # the blob's box in the coarse view, a pixel wider on each side
             u0, v0 = max(int((x0 + bx) * scale) - 1, 0), max(int((y0 + by) * scale) - 1, 0)
             u1 = min(int(np.ceil((x0 + bx + bw) * scale)) + 1, lw)
             v1 = min(int(np.ceil((y0 + by + bh) * scale)) + 1, lh)
-            view = label[v0:v1, u0:u1]
-            if not foreign or not np.isin(view, foreign).any():
+            if not foreign:
                 continue
-            theirs = cv2.dilate(np.isin(view, foreign).astype(np.uint8), np.ones((3, 3),
-                                                                                 np.uint8))
+            other = np.isin(label[v0:v1, u0:u1], foreign)
+            if not other.any():
+                continue
+            theirs = cv2.dilate(other.astype(np.uint8), np.ones((3, 3), np.uint8))
             ys, xs = np.nonzero(comp[by:by + bh, bx:bx + bw] == k)
             fx = ((xs + bx + x0) * scale).astype(int) - u0
             fy = ((ys + by + y0) * scale).astype(int) - v0

@@ -83,6 +83,7 @@ class ModelLearner:
         # each frame's residual, before it is learnt from, with the model learnt so far
         # against without: the faded sum of what the model took off it, and of its square
         self._gain = self._gain2 = 0.0
+        self._learnt: LearntModel | None = None  # `learnt`, until the next update
 
     def update(self, effects: list, r: list, H: list, time_s: float) -> bool:
         """One fit's evidence: ``effects`` (E's rows), ``r`` its whitened residuals and
@@ -102,12 +103,12 @@ class ModelLearner:
         # frame they do not explain (a detection biased by something not in the model)
         # teaches nothing
         k = self.active
-        s = perp @ rv - PE @ self.theta[k]
+        s0 = perp @ rv
+        s = s0 - PE @ self.theta[k]
         C = perp + PE @ self.cov[np.ix_(k, k)] @ PE.T
         if float(s @ np.linalg.pinv(C, rcond=1e-9, hermitian=True) @ s) > EXPLAINED_CHI2:
             self.rejected += 1
             return False
-        s0 = perp @ rv
         gain = float(s0 @ s0 - s @ s)
         weight = min(1.0, dt / self.correlation_s)
         fade = math.exp(-dt / self.memory_s)
@@ -125,6 +126,7 @@ class ModelLearner:
         self.theta[self.active] = np.clip(theta, -bound, bound)
         self.cov[np.ix_(self.active, self.active)] = post
         self.frames += 1
+        self._learnt = None
         return True
 
     @property
@@ -140,8 +142,14 @@ class ModelLearner:
         return np.sqrt(np.diag(self.cov))
 
     def learnt(self) -> LearntModel:
-        return LearntModel(tuple(self.theta.tolist()), tuple(self.std().tolist()),
-                           tuple(bool(p) for p in self.pinned), self.frames, self.trusted)
+        """The state as published with every estimate: made again only after an update
+        (most frames of a tracker that learns read it unchanged)."""
+        if self._learnt is None:
+            self._learnt = LearntModel(tuple(self.theta.tolist()),
+                                       tuple(self.std().tolist()),
+                                       tuple(bool(p) for p in self.pinned), self.frames,
+                                       self.trusted)
+        return self._learnt
 
 
 class ModelTerms:
