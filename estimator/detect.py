@@ -179,9 +179,11 @@ class MarkerDetector:
                 ratio = expected[m] / a if a > 0 else np.inf
                 base = self.settings.sigma_px * float(np.clip(math.sqrt(max(ratio, 1.0)),
                                                               1.0, 5.0))
+                size = float(sizes[i][m])
                 sigma[m] = math.hypot(base, float(partial[i][m]),
                                       self.settings.bias_uncertainty * math.hypot(*bias[m]),
-                                      self._excess(a, expected[m], float(sizes[i][m])))
+                                      self._excess(a, expected[m], size),
+                                      self._deficit(a, expected[m], size))
             found = np.isfinite(pixels[:, 0]).any()
             self._missing[i] = 0 if found else self._missing[i] + 1
             out.append(MarkerDetection(pixels, sigma, area, full[i]))
@@ -215,6 +217,17 @@ class MarkerDetector:
         if area <= limit or area <= 0:
             return 0.0
         return (area - limit) / area * band_size
+
+    def _deficit(self, area: float, expected: float, band_size: float) -> float:
+        """The centroid's error when the blob is smaller than the band's predicted visible
+        part: something the prediction does not know of covers the rest (an instrument not
+        in the config, tissue, the image's edge where the pose is off). As for a band the
+        prediction itself sees partly hidden, a share ``f`` of it missing moves the
+        centroid by up to half ``f`` times the band's size."""
+        limit = expected / self.settings.area_tolerance
+        if area >= limit or limit <= 0:
+            return 0.0
+        return 0.5 * (limit - area) / limit * band_size
 
     def _drop_cut_bands(self, predictions, claims: dict, covering) -> None:
         """Drop the bands largely under another instrument whose own bands lie off their

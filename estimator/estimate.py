@@ -10,13 +10,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .consistency import CHI2_3_99
 from .model import POINT_NAMES
 from .modelerror import PARAMETERS, ModelError
 
 __all__ = ["EstimateReason", "LearntModel", "PointStatus", "PoseEstimate", "TrackerSettings",
            "agrees", "chi2_2dof_threshold"]
-
-_CHI2_3_99 = 11.345  # chi-square, 3 degrees of freedom, 99 %
 
 
 def chi2_2dof_threshold(probability: float) -> float:
@@ -154,6 +153,6 @@ def agrees(estimate: PoseEstimate, mean, C: np.ndarray) -> bool:
     taken on the other instrument) is left uncertain."""
     d = estimate.q - np.array(mean)
     try:
-        return float(d @ np.linalg.solve(estimate.cov_q + C, d)) <= _CHI2_3_99
+        return float(d @ np.linalg.solve(estimate.cov_q + C, d)) <= CHI2_3_99
     except np.linalg.LinAlgError:
         return False

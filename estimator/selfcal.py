@@ -39,6 +39,7 @@ import math
 import numpy as np
 
 from .camera import CameraModel
+from .consistency import CHI2_3_99
 from .estimate import LearntModel
 from .fit import Evaluation
 from .model import InstrumentModel
@@ -47,7 +48,7 @@ from .modelerror import PARAMETERS, ModelError, sensitivity
 __all__ = ["CLIP_SIGMAS", "ModelLearner", "ModelTerms"]
 
 CLIP_SIGMAS = 3.0
-EXPLAINED_CHI2 = 11.34  # chi-square, 3 degrees of freedom (six coordinates, three joints), 99 %
+EXPLAINED_CHI2 = CHI2_3_99  # six coordinates, three joints: 3 degrees of freedom
 # how far the pose may move before the model's share of the covariance is computed again
 # (insertion mm, roll rad, bending rad), without a learner
 REUSE = (0.25, 0.01, 0.01)

@@ -1,17 +1,21 @@
 """The hard events of an endoscope sequence, one of each every 8 s (`SCHEDULE`), drawn over
-the rendered frames (`HardEvents.apply`):
+the rendered frames (`HardEvents.apply`) or steering the motion (`HardEvents.steer`):
 
 - ``crossing``: an instrument that is not in the config (grey, with bands of the same
   colours) pushed across the view in front of the others;
 - ``flap``: a tissue flap sliding over instrument 0's band B;
+- ``out_of_view``: one instrument (the first, then the next, period by period) pulled back
+  and bent fully until its tip leaves the view, held there, and brought back. The
+  project's fisheye sees nearly the whole workspace the joint limits allow: only poses
+  near the least insertion with the bend at its limit take the tip out of the image (14 of
+  19,008 poses over the limits), and this is where the event takes it. With a camera that
+  sees the whole workspace the event moves nothing (it finds no pose);
 - ``glare``: specular spots with the bands' hues beside the instruments;
 - ``shake``: strong motion blur of the whole frame, on a stretch and on 3 % of the other
   frames.
 
-A band covered by the crossing instrument or the flap is no longer visible in the truth;
-the estimator is never told of any event. (The tip leaving the view is not among them: the
-project's fisheye sees the whole workspace the joint limits allow, so no pose within them
-takes the tip out of the image.)
+A band covered by the crossing instrument or the flap, or out of the image, is no longer
+visible in the truth; the estimator is never told of any event.
 """
 
 from __future__ import annotations
@@ -26,8 +30,13 @@ __all__ = ["PERIOD_FRAMES", "SCHEDULE", "HardEvents"]
 
 PERIOD_FRAMES = 240  # one of each every 8 s at 30 fps
 # (event, first frame, frames) within each period
-SCHEDULE = (("crossing", 10, 40), ("flap", 60, 40), ("glare", 160, 40), ("shake", 210, 8))
+SCHEDULE = (("crossing", 10, 40), ("flap", 60, 40), ("out_of_view", 104, 54), ("glare", 160, 40),
+            ("shake", 210, 8))
 SHAKE_SHARE = 0.03  # of the other frames, shaken too
+# out of view: taken there over the first third of the event, held, brought back over the
+# last third; the pose the least insertion plus this, the bend this short of its limit
+OUT_INSERTION_MM, OUT_BEND_MARGIN_RAD = 1.0, 0.05
+OUT_MIN_PX = 10.0  # the tip this far beyond the image's edge, or no pose is out of view
 
 
 class HardEvents:
@@ -58,6 +67,33 @@ class HardEvents:
         """How far event ``name`` has run in frame ``k``, in [0, 1)."""
         start, n = next((s, n) for e, s, n in SCHEDULE if e == name)
         return ((k % PERIOD_FRAMES) - start) / n
+
+    # -- the motion ------------------------------------------------------------------------
+    def steer(self, q_true: list[np.ndarray], q_encoder: list[np.ndarray], models: list,
+              camera) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """The joints (per instrument, (frames, 3)) and the encoders' readings with each
+        ``out_of_view`` window's instrument taken to `out_of_view_pose` and back (the
+        encoders keep their error from the truth). ``models``: `estimator.InstrumentModel`
+        per instrument; ``camera``: the world's (`estimator.camera.CameraModel`)."""
+        q_true = [np.array(q, float) for q in q_true]
+        q_encoder = [np.array(q, float) for q in q_encoder]
+        start, n = next((s, n) for e, s, n in SCHEDULE if e == "out_of_view")
+        poses = [out_of_view_pose(m, camera) for m in models]
+        for period, first in enumerate(range(start, self.frames, PERIOD_FRAMES)):
+            i = period % len(models)
+            if poses[i] is None:
+                continue
+            q, qe = q_true[i], q_encoder[i]
+            here = q[first]
+            # of the two branches that bend the same way, the nearer
+            target = min(poses[i], key=lambda p: abs(_wrap(p[1] - here[1])) + abs(p[2] - here[2]))
+            for k in range(first, min(first + n, self.frames)):
+                s = _ramp((k - first) / n)
+                step = s * np.array([target[0] - q[k, 0], _wrap(target[1] - q[k, 1]),
+                                     target[2] - q[k, 2]])
+                qe[k] += step
+                q[k] += step
+        return q_true, q_encoder
 
     # -- the image -------------------------------------------------------------------------
     def apply(self, image: np.ndarray, truths: list, k: int) -> tuple[np.ndarray, list]:
@@ -155,3 +191,34 @@ class HardEvents:
             if np.isfinite(u) and 0 <= u < w and 0 <= v < h and cover[int(v), int(u)]:
                 visible[m] = False
         return replace(truth, visible=visible)
+
+
+def out_of_view_pose(model, camera) -> tuple[np.ndarray, np.ndarray] | None:
+    """The pose within ``model``'s limits whose tip (C) lies farthest beyond the edge of
+    ``camera``'s image, at `OUT_INSERTION_MM` past the least insertion and the bend
+    `OUT_BEND_MARGIN_RAD` short of its limit, on both branches ((q2, q3) and
+    (q2 + pi, -q3)); None when no such pose takes it `OUT_MIN_PX` beyond the edge."""
+    lo, hi = model.limits.lower, model.limits.upper
+    w, h = camera.width_px, camera.height_px
+    best, pose = OUT_MIN_PX, None
+    for roll in np.linspace(-math.pi, math.pi, 360, endpoint=False):
+        for bend in (hi[2] - OUT_BEND_MARGIN_RAD, lo[2] + OUT_BEND_MARGIN_RAD):
+            q = np.array([lo[0] + OUT_INSERTION_MM, roll, bend])
+            uv, ok = camera.project(model.points(q))
+            u, v = uv[2]
+            beyond = max(-u, u - (w - 1), -v, v - (h - 1)) if ok[2] else -math.inf
+            if beyond > best:
+                best, pose = beyond, q
+    if pose is None:
+        return None
+    return pose, np.array([pose[0], _wrap(pose[1] + math.pi), -pose[2]])
+
+
+def _ramp(x: float) -> float:
+    """0 to 1 over the first third of [0, 1) (smoothly), 1, back to 0 over the last."""
+    a = min(1.0, max(0.0, min(x, 1.0 - x) * 3.0))
+    return a * a * (3.0 - 2.0 * a)
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi

@@ -47,9 +47,9 @@ from drivers.sim.events import SCHEDULE, HardEvents
 from estimator import InstrumentModel, make_camera
 from estimator.bounds import tip_covariance_bound
 from estimator.camera import CameraIntrinsics
-from estimator.consistency import WITHIN_2_SIGMA, consistency
+from estimator.consistency import CHI2_3_99, WITHIN_2_SIGMA, consistency, normalised_error
 from estimator.modelerror import ModelError
-from servo.app.images import ImagePipeline, make_renderer, make_sequence
+from servo.app.images import ImagePipeline, Sequence, make_renderer, make_sequence
 from servo.app.images import ShapeMismatch as _ShapeMismatch
 from servo.app.reference import reference_us
 from servo.config import Config
@@ -96,18 +96,22 @@ def _render(config, spec, seed, frames, seq, markers: bool, events=None):
 
 
 def _tally(per_event: dict, events: HardEvents | None, k: int, every_band: bool,
-           valid: bool, err: np.ndarray) -> None:
+           valid: bool, err: np.ndarray, cov: np.ndarray) -> None:
     """Count frame ``k``'s estimate for each event under way (none without ``events``):
     valid where every band shows, of those frames; the worst valid error; valid more than
-    5 mm off."""
+    5 mm off; valid, of every frame of the event; valid and beyond its reported covariance
+    (NEES above chi-square's 99 %, 3 degrees of freedom: confidently wrong)."""
     for name in events.active(k) if events is not None else ():
         tally = per_event[name]
         if every_band:
             tally[0] += int(valid)
             tally[1] += 1
+        tally[5] += 1
         if valid:
             tally[2] = max(tally[2], float(np.linalg.norm(err)))
             tally[3] += int(np.linalg.norm(err) > 5.0)
+            tally[4] += 1
+            tally[6] += int(normalised_error(err, cov) > CHI2_3_99)
 
 
 def _events(config: Config, spec: dict, seed: int, frames: int) -> HardEvents:
@@ -129,6 +133,8 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
     events = _events(config, spec, seed, frames) if spec.get("events") else None
     truth_camera = make_camera(spec["camera"])
     models = [InstrumentModel(g) for g in config.instruments]
+    if events is not None:  # the tip taken out of the view (`HardEvents.steer`)
+        seq = Sequence(*events.steer(seq.q_true, seq.q_encoder, models, truth_camera))
     rendered, render_ms = _render(config, spec, seed, frames, seq, True, events)
     plain = _render(config, spec, seed, frames, seq, False, events)[0] \
         if "markerless" in methods else []
@@ -150,7 +156,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
         pipeline = ImagePipeline(told, method, spec["estimator_camera"])
         errors, latency, valid_all, wrong, covs = [], [], [], 0, []
         # per hard event: (valid where every band shows, of those frames), worst error, wrong
-        per_event: dict[str, list] = {name: [0, 0, 0.0, 0] for name, _, _ in SCHEDULE}
+        per_event: dict[str, list] = {name: [0, 0, 0.0, 0, 0, 0, 0] for name, _, _ in SCHEDULE}
         unseen_end = 0  # marker-less: invalid where all markers show, the tip's end unseen
         by_frame = np.full((frames, len(models), 3), np.nan)
         frames_in = rendered if method == "marker" else [
@@ -172,7 +178,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                     by_frame[k, i] = err
                     wrong += int(np.linalg.norm(err) > 5.0)
                     covs.append(e.cov_tip)
-                _tally(per_event, events, k, tr.visible.all(), e.valid, err)
+                _tally(per_event, events, k, tr.visible.all(), e.valid, err, e.cov_tip)
         errors = np.array(errors).reshape(-1, 3)
         out["methods"][method] = {
             "rms_mm": dict(zip(AXES, np.sqrt(np.mean(errors ** 2, axis=0)).tolist(),
@@ -198,8 +204,10 @@ def _event_figures(per_event: dict, events: HardEvents | None) -> dict:
         return {}
     return {"events": {name: {"valid_every_band": (v / n) if n else None,
                               "frames_every_band": n, "worst_error_mm": worst,
-                              "wrong_frames": bad}
-                       for name, (v, n, worst, bad) in per_event.items()}}
+                              "wrong_frames": bad, "valid": (va / frames) if frames else None,
+                              "frames": frames, "beyond_covariance": beyond}
+                       for name, (v, n, worst, bad, va, frames, beyond)
+                       in per_event.items()}}
 
 
 def family(config: Config, looks: int) -> dict[str, tuple[Config, dict]]:
@@ -260,16 +268,21 @@ def _print_events(r: dict) -> None:
     hard = r["sequences"].get("hard")
     if hard is None:
         return
-    print("\n" + f"{'hard events, while under way':<36}{'valid':>8}{'of':>6}{'worst':>9}"
-          f"{'wrong':>7}")
+    print("\n" + f"{'hard events, while under way':<36}{'valid':>8}{'of':>6}{'any':>8}{'of':>6}"
+          f"{'worst':>9}{'beyond':>8}{'wrong':>7}")
     for name, _, _ in SCHEDULE:
         for method in ("marker", "markerless"):
             ev = hard[method]["events"][name]
-            v = ev["valid_every_band"]
+            v, va = ev["valid_every_band"], ev["valid"]
             print(f"{name + ', ' + method:<36}"
                   + (f"{100 * v:7.1f}%" if v is not None else f"{'n/a':>8}")
-                  + f"{ev['frames_every_band']:6d}{ev['worst_error_mm']:7.2f}mm"
-                  f"{ev['wrong_frames']:7d}")
+                  + f"{ev['frames_every_band']:6d}"
+                  + (f"{100 * va:7.1f}%" if va is not None else f"{'n/a':>8}")
+                  + f"{ev['frames']:6d}{ev['worst_error_mm']:7.2f}mm"
+                  f"{ev['beyond_covariance']:8d}{ev['wrong_frames']:7d}")
+    print("(valid: where every band shows, and of every frame the event is under way; beyond:\n"
+          " valid with an error beyond the reported covariance's 99 % bound; wrong: valid and\n"
+          " more than 5 mm off)")
 
 
 def _print_family(r: dict) -> None:

@@ -48,3 +48,60 @@ def test_events_draw_over_the_frame_and_hide_what_they_cover():
     edge[:, 360:] = 255
     shaken, _ = ev.apply(edge, [], k)
     assert len(np.unique(shaken[288])) > len(np.unique(edge[288])) + 5
+
+
+def test_out_of_view_takes_one_instrument_s_tip_out_of_the_image_and_back(config):
+    """Period by period, one instrument (the first, then the next) is pulled back and bent
+    until its tip lies beyond the image's edge, held there, and brought back: the other
+    frames, the other instrument and the encoders' error from the truth stay as they
+    were."""
+    from estimator import InstrumentModel, make_camera
+    from servo.app.images import make_sequence
+
+    camera = make_camera(config.camera)
+    models = [InstrumentModel(g) for g in config.instruments]
+    seq = make_sequence(config, 2 * PERIOD_FRAMES, 0)
+    ev = HardEvents(2 * PERIOD_FRAMES, 0, COLOURS, SIZE)
+    q_true, q_enc = ev.steer(seq.q_true, seq.q_encoder, models, camera)
+    start, n = next((s, n) for e, s, n in SCHEDULE if e == "out_of_view")
+    h, w = SIZE
+    steered = {(p % len(models), k) for p in range(2)
+               for k in range(start + p * PERIOD_FRAMES, start + p * PERIOD_FRAMES + n)}
+    for i in range(len(models)):
+        for k in range(2 * PERIOD_FRAMES):
+            assert np.allclose(q_enc[i][k] - q_true[i][k],
+                               seq.q_encoder[i][k] - seq.q_true[i][k])
+            if (i, k) not in steered:
+                assert np.array_equal(q_true[i][k], seq.q_true[i][k])
+    for period in range(2):
+        moved = period % len(models)
+        first = start + period * PERIOD_FRAMES
+        held = q_true[moved][first + n // 2]
+        assert np.all(held >= models[moved].limits.lower)
+        assert np.all(held <= models[moved].limits.upper)
+        (u, v), ok = (lambda uv, ok: (uv[2], ok[2]))(*camera.project(models[moved].points(held)))
+        assert not (ok and 0 <= u < w and 0 <= v < h)  # the tip out of the image
+        uv, _ = camera.project(models[moved].points(seq.q_true[moved][first + n // 2]))
+        assert 0 <= uv[2][0] < w and 0 <= uv[2][1] < h  # where it would have been: in view
+        # smoothly: no joint jumps between frames
+        step = np.abs(np.diff(q_true[moved][first - 1:first + n + 1], axis=0))
+        assert step.max(axis=0)[0] < 0.5 and step.max(axis=0)[1:].max() < 0.2
+
+
+def test_out_of_view_moves_nothing_where_the_camera_sees_the_whole_workspace(config):
+    """A fisheye so wide that no pose within the limits takes the tip out of its image:
+    there is no such pose, and the event leaves the motion as it was."""
+    import dataclasses
+
+    from drivers.sim.events import out_of_view_pose
+    from estimator import InstrumentModel, make_camera
+    from servo.app.images import make_sequence
+
+    wide = make_camera(dataclasses.replace(config.camera, fx_px=150.0, fy_px=150.0))
+    models = [InstrumentModel(g) for g in config.instruments]
+    assert all(out_of_view_pose(m, wide) is None for m in models)
+    seq = make_sequence(config, PERIOD_FRAMES, 0)
+    q_true, q_enc = HardEvents(PERIOD_FRAMES, 0, COLOURS, SIZE).steer(
+        seq.q_true, seq.q_encoder, models, wide)
+    assert all(np.array_equal(a, b) for a, b in zip(q_true, seq.q_true, strict=True))
+    assert all(np.array_equal(a, b) for a, b in zip(q_enc, seq.q_encoder, strict=True))

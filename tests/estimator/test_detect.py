@@ -200,6 +200,36 @@ def test_a_blob_larger_than_the_band_can_show_is_reported_less_certain(ideal_con
     assert found.sigma_px[m] > moved / 2.0  # and the noise now reported covers the move
 
 
+def test_a_blob_smaller_than_the_band_can_show_is_reported_less_certain(ideal_config,
+                                                                        ideal_scene):
+    """Half of a band covered by something the prediction does not know of (an instrument
+    not in the config, a tissue flap): the centroid moves to the half that shows, and the
+    reported noise grows to cover the move. Before, the noise grew with the square root of
+    the lost area only (the hard scene's crossing: 15 frames of seed 0 valid beyond their
+    covariance's 99 % bound, 5 since)."""
+    config = ideal_config
+    _, frames, models = ideal_scene
+    det = _detector(config, models)
+    tol = det.settings.area_tolerance
+    assert det._deficit(100.0, 100.0, 10.0) == 0.0
+    assert det._deficit(100.0 / tol, 100.0, 10.0) == 0.0
+    assert det._deficit(25.0, 100.0, 10.0) == pytest.approx(0.5 * (100 / tol - 25)
+                                                            / (100 / tol) * 10)
+    image, truth = frames[5]
+    reference = det.detect(image, [tr.q for tr in truth])[0]
+    m = next(m for m in range(3) if truth[0].visible[m] and np.isfinite(reference.sigma_px[m]))
+    blob = reference.pixels[m] + det._predict([tr.q for tr in truth])[0][1][m]
+    size = math.sqrt(reference.area_px[m])
+    covered = image.copy()  # a grey patch over one side of the band
+    cv2.rectangle(covered, (int(blob[0]), int(blob[1] - 2 * size)),
+                  (int(blob[0] + 2 * size), int(blob[1] + 2 * size)), (120, 120, 120), -1)
+    found = _detector(config, models).detect(covered, [tr.q for tr in truth])[0]
+    assert found.area_px[m] < reference.area_px[m] / tol
+    moved = float(np.hypot(*(found.pixels[m] - reference.pixels[m])))
+    assert moved > 2.0 * reference.sigma_px[m]  # the cut moved it well beyond its noise
+    assert found.sigma_px[m] > moved / 2.0  # and the noise now reported covers the move
+
+
 def test_sixteen_bit_labels_hold_the_most_components_a_window_can_have():
     """The blob labelling uses 16-bit labels where ceil(h / 2) ceil(w / 2) < 65535: one
     pixel in every 2 x 2 block, the most 8-connected components there can be, still fits."""

@@ -123,8 +123,10 @@ def test_image_benchmark_json_has_the_promised_keys(config, capsys):
     assert "hard events, while under way" in out and "spread, markerless" in out
     assert r["render_ms"]["median"] > 0
     assert list(r["looks"]) == ["look 0"] and r["looks"]["look 0"]["look"].startswith("look 0")
-    assert set(r["sequences"]["hard"]["marker"]["events"]) == {
-        "crossing", "flap", "glare", "shake"}
+    events = r["sequences"]["hard"]["marker"]["events"]
+    assert set(events) == {"crossing", "flap", "out_of_view", "glare", "shake"}
+    assert {"valid_every_band", "frames_every_band", "worst_error_mm", "wrong_frames",
+            "valid", "frames", "beyond_covariance"} == set(events["crossing"])
     for name in ("ideal", "realistic", "hard"):
         for method in ("marker", "markerless"):
             m = r["sequences"][name][method]
