@@ -419,7 +419,11 @@ class MarkerlessDetector:
         best = nearest_crossing(ts, v, ends - 1, predicted, math.inf, level)
         if best is None:
             return None
-        if _over(uv_end[0] + best * t_img, blocked, st.end_margin_px):
+        # the end and the tube's last diameter before it clear of the others: an end found
+        # just past another instrument's edge is that instrument's where it covers the tip
+        # (its edge a few pixels off its prediction)
+        before = best - np.arange(0.0, 2.0 * half_px + st.step_px, 2.0)
+        if any(_over(uv_end[0] + b * t_img, blocked, st.end_margin_px) for b in before):
             return None
         return best - predicted
 

@@ -88,6 +88,29 @@ def test_a_tip_end_against_the_other_instrument_is_not_taken_as_the_end(config):
     assert _tip_measured(detector._instrument(mask, model, Q, far), detector)
 
 
+def test_an_end_just_past_a_covering_instrument_s_predicted_edge_is_not_taken(config):
+    """The other instrument covers the tip, its edge a few pixels past where its pose
+    predicts it: the silhouette ends at that instrument's real edge, just beyond the
+    predicted one. The tube's last diameter before the end lies on the other's predicted
+    silhouette: not this instrument's end (the hard scene's tip out of the view, seed 0:
+    two frames 2.7 mm off at a reported 0.3 mm took such an end)."""
+    detector, model, image, end_uv, half = _silhouette(config, 1.0)
+    mask = detector.segment(image)
+    t = end_uv - detector.camera.project(model.centreline(Q, np.array([
+        model.total_length_mm(Q) - 3.0]))[0])[0][0]
+    t /= np.linalg.norm(t)
+    normal = np.array([-t[1], t[0]])
+    seen_end = end_uv + half * t  # the round cap's extreme
+    margin = detector.settings.end_margin_px
+    for beyond, taken in ((margin + 3.0, False), (3.0 * half, True)):
+        # the other's predicted far edge ``beyond`` px short of the silhouette's end
+        centre = seen_end - (half + beyond) * t
+        line = centre + np.linspace(-60, 60, 40)[:, None] * normal
+        other = [(line, np.full(len(line), half), np.full(len(line), 1.0))]
+        found = detector._instrument(mask, model, Q, other)
+        assert _tip_measured(found, detector) == taken
+
+
 def test_a_point_under_a_nearer_instrument_is_flagged_behind_it(config):
     """Another instrument's predicted silhouette over C: C is flagged as predicted behind it
     when that instrument is nearer the camera, not when it is farther (it is then hidden by
