@@ -390,9 +390,9 @@ class MarkerlessDetector:
     def _tip_shift(self, mask, model: InstrumentModel, q, t_img, half_px, level: float,
                    blocked=()) -> float | None:
         """How far along ``t_img`` the silhouette's distal end lies from the predicted one;
-        None when it is not seen, or when the end found touches another instrument's
-        predicted silhouette: there the silhouette may end where the other instrument hides
-        it, or run on into it."""
+        None when it is not seen, or when it or the tube's last diameter before it touches
+        another instrument's predicted silhouette (that one may hide it, or run on from it:
+        a coverer's real edge lies a few pixels off its prediction)."""
         st = self.settings
         end = model.total_length_mm(q)
         P_end, R_end = model.centreline(q, np.array([end]))
@@ -419,11 +419,8 @@ class MarkerlessDetector:
         best = nearest_crossing(ts, v, ends - 1, predicted, math.inf, level)
         if best is None:
             return None
-        # the end and the tube's last diameter before it clear of the others: an end found
-        # just past another instrument's edge is that instrument's where it covers the tip
-        # (its edge a few pixels off its prediction)
-        before = best - np.arange(0.0, 2.0 * half_px + st.step_px, 2.0)
-        if any(_over(uv_end[0] + b * t_img, blocked, st.end_margin_px) for b in before):
+        if any(_over(uv_end[0] + b * t_img, blocked, st.end_margin_px)
+               for b in best - np.arange(0.0, 2.0 * half_px + st.step_px, 2.0)):
             return None
         return best - predicted
 
