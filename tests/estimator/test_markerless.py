@@ -37,6 +37,15 @@ def _tip_measured(detection, detector) -> bool:
     return measured
 
 
+def _end_direction(detector, model, end_uv):
+    """The distal part's unit direction in the image at the silhouette's end, and its
+    normal."""
+    t = end_uv - detector.camera.project(model.centreline(Q, np.array([
+        model.total_length_mm(Q) - 3.0]))[0])[0][0]
+    t /= np.linalg.norm(t)
+    return t, np.array([-t[1], t[0]])
+
+
 def test_the_tip_end_is_measured_along_the_instrument(config):
     detector, model, image, end_uv, _ = _silhouette(config, 1.0)
     mask = detector.segment(image)
@@ -54,8 +63,7 @@ def test_a_tip_end_near_the_image_border_is_measured_and_the_border_is_not_an_en
     detector, model, image, end_uv, half = _silhouette(config, 1.0)
     mask = detector.segment(image)
     whole = detector._instrument(mask, model, Q, [])
-    t = end_uv - detector.camera.project(model.centreline(Q, np.array([
-        model.total_length_mm(Q) - 3.0]))[0])[0][0]
+    t, _ = _end_direction(detector, model, end_uv)
     assert t[0] > 3 * abs(t[1])  # the distal part points right: crop the right side
     # the border 6 px past the silhouette's end (its round cap), within the search's reach
     width = int(end_uv[0] + half + 6)
@@ -72,10 +80,7 @@ def test_a_tip_end_against_the_other_instrument_is_not_taken_as_the_end(config):
     hide the tip (or merge with it): C is then pinned across the instrument only."""
     detector, model, image, end_uv, half = _silhouette(config, 1.0)
     mask = detector.segment(image)
-    t = end_uv - detector.camera.project(model.centreline(Q, np.array([
-        model.total_length_mm(Q) - 3.0]))[0])[0][0]
-    t /= np.linalg.norm(t)
-    normal = np.array([-t[1], t[0]])
+    t, normal = _end_direction(detector, model, end_uv)
     # the other instrument's predicted centre line crossing just beyond the end
     centre = end_uv + (half + 3.0) * t
     line = centre + np.linspace(-60, 60, 40)[:, None] * normal
@@ -96,10 +101,7 @@ def test_an_end_just_past_a_covering_instrument_s_predicted_edge_is_not_taken(co
     two frames 2.7 mm off at a reported 0.3 mm took such an end)."""
     detector, model, image, end_uv, half = _silhouette(config, 1.0)
     mask = detector.segment(image)
-    t = end_uv - detector.camera.project(model.centreline(Q, np.array([
-        model.total_length_mm(Q) - 3.0]))[0])[0][0]
-    t /= np.linalg.norm(t)
-    normal = np.array([-t[1], t[0]])
+    t, normal = _end_direction(detector, model, end_uv)
     seen_end = end_uv + half * t  # the round cap's extreme
     margin = detector.settings.end_margin_px
     for beyond, taken in ((margin + 3.0, False), (3.0 * half, True)):
