@@ -342,9 +342,9 @@ def test_the_can_log_is_written_in_the_format_its_name_asks_for(tmp_path, capsys
 
 
 def test_what_the_trackers_learn_is_in_the_report_and_printed(config, capsys):
-    """`[tracker] learn_model`: each instrument's learnt model at the end of the run, every
-    parameter with its value, spread and pinned flag, in report.json and in the summary;
-    without it, the report says none was learnt."""
+    """`[tracker] learn_model` (on in configs/sim.toml): each instrument's learnt model at
+    the end of the run, every parameter with its value, spread and pinned flag, in
+    report.json and in the summary; with it off, the report says none was learnt."""
     from estimator.modelerror import PARAMETERS
 
     learning = dataclasses.replace(
@@ -358,7 +358,9 @@ def test_what_the_trackers_learn_is_in_the_report_and_printed(config, capsys):
         assert 0 < m["curvature_p1"]["std"] < 0.1  # it has learnt, from the declared 0.1
     sim.print_summary(rep)
     assert "model learnt online" in capsys.readouterr().out
-    plain = sim.report(config, sim.run_once(config, opts, feedback=True), None)
+    unlearnt = dataclasses.replace(
+        config, tracker=dataclasses.replace(config.tracker, learn_model=False))
+    plain = sim.report(unlearnt, sim.run_once(unlearnt, opts, feedback=True), None)
     assert all(e["model_learnt"] is None for e in plain["instruments"])
     sim.print_summary(plain)
     assert "model learnt online" not in capsys.readouterr().out
