@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.sim.camera_error import CameraMismatch
+from drivers.sim.shape import ShapeMismatch
 from estimator.consistency import consistency
 from servo.config import Config
 from servo.report.page import write_report
@@ -22,6 +24,9 @@ from .sim_run import SimRun
 __all__ = ["print_summary", "report", "write_logs", "write_outputs"]
 
 SETTLE_MM = 0.5
+# the closed loop's tracking error held to this share of the open loop's: in the exact world,
+# and in a world that differs from the model as a platform does
+OPEN_LOOP_SHARE = {"exact": 0.10, "realistic": 0.15}
 EXCLUDE_AFTER_STEP_S = 1.0
 
 
@@ -68,7 +73,12 @@ def report(config: Config, closed: SimRun, open_loop: SimRun | None) -> dict:
     out: dict[str, Any] = {"sim_time_s": closed.sim_s, "wall_time_s": closed.wall_s,
            "realtime_factor": closed.sim_s / max(closed.wall_s, 1e-9),
            "camera": closed.camera, "script": closed.script,
-           "realtime": closed.realtime, "teleop": closed.teleop, "instruments": []}
+           "realtime": closed.realtime, "teleop": closed.teleop,
+           # the world's mismatch with the model ([sim.shape], [sim.camera]): the open-loop
+           # share the closed loop is held to (`OPEN_LOOP_SHARE`)
+           "world": "exact" if config.shape == ShapeMismatch()
+           and config.camera_error == CameraMismatch() else "realistic",
+           "instruments": []}
     for i, name in enumerate(closed.names):
         script = closed.scripts.get(name)  # None: never commanded (it held)
         true, target = closed.log.true[:, i], closed.log.target[:, i]
@@ -209,8 +219,9 @@ def print_summary(rep: dict) -> None:
         ol = e.get("open_loop_rms_mm", {}).get("3d", math.nan)
         print(f"{e['name'] + ': tracking RMS <= 0.5 mm (3d)':<50}{r:>8.3f}mm  {ok(r <= 0.5)}")
         if math.isfinite(ol):
-            print(f"{e['name'] + ': <= 10 % of open loop':<50}{100 * r / ol:>9.1f}%  "
-                  f"{ok(r <= 0.1 * ol)}")
+            share = OPEN_LOOP_SHARE[rep.get("world", "exact")]
+            print(f"{e['name'] + f': <= {100 * share:.0f} % of open loop':<50}"
+                  f"{100 * r / ol:>9.1f}%  {ok(r <= share * ol)}")
         if not e["settling_times_s"]:
             print(f"{e['name'] + ': steps':<50}{'none':>10}  -")
             continue

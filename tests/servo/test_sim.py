@@ -364,3 +364,17 @@ def test_what_the_trackers_learn_is_in_the_report_and_printed(config, capsys):
     assert all(e["model_learnt"] is None for e in plain["instruments"])
     sim.print_summary(plain)
     assert "model learnt online" not in capsys.readouterr().out
+
+
+def test_the_closed_loop_is_held_to_its_world_s_share_of_the_open_loop(config, ideal_config,
+                                                                       capsys):
+    """The issue's targets: within 10 % of the open loop's error in the exact world, 15 % in
+    one that differs from the model as a platform does (`[sim.shape]`, `[sim.camera]`)."""
+    opts = sim.SimOptions(duration_s=6.0, camera="points", seed=0)
+    for cfg, world, share in ((config, "realistic", 15), (ideal_config, "exact", 10)):
+        rep = sim.report(cfg, sim.run_once(cfg, opts, feedback=True),
+                         sim.run_once(cfg, opts, feedback=False))
+        assert rep["world"] == world
+        sim.print_summary(rep)
+        out = capsys.readouterr().out
+        assert f": <= {share} % of open loop" in out
