@@ -57,6 +57,7 @@ __all__ = ["LawKind", "LawSettings", "ServoLaw"]
 
 IK_TOL_MM = 1e-4  # the tip IK's tolerance: farther, the target is out of reach
 CONFIRM_GATE = 11.8  # chi-square, 2 dof, 99.7 %: a seen point that confirms the model
+POINT_BIAS_GAIN = 0.2  # of a valid frame's point residual taken into its bias (the image law)
 
 
 Vector = np.ndarray | Sequence[float]  # three joints, as an array or plain floats
@@ -125,6 +126,8 @@ class ServoLaw:
         self.camera = camera
         self.settings = settings
         self.d0 = np.zeros(3)  # slow offset: true joints minus the modelled output
+        # the image law: where each point lies against the model (`_learn_point_bias`)
+        self._point_bias = [[0.0, 0.0] for _ in range(3)]
         # the band's estimated width (the backlash), from the configured one
         # (the open-loop baseline is the IK alone: no model of the transmission either)
         model_on = settings.feedback and settings.backlash_compensation
@@ -283,7 +286,8 @@ class ServoLaw:
             if uv is None:
                 return False
             s = self._sigma(sig, i)
-            if ((u - uv[0]) ** 2 + (v - uv[1]) ** 2) / (s * s) > gate:
+            bu, bv = self._point_bias[i]
+            if ((u - uv[0] - bu) ** 2 + (v - uv[1] - bv) ** 2) / (s * s) > gate:
                 return False
         return seen > 0
 
@@ -399,6 +403,8 @@ class ServoLaw:
         else:
             step = _dls(np.asarray(J, float), np.asarray(e, float), s.damping).tolist()
             self.d0 = np.clip(self.d0 + s.gain * np.array(step), -self._max, self._max)
+        if s.kind is LawKind.IMAGE and estimate.valid:
+            self._learn_point_bias(pixels, output_at_capture)
         if s.backlash_compensation:
             # d(prediction)/db: pushed up (-1) the output sits at u - b/2 (-1/2), pushed
             # down (+1) at u + b/2 (+1/2), free (0) it does not depend on b; gradient
@@ -408,6 +414,22 @@ class ServoLaw:
             self.width = np.array([min(max(b + gain * float(u) * x, 0.0), m) for b, u, x, m in
                                    zip(self.width.tolist(), engaged_at_capture, step,
                                        self._max_b_t, strict=True)])
+
+    def _learn_point_bias(self, pixels: Points, output_at_capture: np.ndarray) -> None:
+        """Where each seen point lies against the model at the corrected offset, smoothed
+        over valid frames: the image law's offset puts C's pixel where it is seen, so A and
+        B carry the model's error, and one of them seen alone would fail `confirms` on it
+        (a hold, which the held pose then keeps)."""
+        q1, q2, q3 = (np.asarray(output_at_capture, float) + self.d0).tolist()
+        points, _ = self.model.kinematics(q1, q2, q3)
+        a = POINT_BIAS_GAIN
+        for i, (u, v) in enumerate(np.asarray(pixels, float).tolist()):
+            uv = self.camera.project_point(*points[i])
+            if uv is None or not (math.isfinite(u) and math.isfinite(v)):
+                continue
+            b = self._point_bias[i]
+            b[0] += a * (u - uv[0] - b[0])
+            b[1] += a * (v - uv[1] - b[1])
 
     def _kalman_step(self, H, g) -> tuple[float, float, float]:
         """One Kalman update of the offset's covariance, returning the offset's step:

@@ -279,3 +279,32 @@ def test_the_image_law_takes_the_tip_across_the_view_from_the_pixels(model, fish
                                      - model.tip(q_motor + offset))
     assert found[LawKind.IMAGE] < 0.02, found
     assert found[LawKind.TIP] > 0.3, found
+
+
+def test_the_image_law_confirms_a_lone_band_against_where_it_has_seen_it(model, fisheye):
+    """The image law's offset puts C's pixel where it is seen, so A keeps the model's
+    error: here A is always seen 6 px from the model's projection (its noise 0.7 px). With
+    only A in view, the check asks whether A lies where the valid frames have seen it
+    against the model, not where the model alone puts it: before, such a frame failed,
+    the instrument held, and held there it failed for good (a realistic seed's left
+    instrument, tested with other spreads)."""
+    q = np.array([18.0, 0.5, 0.8])
+    law = _law(model, fisheye, LawSettings(kind=LawKind.IMAGE), q)
+    fresh = _law(model, fisheye, LawSettings(kind=LawKind.IMAGE), q)
+    tracker = Tracker(model, fisheye)
+    shift = np.array([6.0, 0.0])
+    for _ in range(30):
+        engaged = law.advance(q)
+        uv, _ = fisheye.project(model.points(q))
+        uv[0] += shift  # A off by the model's error; C where the model puts it
+        est = tracker.update(uv, 0.7, q + law.offset, time_s=0.0)
+        assert est.valid
+        law.correct(est, uv, law.band.copy(), engaged)
+    lone = np.full((3, 2), np.nan)
+    seen = fisheye.project(model.points(q))[0][0] + shift
+    lone[0] = seen + 0.5  # where it has been seen, 1 sigma beside
+    sigma = np.full(3, 0.7)
+    assert law.confirms(lone, law.band.copy(), sigma_px=sigma)
+    assert not fresh.confirms(lone, fresh.band.copy(), sigma_px=sigma)
+    lone[0] = seen - 2 * shift  # on the other side: 12 px from where it has been seen
+    assert not law.confirms(lone, law.band.copy(), sigma_px=sigma)
