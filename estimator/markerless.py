@@ -372,7 +372,7 @@ class MarkerlessDetector:
         if not extreme[0] < t_end < extreme[-1]:  # C behind B, or past the walk
             return None
         path = b_px[None, :] + ts[:k + 1, None] * t_img[None, :]
-        if any(_over(p, blocked, st.end_margin_px) for p in path[::4]):
+        if _over(path[::4], blocked, st.end_margin_px):
             return None
         slide = float(np.interp(t_end, extreme, slides))
         origin, ok = self.camera.project((P_c + slide * axis)[None, :])
@@ -381,9 +381,8 @@ class MarkerlessDetector:
         found = self._centre_offset(mask, origin[0], n_img, half_px, st.search_px)
         if found is None:
             return None
-        across, across_sigma = found.offset, found.sigma
-        point = origin[0] + across * n_img
-        cov = across_sigma ** 2 * np.outer(n_img, n_img) + st.sigma_tip_px ** 2 * \
+        point = origin[0] + found.offset * n_img
+        cov = found.sigma ** 2 * np.outer(n_img, n_img) + st.sigma_tip_px ** 2 * \
             np.outer(t_img, t_img)
         return point, cov
 
@@ -419,8 +418,9 @@ class MarkerlessDetector:
         best = nearest_crossing(ts, v, ends - 1, predicted, math.inf, level)
         if best is None:
             return None
-        if any(_over(uv_end[0] + b * t_img, blocked, st.end_margin_px)
-               for b in best - np.arange(0.0, 2.0 * half_px + st.step_px, 2.0)):
+        end = uv_end[0] + best * t_img  # the diameter's samples only where one may be near
+        if _over(end, blocked, st.end_margin_px + 2.0 * half_px) and _over(end - np.outer(
+                np.arange(0.0, 2.0 * half_px + st.step_px, 2.0), t_img), blocked, st.end_margin_px):
             return None
         return best - predicted
 
@@ -440,11 +440,11 @@ def _end_ring(model: InstrumentModel, R_end: np.ndarray) -> np.ndarray:
 
 
 def _over(point: np.ndarray, blocked, margin_px: float, beyond_mm: float = math.inf) -> bool:
-    """Whether ``point`` lies within ``margin_px`` of one of the ``blocked`` predicted
-    silhouettes (centre line pixels, half-widths, distances from the camera in mm) where that
-    instrument is nearer than ``beyond_mm`` (by default anywhere)."""
+    """Whether ``point`` (2,), or one of several (n, 2), lies within ``margin_px`` of a
+    ``blocked`` silhouette (centre line px, half-widths, mm off) nearer than ``beyond_mm``."""
+    pts = np.reshape(point, (-1, 1, 2))
     for line, half, distance in blocked:
-        if len(line) and np.any((np.hypot(*(line - point).T) - half < margin_px)
-                                & (distance < beyond_mm)):
+        if len(line) and np.any((np.hypot(*(line[None] - pts).transpose(2, 0, 1)) - half
+                                 < margin_px) & (distance < beyond_mm)):
             return True
     return False
