@@ -95,23 +95,29 @@ def _render(config, spec, seed, frames, seq, markers: bool, events=None):
     return rendered, render_ms
 
 
-def _tally(per_event: dict, events: HardEvents | None, k: int, every_band: bool,
-           valid: bool, err: np.ndarray, cov: np.ndarray) -> None:
-    """Count frame ``k``'s estimate for each event under way (none without ``events``):
-    valid where every band shows, of those frames; the worst valid error; valid more than
-    5 mm off; valid, of every frame of the event; valid and beyond its reported covariance
-    (NEES above chi-square's 99 %, 3 degrees of freedom: confidently wrong)."""
-    for name in events.active(k) if events is not None else ():
-        tally = per_event[name]
+@dataclasses.dataclass
+class _EventTally:
+    """One hard event's frames while under way (instrument-frames), for `_event_figures`."""
+
+    valid_every_band: int = 0  # valid, where every band shows
+    every_band: int = 0  # where every band shows
+    worst_mm: float = 0.0  # the worst valid error
+    wrong: int = 0  # valid and more than 5 mm off
+    valid: int = 0
+    frames: int = 0
+    beyond: int = 0  # valid, NEES above chi-square's 99 % (3 dof): confidently wrong
+
+    def add(self, every_band: bool, valid: bool, err: np.ndarray, cov: np.ndarray) -> None:
+        self.frames += 1
         if every_band:
-            tally[0] += int(valid)
-            tally[1] += 1
-        tally[5] += 1
+            self.every_band += 1
+            self.valid_every_band += int(valid)
         if valid:
-            tally[2] = max(tally[2], float(np.linalg.norm(err)))
-            tally[3] += int(np.linalg.norm(err) > 5.0)
-            tally[4] += 1
-            tally[6] += int(normalised_error(err, cov) > CHI2_3_99)
+            size = float(np.linalg.norm(err))
+            self.worst_mm = max(self.worst_mm, size)
+            self.wrong += int(size > 5.0)
+            self.valid += 1
+            self.beyond += int(normalised_error(err, cov) > CHI2_3_99)
 
 
 def _events(config: Config, spec: dict, seed: int, frames: int) -> HardEvents:
@@ -155,8 +161,7 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                 told.tracker, model_error=spec["model_error"]))
         pipeline = ImagePipeline(told, method, spec["estimator_camera"])
         errors, latency, valid_all, wrong, covs = [], [], [], 0, []
-        # per hard event: (valid where every band shows, of those frames), worst error, wrong
-        per_event: dict[str, list] = {name: [0, 0, 0.0, 0, 0, 0, 0] for name, _, _ in SCHEDULE}
+        per_event = {name: _EventTally() for name, _, _ in SCHEDULE}  # the hard events
         unseen_end = 0  # marker-less: invalid where all markers show, the tip's end unseen
         by_frame = np.full((frames, len(models), 3), np.nan)
         frames_in = rendered if method == "marker" else [
@@ -178,7 +183,8 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
                     by_frame[k, i] = err
                     wrong += int(np.linalg.norm(err) > 5.0)
                     covs.append(e.cov_tip)
-                _tally(per_event, events, k, tr.visible.all(), e.valid, err, e.cov_tip)
+                for name in events.active(k) if events is not None else ():
+                    per_event[name].add(bool(tr.visible.all()), e.valid, err, e.cov_tip)
         errors = np.array(errors).reshape(-1, 3)
         out["methods"][method] = {
             "rms_mm": dict(zip(AXES, np.sqrt(np.mean(errors ** 2, axis=0)).tolist(),
@@ -199,15 +205,15 @@ def run_sequence(config: Config, spec: dict, seed: int, frames: int = FRAMES,
 
 
 def _event_figures(per_event: dict, events: HardEvents | None) -> dict:
-    """``{"events": {name: figures}}`` of the tallies (`_tally`), or {} without events."""
+    """``{"events": {name: figures}}`` of the tallies (`_EventTally`), or {} without
+    events."""
     if events is None:
         return {}
-    return {"events": {name: {"valid_every_band": (v / n) if n else None,
-                              "frames_every_band": n, "worst_error_mm": worst,
-                              "wrong_frames": bad, "valid": (va / frames) if frames else None,
-                              "frames": frames, "beyond_covariance": beyond}
-                       for name, (v, n, worst, bad, va, frames, beyond)
-                       in per_event.items()}}
+    return {"events": {name: {
+        "valid_every_band": t.valid_every_band / t.every_band if t.every_band else None,
+        "frames_every_band": t.every_band, "worst_error_mm": t.worst_mm,
+        "wrong_frames": t.wrong, "valid": t.valid / t.frames if t.frames else None,
+        "frames": t.frames, "beyond_covariance": t.beyond} for name, t in per_event.items()}}
 
 
 def family(config: Config, looks: int) -> dict[str, tuple[Config, dict]]:

@@ -79,8 +79,9 @@ def test_out_of_view_takes_one_instrument_s_tip_out_of_the_image_and_back(config
         held = q_true[moved][first + n // 2]
         assert np.all(held >= models[moved].limits.lower)
         assert np.all(held <= models[moved].limits.upper)
-        (u, v), ok = (lambda uv, ok: (uv[2], ok[2]))(*camera.project(models[moved].points(held)))
-        assert not (ok and 0 <= u < w and 0 <= v < h)  # the tip out of the image
+        uv, ok = camera.project(models[moved].points(held))
+        u, v = uv[2]
+        assert not (ok[2] and 0 <= u < w and 0 <= v < h)  # the tip out of the image
         uv, _ = camera.project(models[moved].points(seq.q_true[moved][first + n // 2]))
         assert 0 <= uv[2][0] < w and 0 <= uv[2][1] < h  # where it would have been: in view
         # smoothly: no joint jumps between frames
