@@ -35,6 +35,19 @@ from .errors import StationError
 from .law import LawKind
 from .supervisor import ServoState
 
+# Per joint (insertion, roll, bending): whether the tracker's prior takes the law's slow
+# offset ``d0``. The law learns ``d0`` from the estimates, so a prior that carries it
+# carries the estimates' own bias back into the next fit, which then takes it for the
+# encoders' agreement. Insertion is seen mostly along the line of sight, where the fit is
+# weakest and the model's error (exit play, focal length) biases it most: with its ``d0``
+# in the prior, `endoservo sim` seeds 0-11 tracked 0.54 mm median, 1.57 mm at worst (seed
+# 3 right: the prior 1.6 mm off in insertion, its z within 2 sigma 0 %); without, 0.43 /
+# 0.84 mm. The lead screw has no slow offset of its own; the band model stays in the
+# prior. Roll and bending keep theirs: the camera sees them across the view, and their
+# tendons creep (taking it out of them as well changed nothing on those seeds).
+PRIOR_SLOW_OFFSET = (False, True, True)
+_NOT_SLOW = np.array([0.0 if k else 1.0 for k in PRIOR_SLOW_OFFSET])
+
 if TYPE_CHECKING:  # the shell's types, for annotations only: the core never imports it
     from drivers.can.drive import Feedback
     from drivers.can.errors import DriveFault
@@ -119,8 +132,10 @@ class Station:
 
     def predicted(self, motor: Sequence[np.ndarray]) -> list[np.ndarray]:
         """The encoders' prediction of each instrument's true joints: the motors plus the
-        transmission's modelled offset (the tracker's prior, the camera's hand-over)."""
-        return [m + c.law.offset for m, c in zip(motor, self.controllers, strict=True)]
+        transmission's modelled offset (the tracker's prior, the camera's hand-over),
+        without the insertion's slow offset (`PRIOR_SLOW_OFFSET`)."""
+        return [m + c.law.offset - c.law.d0 * _NOT_SLOW
+                for m, c in zip(motor, self.controllers, strict=True)]
 
     def on_frame(self, estimates: Sequence[PoseEstimate], pixels: Sequence,
                  sigmas: Sequence | None = None) -> None:

@@ -244,7 +244,7 @@ def run_once(config: Config, opts: SimOptions, feedback: bool, progress=None,
             log.motor[k] = cycle.motor
             log.state[k] = [state_codes[c.supervisor.state] for c in controllers]
             log.true_q[k] = true_q
-            log.offset[k] = [c.law.offset for c in controllers]
+            log.prior[k] = station.predicted(cycle.motor)
             fb = rig.group.cycle(cycle.setpoints)
             station.on_feedback(t, fb)
             log.t[k] = t

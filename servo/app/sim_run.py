@@ -26,7 +26,8 @@ class EstimateRow(NamedTuple):
 class SimLog:
     """Per cycle (first axis), instrument (second) and joint or axis (third): the tip target
     and the true tip (mm, C0), the setpoint and the motor position (joint units), the
-    supervisor's state (its index in `ServoState`), the true joints and the law's offset."""
+    supervisor's state (its index in `ServoState`), the true joints and the tracker's
+    prior (`Station.predicted`)."""
 
     t: np.ndarray
     target: np.ndarray
@@ -35,7 +36,7 @@ class SimLog:
     motor: np.ndarray
     state: np.ndarray
     true_q: np.ndarray
-    offset: np.ndarray
+    prior: np.ndarray
 
     @classmethod
     def zeros(cls, cycles: int, instruments: int) -> SimLog:
@@ -43,7 +44,7 @@ class SimLog:
         return cls(t=np.zeros(cycles), target=np.zeros(rows), true=np.zeros(rows),
                    setpoint=np.zeros(rows), motor=np.zeros(rows),
                    state=np.zeros(rows[:2], int), true_q=np.zeros(rows),
-                   offset=np.zeros(rows))
+                   prior=np.zeros(rows))
 
     def head(self, cycles: int) -> SimLog:
         """The first ``cycles`` cycles."""

@@ -378,3 +378,21 @@ def test_the_closed_loop_is_held_to_its_world_s_share_of_the_open_loop(config, i
         sim.print_summary(rep)
         out = capsys.readouterr().out
         assert f": <= {share} % of open loop" in out
+
+
+def test_the_tracker_s_prior_keeps_the_camera_s_depth_bias_out_of_insertion(config):
+    """A camera 4 % off in focal length biases the fits' depth. The law's slow offset learns
+    that bias from the estimates; the prior the tracker gets (`Station.predicted`) must not
+    carry it back into the next fit, in insertion, which the camera sees mostly along its
+    line of sight: there the prior is the motors through the transmission's model alone."""
+    world = dataclasses.replace(
+        config, camera_error=dataclasses.replace(config.camera_error, focal_error=0.04))
+    opts = sim.SimOptions(duration_s=6.0, camera="points", seed=1)
+    run = sim.run_once(world, opts, feedback=True)
+    rep = sim.report(world, run, None)
+    half = run.log.t >= 3.0
+    for i, e in enumerate(rep["instruments"]):
+        assert e["estimation_rms_mm"]["z"] > 0.25, e  # the estimates are biased in depth
+        err = run.log.prior[half, i, 0] - run.log.true_q[half, i, 0]
+        # the band model predicts the insertion to within a tenth of its 1 mm backlash
+        assert np.percentile(np.abs(err), 95) < 0.1, e["name"]

@@ -98,7 +98,7 @@ def test_a_run_is_the_same_with_the_camera_in_its_own_process(config, camera):
     runs = [sim.run_once(config, sim.SimOptions(duration_s=1.5, seed=2, camera_process=p,
                                                 camera=camera),
                          feedback=True) for p in (True, False)]
-    for key in ("setpoint", "motor", "true", "offset"):
+    for key in ("setpoint", "motor", "true", "prior"):
         np.testing.assert_array_equal(getattr(runs[0].log, key), getattr(runs[1].log, key))
     assert len(runs[0].estimates) == len(runs[1].estimates) > 60
     for a, b in zip(runs[0].estimates, runs[1].estimates, strict=True):
