@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["CHI2_3_95", "CHI2_3_99", "WITHIN_2_SIGMA", "consistency", "normalised_error"]
+__all__ = ["CHI2_3_95", "CHI2_3_99", "CHI2_4_99", "WITHIN_2_SIGMA", "consistency",
+           "normalised_error"]
 
 CHI2_3_95 = 7.815  # chi-square, 3 degrees of freedom, 95 %
 CHI2_3_99 = 11.345  # and 99 %
+CHI2_4_99 = 13.277  # 4 degrees of freedom, 99 %
 WITHIN_2_SIGMA = 0.954  # a Gaussian's share within two standard deviations
 AXES = ("x", "y", "z")
 

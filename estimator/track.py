@@ -415,7 +415,8 @@ class Tracker:
                 tuple(a - p for a, p in zip(A, prior.info, strict=True)), self._range_variance)
             teach = valid and plain and q_enc is not None and len(obs) == 3
             correction, cov_model = self.model_terms.at(
-                q, ev, obs, uv, self._pixel_whitening, cov_q_model, teach, time_s)
+                q, ev, obs, uv, self._pixel_whitening, cov_q_model, teach, time_s,
+                (q_enc[0], self.settings.prior_std[0]) if teach else None)
             cov_tip = cov_tip + cov_model
             if correction is not None:
                 tip = [a + c for a, c in zip(tip, correction.tolist(), strict=True)]

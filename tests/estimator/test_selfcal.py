@@ -138,9 +138,9 @@ class SimulatedWorld:
 
 def test_learns_the_simulated_world_and_removes_most_of_the_bias():
     """Both instruments of three seeds of `configs/sim.toml`'s world: the tip's RMS error
-    over the six falls by more than a third, and the profile's slope is found in each. Not
-    every instrument gains: seed 2's left one loses 19 % (0.41 -> 0.48 mm), which bounds
-    the test's per-instrument figure and is why learning is not the default."""
+    over the six falls by more than a third, and the profile's slope is found in each. From
+    the images alone seed 2's left one lost 19 % (0.41 -> 0.48 mm), which set the
+    per-instrument bound; with the encoders' insertion teaching too it gains (0.25 mm)."""
     config = load_config(SIM_TOML)
     plain_rms, learnt_rms = [], []
     for seed in (0, 1, 2):
@@ -312,3 +312,25 @@ def test_a_stretch_without_motion_leaves_what_was_learnt_where_it_was():
     moved = np.abs(np.subtract(after.value, before.value)) / np.array(before.std)
     assert moved.max() < 0.5, dict(zip(PARAMETERS, moved.round(2), strict=True))
     assert before.applied and after.applied
+
+
+@pytest.mark.parametrize("seed, index", [(3, 1), (4, 0)])
+def test_the_encoders_insertion_teaches_what_the_images_cannot(monkeypatch, seed, index):
+    """The camera sees insertion mostly along its line of sight: the exit's play and the
+    focal length's error move the fit's depth, and the images alone leave little of that
+    in the residual no joint takes up. The encoders' insertion, one more row of the
+    learner's evidence, tells it (here read through a 1 mm backlash, as the encoders of
+    `_run` are). The simulator's two worlds where the closed loop was worst: the depth's
+    RMS error with that row is less than half of what it is without (0.59 -> 0.19 mm,
+    0.61 -> 0.27 mm)."""
+    import estimator.selfcal as selfcal
+
+    config = load_config(SIM_TOML)
+    world = SimulatedWorld(config, seed, index)
+    with_row, tracker = _run(config, world, learn=True, seed=seed, camera=world.camera)
+    assert tracker.model_terms.learnt().applied
+    monkeypatch.setattr(selfcal, "ENCODER_TRAVEL_SIGMAS", math.inf)  # the row weighs nothing
+    without, _ = _run(config, world, learn=True, seed=seed, camera=world.camera)
+    z_with, z_without = (float(np.sqrt(np.mean(e[:, 2] ** 2))) for e in (with_row, without))
+    assert z_with < 0.5 * z_without, (z_with, z_without)
+    assert _rms(with_row) < 0.6 * _rms(without), (_rms(with_row), _rms(without))
