@@ -299,11 +299,10 @@ class ServoLaw:
 
     def _features(self, pixels: Points, q_pred: np.ndarray, q_est: np.ndarray,
                   sigma_px: np.ndarray | None):
-        """The image law's error ``e`` (2m,) of the m usable points (seen, and projecting
-        both at the prediction and at the estimate), its Jacobian ``J`` (2m, 3) at the
-        estimate (the projection's through the points') and each feature's variance, as
-        lists of plain floats (numpy's calls would cost more than the arithmetic); None
-        without a usable point."""
+        """The error ``e`` (2m,) of the m usable points (seen, projecting at the prediction
+        and the estimate; the image law's against where it has seen each, as `confirms`),
+        its Jacobian ``J`` (2m, 3) at the estimate and each feature's variance, as plain
+        floats (numpy's calls would cost more than the arithmetic); None without any."""
         pixels = np.asarray(pixels, float).tolist()
         sig = None if sigma_px is None else np.asarray(sigma_px, float).tolist()
         predicted, _ = self.model.kinematics(*np.asarray(q_pred, float).tolist())
@@ -319,7 +318,8 @@ class ServoLaw:
             if uv is None or pj is None:
                 continue
             _, _, a0, a1, a2, b0, b1, b2 = pj
-            e += [u - uv[0], v - uv[1]]
+            bu, bv = self._point_bias[i]  # the image law's: where it has seen the point
+            e += [u - uv[0] - bu, v - uv[1] - bv]
             J += [[a0 * c[0] + a1 * c[1] + a2 * c[2] for c in columns[i]],
                   [b0 * c[0] + b1 * c[1] + b2 * c[2] for c in columns[i]]]
             s2 = self._sigma(sig, i) ** 2

@@ -308,3 +308,31 @@ def test_the_image_law_confirms_a_lone_band_against_where_it_has_seen_it(model, 
     assert not fresh.confirms(lone, fresh.band.copy(), sigma_px=sigma)
     lone[0] = seen - 2 * shift  # on the other side: 12 px from where it has been seen
     assert not law.confirms(lone, law.band.copy(), sigma_px=sigma)
+
+
+def test_the_image_law_holds_its_offset_when_the_tip_is_hidden(model, fisheye):
+    """The image law's offset puts C's pixel where it is seen, so A and B keep the model's
+    error (here B 5 px off the model's projection). When C is hidden and the law goes on
+    A and B, it compares them with where it has seen them against the model: the offset
+    C's frames settled stays where it is. Compared with the model alone, A and B pulled it
+    away frame after frame (seed 0's right instrument in `endoservo sim`: its insertion
+    walked 0.6 mm in 2 s behind the other instrument, the tip 0.7 mm off its target)."""
+    q = np.array([18.0, 0.5, 0.8])
+    law = _law(model, fisheye, LawSettings(kind=LawKind.IMAGE), q)
+    tracker = Tracker(model, fisheye)
+    shift = np.array([0.0, 5.0])
+    for _ in range(30):
+        engaged = law.advance(q)
+        uv, _ = fisheye.project(model.points(q))
+        uv[1] += shift  # B off by the model's error; A and C where the model puts them
+        est = tracker.update(uv, 0.7, q + law.offset, time_s=0.0)
+        law.correct(est, uv, law.band.copy(), engaged)
+    settled = law.d0.copy()
+    for _ in range(60):
+        engaged = law.advance(q)
+        uv, _ = fisheye.project(model.points(q))
+        uv[1] += shift
+        uv[2] = np.nan  # the tip hidden
+        est = tracker.update(uv, 0.7, q + law.offset, time_s=0.0)
+        law.correct(est, uv, law.band.copy(), engaged)
+    np.testing.assert_allclose(law.d0, settled, atol=0.02)
