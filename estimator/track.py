@@ -144,8 +144,12 @@ class Tracker:
         if q_encoder is not None:
             e0, e1, e2 = (float(x) for x in q_encoder)
             q_enc = (e0, e1, e2)
-            # a broken encoder reading must not steer the estimate: no prior then
-            q_enc = q_enc if all(map(math.isfinite, q_enc)) else None
+            # a broken encoder reading must not steer the estimate: no prior then. Broken:
+            # not finite, or beyond a joint's limits by more than 3 of its prior's sigmas
+            # (the fit, held within them, would sit at the limit with the prior's spread)
+            q_enc = q_enc if all(lo - 3.0 * s <= x <= hi + 3.0 * s for x, lo, hi, s in zip(
+                q_enc, self._lo_t, self._hi_t, self.settings.prior_std, strict=True)) \
+                else None
         prior = Prior(q_enc, self._diag_info) if q_enc is not None else \
             self._motion.prior(time_s)
         status = [PointStatus.USED] * 3

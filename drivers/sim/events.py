@@ -85,12 +85,12 @@ class HardEvents:
                 continue
             q, qe = q_true[i], q_encoder[i]
             here = q[first]
-            # of the two branches that bend the same way, the nearer
-            target = min(poses[i], key=lambda p: abs(_wrap(p[1] - here[1])) + abs(p[2] - here[2]))
+            # of the two branches that bend the same way, the nearer; the roll turns within
+            # its limits, never across them (the shorter way round could leave them)
+            target = min(poses[i], key=lambda p: abs(p[1] - here[1]) + abs(p[2] - here[2]))
             for k in range(first, min(first + n, self.frames)):
                 s = _ramp((k - first) / n)
-                step = s * np.array([target[0] - q[k, 0], _wrap(target[1] - q[k, 1]),
-                                     target[2] - q[k, 2]])
+                step = s * (target - q[k])
                 qe[k] += step
                 q[k] += step
         return q_true, q_encoder

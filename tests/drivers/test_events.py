@@ -106,3 +106,21 @@ def test_out_of_view_moves_nothing_where_the_camera_sees_the_whole_workspace(con
         seq.q_true, seq.q_encoder, models, wide)
     assert all(np.array_equal(a, b) for a, b in zip(q_true, seq.q_true, strict=True))
     assert all(np.array_equal(a, b) for a, b in zip(q_enc, seq.q_encoder, strict=True))
+
+
+def test_out_of_view_turns_the_roll_within_its_limits(config):
+    """On the way to the pose and back the roll turns within [-pi, pi], never the shorter
+    way round across the limit: bench images seed 3 took it to -4.57 rad, where the tracker
+    sat at the limit 24 mm from the truth."""
+    from estimator import InstrumentModel, make_camera
+    from servo.app.images import make_sequence
+
+    camera = make_camera(config.camera)
+    models = [InstrumentModel(g) for g in config.instruments]
+    for seed in range(6):
+        seq = make_sequence(config, 2 * PERIOD_FRAMES, seed)
+        q_true, q_enc = HardEvents(2 * PERIOD_FRAMES, seed, COLOURS, SIZE).steer(
+            seq.q_true, seq.q_encoder, models, camera)
+        for m, q in zip(models, q_true, strict=True):
+            lo, hi = np.asarray(m.limits.lower), np.asarray(m.limits.upper)
+            assert np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9), seed

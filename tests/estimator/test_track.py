@@ -248,6 +248,25 @@ def test_broken_encoder_reading_is_ignored(model, fisheye):
     np.testing.assert_allclose(est.p_cam_tip, model.tip(q), atol=1e-4)
 
 
+def test_an_encoder_reading_beyond_the_joint_limits_is_broken(model, fisheye):
+    """A roll read at -4.57 rad (the pose of 1.71 rad, turned the other way round), a joint
+    limited to [-pi, pi]: the fit, held within the limits, sat at -pi against that prior
+    (`bench images` seed 3's hard scene: a marker-less tip 24 mm from the truth, reported
+    valid at 0.3 mm). Such a reading is broken, as a NaN is: the tracker does what it does
+    without one, frame for frame."""
+    q = np.array([8.0, 1.71, 1.3])
+    reading = [8.0, 1.71 - 2.0 * np.pi, 1.3]
+    broken, without = Tracker(model, fisheye), Tracker(model, fisheye)
+    only_c = _frame(model, fisheye, q)
+    only_c[:2] = np.nan
+    for uv in (_frame(model, fisheye, q), _frame(model, fisheye, q), only_c):
+        a = broken.update(uv, 0.5, reading, time_s=0.0)
+        b = without.update(uv, 0.5, None, time_s=0.0)
+        assert (a.valid, a.reason) == (b.valid, b.reason)
+        np.testing.assert_array_equal(a.q, b.q)
+    assert b.reason is EstimateReason.TOO_FEW_POINTS  # the tip alone, no prior: not valid
+
+
 def test_straight_instrument_keeps_roll_at_the_encoders(model, fisheye):
     rng = np.random.default_rng(16)
     q = np.array([20.0, 1.2, 0.0])
