@@ -15,12 +15,40 @@ from .model import POINT_NAMES
 from .modelerror import PARAMETERS, ModelError
 
 __all__ = ["EstimateReason", "LearntModel", "PointStatus", "PoseEstimate", "TrackerSettings",
-           "agrees", "chi2_2dof_threshold"]
+           "agrees", "chi2_2dof_threshold", "chi2_3dof_threshold",
+           "encoder_reading"]
 
 
 def chi2_2dof_threshold(probability: float) -> float:
     """Quantile of the chi-square distribution with 2 degrees of freedom (closed form)."""
     return -2.0 * math.log1p(-probability)
+
+
+def encoder_reading(q_encoder, lower, upper, std) -> tuple[float, float, float] | None:
+    """An encoder reading (3,) as the tracker takes it, None when there is none or it is
+    broken: not finite, or beyond a joint's ``lower``/``upper`` limit by more than 3 of its
+    prior's ``std`` (the fit, held within the limits, would sit at one against it: a roll
+    read at -4.57 rad for a joint limited to [-pi, pi])."""
+    if q_encoder is None:
+        return None
+    q = tuple(float(x) for x in q_encoder)
+    if len(q) != 3 or not all(lo - 3.0 * s <= x <= hi + 3.0 * s
+                              for x, lo, hi, s in zip(q, lower, upper, std, strict=True)):
+        return None
+    return q[0], q[1], q[2]
+
+
+def chi2_3dof_threshold(probability: float) -> float:
+    """Quantile of the chi-square distribution with 3 degrees of freedom: its distribution
+    function ``erf(sqrt(x / 2)) - sqrt(2 x / pi) exp(-x / 2)`` inverted by bisection."""
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"probability {probability}: must lie in (0, 1)")
+    lo, hi = 0.0, 200.0
+    for _ in range(100):
+        x = 0.5 * (lo + hi)
+        cdf = math.erf(math.sqrt(x / 2)) - math.sqrt(2 * x / math.pi) * math.exp(-x / 2)
+        lo, hi = (x, hi) if cdf < probability else (lo, x)
+    return 0.5 * (lo + hi)
 
 
 class PointStatus(enum.Enum):

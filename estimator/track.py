@@ -22,6 +22,8 @@ from .estimate import (
     TrackerSettings,
     agrees,
     chi2_2dof_threshold,
+    chi2_3dof_threshold,
+    encoder_reading,
 )
 from .fit import Evaluation, Prior, evaluate, free_joints
 from .model import InstrumentModel
@@ -56,6 +58,8 @@ class Tracker:
                                  for s in settings.prior_std)
         self._prior_var_t = tuple(s * s for s in settings.prior_std)
         self._gate_threshold = chi2_2dof_threshold(settings.gate_probability)
+        self._prior_gate = chi2_3dof_threshold(settings.gate_probability)
+        self._loose = False  # this frame's points measured in one direction each
         self._lo_t = tuple(float(x) for x in model.limits.lower)
         self._hi_t = tuple(float(x) for x in model.limits.upper)
         self._lower = np.asarray(model.limits.lower, dtype=float)
@@ -82,10 +86,7 @@ class Tracker:
     def predict(self, q_encoder: np.ndarray | None = None) -> np.ndarray:
         """The joints expected in the next frame: the last estimate moved by the encoders
         since, else the encoders (what a detector centres its search on), (3,)."""
-        q_enc = None
-        if q_encoder is not None and np.all(np.isfinite(q_encoder)):
-            e0, e1, e2 = (float(x) for x in q_encoder)
-            q_enc = (e0, e1, e2)
+        q_enc = encoder_reading(q_encoder, self._lo_t, self._hi_t, self.settings.prior_std)
         return np.array(self._initial_q(q_enc))
 
     def reset(self) -> None:
@@ -140,19 +141,12 @@ class Tracker:
             sigma = (float(sigma_px),) * 3
         else:
             sigma = tuple(float(s) for s in np.asarray(sigma_px, dtype=float).reshape(3))
-        q_enc = None
-        if q_encoder is not None:
-            e0, e1, e2 = (float(x) for x in q_encoder)
-            q_enc = (e0, e1, e2)
-            # a broken encoder reading must not steer the estimate: no prior then. Broken:
-            # not finite, or beyond a joint's limits by more than 3 of its prior's sigmas
-            # (the fit, held within them, would sit at the limit with the prior's spread)
-            q_enc = q_enc if all(lo - 3.0 * s <= x <= hi + 3.0 * s for x, lo, hi, s in zip(
-                q_enc, self._lo_t, self._hi_t, self.settings.prior_std, strict=True)) \
-                else None
+        # a broken encoder reading must not steer the estimate: no prior then
+        q_enc = encoder_reading(q_encoder, self._lo_t, self._hi_t, self.settings.prior_std)
         prior = Prior(q_enc, self._diag_info) if q_enc is not None else \
             self._motion.prior(time_s)
         status = [PointStatus.USED] * 3
+        self._loose = pixel_cov is not None
         obs = observations(self.camera, uv, sigma, status, self._pixel_whitening,
                            None if pixel_cov is None else cov)
         q = self._initial_q(q_enc)
@@ -185,6 +179,17 @@ class Tracker:
                 estimate = self._finish(q, refit, q_enc, obs, sigma, status, iterations + more,
                                         converged, time_s, plain=False, uv=uv)
         return estimate
+
+    def _slid(self, q, q_enc) -> bool:
+        """Whether a fit of points each measured in one direction (marker-less) lies beyond
+        the encoders' prior at the gate's probability (chi-square, 3 dof): the prior holds
+        what they leave free, and a fit that far from it slid (`bench images` seed 4's hard
+        scene: a marker-less fit at the insertion's limit, 2.3 mm from the encoders, 5.6 mm
+        from the truth). Marker points pin a pose well enough to overrule the encoders."""
+        if q_enc is None or not self._loose:
+            return False
+        return sum((a - b) ** 2 / v for a, b, v in zip(q, q_enc, self._prior_var_t,
+                                                       strict=True)) > self._prior_gate
 
     def _residual_fails(self, q, obs, uv) -> bool:
         """Whether a used point's residual at the final fit lies beyond the chi-square gate
@@ -403,7 +408,7 @@ class Tracker:
             reason = EstimateReason.TOO_FEW_POINTS
         elif not converged:
             reason = EstimateReason.NOT_CONVERGED
-        elif self._residual_fails(q, obs, uv):
+        elif self._residual_fails(q, obs, uv) or (plain and self._slid(q, q_enc)):
             reason = EstimateReason.RESIDUAL
         elif not cov_tip.trace() <= self.settings.max_tip_std_mm**2:
             reason = EstimateReason.UNCERTAIN

@@ -267,6 +267,26 @@ def test_an_encoder_reading_beyond_the_joint_limits_is_broken(model, fisheye):
     assert b.reason is EstimateReason.TOO_FEW_POINTS  # the tip alone, no prior: not valid
 
 
+def test_a_marker_less_fit_far_from_the_encoders_is_not_valid(model, fisheye):
+    """Points measured across the tube only (marker-less) leave its length to the prior: a
+    fit of them beyond the prior's 99.99 % bound slid along what they leave free (seed 4's
+    hard scene: 5.6 mm from the truth, reported valid). Here the encoders read the bend
+    0.6 rad short: the loose fit is not valid; marker points, which pin the pose, overrule
+    the encoders (a slipped cable) and stay valid."""
+    q = np.array([20.0, 0.5, 0.9])
+    reading = q - np.array([0.0, 0.0, 0.6])
+    uv = _frame(model, fisheye, q)
+    along = np.gradient(uv, axis=0)  # the tube's direction in the image at A, B, C
+    along /= np.linalg.norm(along, axis=1, keepdims=True)
+    across = along[:, ::-1] * [1.0, -1.0]
+    cov = (0.5 ** 2 * across[:, :, None] * across[:, None, :]
+           + 5.0 ** 2 * along[:, :, None] * along[:, None, :])
+    est = Tracker(model, fisheye).update(uv, 0.5, reading, time_s=0.0, pixel_cov=cov)
+    assert not est.valid and est.reason is EstimateReason.RESIDUAL, est.reason
+    est = Tracker(model, fisheye).update(uv, 0.5, reading, time_s=0.0)
+    assert est.valid and np.linalg.norm(est.p_cam_tip - model.tip(q)) < 0.05
+
+
 def test_straight_instrument_keeps_roll_at_the_encoders(model, fisheye):
     rng = np.random.default_rng(16)
     q = np.array([20.0, 1.2, 0.0])
