@@ -32,8 +32,10 @@ def encoder_reading(q_encoder, lower, upper, std) -> tuple[float, float, float] 
     if q_encoder is None:
         return None
     q = tuple(float(x) for x in q_encoder)
-    if len(q) != 3 or not all(lo - 3.0 * s <= x <= hi + 3.0 * s
-                              for x, lo, hi, s in zip(q, lower, upper, std, strict=True)):
+    if len(q) != 3:  # not a reading: the caller's error
+        raise ValueError(f"encoder reading {q_encoder!r}: expected the 3 joints")
+    if not all(lo - 3.0 * s <= x <= hi + 3.0 * s
+               for x, lo, hi, s in zip(q, lower, upper, std, strict=True)):
         return None
     return q[0], q[1], q[2]
 
