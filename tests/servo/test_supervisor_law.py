@@ -293,13 +293,8 @@ def test_the_image_law_confirms_a_lone_band_against_where_it_has_seen_it(model, 
     fresh = _law(model, fisheye, LawSettings(kind=LawKind.IMAGE), q)
     tracker = Tracker(model, fisheye)
     shift = np.array([6.0, 0.0])
-    for _ in range(30):
-        engaged = law.advance(q)
-        uv, _ = fisheye.project(model.points(q))
-        uv[0] += shift  # A off by the model's error; C where the model puts it
-        est = tracker.update(uv, 0.7, q + law.offset, time_s=0.0)
-        assert est.valid
-        law.correct(est, uv, law.band.copy(), engaged)
+    # A off by the model's error; C where the model puts it
+    assert all(e.valid for e in _feed_image_law(law, tracker, fisheye, q, 0, shift, 30))
     lone = np.full((3, 2), np.nan)
     seen = fisheye.project(model.points(q))[0][0] + shift
     lone[0] = seen + 0.5  # where it has been seen, 1 sigma beside
@@ -320,19 +315,23 @@ def test_the_image_law_holds_its_offset_when_the_tip_is_hidden(model, fisheye):
     q = np.array([18.0, 0.5, 0.8])
     law = _law(model, fisheye, LawSettings(kind=LawKind.IMAGE), q)
     tracker = Tracker(model, fisheye)
-    shift = np.array([0.0, 5.0])
-    for _ in range(30):
-        engaged = law.advance(q)
-        uv, _ = fisheye.project(model.points(q))
-        uv[1] += shift  # B off by the model's error; A and C where the model puts them
-        est = tracker.update(uv, 0.7, q + law.offset, time_s=0.0)
-        law.correct(est, uv, law.band.copy(), engaged)
+    shift = np.array([0.0, 5.0])  # B off by the model's error; A and C where it puts them
+    _feed_image_law(law, tracker, fisheye, q, 1, shift, 30)
     settled = law.d0.copy()
-    for _ in range(60):
+    _feed_image_law(law, tracker, fisheye, q, 1, shift, 60, hidden=2)  # the tip hidden
+    np.testing.assert_allclose(law.d0, settled, atol=0.02)
+
+
+def _feed_image_law(law, tracker, fisheye, q, point, shift, frames, hidden=None) -> list:
+    """``frames`` frames at ``q`` through ``tracker`` into the image ``law``: ``point``
+    seen ``shift`` px off the model's projection, ``hidden`` not seen; their estimates."""
+    model, out = law.model, []
+    for _ in range(frames):
         engaged = law.advance(q)
         uv, _ = fisheye.project(model.points(q))
-        uv[1] += shift
-        uv[2] = np.nan  # the tip hidden
-        est = tracker.update(uv, 0.7, q + law.offset, time_s=0.0)
-        law.correct(est, uv, law.band.copy(), engaged)
-    np.testing.assert_allclose(law.d0, settled, atol=0.02)
+        uv[point] += shift
+        if hidden is not None:
+            uv[hidden] = np.nan
+        out.append(tracker.update(uv, 0.7, q + law.offset, time_s=0.0))
+        law.correct(out[-1], uv, law.band.copy(), engaged)
+    return out
