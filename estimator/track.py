@@ -59,7 +59,6 @@ class Tracker:
         self._prior_var_t = tuple(s * s for s in settings.prior_std)
         self._gate_threshold = chi2_2dof_threshold(settings.gate_probability)
         self._prior_gate = chi2_3dof_threshold(settings.gate_probability)
-        self._loose = False  # this frame's points measured in one direction each
         self._lo_t = tuple(float(x) for x in model.limits.lower)
         self._hi_t = tuple(float(x) for x in model.limits.upper)
         self._lower = np.asarray(model.limits.lower, dtype=float)
@@ -146,7 +145,6 @@ class Tracker:
         prior = Prior(q_enc, self._diag_info) if q_enc is not None else \
             self._motion.prior(time_s)
         status = [PointStatus.USED] * 3
-        self._loose = pixel_cov is not None
         obs = observations(self.camera, uv, sigma, status, self._pixel_whitening,
                            None if pixel_cov is None else cov)
         q = self._initial_q(q_enc)
@@ -167,7 +165,7 @@ class Tracker:
                 informative=q_enc is None)
             iterations += more
         estimate = self._finish(q, prior, q_enc, obs, sigma, status, iterations, converged,
-                                time_s, plain=True, uv=uv)
+                                time_s, plain=True, uv=uv, loose=pixel_cov is not None)
         if carry and estimate.reason is EstimateReason.UNCERTAIN and obs:
             carried = self._carried_prior(q_enc, time_s, estimate.points_used)
             if carried is not None and agrees(estimate, *carried):
@@ -181,12 +179,13 @@ class Tracker:
         return estimate
 
     def _slid(self, q, q_enc) -> bool:
-        """Whether a fit of points each measured in one direction (marker-less) lies beyond
-        the encoders' prior at the gate's probability (chi-square, 3 dof): the prior holds
-        what they leave free, and a fit that far from it slid (`bench images` seed 4's hard
-        scene: a marker-less fit at the insertion's limit, 2.3 mm from the encoders, 5.6 mm
-        from the truth). Marker points pin a pose well enough to overrule the encoders."""
-        if q_enc is None or not self._loose:
+        """Whether a fit of points each measured in one direction (marker-less; the caller
+        asks only for those) lies beyond the encoders' prior at the gate's probability
+        (chi-square, 3 dof): the prior holds what they leave free, and a fit that far from
+        it slid (`bench images` seed 4's hard scene: a marker-less fit at the insertion's
+        limit, 2.3 mm from the encoders, 5.6 mm from the truth). Marker points pin a pose
+        well enough to overrule the encoders."""
+        if q_enc is None:
             return False
         return sum((a - b) ** 2 / v for a, b, v in zip(q, q_enc, self._prior_var_t,
                                                        strict=True)) > self._prior_gate
@@ -378,10 +377,10 @@ class Tracker:
         return kept
 
     def _finish(self, q, prior, q_enc, obs, sigma, status, iterations, converged, time_s,
-                plain: bool, uv):
+                plain: bool, uv, loose: bool = False):
         """``prior``: the fit's `Prior` (None without encoders); ``q_enc`` the encoders;
         ``plain``: the prior is the encoders' own, not a carried offset; ``uv`` the
-        frame's pixels."""
+        frame's pixels; ``loose``: each point measured in one direction (`_slid`)."""
         for o in obs:
             status[o[0]] = PointStatus.USED
         ev = self._eval if obs else None
@@ -408,7 +407,7 @@ class Tracker:
             reason = EstimateReason.TOO_FEW_POINTS
         elif not converged:
             reason = EstimateReason.NOT_CONVERGED
-        elif self._residual_fails(q, obs, uv) or (plain and self._slid(q, q_enc)):
+        elif self._residual_fails(q, obs, uv) or (plain and loose and self._slid(q, q_enc)):
             reason = EstimateReason.RESIDUAL
         elif not cov_tip.trace() <= self.settings.max_tip_std_mm**2:
             reason = EstimateReason.UNCERTAIN
